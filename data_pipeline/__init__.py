@@ -1,0 +1,1 @@
+"""Synthetic data, cost maps and the CE-RRT* labeler for ctjax."""
