@@ -1,0 +1,1 @@
+"""Evaluation: NaviTrace-compatible scoring, benchmark tables, closed-loop SR/SPL/STT, figures."""
