@@ -1,0 +1,84 @@
+"""LoRA (Hu et al. 2021) for the pure-JAX BERT backbone, as a parameter tree separate from the frozen one.
+
+For a frozen projection y = W x + b (``w`` [d_in, d_out]) the adapted projection is
+
+    y = W x + b + (alpha / r) * B A x,       A: [d_in, r] ~ normal(0, 1/d_in),  B: [r, d_out] = 0,
+
+written here with row vectors as ``x @ a @ b``. Because B starts at zero the adapted model equals the
+frozen model exactly at init, and only the LoRA tree (and whatever else the caller trains) receives
+gradients; the frozen tree is never an argument of the optimizer.
+
+Targets are the Hugging Face BERT module names (PEFT ``target_modules`` style): ``query``, ``key``,
+``value`` (attention.self.*), ``attention_output`` (attention.output.dense), ``intermediate``
+(intermediate.dense) and ``output`` (the feed-forward output.dense). The tree is
+``{"layer3": {"query": {"a", "b"}, ...}, ...}``, applied by ``bert.bert_apply(..., lora=tree,
+lora_scale=scale(rank, alpha))``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+
+from ctjax import bert as _bert
+
+Array = jax.Array
+
+
+def check_targets(targets: Sequence[str]) -> tuple[str, ...]:
+    targets = tuple(targets)
+    bad = [t for t in targets if t not in _bert.PROJECTIONS]
+    if bad:
+        raise ValueError(f"tracer.lora_targets: unknown {bad}; expected names among {list(_bert.PROJECTIONS)}")
+    if len(set(targets)) != len(targets):
+        raise ValueError(f"tracer.lora_targets: duplicates in {list(targets)}")
+    return targets
+
+
+def scale(rank: int, alpha: float) -> float:
+    """The LoRA multiplier alpha / r."""
+    if rank <= 0:
+        raise ValueError(f"tracer.lora_rank must be > 0, got {rank}")
+    return float(alpha) / float(rank)
+
+
+def _dims(cfg: _bert.BertConfig, target: str) -> tuple[int, int]:
+    d, f = cfg.hidden, cfg.intermediate
+    return {"intermediate": (d, f), "output": (f, d)}.get(target, (d, d))
+
+
+def init(key, cfg: _bert.BertConfig, rank: int, targets: Sequence[str]) -> dict:
+    """A: normal with std 1/sqrt(d_in) (so A x is O(1)); B: zeros. One key per (layer, target)."""
+    targets = check_targets(targets)
+    scale(rank, 1.0)  # validates rank
+    tree = {}
+    keys = jax.random.split(key, max(cfg.layers * len(targets), 1))
+    for i in range(cfg.layers):
+        layer = {}
+        for j, t in enumerate(targets):
+            d_in, d_out = _dims(cfg, t)
+            k = keys[i * len(targets) + j]
+            layer[t] = {
+                "a": jax.random.normal(k, (d_in, rank), jnp.float32) / math.sqrt(d_in),
+                "b": jnp.zeros((rank, d_out), jnp.float32),
+            }
+        tree[f"layer{i}"] = layer
+    return tree
+
+
+def delta(p: dict, x: Array, lora_scale) -> Array:
+    """The low-rank update (alpha/r) * (x A) B for one projection, x [..., d_in] -> [..., d_out]."""
+    return lora_scale * jnp.einsum("...r,ro->...o", jnp.einsum("...i,ir->...r", x, p["a"]), p["b"])
+
+
+def merge(frozen: dict, lora_tree: dict, lora_scale: float) -> dict:
+    """A plain BERT tree with W' = W + scale * A B folded in (for export; equals applying LoRA)."""
+    out = jax.tree_util.tree_map(lambda x: x, frozen)
+    for layer, targets in lora_tree.items():
+        for t, p in targets.items():
+            dense = _bert.dense_params(out, layer, t)
+            dense["w"] = dense["w"] + lora_scale * (p["a"] @ p["b"])
+    return out
