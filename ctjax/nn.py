@@ -211,13 +211,22 @@ def param_count(params) -> int:
     return int(sum(x.size for x in jax.tree_util.tree_leaves(params)))
 
 
+def path_to_key(path) -> str:
+    """A pytree key path (dict keys, sequence indices, NamedTuple fields) as a dotted string."""
+    parts = []
+    for k in path:
+        for attr in ("key", "idx", "name"):
+            if hasattr(k, attr):
+                parts.append(str(getattr(k, attr)))
+                break
+        else:
+            parts.append(str(k))
+    return ".".join(parts)
+
+
 def flatten_params(params, prefix: str = "") -> dict[str, Array]:
     """Nested dict -> {"a.b.c": array}; the checkpoint and export keys."""
-    out: dict[str, Array] = {}
-    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
-        key = ".".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
-        out[prefix + key] = leaf
-    return out
+    return {prefix + path_to_key(path): leaf for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]}
 
 
 def unflatten_params(flat: dict, template) -> dict:
@@ -240,5 +249,5 @@ def unflatten_params(flat: dict, template) -> dict:
             msg.append(f"misshapen keys: {bad}")
         raise ValueError("parameter tree mismatch; " + "; ".join(msg))
     leaves_paths = jax.tree_util.tree_flatten_with_path(template)
-    keys = [".".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path) for path, _ in leaves_paths[0]]
+    keys = [path_to_key(path) for path, _ in leaves_paths[0]]
     return jax.tree_util.tree_unflatten(leaves_paths[1], [jnp.asarray(flat[k]) for k in keys])

@@ -1,0 +1,267 @@
+"""CE-Adapter: adaptive trace residual learning (paper, section "CE-Adapter").
+
+Given an RGB observation I, an initial trace T_init and an embodiment id e, CE-Adapter predicts
+
+    z_e                  = RobotEmbedding[e]                                   (robot embedding)
+    F_i^e                = gamma_i(z_e) * F_i + beta_i(z_e)                     (eq. FiLM, every stage)
+    X_0^e                = [z_e || Proj(flatten(F_last^e))] + E_pos             (robot token + tokens)
+    X_vis^e              = Transformer(X_0^e)
+    Q_trace              = MLP_trace(T_init) + E_trace                         (trace queries)
+    Z_trace              = CrossAttn(Q_trace, X_vis^e)                         (trace-to-visual)
+    Delta T_e            = delta_max * tanh(MLP_res(Z_trace))                  (residual head)
+    T_e                  = T_init + Delta T_e
+    C_hat_e              = Decoder_trav(X_vis^e, {F_i^e})                      (feasibility head)
+    alpha_e              = softplus(MLP_sens(z_e))                             (sensitivity head)
+
+The core is written for one sample (one image, one embodiment); ``apply`` vmaps it over a batch and
+``apply_all_embodiments`` over the embodiment axis too, so one call gives all E traces of an image.
+Normalisation is GroupNorm (batch-independent, so vmapping and sharding never change the result).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ctjax import nn
+from ctjax.config import ExperimentConfig
+
+Params = dict
+
+
+# ------------------------------------------------------------------------------------------------ init
+def _num_embodiments(cfg: ExperimentConfig) -> int:
+    return 1 if cfg.adapter.embodiment_agnostic else len(cfg.data.embodiments)
+
+
+def _film_init(key, d: int, c: int, scale: float) -> Params:
+    """FiLM generator z_e -> (gamma, beta); gamma = 1 + dg(z), beta = db(z) with small weights, zero bias,
+    so that at init gamma ~ 1 and beta ~ 0 (near identity, as the paper requires)."""
+    kg, kb = jax.random.split(key)
+    return {"gamma": nn.dense_init(kg, d, c, scale=scale), "beta": nn.dense_init(kb, d, c, scale=scale)}
+
+
+def _block_init(key, c_in: int, c_out: int, stride: int) -> Params:
+    k1, k2, k3 = jax.random.split(key, 3)
+    p = {
+        "conv1": nn.conv2d_init(k1, c_in, c_out, 3, bias=False),
+        "norm1": nn.group_norm_init(c_out),
+        "conv2": nn.conv2d_init(k2, c_out, c_out, 3, bias=False),
+        "norm2": nn.group_norm_init(c_out),
+    }
+    if stride != 1 or c_in != c_out:
+        p["down"] = nn.conv2d_init(k3, c_in, c_out, 1, bias=False)
+        p["down_norm"] = nn.group_norm_init(c_out)
+    return p
+
+
+def init(key, cfg: ExperimentConfig) -> Params:
+    """Initialise CE-Adapter parameters (nested dict; flattened paths are checkpoint keys)."""
+    a = cfg.adapter
+    d = a.d_model
+    n = cfg.data.num_waypoints
+    keys = iter(jax.random.split(key, 64))
+    chans = a.stage_channels
+    enc: Params = {
+        "stem": nn.conv2d_init(next(keys), 3, a.stem_channels, 3, bias=False),
+        "stem_norm": nn.group_norm_init(a.stem_channels),
+    }
+    c_in = a.stem_channels
+    for i, (c, nb) in enumerate(zip(chans, a.blocks_per_stage)):
+        stage = {}
+        for j in range(nb):
+            stage[f"block{j}"] = _block_init(next(keys), c_in, c, 2 if (j == 0 and i > 0) else 1)
+            c_in = c
+        stage["film"] = _film_init(next(keys), d, c, a.film_init_scale)
+        enc[f"stage{i}"] = stage
+    side = cfg.data.image_size // (a.stem_stride * 2 ** (len(chans) - 1))
+    num_tokens = side * side
+    params: Params = {
+        "robot_emb": 0.02 * jax.random.normal(next(keys), (_num_embodiments(cfg), d), jnp.float32),
+        "encoder": enc,
+        "tokens": {
+            "proj": nn.dense_init(next(keys), chans[-1], d),
+            "pos": 0.02 * jax.random.normal(next(keys), (1 + num_tokens, d), jnp.float32),
+        },
+        "transformer": {
+            f"block{i}": nn.transformer_block_init(next(keys), d, mlp_ratio=a.mlp_ratio)
+            for i in range(a.num_layers)
+        },
+        "ln_vis": nn.layer_norm_init(d),
+        "trace": {
+            "mlp": nn.mlp_init(next(keys), (2, d, d)),
+            "pos": 0.02 * jax.random.normal(next(keys), (n, d), jnp.float32),
+            **{
+                f"cross{i}": nn.cross_attention_block_init(next(keys), d, mlp_ratio=a.mlp_ratio)
+                for i in range(a.num_cross_layers)
+            },
+            "ln": nn.layer_norm_init(d),
+        },
+        # small last layer: Delta starts near 0, so T_e starts at T_init
+        "res_head": nn.mlp_init(next(keys), (d, d, 2), final_scale=0.01),
+        "sens_head": nn.mlp_init(next(keys), (d, max(d // 4, 8), 1)),
+    }
+    dc = a.decoder_channels
+    dec: Params = {"in": nn.conv2d_init(next(keys), d, dc, 1), "in_norm": nn.group_norm_init(dc)}
+    for i in reversed(range(len(chans) - 1)):
+        dec[f"up{i}"] = {
+            "skip": nn.conv2d_init(next(keys), chans[i], dc, 1),
+            "conv": nn.conv2d_init(next(keys), 2 * dc, dc, 3),
+            "norm": nn.group_norm_init(dc),
+        }
+    dec["out"] = nn.conv2d_init(next(keys), dc, 1, 3)
+    params["feas_decoder"] = dec
+    return params
+
+
+# ----------------------------------------------------------------------------------------------- apply
+def _film(p: Params, z_D: jax.Array, f_HxWxC: jax.Array) -> jax.Array:
+    gamma = 1.0 + nn.dense(p["gamma"], z_D)
+    beta = nn.dense(p["beta"], z_D)
+    return gamma * f_HxWxC + beta
+
+
+def _block(p: Params, x, stride: int, groups: int):
+    h = nn.conv2d(p["conv1"], x, stride=stride)
+    h = jax.nn.relu(nn.group_norm(p["norm1"], h, groups=groups))
+    h = nn.group_norm(p["norm2"], nn.conv2d(p["conv2"], h), groups=groups)
+    if "down" in p:
+        x = nn.group_norm(p["down_norm"], nn.conv2d(p["down"], x, stride=stride), groups=groups)
+    return jax.nn.relu(x + h)
+
+
+def encode(params: Params, cfg: ExperimentConfig, image_HxWx3: jax.Array, z_D: jax.Array, *, film: bool | None = None):
+    """FiLM-conditioned ResNet encoder for one image; returns the list of modulated stage maps F_i^e."""
+    a = cfg.adapter
+    use_film = a.film if film is None else film
+    enc = params["encoder"]
+    x = image_HxWx3[None]  # [1, H, W, 3]
+    x = jax.nn.relu(nn.group_norm(enc["stem_norm"], nn.conv2d(enc["stem"], x, stride=a.stem_stride), groups=a.groups))
+    feats = []
+    for i, nb in enumerate(a.blocks_per_stage):
+        stage = enc[f"stage{i}"]
+        for j in range(nb):
+            x = _block(stage[f"block{j}"], x, 2 if (j == 0 and i > 0) else 1, a.groups)
+        if use_film:
+            x = _film(stage["film"], z_D, x)
+        feats.append(x[0])
+    return feats
+
+
+def _decode(params: Params, cfg: ExperimentConfig, vis_LxD: jax.Array, feats) -> jax.Array:
+    a = cfg.adapter
+    dec = params["feas_decoder"]
+    h_last, w_last, _ = feats[-1].shape
+    x = vis_LxD.reshape(1, h_last, w_last, -1)
+    x = jax.nn.relu(nn.group_norm(dec["in_norm"], nn.conv2d(dec["in"], x), groups=a.groups))
+    for i in reversed(range(len(feats) - 1)):
+        p = dec[f"up{i}"]
+        x = nn.upsample2x(x)
+        skip = nn.conv2d(p["skip"], feats[i][None])
+        x = jnp.concatenate([x, skip], axis=-1)
+        x = jax.nn.relu(nn.group_norm(p["norm"], nn.conv2d(p["conv"], x), groups=a.groups))
+    for _ in range(int(np.log2(a.stem_stride))):
+        x = nn.upsample2x(x)
+    return nn.conv2d(dec["out"], x)[0, ..., 0]  # [H, W]
+
+
+def robot_embedding(params: Params, cfg: ExperimentConfig, embodiment) -> jax.Array:
+    idx = 0 if cfg.adapter.embodiment_agnostic else embodiment
+    return params["robot_emb"][idx]
+
+
+def sensitivity(params: Params, z_D: jax.Array) -> jax.Array:
+    """alpha_e = softplus(MLP_sens(z_e)) (eq. sensitivity head)."""
+    return jax.nn.softplus(nn.mlp(params["sens_head"], z_D)[0])
+
+
+def all_sensitivities(params: Params, cfg: ExperimentConfig) -> jax.Array:
+    """alpha for every embodiment of the table, [E]."""
+    e = len(cfg.data.embodiments)
+    return jax.vmap(lambda i: sensitivity(params, robot_embedding(params, cfg, i)))(jnp.arange(e))
+
+
+def apply_one(params: Params, cfg: ExperimentConfig, image_HxWx3, t_init_Nx2, embodiment, delta_max=None) -> dict:
+    """CE-Adapter for one (image, T_init, embodiment). No input validation (use ``apply``)."""
+    a = cfg.adapter
+    delta_max = a.delta_max if delta_max is None else delta_max
+    z = robot_embedding(params, cfg, embodiment)
+    feats = encode(params, cfg, image_HxWx3, z)
+    f_last = feats[-1]
+    tokens = nn.dense(params["tokens"]["proj"], f_last.reshape(-1, f_last.shape[-1]))  # [L, D]
+    robot_tok = z if a.robot_token else jnp.zeros_like(z)
+    x = jnp.concatenate([robot_tok[None], tokens], axis=0) + params["tokens"]["pos"]
+    for i in range(a.num_layers):
+        x = nn.transformer_block(params["transformer"][f"block{i}"], x, num_heads=a.num_heads)
+    x = nn.layer_norm(params["ln_vis"], x)
+    vis = x[1:]  # visual tokens without the robot token, for the decoder
+    tr = params["trace"]
+    q = nn.mlp(tr["mlp"], t_init_Nx2) + tr["pos"]
+    for i in range(a.num_cross_layers):
+        q = nn.cross_attention_block(tr[f"cross{i}"], q, x, num_heads=a.num_heads)
+    q = nn.layer_norm(tr["ln"], q)
+    delta = delta_max * jnp.tanh(nn.mlp(params["res_head"], q))
+    return {
+        "trace": t_init_Nx2 + delta,
+        "delta": delta,
+        "cost_map": _decode(params, cfg, vis, feats),
+        "alpha": sensitivity(params, z),
+    }
+
+
+# ------------------------------------------------------------------------------------ validated entry
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def validate_inputs(cfg: ExperimentConfig, images, t_init, embodiments=None) -> None:
+    """Raise ValueError naming the field for inputs of the wrong form (checked before any XLA work)."""
+    s = cfg.data.image_size
+    n = cfg.data.num_waypoints
+    if images.ndim != 4 or tuple(images.shape[1:]) != (s, s, 3):
+        raise ValueError(f"images: expected float32 [B, {s}, {s}, 3] in [0, 1], got shape {tuple(images.shape)}")
+    b = images.shape[0]
+    if t_init.ndim != 3 or tuple(t_init.shape) != (b, n, 2):
+        raise ValueError(f"t_init: expected [B={b}, N={n}, 2] normalised to [-1, 1], got {tuple(t_init.shape)}")
+    if _is_concrete(t_init):
+        t = np.asarray(t_init)
+        if not np.all(np.isfinite(t)):
+            raise ValueError("t_init: contains NaN or Inf; expected finite values in [-1, 1]")
+        if np.any(np.abs(t) > 1.0):
+            raise ValueError(f"t_init: values outside [-1, 1] (max |x| = {np.abs(t).max():.4g}); expected normalised traces")
+    if _is_concrete(images):
+        im = np.asarray(images)
+        if not np.all(np.isfinite(im)):
+            raise ValueError("images: contains NaN or Inf")
+    if embodiments is not None:
+        if embodiments.ndim != 1 or embodiments.shape[0] != b:
+            raise ValueError(f"embodiments: expected int [B={b}], got shape {tuple(embodiments.shape)}")
+        if _is_concrete(embodiments):
+            e = np.asarray(embodiments)
+            if not np.issubdtype(e.dtype, np.integer):
+                raise ValueError(f"embodiments: expected integer ids, got dtype {e.dtype}")
+            ne = len(cfg.data.embodiments)
+            if np.any((e < 0) | (e >= ne)):
+                raise ValueError(f"embodiments: ids must be in 0..{ne - 1} ({list(cfg.data.embodiments)}), got {e.tolist()}")
+
+
+def apply(params: Params, cfg: ExperimentConfig, images_BxHxWx3, t_init_BxNx2, embodiments_B, delta_max=None) -> dict:
+    """Batched CE-Adapter: one embodiment id per sample. Outputs trace/delta [B,N,2], cost_map [B,H,W],
+    alpha [B]."""
+    images_BxHxWx3 = jnp.asarray(images_BxHxWx3)
+    t_init_BxNx2 = jnp.asarray(t_init_BxNx2)
+    embodiments_B = jnp.asarray(embodiments_B)
+    validate_inputs(cfg, images_BxHxWx3, t_init_BxNx2, embodiments_B)
+    fn = lambda im, t, e: apply_one(params, cfg, im, t, e, delta_max)  # noqa: E731
+    return jax.vmap(fn)(images_BxHxWx3, t_init_BxNx2, embodiments_B)
+
+
+def apply_all_embodiments(params: Params, cfg: ExperimentConfig, images_BxHxWx3, t_init_BxNx2, delta_max=None) -> dict:
+    """All embodiments for each image by ``jax.vmap`` over the embodiment id: outputs lead [B, E, ...]."""
+    images_BxHxWx3 = jnp.asarray(images_BxHxWx3)
+    t_init_BxNx2 = jnp.asarray(t_init_BxNx2)
+    validate_inputs(cfg, images_BxHxWx3, t_init_BxNx2)
+    e_ids = jnp.arange(len(cfg.data.embodiments))
+    per_image = lambda im, t: jax.vmap(lambda e: apply_one(params, cfg, im, t, e, delta_max))(e_ids)  # noqa: E731
+    return jax.vmap(per_image)(images_BxHxWx3, t_init_BxNx2)

@@ -1,0 +1,249 @@
+"""CE-Adapter training (stage 2): ``make_train(cfg)`` -> pure, jittable, vmappable training functions.
+
+Static structure comes from the config; everything a sweep varies (learning rate, loss weights,
+delta_max, seed) is a traced argument (``HParams`` and the key), so a sweep is ``jit(vmap(train))``
+(STYLE.md habits 4 and 7). The loop is ``lax.scan`` over steps with the dataset resident on the device
+and sampled by index inside the scan; host work (logging, checkpoints, NaN checks) happens between
+scanned chunks (``fit``).
+
+Batch sampling is a pure function of (base key, step): step s draws ``randint(fold_in(key, s))`` over
+the valid (sample, embodiment) pairs, so an interrupted and resumed run sees exactly the data of an
+uninterrupted one, and a run inside a sweep sees the same data as the same run alone.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ctjax import adapter, checkpoint
+from ctjax.config import ExperimentConfig, to_toml
+from ctjax.losses import LossWeights, ce_adapter_loss
+from ctjax.optim import AdamState, adam, make_schedule
+
+
+class HParams(NamedTuple):
+    """Traced hyperparameters (scalars; a sweep stacks them on a leading axis)."""
+
+    lr: jax.Array
+    w_trace: jax.Array
+    w_trav: jax.Array
+    w_cost: jax.Array
+    w_smooth: jax.Array
+    delta_max: jax.Array
+
+
+def hparams_from_config(cfg: ExperimentConfig) -> HParams:
+    f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+    return HParams(f(cfg.optim.lr), f(cfg.loss.trace), f(cfg.loss.trav), f(cfg.loss.cost), f(cfg.loss.smooth),
+                   f(cfg.adapter.delta_max))
+
+
+class TrainData(NamedTuple):
+    """Device-resident stage-2 data. ``pairs`` lists the valid (sample index, embodiment) pairs."""
+
+    rgb: jax.Array  # uint8 [M, S, S, 3]
+    t_init: jax.Array  # float32 [M, N, 2]
+    ref_traces: jax.Array  # float32 [M, E, N, 2]
+    cost_maps: jax.Array  # float16/float32 [M, E, S, S]
+    pairs: jax.Array  # int32 [P, 2]
+
+
+class TrainState(NamedTuple):
+    params: dict
+    opt_state: AdamState
+    key: jax.Array  # base key (typed); batches use fold_in(key, step)
+    step: jax.Array  # int32 scalar
+
+
+def make_train_data(rgb, t_init, ref_traces, cost_maps, valid) -> TrainData:
+    """Build ``TrainData`` from host arrays; ``valid[M, E]`` marks labeled (sample, embodiment) pairs."""
+    valid = np.asarray(valid, bool)
+    pairs = np.argwhere(valid).astype(np.int32)
+    if len(pairs) == 0:
+        raise ValueError("training data: no labeled (sample, embodiment) pair (label_status all failed)")
+    t = np.asarray(t_init, np.float32)
+    r = np.asarray(ref_traces, np.float32)
+    for name, arr in (("t_init", t), ("ref_traces", r[valid])):
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"training data: {name} contains NaN or Inf")
+        if np.any(np.abs(arr) > 1):
+            raise ValueError(f"training data: {name} has values outside [-1, 1]")
+    return TrainData(jnp.asarray(rgb, jnp.uint8), jnp.asarray(t), jnp.asarray(r), jnp.asarray(cost_maps),
+                     jnp.asarray(pairs))
+
+
+def _optimizer(cfg: ExperimentConfig):
+    o = cfg.optim
+    return adam(o.b1, o.b2, o.eps, clip_norm=o.clip_norm or None, weight_decay=o.weight_decay)
+
+
+def init_state(cfg: ExperimentConfig, key) -> TrainState:
+    """Initial state from a typed key (``jax.random.key(seed)``)."""
+    k_init, k_data = jax.random.split(key)
+    params = adapter.init(k_init, cfg)
+    return TrainState(params, _optimizer(cfg).init(params), k_data, jnp.zeros((), jnp.int32))
+
+
+def gather_batch(cfg: ExperimentConfig, data: TrainData, key, step):
+    """The batch of step ``step``: (images [B,S,S,3] f32, t_init, embodiment ids, ref traces, cost maps)."""
+    b = cfg.train.batch_size
+    idx = jax.random.randint(jax.random.fold_in(key, step), (b,), 0, data.pairs.shape[0])
+    sample, emb = data.pairs[idx, 0], data.pairs[idx, 1]
+    images = data.rgb[sample].astype(jnp.float32) / 255.0
+    return images, data.t_init[sample], emb, data.ref_traces[sample, emb], data.cost_maps[sample, emb].astype(jnp.float32)
+
+
+def loss_fn(cfg: ExperimentConfig, params, hp: HParams, images, t_init, emb, ref, cost):
+    fn = lambda im, t, e: adapter.apply_one(params, cfg, im, t, e, hp.delta_max)  # noqa: E731
+    out = jax.vmap(fn)(images, t_init, emb)
+    alpha_mean = jnp.mean(adapter.all_sensitivities(params, cfg)) if cfg.loss.sensitivity == "normalized" else None
+    weights = LossWeights(hp.w_trace, hp.w_trav, hp.w_cost, hp.w_smooth)
+    return ce_adapter_loss(out, ref, cost, weights, form=cfg.loss.sensitivity, cost_scale=cfg.loss.cost_scale,
+                           alpha_mean=alpha_mean)
+
+
+def make_train(cfg: ExperimentConfig):
+    """Returns ``(train_step, train_chunk)``.
+
+    ``train_step(state, hp, data) -> (state, metrics)`` is one Adam step on the batch of ``state.step``.
+    ``train_chunk(state, hp, data, num_steps)`` scans ``num_steps`` (static) steps and returns per-step
+    metrics stacked on a leading axis. Both are pure and can be jitted and vmapped (over ``state`` and
+    ``hp``; ``data`` is shared).
+    """
+    opt = _optimizer(cfg)
+    schedule = make_schedule(cfg.optim.schedule, 1.0, cfg.train.steps, cfg.optim.warmup_steps)
+
+    def train_step(state: TrainState, hp: HParams, data: TrainData):
+        images, t_init, emb, ref, cost = gather_batch(cfg, data, state.key, state.step)
+        (loss, terms), grads = jax.value_and_grad(
+            lambda p: loss_fn(cfg, p, hp, images, t_init, emb, ref, cost), has_aux=True
+        )(state.params)
+        lr = hp.lr * schedule(state.step)
+        params, opt_state = opt.update(grads, state.opt_state, state.params, lr)
+        metrics = {"loss": loss, **terms}
+        return TrainState(params, opt_state, state.key, state.step + 1), metrics
+
+    def train_chunk(state: TrainState, hp: HParams, data: TrainData, num_steps: int):
+        return jax.lax.scan(lambda s, _: train_step(s, hp, data), state, None, length=num_steps)
+
+    return train_step, train_chunk
+
+
+def make_eval(cfg: ExperimentConfig, batch_size: int = 256):
+    """``evaluate(params, hp, data) -> dict of mean loss terms`` over every valid pair of ``data``."""
+
+    @jax.jit
+    def _eval_batch(params, hp, data, pair_idx, weight):
+        sample, emb = data.pairs[pair_idx, 0], data.pairs[pair_idx, 1]
+        images = data.rgb[sample].astype(jnp.float32) / 255.0
+        fn = lambda im, t, e: adapter.apply_one(params, cfg, im, t, e, hp.delta_max)  # noqa: E731
+        out = jax.vmap(fn)(images, data.t_init[sample], emb)
+        ref = data.ref_traces[sample, emb]
+        cost = data.cost_maps[sample, emb].astype(jnp.float32) / cfg.loss.cost_scale
+        from ctjax import losses as L
+
+        terms = {
+            "trace": L.trace_loss(out["trace"], ref),
+            "trav": L.trav_loss(out["cost_map"], cost),
+            "cost": jax.vmap(L.cost_term)(cost, out["trace"]),
+            "smooth": L.smooth_loss(out["trace"]),
+            "init_trace": L.trace_loss(data.t_init[sample], ref),
+        }
+        return {k: jnp.sum(v * weight) for k, v in terms.items()}
+
+    def evaluate(params, hp, data: TrainData):
+        p = int(data.pairs.shape[0])
+        totals: dict[str, float] = {}
+        for start in range(0, p, batch_size):
+            idx = np.arange(start, start + batch_size) % p
+            weight = (np.arange(start, start + batch_size) < p).astype(np.float32)
+            part = _eval_batch(params, hp, data, jnp.asarray(idx), jnp.asarray(weight))
+            for k, v in part.items():
+                totals[k] = totals.get(k, 0.0) + float(v)
+        return {k: v / p for k, v in totals.items()}
+
+    return evaluate
+
+
+# ------------------------------------------------------------------------------------------ host loop
+class NonFiniteLoss(RuntimeError):
+    pass
+
+
+def check_finite(metrics_host: dict, first_step: int) -> None:
+    """Raise naming the first step and loss term that is NaN or Inf."""
+    for i in range(len(next(iter(metrics_host.values())))):
+        for name, values in metrics_host.items():
+            if not math.isfinite(float(values[i])):
+                raise NonFiniteLoss(f"non-finite loss at step {first_step + i}: term '{name}' = {float(values[i])}")
+
+
+def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data: TrainData | None = None,
+        hp: HParams | None = None, resume: bool = True, progress: bool = True, stop_after: int | None = None):
+    """Train CE-Adapter for ``cfg.train.steps`` steps in scanned chunks, with metrics, checkpoints,
+    resume and NaN/Inf checks. Returns the final ``TrainState``.
+
+    ``run_dir`` gets ``config.toml``, ``metrics.jsonl`` and ``ckpt/``. With ``resume`` the latest
+    checkpoint is restored and training continues from its step (bitwise the same trajectory on the
+    CPU). ``stop_after`` ends the loop early after that many steps (for tests and time-boxed runs).
+    """
+    from tqdm import tqdm
+
+    run_dir = Path(run_dir)
+    ckpt_dir = run_dir / "ckpt"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.toml").write_text(to_toml(cfg))
+    hp = hparams_from_config(cfg) if hp is None else hp
+    state = init_state(cfg, jax.random.key(cfg.train.seed))
+    if resume and checkpoint.latest_step(ckpt_dir) is not None:
+        state, _ = checkpoint.restore(ckpt_dir, state)
+    _, train_chunk = make_train(cfg)
+    chunk = jax.jit(train_chunk, static_argnums=3, donate_argnums=0)
+    evaluate = make_eval(cfg) if val_data is not None else None
+    total = cfg.train.steps if stop_after is None else min(cfg.train.steps, stop_after)
+    step = int(state.step)
+    metrics_path = run_dir / "metrics.jsonl"
+    if step == 0 and metrics_path.exists():
+        metrics_path.unlink()
+    last_good = step
+    bar = tqdm(total=total, initial=step, desc=f"train {cfg.name}", unit="step", disable=not progress,
+               dynamic_ncols=True)
+    t0 = time.perf_counter()
+    with open(metrics_path, "a") as mf:
+        while step < total:
+            n = min(cfg.train.chunk_steps, total - step)
+            next_ckpt = (step // cfg.train.ckpt_every + 1) * cfg.train.ckpt_every
+            n = min(n, next_ckpt - step)
+            state, metrics = chunk(state, hp, data, n)
+            host = jax.tree_util.tree_map(np.asarray, metrics)
+            try:
+                check_finite(host, step)
+            except NonFiniteLoss as e:
+                bar.close()
+                raise NonFiniteLoss(f"{e}; last good checkpoint: step {last_good} in {ckpt_dir}") from None
+            for i in range(n):
+                s = step + i + 1
+                if s % cfg.train.log_every == 0 or s == total:
+                    rec = {"step": s, **{k: float(v[i]) for k, v in host.items()}, "time": time.perf_counter() - t0}
+                    mf.write(json.dumps(rec) + "\n")
+            step += n
+            if evaluate is not None and (step % cfg.train.eval_every == 0 or step == total):
+                ev = evaluate(state.params, hp, val_data)
+                mf.write(json.dumps({"step": step, **{f"val_{k}": v for k, v in ev.items()}}) + "\n")
+            mf.flush()
+            if step % cfg.train.ckpt_every == 0 or step == total:
+                checkpoint.save(ckpt_dir, step, state, metadata={"config": to_toml(cfg), "name": cfg.name},
+                                keep=cfg.train.keep_checkpoints)
+                last_good = step
+            bar.update(n)
+            bar.set_postfix(loss=f"{float(host['loss'][-1]):.4f}")
+    bar.close()
+    return state
