@@ -1,0 +1,499 @@
+"""`ctjax eval`: the synthetic NaviTrace-style benchmark, closed-loop SR/SPL/STT, and scoring of real
+NaviTrace prediction files.
+
+    ctjax eval RUN --data DIR [--split test]            # table for every method, Markdown + JSON + PNG
+    ctjax eval --baselines-only --data DIR              # straight line and planner reference only
+    ctjax eval --navitrace-predictions P.tsv --navitrace-data validation.parquet
+
+The seam between the benchmark and the models is ``evaluate_methods(dataset_split, methods)``: a method
+maps a batch (a dict, below) to pixel traces ``[B, E, N, 2]`` at the resolution of ``batch["seg"]``
+(``[x, y] = [col, row]``, centres at half-integers). Batch keys: ``rgb u8[B,R,R,3]``, ``rgb64``,
+``instruction list[str]``, ``goal_px f32[B,2]``, ``start_px f32[B,2]`` (pixels at R), ``seg u8[B,R,R]``,
+``categories list[list[str]]``, the ground truths ``ref_traces f32[B,E,N,2]`` and ``grid_traces
+f32[B,E,N,2]`` (normalised [-1,1], NaN where absent), and whatever else the samples carry (``seg64``,
+``cost_maps``, ``t_init``, ``label_status``, camera fields).
+
+Ground truths scored against (the issue's "labeler, and an optimal grid planner as a second GT"), in this
+order: the labeler's trace (``ref_traces[e]`` unless ``label_status[e] == 1``, "no path") and the optimal
+8-connected grid path on the embodiment's traversability of ``seg64`` (weights ``1 + C_e / max C_e`` when
+``cost_maps`` exist), resampled by arc length to N points. A (sample, embodiment) with neither is skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ctjax.embodiments import EMBODIMENTS, NAVITRACE_NAMES, embodiment_id, navitrace_name
+from ctjax.eval import closed_loop, navitrace, tables
+
+BatchMethod = Callable[[dict], np.ndarray]
+NO_PATH = 1  # label_status value of the labeler meaning "no path"
+N_POINTS = 8
+
+STRAIGHT = "straight line"
+PLANNER = "planner reference"
+CLOSED_LOOP_DEFAULT = ("VL-Tracer (CrossTracer w/o CE-Adapter)", "CrossTracer")
+
+
+# ---------------------------------------------------------------- coordinates
+
+
+def to_pixels(traces: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Normalised [-1,1] traces to pixels: ``u = (x+1)/2*W``, ``v = (y+1)/2*H``."""
+    t = np.asarray(traces, dtype=np.float64)
+    return np.stack([(t[..., 0] + 1.0) / 2.0 * width, (t[..., 1] + 1.0) / 2.0 * height], axis=-1)
+
+
+def to_normalised(px: np.ndarray, width: int, height: int) -> np.ndarray:
+    p = np.asarray(px, dtype=np.float64)
+    return np.stack([p[..., 0] / width * 2.0 - 1.0, p[..., 1] / height * 2.0 - 1.0], axis=-1)
+
+
+def resample_polyline(points: np.ndarray, n: int) -> np.ndarray:
+    """``n`` points evenly spaced by arc length along a polyline, endpoints kept."""
+    p = np.asarray(points, dtype=np.float64)
+    if len(p) == 1:
+        return np.repeat(p, n, axis=0)
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    if cum[-1] == 0:
+        return np.repeat(p[:1], n, axis=0)
+    t = np.linspace(0.0, cum[-1], n)
+    return np.stack([np.interp(t, cum, p[:, 0]), np.interp(t, cum, p[:, 1])], axis=-1)
+
+
+# ---------------------------------------------------------------- built-in methods
+
+
+def straight_line(batch: Mapping, n_points: int = N_POINTS) -> np.ndarray:
+    """Straight line from the start pixel to the goal pixel, the same for every embodiment."""
+    start = np.asarray(batch["start_px"], dtype=np.float64)
+    goal = np.asarray(batch["goal_px"], dtype=np.float64)
+    t = np.linspace(0.0, 1.0, n_points)[None, :, None]
+    line = start[:, None, :] + t * (goal - start)[:, None, :]  # [B, N, 2]
+    e = np.asarray(batch["ref_traces"]).shape[1] if "ref_traces" in batch else len(EMBODIMENTS)
+    return np.repeat(line[:, None], e, axis=1)
+
+
+def planner_reference(batch: Mapping) -> np.ndarray:
+    """The labels themselves (the benchmark's upper bound): the labeler's reference traces in pixels, the
+    grid planner's trace where the labeler found no path (``label_status == 1``) or gave NaN."""
+    h, w = np.asarray(batch["seg"]).shape[1:3]
+    ref = np.array(batch["ref_traces"], dtype=np.float64)
+    bad = ~np.isfinite(ref).all(axis=(-1, -2))
+    if batch.get("label_status") is not None:
+        bad |= np.asarray(batch["label_status"]) == NO_PATH
+    if batch.get("grid_traces") is not None:
+        grid = np.asarray(batch["grid_traces"], dtype=np.float64)
+        ref[bad] = grid[bad]
+    return to_pixels(ref, w, h)
+
+
+BUILTIN_METHODS: dict[str, BatchMethod] = {STRAIGHT: straight_line, PLANNER: planner_reference}
+
+
+def load_model_methods(run_dir: str | os.PathLike) -> dict[str, BatchMethod]:
+    """The trained methods of a run: VL-Tracer (CrossTracer w/o CE-Adapter), CrossTracer and CrossTracer
+    with goal pose.
+
+    Contract (to be provided by ``ctjax.predict``): ``ctjax.predict.eval_methods(run_dir)`` returns
+    ``{method name: callable(batch) -> pixel traces [B, E, N, 2]}`` with the names of
+    ``tables.PAPER_METHODS``, each callable taking the batch described in this module's docstring. This
+    function imports ``ctjax.predict`` lazily and raises ``ImportError`` when it or the hook is missing.
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"RUN: {run_dir} is not a run directory (expected the output of `ctjax train`)")
+    try:
+        import ctjax.predict as predict
+    except ImportError as e:
+        raise ImportError(
+            "load_model_methods: ctjax.predict is not available, so the trained methods (VL-Tracer, CrossTracer, "
+            "CrossTracer w/ goal pose) cannot be loaded; run with --baselines-only for the built-in methods"
+        ) from e
+    hook = getattr(predict, "eval_methods", None)
+    if hook is None:
+        raise ImportError(
+            "load_model_methods: ctjax.predict has no eval_methods(run_dir) -> {name: callable(batch) -> "
+            "pixel traces [B, E, N, 2]}; see ctjax/eval/cli.py"
+        )
+    methods = dict(hook(run_dir))
+    for name, fn in methods.items():
+        if not callable(fn):
+            raise TypeError(f"ctjax.predict.eval_methods: method {name!r} is not callable")
+    return methods
+
+
+# ---------------------------------------------------------------- ground truths
+
+
+def _nearest_free(free: np.ndarray, rc: tuple[int, int]) -> tuple[int, int] | None:
+    if not free.any():
+        return None
+    r, c = rc
+    if free[r, c]:
+        return r, c
+    rr, cc = np.nonzero(free)
+    k = int(np.argmin((rr - r) ** 2 + (cc - c) ** 2))
+    return int(rr[k]), int(cc[k])
+
+
+def grid_reference_traces(sample: Mapping, *, n_points: int = N_POINTS, embodiments: Sequence[int] = range(4)) -> np.ndarray:
+    """Optimal 8-connected grid traces ``[E, N, 2]`` (normalised) on each embodiment's traversability of
+    the sample's label map at cost-map resolution; start and goal snapped to the nearest traversable cell;
+    NaN rows where no path exists."""
+    seg = sample.get("seg64")
+    if seg is None:
+        full = np.asarray(sample["seg"])
+        step = max(1, full.shape[0] // 64)
+        seg = full[step // 2 :: step, step // 2 :: step]
+    seg = np.asarray(seg)
+    h, w = seg.shape
+    H, W = np.asarray(sample["seg"]).shape[:2]
+    start = np.asarray(sample["start_px"], dtype=np.float64) * [w / W, h / H]
+    goal = np.asarray(sample["goal_px"], dtype=np.float64) * [w / W, h / H]
+    to_rc = lambda p: (int(np.clip(np.floor(p[1]), 0, h - 1)), int(np.clip(np.floor(p[0]), 0, w - 1)))  # noqa: E731
+    cost = sample.get("cost_maps")
+    out = np.full((max(embodiments) + 1 if len(embodiments) else 0, n_points, 2), np.nan)
+    for e in embodiments:
+        free = closed_loop.traversable_grid(seg, e)
+        s, g = _nearest_free(free, to_rc(start)), _nearest_free(free, to_rc(goal))
+        if s is None or g is None:
+            continue
+        weights = None
+        if cost is not None:
+            c = np.asarray(cost[e], dtype=np.float64)
+            if c.shape == free.shape and np.isfinite(c[free]).all():
+                cmax = float(c[free].max()) if free.any() else 0.0
+                weights = 1.0 + (c / cmax if cmax > 0 else 0.0)
+        path = closed_loop.grid_path(free, s, g, weights)
+        if path is None:
+            continue
+        px = np.stack([path[:, 1] + 0.5, path[:, 0] + 0.5], axis=-1)
+        out[e] = to_normalised(resample_polyline(px, n_points), w, h)
+    return out
+
+
+def ground_truths_px(sample: Mapping, e: int, width: int, height: int) -> list[np.ndarray]:
+    """The GT pixel traces of one (sample, embodiment), labeler first, grid planner second."""
+    gts = []
+    ref = sample.get("ref_traces")
+    status = sample.get("label_status")
+    if ref is not None and (status is None or int(np.asarray(status)[e]) != NO_PATH):
+        t = np.asarray(ref[e], dtype=np.float64)
+        if np.isfinite(t).all():
+            gts.append(to_pixels(t, width, height))
+    grid = sample.get("grid_traces")
+    if grid is not None and e < len(grid):
+        t = np.asarray(grid[e], dtype=np.float64)
+        if np.isfinite(t).all():
+            gts.append(to_pixels(t, width, height))
+    return gts
+
+
+# ---------------------------------------------------------------- the runner
+
+
+def collate(samples: Sequence[Mapping]) -> dict:
+    """Stack sample dicts into a batch: arrays stacked, everything else as lists."""
+    batch: dict[str, Any] = {}
+    for key in samples[0]:
+        vals = [s.get(key) for s in samples]
+        if all(isinstance(v, np.ndarray) or np.isscalar(v) and not isinstance(v, str) for v in vals):
+            try:
+                batch[key] = np.stack([np.asarray(v) for v in vals])
+                continue
+            except ValueError:
+                pass
+        batch[key] = vals
+    return batch
+
+
+@dataclasses.dataclass
+class BenchmarkResult:
+    rows: dict[str, list[navitrace.ScoredRow]]  # per method
+    table: dict  # tables.build_table(rows)
+    predictions: dict[str, np.ndarray]  # per method [S, E, N, 2] pixels at the scoring resolution
+    sample_ids: list[str]
+    skipped: int  # (sample, embodiment) pairs without any ground truth
+
+
+def _sample_id(sample: Mapping, i: int) -> str:
+    v = sample.get("sample_id", sample.get("index", i))
+    return str(int(v)) if isinstance(v, (np.integer, int)) or (isinstance(v, np.ndarray) and v.ndim == 0) else str(v)
+
+
+def evaluate_methods(
+    dataset_split: Sequence[Mapping],
+    methods: Mapping[str, BatchMethod],
+    *,
+    batch_size: int = 16,
+    embodiments: Iterable[int | str] = range(len(EMBODIMENTS)),
+    grid_gt: bool = True,
+    max_samples: int | None = None,
+    progress: bool = True,
+) -> BenchmarkResult:
+    """Score every method on every (sample, embodiment) of a split with the NaviTrace scorer.
+
+    dataset_split: anything with ``len`` and integer indexing giving sample dicts (docs/architecture.md).
+    methods: ``{name: callable(batch) -> pixel traces [B, E, N, 2]}`` (module docstring).
+    """
+    from tqdm import tqdm
+
+    emb = [embodiment_id(e) for e in embodiments]
+    n = len(dataset_split) if max_samples is None else min(len(dataset_split), max_samples)
+    if n == 0:
+        raise ValueError("dataset_split: no samples to evaluate")
+    rows: dict[str, list[navitrace.ScoredRow]] = {m: [] for m in methods}
+    preds: dict[str, list[np.ndarray]] = {m: [] for m in methods}
+    ids: list[str] = []
+    skipped = 0
+    bar = tqdm(total=n, desc="benchmark", unit="sample", disable=not progress)
+    for lo in range(0, n, batch_size):
+        samples = [dict(dataset_split[i]) for i in range(lo, min(n, lo + batch_size))]
+        for s in samples:
+            for key in ("seg", "start_px", "goal_px"):
+                if key not in s:
+                    raise KeyError(f"sample {s.get('index', '?')}: missing field {key!r}; see docs/architecture.md")
+            if grid_gt and s.get("grid_traces") is None:
+                s["grid_traces"] = grid_reference_traces(s, embodiments=emb)
+            if s.get("grid_traces") is None:
+                s["grid_traces"] = np.full((len(EMBODIMENTS), N_POINTS, 2), np.nan)
+            if s.get("ref_traces") is None:
+                s["ref_traces"] = np.full((len(EMBODIMENTS), N_POINTS, 2), np.nan)
+        batch = collate(samples)
+        h, w = np.asarray(batch["seg"]).shape[1:3]
+        out = {}
+        for m, fn in methods.items():
+            tr = np.asarray(fn(batch), dtype=np.float64)
+            if tr.ndim != 4 or tr.shape[0] != len(samples) or tr.shape[-1] != 2 or tr.shape[1] <= max(emb):
+                raise ValueError(f"method {m!r}: returned shape {tr.shape}; expected pixel traces "
+                                 f"[B={len(samples)}, E>={max(emb) + 1}, N, 2]")
+            out[m] = tr
+            preds[m].append(tr)
+        for b, s in enumerate(samples):
+            sid = _sample_id(s, lo + b)
+            ids.append(sid)
+            cats = tuple(navitrace.canonical_category(c) for c in (s.get("categories") or ()))
+            for e in emb:
+                gts = ground_truths_px(s, e, w, h)
+                if not gts:
+                    skipped += 1
+                    continue
+                for m in methods:
+                    sc = navitrace.score_sample(out[m][b, e], gts, s["seg"], e)
+                    rows[m].append(navitrace.ScoredRow(sid, navitrace_name(e), cats, sc))
+        bar.update(len(samples))
+    bar.close()
+    table = tables.build_table(rows)
+    return BenchmarkResult(rows, table, {m: np.concatenate(v) for m, v in preds.items()}, ids, skipped)
+
+
+# ---------------------------------------------------------------- dataset access
+
+
+class DiskSplit:
+    """Read-only access to one split of a dataset directory in the on-disk layout of docs/architecture.md
+    (used when ``data_pipeline.dataset`` is not importable). Arrays are read per shard with
+    ``np.load(allow_pickle=False)``; one shard is kept in memory at a time."""
+
+    LAYERS = ("base.npz", "labels.npz", "tinit.npz")
+
+    def __init__(self, root: str | os.PathLike, split: str):
+        self.root = Path(root)
+        mf = self.root / "manifest.json"
+        if not mf.exists():
+            raise FileNotFoundError(f"--data: {self.root} has no manifest.json; expected a dataset from `ctjax generate`")
+        self.manifest = json.loads(mf.read_text())
+        self._cache: tuple[int, dict] | None = None
+        self.items: list[tuple[int, int]] = []  # (shard number, row)
+        wanted = self.manifest.get("splits", {}).get(split)
+        if wanted is None:
+            raise ValueError(f"--split: {split!r} not in the manifest's splits {sorted(self.manifest.get('splits', {}))}")
+        wanted = {int(i) for i in wanted}
+        for k, sh in enumerate(self.manifest["shards"]):
+            meta = self._meta(k)
+            base = np.load(self.root / sh["name"] / "base.npz", allow_pickle=False)
+            index = base["index"] if "index" in base.files else None
+            for r in range(int(sh["num"])):
+                in_split = meta[r].get("split") == split if meta and "split" in meta[r] else (
+                    int(index[r]) in wanted if index is not None else False)
+                if in_split:
+                    self.items.append((k, r))
+
+    def _meta(self, k: int) -> list[dict]:
+        p = self.root / self.manifest["shards"][k]["name"] / "meta.json"
+        if not p.exists():
+            return []
+        m = json.loads(p.read_text())
+        return m["samples"] if isinstance(m, dict) and "samples" in m else m
+
+    def _shard(self, k: int) -> dict:
+        if self._cache is None or self._cache[0] != k:
+            d = self.root / self.manifest["shards"][k]["name"]
+            arrays: dict[str, Any] = {}
+            for layer in self.LAYERS:
+                if (d / layer).exists():
+                    with np.load(d / layer, allow_pickle=False) as z:
+                        arrays.update({key: z[key] for key in z.files})
+            arrays["_meta"] = self._meta(k)
+            self._cache = (k, arrays)
+        return self._cache[1]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int) -> dict:
+        k, r = self.items[i]
+        sh = self._shard(k)
+        out = {key: v[r] for key, v in sh.items() if key != "_meta"}
+        if sh["_meta"]:
+            out.update(sh["_meta"][r])
+        return out
+
+
+def open_split(data_dir: str | os.PathLike, split: str = "test") -> Sequence[Mapping]:
+    """One split of a dataset as a sequence of sample dicts: through ``data_pipeline.dataset.open`` when it
+    offers a split view (``.split(name)``), else through ``DiskSplit``."""
+    try:
+        from data_pipeline import dataset as dpd
+    except ImportError:
+        dpd = None
+    if dpd is not None and hasattr(dpd, "open"):
+        ds = dpd.open(data_dir)
+        for attr in ("split", "get_split", "subset"):
+            fn = getattr(ds, attr, None)
+            if callable(fn):
+                view = fn(split)
+                if hasattr(view, "__len__") and hasattr(view, "__getitem__"):
+                    return view
+    return DiskSplit(data_dir, split)
+
+
+# ---------------------------------------------------------------- CLI
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", nargs="?", help="run directory of `ctjax train` (models to evaluate; outputs go to RUN/eval)")
+    p.add_argument("--data", help="synthetic dataset directory (from `ctjax generate` + `ctjax label`)")
+    p.add_argument("--split", default="test", help="dataset split to evaluate (default: test)")
+    p.add_argument("--out", help="output directory (default: RUN/eval, or ./eval without RUN)")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--max-samples", type=int, default=None, help="evaluate at most this many samples")
+    p.add_argument("--baselines-only", action="store_true", help="only the straight line and planner reference")
+    p.add_argument("--no-grid-gt", action="store_true", help="score against the labeler's traces only")
+    p.add_argument("--closed-loop", action="store_true", help="also execute traces: SR / SPL / STT")
+    p.add_argument("--closed-loop-methods", default=",".join(CLOSED_LOOP_DEFAULT),
+                   help="comma-separated methods for the closed loop (default: VL-Tracer and CrossTracer)")
+    p.add_argument("--trials", type=int, default=5, help="closed-loop trials (perturbed starts) per trace")
+    p.add_argument("--camera-convention", default="opencv", choices=("opencv", "mujoco"))
+    p.add_argument("--rerun", type=int, default=16, metavar="K", help="record the first K samples in eval.rrd (0: none)")
+    p.add_argument("--navitrace-predictions", help="score a NaviTrace prediction TSV instead of the synthetic benchmark")
+    p.add_argument("--navitrace-data", help="NaviTrace parquet file or directory (with --navitrace-predictions)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _err(msg: str) -> int:
+    print(f"ctjax eval: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def _run_navitrace(args, out: Path) -> int:
+    if not args.navitrace_data:
+        return _err("--navitrace-predictions needs --navitrace-data PARQUET (file or directory)")
+    preds = navitrace.read_predictions(args.navitrace_predictions)
+    samples = navitrace.load_navitrace(args.navitrace_data)
+    scored = navitrace.score_predictions(preds, samples, progress=not args.no_progress)
+    name = Path(args.navitrace_predictions).stem
+    table = tables.build_table({name: scored})
+    from ctjax.eval import figures
+
+    md, js = tables.write_table(table, out, stem="navitrace")
+    figures.bar_chart(table, out / "navitrace_bars.png")
+    with open(out / "navitrace_scores.tsv", "w", encoding="utf-8") as f:
+        f.write("sample_id\tembodiment\tscore\n")
+        for r in scored:
+            f.write(f"{r.sample_id}\t{r.embodiment}\t{'' if math.isnan(r.score) else repr(r.score)}\n")
+    print(tables.to_markdown(table))
+    print(f"invalid predictions: {table['rows'][0]['invalid']}; wrote {md}, {js}")
+    return 0
+
+
+def _rerun_samples(split, result: BenchmarkResult, k: int) -> list[dict]:
+    out = []
+    for i in range(min(k, len(result.sample_ids))):
+        s = split[i]
+        h, w = np.asarray(s["seg"]).shape[:2]
+        rec = {"image": np.asarray(s["rgb"]), "seg": s["seg"], "cost_maps": s.get("cost_maps"),
+               "predicted": {m: p[i] for m, p in result.predictions.items() if m != PLANNER},
+               "sample_id": result.sample_ids[i]}
+        if s.get("t_init") is not None:
+            rec["initial"] = to_pixels(s["t_init"], w, h)
+        if s.get("ref_traces") is not None:
+            rec["reference"] = to_pixels(s["ref_traces"], w, h)
+        rec["scores"] = {m: [r.score for r in rows if r.sample_id == result.sample_ids[i]]
+                         for m, rows in result.rows.items()}
+        out.append(rec)
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    out = Path(args.out) if args.out else (Path(args.run) / "eval" if args.run else Path("eval"))
+    out.mkdir(parents=True, exist_ok=True)
+    if args.navitrace_predictions:
+        return _run_navitrace(args, out)
+    if not args.data:
+        return _err("--data DIR is required (or --navitrace-predictions TSV --navitrace-data PARQUET)")
+    methods: dict[str, BatchMethod] = {STRAIGHT: straight_line}
+    if not args.baselines_only:
+        if not args.run:
+            return _err("RUN is required to evaluate the trained methods (or pass --baselines-only)")
+        try:
+            methods.update(load_model_methods(args.run))
+        except (ImportError, FileNotFoundError) as e:
+            return _err(str(e))
+    methods[PLANNER] = planner_reference
+    split = open_split(args.data, args.split)
+    result = evaluate_methods(split, methods, batch_size=args.batch_size, grid_gt=not args.no_grid_gt,
+                              max_samples=args.max_samples, progress=not args.no_progress)
+    from ctjax.eval import figures
+
+    md, js = tables.write_table(result.table, out)
+    figures.bar_chart(result.table, out / "bars_embodiments.png", columns=tables.COLUMNS[:5],
+                      title="NaviTrace score: total and per embodiment")
+    figures.bar_chart(result.table, out / "bars_categories.png", columns=tables.COLUMNS[5:],
+                      title="NaviTrace score per category")
+    first = split[0]
+    for m, p in result.predictions.items():
+        safe = "".join(ch if ch.isalnum() else "_" for ch in m)
+        figures.four_embodiments_figure(np.asarray(first["rgb"]), p[0], out / f"four_embodiments_{safe}.png",
+                                        title=f"{m}: {first.get('instruction', '')}"[:80])
+    print(tables.to_markdown(result.table))
+    print(f"{len(result.sample_ids)} samples, {result.skipped} (sample, embodiment) pairs without ground truth skipped")
+    if args.rerun > 0:
+        figures.write_rerun(out / "eval.rrd", _rerun_samples(split, result, args.rerun))
+    if args.closed_loop:
+        wanted = [m.strip() for m in args.closed_loop_methods.split(",") if m.strip()]
+        chosen = {m: result.predictions[m] for m in wanted if m in result.predictions} or {
+            STRAIGHT: result.predictions[STRAIGHT]}
+        n = len(result.sample_ids)
+        scenes = [split[i] for i in range(n)]
+        try:
+            cl = closed_loop.evaluate_closed_loop(chosen, scenes, n_trials=args.trials,
+                                                  convention=args.camera_convention, progress=not args.no_progress)
+        except (KeyError, ValueError) as e:
+            return _err(f"closed loop: {e}")
+        (out / "closed_loop.json").write_text(json.dumps(tables._json_safe(cl), indent=2) + "\n")
+        (out / "closed_loop.md").write_text(tables.closed_loop_markdown(cl))
+        print(tables.closed_loop_markdown(cl))
+    print(f"wrote {md}, {js} and figures into {out}")
+    return 0

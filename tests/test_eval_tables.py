@@ -1,0 +1,253 @@
+"""Benchmark tables, figures, the rerun recording and the synthetic benchmark runner (on a duck-typed
+fake dataset), against hand computation and independently computed scores."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from ctjax.eval import cli, figures, navitrace as nt, tables
+
+FREE, WALL = 8, 6
+R = 48  # render resolution of the fake dataset
+
+
+def _rows(scores, emb="Human", cats=("Visibility",)):
+    return [nt.ScoredRow(str(i), emb, cats, s) for i, s in enumerate(scores)]
+
+
+# ---------------------------------------------------------------- tables
+
+
+def test_build_table_means_and_layout():
+    results = {
+        "A": _rows([10.0, 20.0], "Human", ("Accessibility",)) + _rows([40.0], "Bicycle", ("Accessibility", "Visibility")),
+        "B": _rows([math.nan, -5.0], "Wheeled Robot", ("Social Norms",)),
+    }
+    t = tables.build_table(results)
+    assert t["columns"] == ["Total Score", "Bicycle", "Human", "Legged Robot", "Wheeled Robot", "Accessibility",
+                            "Dynamic Obstacle", "Geometric Terrain", "Semantic Terrain", "Social Norms",
+                            "Stationary Obstacle", "Visibility"]
+    a, b = t["rows"]
+    assert a["method"] == "A" and a["values"]["Total Score"] == pytest.approx(70 / 3)
+    assert a["values"]["Human"] == 15.0 and a["values"]["Bicycle"] == 40.0
+    assert a["values"]["Accessibility"] == pytest.approx(70 / 3) and a["values"]["Visibility"] == 40.0
+    assert math.isnan(a["values"]["Legged Robot"])
+    assert (b["count"], b["invalid"], b["values"]["Total Score"]) == (2, 1, -5.0)
+    md = tables.to_markdown(t).splitlines()
+    assert md[0].startswith("| Method | Total Score | Bicycle | Human |")
+    assert md[2].split("|")[2].strip() == f"{70 / 3:.2f}" and "n/a" in md[2]
+    back = tables.table_from_json(tables.to_json(t))
+    assert back["rows"][0]["values"]["Human"] == 15.0 and math.isnan(back["rows"][0]["values"]["Legged Robot"])
+    assert "NaN" not in tables.to_json(t)
+
+
+def test_write_table_files(tmp_path):
+    t = tables.build_table({"A": _rows([1.0, 2.0])})
+    md, js = tables.write_table(t, tmp_path)
+    assert md.read_text() == tables.to_markdown(t)
+    assert json.loads(js.read_text())["rows"][0]["values"]["Total Score"] == 1.5
+
+
+def test_closed_loop_markdown_layout():
+    cl = {"CrossTracer": {"Wheeled Robot": {"SR": 0.65, "SPL": 0.59, "STT": 0.3, "trials": 20}}}
+    md = tables.closed_loop_markdown(cl).splitlines()
+    assert md[0] == "| Method | Wheeled Robot SR | Wheeled Robot SPL | Wheeled Robot STT |"
+    assert md[2] == "| CrossTracer | 0.65 | 0.59 | 0.30 |"
+
+
+# ---------------------------------------------------------------- figures
+
+
+def _colour_rows(img, x, colour):
+    col = img[:, x]
+    return np.nonzero((col == colour).all(axis=1))[0]
+
+
+def test_bar_chart_heights_proportional_to_values(tmp_path):
+    t = tables.build_table({"A": _rows([50.0]), "B": _rows([25.0]), "C": _rows([-25.0])})
+    p = figures.bar_chart(t, tmp_path / "bars.png", columns=["Total Score"], group_width=90)
+    img = cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)
+    bar_w = (90 - 16) // 3
+    heights = []
+    for k in range(3):
+        x = 60 + 8 + k * bar_w + bar_w // 2
+        rows = _colour_rows(img, x, figures.PALETTE[k])
+        rows = rows[rows < img.shape[0] - 100]  # the bar, not the legend swatch
+        heights.append((rows.min(), rows.max()))
+    h = [b - a for a, b in heights]
+    assert h[0] == pytest.approx(2 * h[1], abs=2) and h[2] == pytest.approx(h[1], abs=2)
+    assert heights[2][0] >= heights[1][1] - 1  # the negative bar starts at the zero line and goes down
+
+
+def test_four_embodiments_figure_draws_each_trace_in_its_colour(tmp_path):
+    img = np.zeros((40, 40, 3), np.uint8)
+    traces = np.array([[[4.5, 5.5 + 8 * e], [36.5, 5.5 + 8 * e]] for e in range(4)])  # horizontal lines
+    p = figures.four_embodiments_figure(img, traces, tmp_path / "four.png", upscale=2, thickness=2)
+    out = cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)
+    for e in range(4):
+        row = int(round((5.5 + 8 * e) * 2 - 0.5))
+        assert (out[row, 40] == figures.PALETTE[e]).all()
+    with pytest.raises(ValueError, match="traces_px"):
+        figures.four_embodiments_figure(img, np.zeros((5, 8, 2)), tmp_path / "x.png")
+
+
+def test_write_rerun_recording(tmp_path):
+    rng = np.random.default_rng(0)
+    samples = [{
+        "image": rng.integers(0, 255, (R, R, 3), dtype=np.uint8),
+        "seg": np.full((R, R), FREE, np.uint8),
+        "cost_maps": rng.random((4, 16, 16)).astype(np.float32),
+        "predicted": {"CrossTracer": rng.random((4, 8, 2)) * R},
+        "initial": rng.random((8, 2)) * R,
+        "reference": rng.random((4, 8, 2)) * R,
+        "scores": {"CrossTracer": [1.0, math.nan, 3.0, 4.0]},
+        "sample_id": "7",
+    } for _ in range(2)]
+    p = figures.write_rerun(tmp_path / "eval.rrd", samples)
+    assert p.stat().st_size > 1000 and p.read_bytes()[:3] == b"RRF"
+    from rerun.chunk import RrdReader
+
+    paths = {str(c.entity_path) for c in RrdReader(str(p)).stream()}
+    assert {"/image", "/labels", "/cost/Wheeled_Robot", "/image/initial", "/image/reference/Human",
+            "/image/predicted/CrossTracer/Legged_Robot", "/scores"} <= paths
+
+
+# ---------------------------------------------------------------- the runner on a fake dataset
+
+
+def fake_sample(i, rng, wall=False):
+    seg = np.full((R, R), FREE, np.uint8)
+    if wall:
+        seg[20:24, :40] = WALL  # a wall with a gap on the right
+    start, goal = np.array([R / 2, R - 1.5]), np.array([R / 2 + rng.uniform(-10, 10), 6.5])
+    ref = np.stack([np.linspace(start, goal, 8)] * 4)  # straight traces, pixels
+    ref[3, 1:-1, 0] += 3.0  # the bicycle's reference bends
+    return {
+        "index": np.int64(100 + i),
+        "rgb": rng.integers(0, 255, (R, R, 3), dtype=np.uint8),
+        "rgb64": np.zeros((64, 64, 3), np.uint8),
+        "seg": seg,
+        "seg64": cv2.resize(seg, (64, 64), interpolation=cv2.INTER_NEAREST),
+        "start_px": start.astype(np.float32),
+        "goal_px": goal.astype(np.float32),
+        "instruction": "Go to the red car.",
+        "categories": ["stationary_obstacle", "Visibility"],
+        "ref_traces": cli.to_normalised(ref, R, R).astype(np.float32),
+        "label_status": np.array([0, 0, 1, 0], np.int8),
+    }
+
+
+def test_pixel_conversion_convention():
+    px = cli.to_pixels(np.array([[-1.0, -1.0], [1.0, 1.0], [0.0, 0.0]]), 256, 128)
+    np.testing.assert_allclose(px, [[0, 0], [256, 128], [128, 64]])
+    np.testing.assert_allclose(cli.to_normalised(px, 256, 128), [[-1, -1], [1, 1], [0, 0]])
+
+
+def test_evaluate_methods_scores_against_independent_gt_pixels():
+    rng = np.random.default_rng(0)
+    ds = [fake_sample(i, rng) for i in range(5)]
+    res = cli.evaluate_methods(ds, dict(cli.BUILTIN_METHODS), batch_size=2, grid_gt=False, progress=False)
+    # embodiment 2 has label_status 1 ("no path") and no grid GT: skipped for every sample
+    assert res.skipped == 5 and len(res.rows["straight line"]) == 15
+    assert res.sample_ids == ["100", "101", "102", "103", "104"]
+    # the planner reference is its own first GT: DTW = FDE = semantic = 0, score exactly 100
+    assert all(r.score == pytest.approx(100.0) for r in res.rows["planner reference"])
+    # the straight line scored by hand: GT pixels u = (x+1)/2*W of the normalised labels
+    for r in res.rows["straight line"]:
+        s = ds[int(r.sample_id) - 100]
+        e = nt.NAVITRACE_NAMES.index(r.embodiment)
+        gt = (s["ref_traces"][e].astype(np.float64) + 1) / 2 * R
+        pred = np.linspace(s["start_px"], s["goal_px"], 8).astype(np.float64)
+        assert r.score == pytest.approx(nt.score_sample(pred, [gt], s["seg"], e))
+        assert r.categories == ("Stationary Obstacle", "Visibility")
+    assert res.predictions["straight line"].shape == (5, 4, 8, 2)
+    t = res.table
+    assert [row["method"] for row in t["rows"]] == ["straight line", "planner reference"]
+    assert t["rows"][1]["values"]["Total Score"] == pytest.approx(100.0)
+    assert t["rows"][0]["values"]["Bicycle"] < 100.0  # the bent bicycle reference is not a straight line
+
+
+def test_grid_ground_truth_goes_around_a_wall():
+    rng = np.random.default_rng(1)
+    s = fake_sample(0, rng, wall=True)
+    grid = cli.grid_reference_traces(s)
+    assert grid.shape == (4, 8, 2) and np.isfinite(grid).all()
+    px = cli.to_pixels(grid, R, R)
+    # endpoints: centres of the start and goal cells at 64x64, mapped back to the 48x48 frame
+    for p, q in ((px[0, 0], s["start_px"]), (px[0, -1], s["goal_px"])):
+        cell = np.floor(q * 64 / R)
+        np.testing.assert_allclose(p, (cell + 0.5) * R / 64, atol=1e-9)
+    # the path passes the wall (rows 20..23, columns < 40) through the gap on the right
+    crossing = px[0][(px[0, :, 1] > 19) & (px[0, :, 1] < 25)]
+    assert len(crossing) == 0 or (crossing[:, 0] >= 39).all()
+    mid = np.interp(22.0, px[0, ::-1, 1], px[0, ::-1, 0])  # x where the polyline crosses the wall row
+    assert mid >= 39.0
+    # with the grid GT, the embodiment without a labeler path is scored too
+    res = cli.evaluate_methods([s], {"straight line": cli.straight_line}, grid_gt=True, progress=False)
+    assert res.skipped == 0 and len(res.rows["straight line"]) == 4
+
+
+def test_method_with_wrong_shape_is_named():
+    ds = [fake_sample(0, np.random.default_rng(2))]
+    with pytest.raises(ValueError, match="method 'bad'"):
+        cli.evaluate_methods(ds, {"bad": lambda b: np.zeros((1, 8, 2))}, grid_gt=False, progress=False)
+
+
+def test_load_model_methods_needs_ctjax_predict(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ctjax.predict", None)  # makes the import fail
+    with pytest.raises(ImportError, match="ctjax.predict"):
+        cli.load_model_methods(tmp_path)
+    with pytest.raises(FileNotFoundError, match="RUN"):
+        cli.load_model_methods(tmp_path / "missing")
+
+
+def test_disk_split_reads_the_documented_layout(tmp_path):
+    rng = np.random.default_rng(3)
+    samples = [fake_sample(i, rng) for i in range(3)]
+    shard = tmp_path / "shard-00000"
+    shard.mkdir()
+    base_keys = ("rgb", "seg", "rgb64", "seg64", "start_px", "goal_px")
+    np.savez(shard / "base.npz", index=np.array([100, 101, 102]),
+             **{k: np.stack([s[k] for s in samples]) for k in base_keys})
+    np.savez(shard / "labels.npz", ref_traces=np.stack([s["ref_traces"] for s in samples]),
+             label_status=np.stack([s["label_status"] for s in samples]))
+    meta = [{"instruction": "Go.", "categories": ["Visibility"], "split": sp} for sp in ("train", "test", "test")]
+    (shard / "meta.json").write_text(json.dumps(meta))
+    (tmp_path / "manifest.json").write_text(json.dumps({
+        "schema": 1, "num_samples": 3, "splits": {"train": [100], "test": [101, 102]},
+        "shards": [{"name": "shard-00000", "num": 3}]}))
+    split = cli.DiskSplit(tmp_path, "test")
+    assert len(split) == 2
+    s = split[1]
+    assert int(s["index"]) == 102 and s["instruction"] == "Go."
+    np.testing.assert_array_equal(s["ref_traces"], samples[2]["ref_traces"])
+    with pytest.raises(ValueError, match="--split"):
+        cli.DiskSplit(tmp_path, "nope")
+
+
+def test_cli_writes_tables_figures_and_recording(tmp_path, monkeypatch, capsys):
+    rng = np.random.default_rng(4)
+    ds = [fake_sample(i, rng) for i in range(3)]
+    monkeypatch.setattr(cli, "open_split", lambda data, split: ds)
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    args = parser.parse_args(["--data", str(tmp_path), "--baselines-only", "--out", str(tmp_path / "o"),
+                              "--no-progress", "--rerun", "2"])
+    assert cli.run(args) == 0
+    out = tmp_path / "o"
+    for f in ("table.md", "table.json", "bars_embodiments.png", "bars_categories.png",
+              "four_embodiments_straight_line.png", "eval.rrd"):
+        assert (out / f).stat().st_size > 0, f
+    assert "| straight line |" in capsys.readouterr().out
+    t = tables.table_from_json((out / "table.json").read_text())
+    assert t["rows"][-1]["values"]["Total Score"] == pytest.approx(100.0)
+    # without --baselines-only, RUN is required
+    args = parser.parse_args(["--data", str(tmp_path), "--out", str(out)])
+    assert cli.run(args) == 2
