@@ -123,7 +123,7 @@ def four_embodiments_figure(
     *,
     names: Sequence[str] = NAVITRACE_NAMES,
     title: str | None = None,
-    upscale: int = 2,
+    upscale: int | None = None,
     thickness: int = 2,
 ) -> Path:
     """Same image, four embodiments: the image (upscaled) with one trace per embodiment and a legend.
@@ -138,13 +138,18 @@ def four_embodiments_figure(
     if tr.ndim != 3 or tr.shape[2] != 2 or tr.shape[0] > len(names):
         raise ValueError(f"traces_px: shape {tr.shape}; expected [E, N, 2] with E <= {len(names)}")
     h, w = img.shape[:2]
+    if upscale is None:  # at least 384 px wide
+        upscale = max(1, math.ceil(384 / w))
     big = cv2.resize(img.astype(np.uint8), (w * upscale, h * upscale), interpolation=cv2.INTER_NEAREST)
     for e in range(tr.shape[0]):
         draw_trace(big, tr[e], PALETTE[e], thickness=thickness, scale=upscale)
-    legend = np.full((22 * tr.shape[0] + (24 if title else 6), big.shape[1], 3), 255, np.uint8)
+    legend_w = max(big.shape[1], 240)
+    if legend_w > big.shape[1]:
+        big = np.concatenate([big, np.full((big.shape[0], legend_w - big.shape[1], 3), 255, np.uint8)], axis=1)
+    legend = np.full((22 * tr.shape[0] + (24 if title else 6), legend_w, 3), 255, np.uint8)
     y = 4
     if title:
-        cv2.putText(legend, title, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(legend, title, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
         y = 24
     for e in range(tr.shape[0]):
         cv2.rectangle(legend, (6, y + 4), (20, y + 16), PALETTE[e], -1)
