@@ -145,9 +145,15 @@ def test_grid_path_is_connected_and_optimal():
 
 
 def test_traversability_fallback_from_penalty_table():
-    lut_h, lut_w = cl.traversable_labels("human"), cl.traversable_labels("wheeled")
+    lut_h = cl.traversable_labels("human", source="penalty")
+    lut_w = cl.traversable_labels("wheeled", source="penalty")
     assert lut_h[FREE] and not lut_h[WALL] and not lut_h[200]
     assert lut_h[28] and not lut_w[28]  # snow: penalty 150 for humans, 800 for wheeled robots
+    assert lut_h[2] and not cl.traversable_labels("human", source="penalty")[4]  # curb 200 yes, guard rail 600 no
+    with pytest.raises(ValueError, match="source"):
+        cl.traversable_labels(0, source="nope")
+    grid = cl.traversable_grid(np.array([[FREE, WALL], [300, -1]]), "human")
+    np.testing.assert_array_equal(grid, [[True, False], [False, False]])
 
 
 # ---------------------------------------------------------------- rollouts

@@ -13,20 +13,23 @@ A predicted trace is executed in the scene it was predicted for:
    embodiment cannot traverse or leaving the map (collision), at the time limit (timeout), or at the end of
    the trace away from the goal (trace end).
 
-Frame assumptions (documented here until the renderer's frame is written into docs/architecture.md):
+Frames (the renderer's, ``data_pipeline/scenes.py`` and ``render.py``):
 
-* World: right-handed, metres, z up, the ground is the plane z = 0.
+* World: right-handed, metres, z up, the ground is the plane z = 0 (the synthetic camera stands at
+  x = y = 0 looking along +y).
 * ``cam_T_world`` maps camera coordinates to world coordinates: ``X_w = T[:3, :3] @ X_c + T[:3, 3]``.
   The camera frame is OpenCV's (x right, y down, z forward) by default; ``convention="mujoco"`` takes a
   MuJoCo/OpenGL camera (x right, y up, looking along -z).
 * ``cam_K`` maps camera coordinates to the trace pixel frame (pixel ``(r, c)`` has centre
-  ``u = c + 0.5, v = r + 0.5``); ``depth`` is z-depth in metres along the camera's optical axis.
+  ``u = c + 0.5, v = r + 0.5``; ``scenes.intrinsics``); ``depth`` is z-depth in metres.
 * ``topdown[i, j]`` is the Mapillary id of the cell ``x in [ox + j*s, ox + (j+1)*s)``,
-  ``y in [oy + i*s, oy + (i+1)*s)`` with ``(ox, oy) = topdown_origin`` and ``s = topdown_cell``.
-* Traversability of a label per embodiment: ``data_pipeline.costmap.traversable_mask(labels, embodiment)``
-  when that function exists; otherwise NaviTrace's penalty table with the documented threshold
-  ``penalty < TRAVERSABLE_BELOW`` (600: fences, guard rails, walls, buildings, vehicles, terrain and
-  vegetation block every embodiment; snow blocks wheeled robots and bicycles; labels outside 0..64 block).
+  ``y in [oy + i*s, oy + (i+1)*s)`` with ``(ox, oy) = topdown_origin`` (corner of cell (0, 0)) and
+  ``s = topdown_cell`` (``scenes.topdown``, ``ground_origin``, ``ground_cell``).
+* Traversability of a label per embodiment: the labeler's traversable set T_e
+  (``data_pipeline.costmap.class_tables``) when importable; otherwise NaviTrace's penalty table with the
+  same threshold the labeler's derivation uses, ``penalty < TRAVERSABLE_BELOW`` (600: fences, guard rails,
+  walls, buildings, vehicles, terrain and vegetation block every embodiment; snow blocks wheeled robots and
+  bicycles). Labels outside 0..64 and cells outside the map block.
 
 Metrics, exactly as the paper defines them: ``SR = mean S_i``, ``SPL = mean S_i * L_ref_i / L_i``,
 ``STT = mean S_i * T_ref_i / T_i``. ``L_ref`` is the length of an optimal 8-connected grid path on the
@@ -129,12 +132,30 @@ def metrics(trials: Sequence[Trial]) -> dict[str, float]:
 # ---------------------------------------------------------------- traversability and the grid planner
 
 
-def traversable_labels(embodiment: int | str) -> np.ndarray:
-    """Boolean ``[256]``: which label ids the embodiment can traverse (fallback rule of the module doc)."""
+def traversable_labels(embodiment: int | str, *, source: str = "auto") -> np.ndarray:
+    """Boolean ``[256]``: which label ids the embodiment can traverse (ids above 64 never).
+
+    ``source="costmap"``: the labeler's traversable set T_e (``data_pipeline.costmap.class_tables``, the
+    paper's eq. 9 from ``data_pipeline/costs.toml``); ``"penalty"``: NaviTrace's penalty table with
+    ``penalty < TRAVERSABLE_BELOW``; ``"auto"``: the costmap when importable, else the penalty table.
+    """
+    e = embodiment_id(embodiment)
+    lut = np.zeros(256, dtype=bool)
+    if source in ("auto", "costmap"):
+        try:
+            from data_pipeline.costmap import class_tables
+        except ImportError:
+            if source == "costmap":
+                raise
+        else:
+            trav = np.asarray(class_tables(e)[1], dtype=bool)
+            lut[: len(trav)] = trav
+            return lut
+    elif source != "penalty":
+        raise ValueError(f"source: {source!r}; expected 'auto', 'costmap' or 'penalty'")
     from ctjax.eval.navitrace import load_penalty_table
 
-    pen = load_penalty_table()[:, embodiment_id(embodiment)]
-    lut = np.zeros(256, dtype=bool)
+    pen = load_penalty_table()[:, e]
     lut[: len(pen)] = pen < TRAVERSABLE_BELOW
     return lut
 
@@ -144,15 +165,9 @@ def traversable_grid(topdown: np.ndarray, embodiment: int | str) -> np.ndarray:
     labels = np.asarray(topdown)
     if labels.ndim != 2:
         raise ValueError(f"topdown: shape {labels.shape}; expected a label map [T, T] of Mapillary ids")
-    try:
-        from data_pipeline import costmap as _costmap  # the labeler's definition, when it exists
-    except ImportError:
-        _costmap = None
-    fn = getattr(_costmap, "traversable_mask", None) if _costmap is not None else None
-    if fn is not None:
-        return np.asarray(fn(labels, EMBODIMENTS[embodiment_id(embodiment)]), dtype=bool)
     lut = traversable_labels(embodiment)
-    return lut[np.clip(labels.astype(np.int64), 0, 255)] & (labels >= 0) & (labels < 256)
+    li = labels.astype(np.int64)
+    return lut[np.clip(li, 0, 255)] & (li >= 0) & (li < 256)
 
 
 def grid_distances(free: np.ndarray, start_rc: tuple[int, int]) -> np.ndarray:
