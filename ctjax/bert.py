@@ -198,19 +198,45 @@ def random_init(key, cfg: BertConfig) -> dict:
     """Random BERT weights as Hugging Face initialises them (normal(0, initializer_range), LN = identity).
 
     For tiny test configs, e.g. ``random_init(key, BertConfig(vocab_size=100, hidden=32, layers=2,
-    heads=2, intermediate=64, max_position=128))``.
+    heads=2, intermediate=64, max_position=128))``. One compiled program (jit, cfg static).
     """
-    shapes = nn.flatten_params(param_shapes(cfg))
-    keys = jax.random.split(key, len(shapes))
-    flat = {}
-    for k, (name, s) in zip(keys, sorted(shapes.items())):
-        if name.endswith(".scale"):
-            flat[name] = jnp.ones(s.shape, jnp.float32)
-        elif name.endswith(".bias") or name.endswith(".b"):
-            flat[name] = jnp.zeros(s.shape, jnp.float32)
-        else:
-            flat[name] = cfg.initializer_range * jax.random.normal(k, s.shape, jnp.float32)
-    return nn.unflatten_params(flat, param_shapes(cfg))
+    return _random_init_jit(key, cfg)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _random_init_jit(key, cfg: BertConfig) -> dict:
+    spec = {}
+    for name, s in nn.flatten_params(param_shapes(cfg)).items():
+        zero_or_one = name.endswith((".scale", ".bias", ".b"))
+        spec[name] = (s.shape, 1.0 if name.endswith(".scale") else 0.0, "const" if zero_or_one else "normal")
+    std = cfg.initializer_range
+    return draw_params(key, {k: (shape, v if kind == "const" else std, kind) for k, (shape, v, kind) in spec.items()})
+
+
+def draw_params(key, spec: dict) -> dict:
+    """Make a nested param tree from a description ``{"a.b.w": (shape, value, kind)}``: kind "normal"
+    draws normal(0, value), kind "const" fills with value. All normal leaves come from ONE draw cut into
+    pieces (a single random op compiles far faster on CPU than one per leaf); keys are sorted, so the
+    result depends only on (key, spec)."""
+    names = sorted(spec)
+    bad = [n for n in names if spec[n][2] not in ("normal", "const")]
+    if bad:
+        raise ValueError(f"draw_params: unknown kind for {bad}; expected 'normal' or 'const'")
+    normal = [n for n in names if spec[n][2] == "normal"]
+    sizes = [math.prod(spec[n][0]) for n in normal]
+    z = jax.random.normal(key, (sum(sizes),), jnp.float32) if sizes else None
+    offsets = np.cumsum([0] + sizes)
+    flat = {n: jnp.full(spec[n][0], spec[n][1], jnp.float32) for n in names if spec[n][2] == "const"}
+    for n, lo, hi in zip(normal, offsets[:-1], offsets[1:]):
+        flat[n] = spec[n][1] * z[int(lo) : int(hi)].reshape(spec[n][0])
+    tree: dict = {}
+    for n in names:
+        *parents, leaf = n.split(".")
+        node = tree
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = flat[n]
+    return tree
 
 
 def load_bert(path: str | Path = "minilm") -> tuple[dict, BertConfig]:

@@ -50,23 +50,23 @@ def _dims(cfg: _bert.BertConfig, target: str) -> tuple[int, int]:
     return {"intermediate": (d, f), "output": (f, d)}.get(target, (d, d))
 
 
-def init(key, cfg: _bert.BertConfig, rank: int, targets: Sequence[str]) -> dict:
-    """A: normal with std 1/sqrt(d_in) (so A x is O(1)); B: zeros. One key per (layer, target)."""
+def param_spec(cfg: _bert.BertConfig, rank: int, targets: Sequence[str]) -> dict:
+    """The LoRA tree described for ``bert.draw_params``: A normal(0, 1/sqrt(d_in)), B zeros."""
     targets = check_targets(targets)
     scale(rank, 1.0)  # validates rank
-    tree = {}
-    keys = jax.random.split(key, max(cfg.layers * len(targets), 1))
+    spec = {}
     for i in range(cfg.layers):
-        layer = {}
-        for j, t in enumerate(targets):
+        for t in targets:
             d_in, d_out = _dims(cfg, t)
-            k = keys[i * len(targets) + j]
-            layer[t] = {
-                "a": jax.random.normal(k, (d_in, rank), jnp.float32) / math.sqrt(d_in),
-                "b": jnp.zeros((rank, d_out), jnp.float32),
-            }
-        tree[f"layer{i}"] = layer
-    return tree
+            spec[f"layer{i}.{t}.a"] = ((d_in, rank), 1.0 / math.sqrt(d_in), "normal")
+            spec[f"layer{i}.{t}.b"] = ((rank, d_out), 0.0, "const")
+    return spec
+
+
+def init(key, cfg: _bert.BertConfig, rank: int, targets: Sequence[str]) -> dict:
+    """``{"layer{i}": {target: {"a": [d_in, r], "b": [r, d_out]}}}`` with A small normal, B = 0, so the
+    adapted backbone starts exactly at the frozen one."""
+    return _bert.draw_params(key, param_spec(cfg, rank, targets))
 
 
 def delta(p: dict, x: Array, lora_scale) -> Array:

@@ -1,0 +1,317 @@
+"""VL-Tracer: the vision-language trace proposer of the paper (section "VL-Tracer"), stage 1.
+
+    X_V = visual tokens of the egocentric image   (trainable patch conv + 1x1 projection into D)
+    X_L = language tokens of the instruction      (the backbone's own word embeddings, frozen)
+    X_P = MLP_pose(P_g)                            (one token, P_g the goal pixel in [-1,1]^2)
+    Q   = N learned prediction tokens
+    h   = Backbone([X_V || X_L || X_P || Q]; modality mask m)     frozen BERT + LoRA
+    w_t = tanh(MLP_head(h_t)),  t = 1..N                           T_init [B, N, 2] in [-1,1]
+
+The backbone adds its position embeddings (0..M-1 over the whole sequence) and embedding LayerNorm to
+every token, as for text. The modality mask is a key mask: absent language (or padding) and absent pose
+tokens are never attended to, so they cannot influence the prediction tokens at all (a masked pose value,
+even NaN, is replaced by 0 before the MLP). The layout is fixed (language always occupies
+``tracer.max_text_len`` slots), so language-only, pose-only and both are the same network with
+different masks, exactly as in training, where ``modality_dropout`` drops language and pose
+independently with probability ``tracer.p_drop`` per sample.
+
+Backbone (``tracer.backbone``): "minilm" (the shipped MiniLM-L6, D = 384), a path to any BERT-family
+checkpoint directory, or ``"random:hidden=32,layers=2,heads=2,..."`` (fields of ``bert.BertConfig``;
+weights from the init key) for tests and smoke runs; random backbones use the MiniLM tokenizer.
+
+Params: ``{"frozen": BERT tree, "train": {"lora", "visual", "pose", "pred_tokens", "head"}}``; only
+``train`` is optimised (``ctjax.tracer_train``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ctjax import bert, lora, nn
+from ctjax.config import ExperimentConfig
+
+Array = jax.Array
+
+VISUAL_WIDTH = 256  # ours: channels of the patch conv before the projection to D
+HEAD_FINAL_SCALE = 0.1  # ours: small last layer so the initial trace is near the image centre
+
+
+# ------------------------------------------------------------------------------------------- backbone
+@functools.lru_cache(maxsize=32)
+def _parse_random_spec(spec: str) -> bert.BertConfig:
+    body = spec[len("random:") :].strip()
+    fields = {f.name: f.type for f in dataclasses.fields(bert.BertConfig)}
+    kwargs = {}
+    for item in filter(None, (s.strip() for s in body.split(","))):
+        if "=" not in item:
+            raise ValueError(f"tracer.backbone: {spec!r}: expected 'name=value' items, got {item!r}")
+        k, v = (s.strip() for s in item.split("=", 1))
+        if k not in fields:
+            raise ValueError(f"tracer.backbone: {spec!r}: unknown BertConfig field {k!r} (known: {sorted(fields)})")
+        try:
+            kwargs[k] = v if k == "hidden_act" else (float(v) if k in ("layer_norm_eps", "initializer_range") else int(v))
+        except ValueError:
+            raise ValueError(f"tracer.backbone: {spec!r}: bad value for {k}: {v!r}") from None
+    return bert.BertConfig(**kwargs)
+
+
+def backbone_config(cfg: ExperimentConfig) -> bert.BertConfig:
+    """The static BertConfig of ``cfg.tracer.backbone`` (reads config.json for checkpoint paths)."""
+    spec = cfg.tracer.backbone
+    if spec.startswith("random:"):
+        return _parse_random_spec(spec)
+    return bert.load_config(spec)
+
+
+def tokenizer_path(cfg: ExperimentConfig):
+    spec = cfg.tracer.backbone
+    return bert.default_backbone_path() if spec.startswith("random:") else bert.resolve_path(spec)
+
+
+def load_backbone(key, cfg: ExperimentConfig) -> dict:
+    """The frozen backbone tree: loaded from disk, or random from ``key`` for a "random:" spec."""
+    spec = cfg.tracer.backbone
+    if spec.startswith("random:"):
+        return bert.random_init(key, _parse_random_spec(spec))
+    params, _ = bert.load_bert(spec)
+    return params
+
+
+def num_visual_tokens(cfg: ExperimentConfig) -> int:
+    return (cfg.data.image_size // cfg.tracer.patch_size) ** 2
+
+
+def sequence_layout(cfg: ExperimentConfig) -> dict[str, slice]:
+    """Where each modality sits in the backbone sequence [X_V || X_L || X_P || Q]."""
+    mv, ml, n = num_visual_tokens(cfg), cfg.tracer.max_text_len, cfg.data.num_waypoints
+    return {
+        "visual": slice(0, mv),
+        "language": slice(mv, mv + ml),
+        "pose": slice(mv + ml, mv + ml + 1),
+        "pred": slice(mv + ml + 1, mv + ml + 1 + n),
+    }
+
+
+def check_config(cfg: ExperimentConfig, bcfg: bert.BertConfig | None = None) -> bert.BertConfig:
+    t = cfg.tracer
+    bcfg = backbone_config(cfg) if bcfg is None else bcfg
+    if t.patch_size <= 0 or cfg.data.image_size % t.patch_size:
+        raise ValueError(f"tracer.patch_size: {t.patch_size} must divide data.image_size={cfg.data.image_size}")
+    if t.max_text_len < 2:
+        raise ValueError(f"tracer.max_text_len: must be >= 2 ([CLS] and [SEP]), got {t.max_text_len}")
+    if not 0.0 <= t.p_drop <= 1.0:
+        raise ValueError(f"tracer.p_drop: must be in [0, 1], got {t.p_drop}")
+    lora.check_targets(t.lora_targets)
+    lora.scale(t.lora_rank, t.lora_alpha)
+    total = sequence_layout(cfg)["pred"].stop
+    if total > bcfg.max_position:
+        raise ValueError(
+            f"tracer: sequence of {total} tokens (visual {num_visual_tokens(cfg)} + text {t.max_text_len} + pose 1 + "
+            f"prediction {cfg.data.num_waypoints}) exceeds the backbone's max_position_embeddings {bcfg.max_position}; "
+            "raise tracer.patch_size or lower tracer.max_text_len"
+        )
+    return bcfg
+
+
+# ----------------------------------------------------------------------------------------------- init
+def init_train(key, cfg: ExperimentConfig) -> dict:
+    """The trainable tree: LoRA, visual tokenizer, pose MLP, prediction tokens, trace head."""
+    return _init_train_jit(key, cfg, check_config(cfg))
+
+
+def train_param_spec(cfg: ExperimentConfig, bcfg: bert.BertConfig) -> dict:
+    """Every trainable leaf described (shape, std or value, kind) for ``bert.draw_params``.
+
+    Dense layers are Lecun-normal (std = scale / sqrt(d_in)) with zero bias, as ``nn.dense_init``.
+    """
+    d, p, n = bcfg.hidden, cfg.tracer.patch_size, cfg.data.num_waypoints
+    spec = {f"lora.{k}": v for k, v in lora.param_spec(bcfg, cfg.tracer.lora_rank, cfg.tracer.lora_targets).items()}
+
+    def dense(name, d_in, d_out, scale=1.0):
+        spec[f"{name}.w"] = ((d_in, d_out), scale / math.sqrt(d_in), "normal")
+        spec[f"{name}.b"] = ((d_out,), 0.0, "const")
+
+    dense("visual.patch", p * p * 3, VISUAL_WIDTH, 4.0)  # pixels centred to [-0.5, 0.5] (std ~0.29)
+    dense("visual.proj", VISUAL_WIDTH, d)
+    dense("pose.l0", 2, d)
+    dense("pose.l1", d, d)
+    spec["pred_tokens"] = ((n, d), bcfg.initializer_range, "normal")
+    dense("head.l0", d, d)
+    dense("head.l1", d, 2, HEAD_FINAL_SCALE)
+    return spec
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _init_train_jit(key, cfg: ExperimentConfig, bcfg: bert.BertConfig) -> dict:
+    return bert.draw_params(key, train_param_spec(cfg, bcfg))
+
+
+def init(key, cfg: ExperimentConfig, *, frozen: dict | None = None) -> dict:
+    """``{"frozen": backbone, "train": trainable}``. ``frozen`` reuses an already loaded backbone."""
+    bcfg = check_config(cfg)
+    k_backbone, k_train = jax.random.split(key)
+    if frozen is None:
+        frozen = load_backbone(k_backbone, cfg)
+    else:
+        nn.unflatten_params(nn.flatten_params(frozen), bert.param_shapes(bcfg))  # shape check, names keys
+    return {"frozen": frozen, "train": init_train(k_train, cfg)}
+
+
+# ------------------------------------------------------------------------------------------ validation
+def _concrete(x):
+    """A NumPy view of ``x`` when it is a concrete value, None under tracing."""
+    if x is None:
+        return None
+    try:
+        return np.asarray(x)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
+
+
+def _check_inputs(cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, has_pose):
+    """Shape/dtype checks always; value checks where the arrays are concrete. ``image`` None: skip it."""
+    s, lt = cfg.data.image_size, cfg.tracer.max_text_len
+    if image is not None:
+        if image.ndim != 4 or tuple(image.shape[1:]) != (s, s, 3):
+            raise ValueError(f"tracer.apply: image must be [B, {s}, {s}, 3] (HWC, data.image_size={s}), got {tuple(image.shape)}")
+        if not jnp.issubdtype(image.dtype, jnp.floating):
+            raise ValueError(f"tracer.apply: image must be float in [0, 1], got dtype {image.dtype} (divide uint8 by 255)")
+    b = image.shape[0] if image is not None else input_ids.shape[0]
+    if tuple(input_ids.shape) != (b, lt) or tuple(text_mask.shape) != (b, lt):
+        raise ValueError(
+            f"tracer.apply: input_ids and text_mask must be [B, tracer.max_text_len] = {(b, lt)}, got "
+            f"{tuple(input_ids.shape)} and {tuple(text_mask.shape)} (use tracer_train.tokenize_instructions)"
+        )
+    if not jnp.issubdtype(input_ids.dtype, jnp.integer):
+        raise ValueError(f"tracer.apply: input_ids must be integer token ids, got dtype {input_ids.dtype}")
+    if tuple(goal_xy.shape) != (b, 2):
+        raise ValueError(f"tracer.apply: goal_xy must be [B, 2] (x=col, y=row in [-1, 1]), got {tuple(goal_xy.shape)}")
+    for name, m in (("has_text", has_text), ("has_pose", has_pose)):
+        if tuple(m.shape) != (b,):
+            raise ValueError(f"tracer.apply: {name} must be a bool vector [B] = [{b}], got shape {tuple(m.shape)}")
+    img = _concrete(image)
+    if image is not None and img is not None and img.size and (not np.all(np.isfinite(img)) or img.min() < 0.0 or img.max() > 1.0):
+        raise ValueError(
+            f"tracer.apply: image values must be finite and in [0, 1], got range [{np.nanmin(img)}, {np.nanmax(img)}]"
+        )
+    ids = _concrete(input_ids)
+    if ids is not None and ids.size and (ids.min() < 0 or ids.max() >= bcfg.vocab_size):
+        raise ValueError(f"tracer.apply: input_ids must be in [0, {bcfg.vocab_size}) (backbone vocab), got [{ids.min()}, {ids.max()}]")
+    g, hp = _concrete(goal_xy), _concrete(has_pose)
+    if g is not None and hp is not None:
+        gp = g[hp.astype(bool)]
+        if gp.size and (not np.all(np.isfinite(gp)) or np.abs(gp).max() > 1.0):
+            raise ValueError(
+                "tracer.apply: goal_xy must be finite and in [-1, 1] (normalised pixel, u = (x+1)/2*W) where has_pose; "
+                f"got {gp[~np.all(np.isfinite(gp) & (np.abs(gp) <= 1.0), axis=-1)][:3].tolist()}"
+            )
+
+
+# ---------------------------------------------------------------------------------------------- apply
+def patchify(image_BxHxWx3: Array, p: int) -> Array:
+    """[B, S, S, C] -> [B, (S/p)^2, p*p*C], row-major patches, each flattened (row, col, channel)."""
+    b, h, w, c = image_BxHxWx3.shape
+    x = image_BxHxWx3.reshape(b, h // p, p, w // p, p, c).transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(b, (h // p) * (w // p), p * p * c)
+
+
+def visual_tokens(p: dict, cfg: ExperimentConfig, image_BxHxWx3: Array) -> Array:
+    """[B, S, S, 3] in [0,1] -> X_V [B, (S/p)^2, D]: a p x p stride-p patch conv (as patchify + dense,
+    the same linear map and much faster on CPU) to VISUAL_WIDTH channels, GELU, and a 1x1 conv to D."""
+    x = patchify(image_BxHxWx3 - 0.5, cfg.tracer.patch_size)
+    return nn.dense(p["proj"], jax.nn.gelu(nn.dense(p["patch"], x)))
+
+
+def apply(
+    params: dict,
+    cfg: ExperimentConfig,
+    image: Array,
+    input_ids: Array | None = None,
+    text_mask: Array | None = None,
+    goal_xy: Array | None = None,
+    has_text: Array | None = None,
+    has_pose: Array | None = None,
+) -> Array:
+    """T_init [B, N, 2] in [-1, 1] from image [B, S, S, 3] float in [0,1] and the available goal inputs.
+
+    input_ids/text_mask: [B, tracer.max_text_len] from ``tracer_train.tokenize_instructions`` (None = no
+    language). goal_xy: [B, 2] goal pixel normalised to [-1, 1], x = column, y = row (None = no pose).
+    has_text/has_pose: bool [B] per-sample availability (default: True where the input was given).
+    """
+    bcfg = check_config(cfg)
+    image = jnp.asarray(image)
+    if image.ndim != 4:
+        s = cfg.data.image_size
+        raise ValueError(f"tracer.apply: image must be [B, {s}, {s}, 3] (HWC, float in [0, 1]), got shape {tuple(image.shape)}")
+    b, lt = image.shape[0], cfg.tracer.max_text_len
+    if input_ids is None:
+        input_ids = jnp.zeros((b, lt), jnp.int32)
+        text_mask = jnp.zeros((b, lt), bool)
+        has_text = jnp.zeros((b,), bool) if has_text is None else has_text
+    if text_mask is None:
+        raise ValueError("tracer.apply: text_mask [B, tracer.max_text_len] is required with input_ids")
+    if goal_xy is None:
+        goal_xy = jnp.zeros((b, 2), jnp.float32)
+        has_pose = jnp.zeros((b,), bool) if has_pose is None else has_pose
+    has_text = jnp.ones((b,), bool) if has_text is None else has_text
+    has_pose = jnp.ones((b,), bool) if has_pose is None else has_pose
+    input_ids, text_mask, goal_xy = jnp.asarray(input_ids), jnp.asarray(text_mask), jnp.asarray(goal_xy)
+    has_text, has_pose = jnp.asarray(has_text).astype(bool), jnp.asarray(has_pose).astype(bool)
+    _check_inputs(cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, has_pose)
+    return _forward(params, cfg, bcfg, image.astype(jnp.float32), input_ids, text_mask.astype(bool),
+                    goal_xy.astype(jnp.float32), has_text, has_pose)
+
+
+def _forward(params, cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, has_pose):
+    frozen, tp = params["frozen"], params["train"]
+    b, n = image.shape[0], cfg.data.num_waypoints
+    x_v = visual_tokens(tp["visual"], cfg, image)
+    x_l = bert.word_embeddings(frozen, input_ids)
+    safe_goal = jnp.where(has_pose[:, None], goal_xy, 0.0)  # an absent pose (even NaN) contributes nothing
+    x_p = nn.mlp(tp["pose"], safe_goal)[:, None, :]
+    q = jnp.broadcast_to(tp["pred_tokens"][None], (b, n, bcfg.hidden))
+    x = jnp.concatenate([x_v, x_l, x_p, q], axis=1)
+    mask = jnp.concatenate(
+        [
+            jnp.ones((b, x_v.shape[1]), bool),
+            text_mask & has_text[:, None],
+            has_pose[:, None],
+            jnp.ones((b, n), bool),
+        ],
+        axis=1,
+    )
+    h = bert.bert_apply(
+        frozen, bcfg, None, mask, inputs_embeds=x, lora=tp["lora"],
+        lora_scale=lora.scale(cfg.tracer.lora_rank, cfg.tracer.lora_alpha),
+    )
+    h_pred = h[:, sequence_layout(cfg)["pred"]]
+    return jnp.tanh(nn.mlp(tp["head"], h_pred))
+
+
+def modality_dropout(key, has_text: Array, has_pose: Array, p_drop: float) -> tuple[Array, Array]:
+    """Training-time modality dropout: language and pose each dropped independently with prob p_drop."""
+    k_t, k_p = jax.random.split(key)
+    keep_t = jax.random.uniform(k_t, has_text.shape) >= p_drop
+    keep_p = jax.random.uniform(k_p, has_pose.shape) >= p_drop
+    return has_text & keep_t, has_pose & keep_p
+
+
+# ----------------------------------------------------------------------------------------------- loss
+def loss_vl(pred: Array, target: Array, lambda_smooth: float) -> Array:
+    """L_VL of the paper, averaged over the batch:
+
+    (1/N) sum_t ||w_t - w_t^gt||^2 + lambda_smooth (1/(N-1)) sum_t ||w_{t+1} - w_t||^2   (on predictions).
+    """
+    if pred.shape != target.shape or pred.ndim < 2 or pred.shape[-1] != 2 or pred.shape[-2] < 2:
+        raise ValueError(
+            f"loss_vl: pred and target must both be [..., N, 2] with N >= 2, got {tuple(pred.shape)} and {tuple(target.shape)}"
+        )
+    mse = jnp.mean(jnp.sum(jnp.square(pred - target), axis=-1), axis=-1)
+    smooth = jnp.mean(jnp.sum(jnp.square(jnp.diff(pred, axis=-2)), axis=-1), axis=-1)
+    return jnp.mean(mse + lambda_smooth * smooth)

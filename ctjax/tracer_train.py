@@ -1,0 +1,266 @@
+"""Stage 1 of the two-stage protocol: train VL-Tracer with L_VL on embodiment-agnostic traces.
+
+``make_train_stage1(cfg) -> train(train_params, frozen_params, opt_state, key, data, num_steps)`` runs
+``num_steps`` Adam steps as one ``lax.scan`` inside ``jit``. The dataset is resident on the device and
+sampled by index inside the scan (uniform with replacement, one key per step); modality dropout draws
+from the same per-step key. Only ``params["train"]`` (LoRA, visual tokenizer, pose MLP, prediction
+tokens, head) is differentiated and updated; the frozen backbone enters as an argument under
+``lax.stop_gradient`` and is returned untouched by construction.
+
+Stage-1 data (a dict of arrays, M samples):
+    rgb64      u8  [M, S, S, 3]            egocentric image (S = data.image_size)
+    input_ids  i32 [M, tracer.max_text_len] from ``tokenize_instructions``
+    text_mask  bool[M, tracer.max_text_len]
+    goal_xy    f32 [M, 2]                  goal pixel normalised to [-1, 1] (x = col, y = row)
+    target     f32 [M, N, 2]               embodiment-agnostic reference trace in [-1, 1]
+    has_text   bool[M]  (optional, default all True)  which samples have an instruction at all
+    has_pose   bool[M]  (optional, default all True)  which samples have a goal pixel at all
+
+Stage 2 uses ``predict_tinit`` to store T_init once, and ``tinit_stop_gradient`` when the proposer runs
+inside the stage-2 step: no gradient reaches VL-Tracer either way.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ctjax import bert, tracer
+from ctjax.config import ExperimentConfig
+from ctjax.optim import adam
+
+Array = jax.Array
+
+REQUIRED_KEYS = ("rgb64", "input_ids", "text_mask", "goal_xy", "target")
+
+
+# ------------------------------------------------------------------------------------------ tokenizer
+def tokenize_instructions(cfg: ExperimentConfig, texts) -> tuple[np.ndarray, np.ndarray]:
+    """Instructions -> (input_ids i32 [M, tracer.max_text_len], text_mask bool [M, max_text_len]).
+
+    The backbone's ``tokenizer.json`` (MiniLM's for "random:" backbones); longer texts are truncated by
+    the tokenizer (special tokens kept).
+    """
+    ids, mask = bert.tokenize(texts, tracer.tokenizer_path(cfg), cfg.tracer.max_text_len)
+    vocab = tracer.backbone_config(cfg).vocab_size
+    if ids.size and ids.max() >= vocab:
+        raise ValueError(
+            f"tokenize_instructions: token id {int(ids.max())} >= backbone vocab_size {vocab} "
+            f"(tracer.backbone={cfg.tracer.backbone!r}); use a backbone whose vocab matches its tokenizer"
+        )
+    return ids, mask
+
+
+# ------------------------------------------------------------------------------------------ optimizer
+def make_optimizer(cfg: ExperimentConfig):
+    """Adam with the moments, clipping and weight decay of ``[optim]``; the lr is ``tracer.lr``."""
+    o = cfg.optim
+    return adam(o.b1, o.b2, o.eps, clip_norm=o.clip_norm or None, weight_decay=o.weight_decay)
+
+
+def init_opt_state(cfg: ExperimentConfig, train_params: dict):
+    return make_optimizer(cfg).init(train_params)
+
+
+# -------------------------------------------------------------------------------------------- data
+def _n(data) -> int:
+    return int(data["rgb64"].shape[0])
+
+
+@jax.jit
+def _data_stats(data):
+    has_pose = data["has_pose"]
+    t = data["target"]
+    g = jnp.where(has_pose[:, None], data["goal_xy"], 0.0)
+    return {
+        "target_finite": jnp.all(jnp.isfinite(t)),
+        "target_absmax": jnp.max(jnp.abs(jnp.where(jnp.isfinite(t), t, 0.0))) if t.size else jnp.float32(0),
+        "goal_finite": jnp.all(jnp.isfinite(g)),
+        "goal_absmax": jnp.max(jnp.abs(jnp.where(jnp.isfinite(g), g, 0.0))) if g.size else jnp.float32(0),
+        "ids_min": jnp.min(data["input_ids"]) if data["input_ids"].size else jnp.int32(0),
+        "ids_max": jnp.max(data["input_ids"]) if data["input_ids"].size else jnp.int32(0),
+    }
+
+
+def prepare_data(cfg: ExperimentConfig, data: dict, *, check_values: bool = True) -> dict:
+    """Validate stage-1 data (shapes, dtypes, and values: traces finite and in [-1, 1], goals in [-1, 1]
+    where present, token ids in the vocab) and return it as device arrays with has_text/has_pose filled.
+    Value checks are reductions on the device (no host copy of the images)."""
+    missing = [k for k in REQUIRED_KEYS if k not in data]
+    if missing:
+        raise ValueError(f"stage-1 data: missing {missing}; expected keys {list(REQUIRED_KEYS)} (+ optional has_text, has_pose)")
+    unknown = sorted(set(data) - set(REQUIRED_KEYS) - {"has_text", "has_pose"})
+    if unknown:
+        raise ValueError(f"stage-1 data: unexpected keys {unknown}")
+    s, lt, n = cfg.data.image_size, cfg.tracer.max_text_len, cfg.data.num_waypoints
+    m = _n(data)
+    if m == 0:
+        raise ValueError("stage-1 data: no samples (rgb64 has M = 0)")
+    want = {
+        "rgb64": (m, s, s, 3),
+        "input_ids": (m, lt),
+        "text_mask": (m, lt),
+        "goal_xy": (m, 2),
+        "target": (m, n, 2),
+        "has_text": (m,),
+        "has_pose": (m,),
+    }
+    for k, shape in want.items():
+        if k in data and tuple(data[k].shape) != shape:
+            raise ValueError(f"stage-1 data: {k} must have shape {shape} (M={m}, S=data.image_size, "
+                             f"L=tracer.max_text_len, N=data.num_waypoints), got {tuple(data[k].shape)}")
+    if data["rgb64"].dtype != np.uint8:
+        raise ValueError(f"stage-1 data: rgb64 must be uint8 [M, S, S, 3], got dtype {data['rgb64'].dtype}")
+    if not np.issubdtype(data["input_ids"].dtype, np.integer):
+        raise ValueError(f"stage-1 data: input_ids must be integer token ids, got dtype {data['input_ids'].dtype}")
+    out = {
+        "rgb64": jnp.asarray(data["rgb64"]),
+        "input_ids": jnp.asarray(data["input_ids"]).astype(jnp.int32),
+        "text_mask": jnp.asarray(data["text_mask"]).astype(bool),
+        "goal_xy": jnp.asarray(data["goal_xy"]).astype(jnp.float32),
+        "target": jnp.asarray(data["target"]).astype(jnp.float32),
+        "has_text": jnp.asarray(data.get("has_text", np.ones((m,), bool))).astype(bool),
+        "has_pose": jnp.asarray(data.get("has_pose", np.ones((m,), bool))).astype(bool),
+    }
+    if check_values:
+        st = jax.device_get(_data_stats(out))
+        if not st["target_finite"] or st["target_absmax"] > 1.0:
+            raise ValueError(f"stage-1 data: target traces must be finite and in [-1, 1]; finite={bool(st['target_finite'])}, "
+                             f"max |value| = {float(st['target_absmax'])}")
+        if not st["goal_finite"] or st["goal_absmax"] > 1.0:
+            raise ValueError(f"stage-1 data: goal_xy must be finite and in [-1, 1] where has_pose; "
+                             f"finite={bool(st['goal_finite'])}, max |value| = {float(st['goal_absmax'])}")
+        vocab = tracer.backbone_config(cfg).vocab_size
+        if st["ids_min"] < 0 or st["ids_max"] >= vocab:
+            raise ValueError(f"stage-1 data: input_ids must be in [0, {vocab}), got [{st['ids_min']}, {st['ids_max']}]")
+    return out
+
+
+def gather_batch(data: dict, idx: Array) -> dict:
+    """Rows ``idx`` of the resident data; the image becomes float32 in [0, 1]."""
+    batch = {k: v[idx] for k, v in data.items()}
+    batch["rgb64"] = batch["rgb64"].astype(jnp.float32) / 255.0
+    return batch
+
+
+# ------------------------------------------------------------------------------------------- training
+def stage1_loss(train_params: dict, frozen_params: dict, cfg: ExperimentConfig, batch: dict, key) -> Array:
+    """L_VL on one batch with modality dropout from ``key``; gradients stop at the frozen tree."""
+    bcfg = tracer.backbone_config(cfg)
+    frozen = jax.lax.stop_gradient(frozen_params)
+    has_text, has_pose = tracer.modality_dropout(key, batch["has_text"], batch["has_pose"], cfg.tracer.p_drop)
+    pred = tracer._forward(
+        {"frozen": frozen, "train": train_params}, cfg, bcfg, batch["rgb64"], batch["input_ids"],
+        batch["text_mask"], batch["goal_xy"], has_text, has_pose,
+    )
+    return tracer.loss_vl(pred, batch["target"], cfg.tracer.lambda_smooth)
+
+
+def make_train_stage1(cfg: ExperimentConfig):
+    """-> ``train(train_params, frozen_params, opt_state, key, data, num_steps, lr=None)``
+    returning ``(train_params, opt_state, losses [num_steps])``.
+
+    ``lr`` (default ``tracer.lr``) is a traced argument; ``num_steps`` is static (the scan length), so
+    call it in fixed-size chunks and do host work (logging, checkpoints) between them. ``train.raw`` is
+    the jitted function without validation, over prepared data (``prepare_data``), for vmapped sweeps.
+    """
+    tracer.check_config(cfg)
+    opt = make_optimizer(cfg)
+    bsz = cfg.tracer.batch_size
+    if bsz <= 0:
+        raise ValueError(f"tracer.batch_size must be > 0, got {bsz}")
+
+    @functools.partial(jax.jit, static_argnames="num_steps")
+    def raw(train_params, frozen_params, opt_state, key, data, lr, num_steps: int):
+        m = data["rgb64"].shape[0]
+
+        def step(carry, k):
+            tp, st = carry
+            k_idx, k_drop = jax.random.split(k)
+            batch = gather_batch(data, jax.random.randint(k_idx, (bsz,), 0, m))
+            loss, grads = jax.value_and_grad(stage1_loss)(tp, frozen_params, cfg, batch, k_drop)
+            tp, st = opt.update(grads, st, tp, lr)
+            return (tp, st), loss
+
+        (tp, st), losses = jax.lax.scan(step, (train_params, opt_state), jax.random.split(key, num_steps))
+        return tp, st, losses
+
+    def train(train_params, frozen_params, opt_state, key, data, num_steps: int, lr=None):
+        if int(num_steps) <= 0:
+            raise ValueError(f"train: num_steps must be > 0, got {num_steps}")
+        data = prepare_data(cfg, data)
+        lr = jnp.asarray(cfg.tracer.lr if lr is None else lr, jnp.float32)
+        return raw(train_params, frozen_params, opt_state, key, data, lr, num_steps=int(num_steps))
+
+    train.raw = raw
+    return train
+
+
+# ------------------------------------------------------------------------------------------ inference
+def _availability(value, default: bool, m: int) -> np.ndarray:
+    if value is None:
+        return np.full((m,), default, bool)
+    a = np.asarray(value)
+    if a.ndim == 0:
+        return np.full((m,), bool(a), bool)
+    if a.shape != (m,):
+        raise ValueError(f"predict_tinit: availability must be a bool or a bool vector [M] = [{m}], got shape {a.shape}")
+    return a.astype(bool)
+
+
+def predict_tinit(params: dict, cfg: ExperimentConfig, data: dict, batch_size: int = 256, *,
+                  has_text=None, has_pose=None) -> np.ndarray:
+    """Batched VL-Tracer inference -> T_init float32 [M, N, 2] (NumPy), e.g. to store for stage 2.
+
+    ``data``: ``rgb64`` u8 [M, S, S, 3] and optionally ``input_ids``/``text_mask`` and ``goal_xy``.
+    Availability (bool or bool [M]): by default from ``data["has_text"]``/``data["has_pose"]`` when
+    present, else language wherever ``input_ids`` is given and the pose only when
+    ``tracer.use_goal_pose`` (the config's inference default) and ``goal_xy`` is given.
+    """
+    if "rgb64" not in data:
+        raise ValueError("predict_tinit: data needs 'rgb64' u8 [M, S, S, 3]")
+    if batch_size <= 0:
+        raise ValueError(f"predict_tinit: batch_size must be > 0, got {batch_size}")
+    bcfg = tracer.check_config(cfg)
+    m, lt = _n(data), cfg.tracer.max_text_len
+    s = cfg.data.image_size
+    rgb = np.asarray(data["rgb64"])
+    if rgb.dtype != np.uint8 or rgb.shape[1:] != (s, s, 3):
+        raise ValueError(f"predict_tinit: rgb64 must be uint8 [M, {s}, {s}, 3], got {rgb.dtype} {rgb.shape}")
+    text_given = "input_ids" in data
+    pose_given = "goal_xy" in data
+    ht = _availability(has_text if has_text is not None else data.get("has_text"), text_given, m)
+    hp = _availability(has_pose if has_pose is not None else data.get("has_pose"),
+                       pose_given and cfg.tracer.use_goal_pose, m)
+    if ht.any() and not text_given:
+        raise ValueError("predict_tinit: has_text requested but data has no 'input_ids'/'text_mask'")
+    if hp.any() and not pose_given:
+        raise ValueError("predict_tinit: has_pose requested but data has no 'goal_xy'")
+    ids = np.asarray(data["input_ids"]).astype(np.int32) if text_given else np.zeros((m, lt), np.int32)
+    tmask = np.asarray(data["text_mask"]).astype(bool) if text_given else np.zeros((m, lt), bool)
+    goal = np.asarray(data["goal_xy"], np.float32) if pose_given else np.zeros((m, 2), np.float32)
+    # The public boundary: shapes and values of the goal inputs, once, on the host arrays.
+    tracer._check_inputs(cfg, bcfg, None, ids, tmask, goal, ht, hp)
+
+    @jax.jit
+    def fwd(p, img_u8, i, tm, g, a, b):
+        return tracer._forward(p, cfg, bcfg, img_u8.astype(jnp.float32) / 255.0, i, tm, g, a, b)
+
+    out = np.zeros((m, cfg.data.num_waypoints, 2), np.float32)
+    bs = min(batch_size, m)
+    for start in range(0, m, bs):
+        sl = np.arange(start, start + bs)
+        valid = sl < m
+        sl = np.minimum(sl, m - 1)  # pad the last batch by repeating the final row (one compiled shape)
+        res = fwd(params, rgb[sl], ids[sl], tmask[sl], goal[sl], ht[sl], hp[sl])
+        out[sl[valid]] = np.asarray(res)[valid]
+    return out
+
+
+def tinit_stop_gradient(params: dict, cfg: ExperimentConfig, *args, **kwargs) -> Array:
+    """``tracer.apply`` behind ``lax.stop_gradient``: T_init for a stage-2 step, with no gradient path
+    back into VL-Tracer (neither LoRA nor the trainable tokenizers/head nor the backbone)."""
+    return jax.lax.stop_gradient(tracer.apply(params, cfg, *args, **kwargs))
