@@ -144,6 +144,30 @@ def test_grid_path_is_connected_and_optimal():
     assert np.hypot(steps[:, 0], steps[:, 1]).sum() == pytest.approx(d[19, 19])
 
 
+def test_reference_is_any_angle_in_open_field():
+    # an 8-connected grid path at 22.5 degrees is ~8% longer than the straight line; the string-pulled
+    # reference is the straight line to the goal disc
+    free = np.ones((80, 80), bool)
+    start, goal = np.array([0.55, 0.55]), np.array([0.55 + 6 * math.cos(0.3927), 0.55 + 6 * math.sin(0.3927)])
+    L = cl.reference_length(free, start, goal, 0.5, np.zeros(2), 0.1)
+    assert L == pytest.approx(6.0 - 0.5, abs=0.05)
+    grid = cl.grid_distances(free, (5, 5))[tuple(cl.world_to_cell(goal, np.zeros(2), 0.1))] * 0.1
+    assert grid > 1.05 * 6.0  # what a plain grid length would have said
+
+
+def test_reference_goes_around_a_wall_through_the_gap():
+    free = np.ones((60, 60), bool)
+    free[30, :50] = False  # wall along y = 3.0..3.1 m, gap at x >= 5 m
+    start, goal = np.array([1.05, 1.05]), np.array([1.05, 5.05])
+    path = cl.reference_path(free, start, goal, 0.3, np.zeros(2), 0.1)
+    L = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+    # lower bound: via the gap's corner (5.0, 3.0..3.1), minus the disc; upper bound: plus a cell of slack
+    via = math.dist(start, (5.0, 3.0)) + 0.1 + math.dist((5.0, 3.1), goal) - 0.3
+    assert via - 0.05 <= L <= via + 0.3
+    assert (path[:, 0].max() >= 5.0) and not any(
+        cl._segment_blocked(free, a, b, np.zeros(2), 0.1) for a, b in zip(path[:-1], path[1:]))
+
+
 def test_traversability_fallback_from_penalty_table():
     lut_h = cl.traversable_labels("human", source="penalty")
     lut_w = cl.traversable_labels("wheeled", source="penalty")
@@ -174,9 +198,9 @@ def test_straight_corridor_closed_form():
     steps = math.ceil((goal[0] - x0 - r) / (v * dt) - 1e-9)
     assert t.path_length == pytest.approx(steps * v * dt)
     assert t.time == pytest.approx(steps * dt)
-    # reference by hand: start cell col 5 (x = 0.5 m); the first cell centre within r = 0.75 m of (10, 0) is
-    # col 93 (centre 9.35 m, 0.05 m off the axis); each step advances at most one column: 88 cells = 8.8 m
-    assert r == 0.75 and t.ref_length == pytest.approx(8.8)
+    # reference by hand: straight from the start to where the corridor axis enters the goal disc,
+    # D - r - x0 (the grid's target cell centre is 0.05 m off the axis: a 2 mm slack)
+    assert t.ref_length == pytest.approx(goal[0] - r - x0, abs=2e-3)
     m = cl.metrics(trials)
     assert m["SR"] == 1.0
     assert m["SPL"] == pytest.approx(t.ref_length / t.path_length)

@@ -32,10 +32,11 @@ Frames (the renderer's, ``data_pipeline/scenes.py`` and ``render.py``):
   bicycles). Labels outside 0..64 and cells outside the map block.
 
 Metrics, exactly as the paper defines them: ``SR = mean S_i``, ``SPL = mean S_i * L_ref_i / L_i``,
-``STT = mean S_i * T_ref_i / T_i``. ``L_ref`` is the length of an optimal 8-connected grid path on the
-top-down traversability (between cell centres, from the start cell to the nearest traversable cell whose
-centre is within ``goal_radius`` of the goal; diagonal steps cost sqrt(2) cells); ``T_ref = L_ref /
-max_speed``. As in the paper there is no ``max(L_i, L_ref)``: a run that cuts a grid corner can exceed 1.
+``STT = mean S_i * T_ref_i / T_i``. ``L_ref`` comes from the optimal planner: the optimal 8-connected grid
+path on the top-down traversability from the start to the traversable cells within ``goal_radius`` of the
+goal, string-pulled by line of sight and cut where it enters the goal disc (``reference_path``), so that it
+is comparable with an executed run, which also stops on entering the disc; ``T_ref = L_ref / max_speed``.
+As in the paper there is no ``max(L_i, L_ref)``, so a ratio can exceed 1 by the grid's discretisation.
 A successful trial that starts inside the goal radius (``L_i = 0``) counts a ratio of 1.
 """
 
@@ -217,16 +218,67 @@ def cell_centre(rc: np.ndarray, origin: np.ndarray, cell: float) -> np.ndarray:
     return np.stack([origin[0] + (rc[..., 1] + 0.5) * cell, origin[1] + (rc[..., 0] + 0.5) * cell], axis=-1)
 
 
-def reference_length(free: np.ndarray, start_xy, goal_xy, goal_radius: float, origin, cell: float) -> float:
-    """L_ref in metres (module doc); ``inf`` when no traversable cell within the goal radius is reachable."""
+def _truncate_at_disc(pts: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
+    """The polyline up to its first entry into the disc (centre, radius)."""
+    if np.linalg.norm(pts[0] - centre) <= radius:
+        return pts[:1]
+    for k in range(1, len(pts)):
+        if np.linalg.norm(pts[k] - centre) <= radius:
+            a, b = pts[k - 1], pts[k]
+            d, f = b - a, a - centre
+            qa, qb, qc = d @ d, 2 * f @ d, f @ f - radius * radius
+            t = (-qb - math.sqrt(max(qb * qb - 4 * qa * qc, 0.0))) / (2 * qa)
+            return np.vstack([pts[:k], a + min(max(t, 0.0), 1.0) * d])
+    return pts
+
+
+def reference_path(free: np.ndarray, start_xy, goal_xy, goal_radius: float, origin, cell: float) -> np.ndarray | None:
+    """The reference path (world polyline ``[K, 2]``) of the module doc, or None when there is none.
+
+    The optimal 8-connected grid path from the start cell to the reachable traversable cell nearest by path
+    among those whose centre is within ``goal_radius`` of the goal, starting at the exact start point,
+    shortened by line-of-sight string pulling on the traversable cells (so it is not longer than the grid
+    path and not penalised by the grid's 45-degree steps), and cut where it first enters the goal disc.
+    """
+    from skimage.graph import MCP_Geometric
+
     origin = np.asarray(origin, dtype=np.float64)
-    d = grid_distances(free, tuple(world_to_cell(np.asarray(start_xy), origin, cell)))
+    free = np.asarray(free, dtype=bool)
+    start = np.asarray(start_xy, dtype=np.float64)[:2]
+    goal = np.asarray(goal_xy, dtype=np.float64)[:2]
+    r0, c0 = world_to_cell(start, origin, cell)
+    if not (0 <= r0 < free.shape[0] and 0 <= c0 < free.shape[1]) or not free[r0, c0]:
+        return None
+    if np.linalg.norm(start - goal) <= goal_radius:
+        return start[None]
+    mcp = MCP_Geometric(np.where(free, 1.0, np.inf), fully_connected=True)
+    cum, _ = mcp.find_costs([(int(r0), int(c0))])
     rows, cols = np.mgrid[: free.shape[0], : free.shape[1]]
     centres = cell_centre(np.stack([rows, cols], -1), origin, cell)
-    near = np.linalg.norm(centres - np.asarray(goal_xy, dtype=np.float64), axis=-1) <= goal_radius
+    near = free & np.isfinite(cum) & (np.linalg.norm(centres - goal, axis=-1) <= goal_radius)
     if not near.any():
+        return None
+    target = np.unravel_index(np.argmin(np.where(near, cum, np.inf)), free.shape)
+    cells = np.asarray(mcp.traceback((int(target[0]), int(target[1]))), dtype=np.int64)
+    pts = cell_centre(cells, origin, cell)
+    pts[0] = start
+    pulled = [pts[0]]
+    i = 0
+    while i < len(pts) - 1:  # string pulling: the farthest point still in line of sight
+        j = i + 1
+        while j + 1 < len(pts) and not _segment_blocked(free, pts[i], pts[j + 1], origin, cell):
+            j += 1
+        pulled.append(pts[j])
+        i = j
+    return _truncate_at_disc(np.asarray(pulled), goal, goal_radius)
+
+
+def reference_length(free: np.ndarray, start_xy, goal_xy, goal_radius: float, origin, cell: float) -> float:
+    """L_ref in metres: the length of ``reference_path``; ``inf`` when there is none."""
+    path = reference_path(free, start_xy, goal_xy, goal_radius, origin, cell)
+    if path is None:
         return math.inf
-    return float(d[near].min() * cell)
+    return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()) if len(path) > 1 else 0.0
 
 
 # ---------------------------------------------------------------- lifting pixels to the ground
