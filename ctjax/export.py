@@ -1,0 +1,394 @@
+"""Model directories and weight export: safetensors + JSON, StableHLO (``jax.export``), ONNX.
+
+Model directory (written by stage-2 training through ``save_model``; ``RUN/model/`` of a run)::
+
+    model.json            format/version, the resolved config as TOML text (``config.to_toml``), the
+                          embodiment names, the input conventions, the proposer and the files + sha256
+    adapter.safetensors   every CE-Adapter parameter under its flattened path (``encoder.stage0...``),
+                          float32, C-contiguous
+    tracer.safetensors    (proposer "vl_tracer") only the trainable VL-Tracer subtree (LoRA, visual
+                          tokenizer, pose MLP, prediction tokens, head); the frozen backbone is
+                          referenced by ``proposer.backbone`` ("minilm" or a checkpoint path), not copied
+    backbone.safetensors  only for a ``random:...`` test backbone, which cannot be referenced
+
+``load_model`` rebuilds every pytree against a ``jax.eval_shape`` template of its ``init`` and rejects
+missing, extra, misshapen or wrongly typed keys by name. Weights are read only from safetensors.
+
+Exports (``ctjax export RUN --format safetensors|stablehlo|onnx --out DIR``, RUN a run or model dir):
+  safetensors  a verified copy of the model directory
+  stablehlo    ``DIR/crosstracer.stablehlo`` (``jax.export`` serialisation of the full inference function,
+               symbolic batch ``b``, weights embedded), ``DIR/crosstracer.mlir.bc`` (its portable
+               StableHLO bytecode for other StableHLO consumers) and ``DIR/crosstracer.json`` (inputs,
+               outputs, conventions)
+  onnx         ``DIR/ce_adapter.onnx`` (+ ``DIR/crosstracer.onnx`` where jax2onnx converts the full
+               function), converted by ``python -m ctjax.export_onnx`` in a separate process, because
+               jax2onnx pulls Flax, which the core package never imports
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ctjax import adapter, nn
+from ctjax import config as config_mod
+from ctjax import embodiments as emb_table
+from ctjax.config import ExperimentConfig
+
+FORMAT = "ctjax-model"
+VERSION = 1
+STABLEHLO_FILE = "crosstracer.stablehlo"
+PROPOSERS = ("vl_tracer", "straight")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Model:
+    """A loaded model: config, weights and what the inference function needs to know."""
+
+    cfg: ExperimentConfig
+    adapter_params: dict
+    tracer_params: dict | None  # {"frozen": backbone, "train": trainable} for proposer "vl_tracer"
+    proposer: str  # "vl_tracer" | "straight"
+    embodiments: tuple[str, ...]
+    meta: dict = dataclasses.field(default_factory=dict)
+    model_dir: Path | None = None
+
+
+# ------------------------------------------------------------------------------------------- helpers
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _atomic_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _write_safetensors(path: Path, tree) -> dict:
+    from safetensors.numpy import save_file
+
+    flat = {k: np.ascontiguousarray(np.asarray(v)) for k, v in nn.flatten_params(tree).items()}
+    tmp = path.with_name(path.name + ".tmp")
+    save_file(flat, str(tmp), metadata={"format": FORMAT})
+    os.replace(tmp, path)
+    return {"file": path.name, "sha256": _sha256(path), "num_tensors": len(flat),
+            "num_params": int(sum(v.size for v in flat.values()))}
+
+
+def check_tree(flat: dict, template, source: str) -> dict:
+    """Rebuild a pytree from flat arrays against a ``ShapeDtypeStruct`` template; ValueError naming
+    missing, extra, misshapen and wrongly typed keys (prefixed by ``source``)."""
+    want = nn.flatten_params(template)
+    wrong_dtype = sorted(
+        f"{k}: expected {np.dtype(want[k].dtype).name}, got {np.asarray(flat[k]).dtype.name}"
+        for k in set(want) & set(flat)
+        if np.asarray(flat[k]).dtype != np.dtype(want[k].dtype)
+    )
+    try:
+        tree = nn.unflatten_params(flat, template)
+    except ValueError as e:
+        extra = f"; wrong dtypes: {wrong_dtype}" if wrong_dtype else ""
+        raise ValueError(f"{source}: {e}{extra}") from None
+    if wrong_dtype:
+        raise ValueError(f"{source}: parameter tree mismatch; wrong dtypes: {wrong_dtype}")
+    return tree
+
+
+def adapter_template(cfg: ExperimentConfig):
+    return jax.eval_shape(lambda k: adapter.init(k, cfg), jax.random.key(0))
+
+
+def tracer_train_template(cfg: ExperimentConfig):
+    from ctjax import tracer
+
+    return jax.eval_shape(lambda k: tracer.init_train(k, cfg), jax.random.key(0))
+
+
+def backbone_template(cfg: ExperimentConfig):
+    from ctjax import bert, tracer
+
+    return bert.param_shapes(tracer.backbone_config(cfg))
+
+
+def input_conventions(cfg: ExperimentConfig) -> dict:
+    s, n = cfg.data.image_size, cfg.data.num_waypoints
+    return {
+        "image": {"layout": "HWC", "dtype": "float32", "range": [0.0, 1.0], "channels": "RGB", "size": [s, s],
+                  "resize": "cv2.INTER_AREA from any size (host side)"},
+        "trace": {"shape": [n, 2], "range": [-1.0, 1.0], "x": "column", "y": "row",
+                  "to_pixels": "u = (x + 1) / 2 * W, v = (y + 1) / 2 * H",
+                  "pixel_centres": "half-integers: pixel (row r, col c) has centre u = c + 0.5, v = r + 0.5"},
+        "num_waypoints": n,
+        "start": "bottom centre: u = W / 2, v = H - 0.5",
+        "goal_px": "[x, y] = [col, row] pixels of the original image, normalised like traces",
+        "instruction": f"tokenized to tracer.max_text_len = {cfg.tracer.max_text_len} ids with the backbone tokenizer",
+    }
+
+
+# ---------------------------------------------------------------------------------------- save / load
+def save_model(model_dir, cfg: ExperimentConfig, adapter_params, tracer_train_params=None, *, backbone=None) -> Path:
+    """Write a model directory (see the module docstring) and return its path.
+
+    ``tracer_train_params``: the trainable VL-Tracer subtree (``params["train"]``), or the whole
+    ``{"frozen", "train"}`` tree (the frozen part is then written only for a ``random:`` backbone);
+    None means the straight-line proposer. ``backbone``: how the frozen backbone is found at load time
+    ("minilm" or a checkpoint directory; default ``cfg.tracer.backbone``). Every tree is checked
+    against its ``eval_shape`` template first, so a mismatch fails here, naming the keys.
+    """
+    model_dir = Path(model_dir)
+    model_dir.mkdir(parents=True, exist_ok=True)
+    frozen = None
+    if isinstance(tracer_train_params, dict) and set(tracer_train_params) == {"frozen", "train"}:
+        frozen, tracer_train_params = tracer_train_params["frozen"], tracer_train_params["train"]
+    proposer = "straight" if tracer_train_params is None else "vl_tracer"
+    if proposer == "vl_tracer":
+        spec = cfg.tracer.backbone if backbone is None else str(backbone)
+        if spec != "minilm" and not spec.startswith("random:"):
+            spec = str(Path(spec).expanduser().resolve())
+        cfg = config_mod.replace(cfg, **{"tracer.backbone": spec})
+        if spec.startswith("random:") and frozen is None:
+            raise ValueError(
+                f"backbone: {spec!r} is a random test backbone and cannot be referenced; pass the whole tracer "
+                "tree {'frozen': ..., 'train': ...} as tracer_train_params so that it is stored"
+            )
+    host = lambda t: jax.tree_util.tree_map(lambda x: np.asarray(x), t)  # noqa: E731
+    adapter_params = host(adapter_params)
+    check_tree(nn.flatten_params(adapter_params), adapter_template(cfg), "adapter_params")
+    files = {"adapter": _write_safetensors(model_dir / "adapter.safetensors", adapter_params)}
+    prop = {"kind": proposer}
+    if proposer == "vl_tracer":
+        tracer_train_params = host(tracer_train_params)
+        check_tree(nn.flatten_params(tracer_train_params), tracer_train_template(cfg), "tracer_train_params")
+        files["tracer"] = _write_safetensors(model_dir / "tracer.safetensors", tracer_train_params)
+        prop.update(backbone=cfg.tracer.backbone, max_text_len=cfg.tracer.max_text_len)
+        if cfg.tracer.backbone.startswith("random:"):
+            frozen = host(frozen)
+            check_tree(nn.flatten_params(frozen), backbone_template(cfg), "tracer frozen backbone")
+            files["backbone"] = _write_safetensors(model_dir / "backbone.safetensors", frozen)
+        else:
+            (model_dir / "backbone.safetensors").unlink(missing_ok=True)
+    else:
+        for stale in ("tracer.safetensors", "backbone.safetensors"):
+            (model_dir / stale).unlink(missing_ok=True)
+    names = tuple(cfg.data.embodiments)
+    meta = {
+        "format": FORMAT,
+        "version": VERSION,
+        "name": cfg.name,
+        "config_toml": config_mod.to_toml(cfg),
+        "embodiments": list(names),
+        "navitrace_names": [emb_table.navitrace_name(n) if n in emb_table.EMBODIMENTS else n for n in names],
+        "proposer": prop,
+        "use_adapter": bool(cfg.use_adapter),
+        "inputs": input_conventions(cfg),
+        "files": files,
+    }
+    _atomic_bytes(model_dir / "model.json", (json.dumps(meta, indent=1) + "\n").encode())
+    return model_dir
+
+
+def resolve_model_dir(path) -> Path:
+    """A model directory, or a run directory holding one in ``model/``."""
+    p = Path(path).expanduser()
+    if (p / "model.json").is_file():
+        return p
+    if (p / "model" / "model.json").is_file():
+        return p / "model"
+    raise FileNotFoundError(
+        f"{p}: not a model directory (no model.json) nor a run directory with model/model.json; "
+        "stage-2 training writes RUN/model/ through ctjax.export.save_model"
+    )
+
+
+def _load_tree(model_dir: Path, entry: dict, template, what: str, verify: bool):
+    from safetensors.numpy import load_file
+
+    path = model_dir / entry["file"]
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: missing (listed in model.json as the {what} weights)")
+    if verify and entry.get("sha256") and _sha256(path) != entry["sha256"]:
+        raise ValueError(f"{path}: sha256 does not match model.json (file changed or truncated)")
+    return check_tree(load_file(str(path)), template, str(path))
+
+
+def load_model(model_dir, *, verify: bool = True) -> Model:
+    """Load a model directory (or ``RUN/model``); weights only from safetensors, checked by name."""
+    model_dir = resolve_model_dir(model_dir)
+    try:
+        meta = json.loads((model_dir / "model.json").read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{model_dir / 'model.json'}: invalid JSON: {e}") from None
+    if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+        raise ValueError(f"{model_dir / 'model.json'}: expected format {FORMAT!r} version {VERSION}, got "
+                         f"{meta.get('format')!r} version {meta.get('version')!r}")
+    for key in ("config_toml", "embodiments", "proposer", "files"):
+        if key not in meta:
+            raise ValueError(f"{model_dir / 'model.json'}: missing key {key!r}")
+    cfg = config_mod.from_dict(tomllib.loads(meta["config_toml"]), str(model_dir / "model.json"))
+    proposer = meta["proposer"].get("kind")
+    if proposer not in PROPOSERS:
+        raise ValueError(f"{model_dir / 'model.json'}: proposer.kind must be one of {PROPOSERS}, got {proposer!r}")
+    files = meta["files"]
+    adapter_params = _load_tree(model_dir, files["adapter"], adapter_template(cfg), "CE-Adapter", verify)
+    tracer_params = None
+    if proposer == "vl_tracer":
+        from ctjax import tracer
+
+        train = _load_tree(model_dir, files["tracer"], tracer_train_template(cfg), "VL-Tracer", verify)
+        if "backbone" in files:
+            frozen = _load_tree(model_dir, files["backbone"], backbone_template(cfg), "backbone", verify)
+        else:
+            frozen = tracer.load_backbone(None, cfg)
+        tracer_params = {"frozen": frozen, "train": train}
+    return Model(cfg=cfg, adapter_params=adapter_params, tracer_params=tracer_params, proposer=proposer,
+                 embodiments=tuple(meta["embodiments"]), meta=meta, model_dir=model_dir)
+
+
+def model_from_params(cfg: ExperimentConfig, adapter_params, tracer_params=None) -> Model:
+    """An in-memory Model (no directory), e.g. right after training."""
+    return Model(cfg=cfg, adapter_params=adapter_params, tracer_params=tracer_params,
+                 proposer="straight" if tracer_params is None else "vl_tracer",
+                 embodiments=tuple(cfg.data.embodiments))
+
+
+def random_params(template, seed: int = 0, std: float = 0.1):
+    """NumPy random weights shaped like a ``ShapeDtypeStruct`` template (no XLA compiles; for tests and
+    benchmarks): norm scales 1 + N(0, std), everything else N(0, std)."""
+    rng = np.random.default_rng(seed)
+
+    def leaf(path, s):
+        x = rng.normal(0.0, std, s.shape)
+        if nn.path_to_key(path).endswith(".scale"):
+            x = x + 1.0
+        return x.astype(s.dtype)
+
+    return jax.tree_util.tree_map_with_path(leaf, template)
+
+
+def random_model(cfg: ExperimentConfig, seed: int = 0, *, proposer: str = "straight") -> Model:
+    """A Model with random weights (``random_params``) for tests and benchmarks; for "vl_tracer" the
+    backbone is random too when ``cfg.tracer.backbone`` is a ``random:`` spec, else loaded."""
+    ap = random_params(adapter_template(cfg), seed)
+    tp = None
+    if proposer == "vl_tracer":
+        from ctjax import tracer
+
+        frozen = (random_params(backbone_template(cfg), seed + 1, std=0.02) if cfg.tracer.backbone.startswith("random:")
+                  else tracer.load_backbone(None, cfg))
+        tp = {"frozen": frozen, "train": random_params(tracer_train_template(cfg), seed + 2)}
+    return model_from_params(cfg, ap, tp)
+
+
+# ------------------------------------------------------------------------------------------ StableHLO
+def export_stablehlo(model: Model, out_dir) -> dict[str, Path]:
+    """Serialise the full inference function (symbolic batch ``b``, weights embedded) to ``out_dir``."""
+    from ctjax import inference
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (b,) = jax.export.symbolic_shape("b")
+    fn = inference.make_infer_fn(model, jit=False)
+    exp = jax.export.export(jax.jit(fn))(*inference.input_specs(model, b))
+    paths = {"stablehlo": out_dir / STABLEHLO_FILE, "mlir_bc": out_dir / "crosstracer.mlir.bc",
+             "json": out_dir / "crosstracer.json"}
+    _atomic_bytes(paths["stablehlo"], bytes(exp.serialize()))
+    _atomic_bytes(paths["mlir_bc"], bytes(exp.mlir_module_serialized))
+    desc = {
+        "format": "jax.export",
+        "file": STABLEHLO_FILE,
+        "stablehlo_bytecode": paths["mlir_bc"].name,
+        "load": "jax.export.deserialize(open(file, 'rb').read()).call(*inputs)",
+        "platforms": list(exp.platforms),
+        "inputs": [{"name": n, "shape": [str(d) for d in a.shape], "dtype": str(a.dtype)}
+                   for n, a in zip(inference.INPUT_NAMES, exp.in_avals)],
+        "outputs": [{"name": n, "shape": [str(d) for d in a.shape], "dtype": str(a.dtype)}
+                    for n, a in zip(sorted(inference.OUTPUT_NAMES), exp.out_avals)],
+        "output_tree": "dict with keys " + ", ".join(sorted(inference.OUTPUT_NAMES)),
+        "embodiments": list(model.embodiments),
+        "proposer": model.proposer,
+        "conventions": input_conventions(model.cfg),
+        "meaning": {
+            "images": "RGB HWC float32 in [0, 1] at the model size",
+            "input_ids": "backbone token ids, zeros where has_text is false",
+            "text_mask": "true on real tokens",
+            "goal_xy": "normalised goal pixel [x, y] in [-1, 1], ignored where has_pose is false",
+            "has_text": "an instruction is given", "has_pose": "a goal pixel is given",
+            "embodiments": "embodiment id per row (see embodiments)",
+            "trace": "refined trace T_e [b, N, 2] in [-1, 1]", "t_init": "proposer trace [b, N, 2]",
+        },
+    }
+    _atomic_bytes(paths["json"], (json.dumps(desc, indent=1) + "\n").encode())
+    return paths
+
+
+def load_stablehlo(path):
+    """The deserialised ``jax.export.Exported`` of a StableHLO export (a file or its directory)."""
+    p = Path(path)
+    p = p / STABLEHLO_FILE if p.is_dir() else p
+    return jax.export.deserialize(bytearray(p.read_bytes()))
+
+
+# ---------------------------------------------------------------------------------------------- ONNX
+def export_onnx(model_dir, out_dir, *, full: bool = True, timeout: float | None = 1800) -> dict:
+    """Convert through jax2onnx in a separate process (``python -m ctjax.export_onnx``); returns its
+    JSON report ({"ce_adapter": path, "crosstracer": path or None, "errors": {...}})."""
+    model_dir = resolve_model_dir(model_dir)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", "ctjax.export_onnx", str(model_dir), "--out", str(out_dir)]
+    if not full:
+        cmd.append("--adapter-only")
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    report_path = out_dir / "onnx_export.json"
+    if proc.returncode != 0 or not report_path.is_file():
+        raise RuntimeError(f"ONNX export failed (exit {proc.returncode}):\n{proc.stderr[-4000:]}")
+    return json.loads(report_path.read_text())
+
+
+# ----------------------------------------------------------------------------------------------- CLI
+def add_arguments(p) -> None:
+    p.add_argument("run", help="a run directory (with model/) or a model directory")
+    p.add_argument("--format", choices=("safetensors", "stablehlo", "onnx"), required=True)
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--adapter-only", action="store_true", help="onnx: convert only the CE-Adapter")
+
+
+def run(args) -> int:
+    src = resolve_model_dir(args.run)
+    out = Path(args.out)
+    if args.format == "safetensors":
+        model = load_model(src)  # verifies every tree before copying
+        out.mkdir(parents=True, exist_ok=True)
+        if out.resolve() != src.resolve():
+            for entry in model.meta["files"].values():
+                shutil.copyfile(src / entry["file"], out / entry["file"])
+            shutil.copyfile(src / "model.json", out / "model.json")
+        load_model(out)
+        print(f"safetensors model directory: {out}")
+    elif args.format == "stablehlo":
+        paths = export_stablehlo(load_model(src), out)
+        for k, v in paths.items():
+            print(f"{k}: {v}")
+    else:
+        report = export_onnx(src, out, full=not args.adapter_only)
+        print(json.dumps(report, indent=1))
+    return 0
