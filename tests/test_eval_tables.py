@@ -194,6 +194,16 @@ def test_grid_ground_truth_goes_around_a_wall():
     assert res.skipped == 0 and len(res.rows["straight line"]) == 4
 
 
+def test_grid_ground_truth_on_cost_maps_uses_the_labelers_planner():
+    pytest.importorskip("scipy")
+    s = fake_sample(0, np.random.default_rng(5), wall=False)  # labels all free: only the cost map has the wall
+    wall64 = fake_sample(0, np.random.default_rng(5), wall=True)["seg64"] == WALL
+    s["cost_maps"] = np.stack([np.where(wall64, 1.5, 0.0)] * 4).astype(np.float32)  # C_obs = 1: the wall blocks
+    px = cli.to_pixels(cli.grid_reference_traces(s), R, R)
+    assert np.isfinite(px).all()
+    assert np.interp(22.0, px[0, ::-1, 1], px[0, ::-1, 0]) >= 39.0  # through the gap
+
+
 def test_method_with_wrong_shape_is_named():
     ds = [fake_sample(0, np.random.default_rng(2))]
     with pytest.raises(ValueError, match="method 'bad'"):
@@ -221,7 +231,7 @@ def test_disk_split_reads_the_documented_layout(tmp_path):
     meta = [{"instruction": "Go.", "categories": ["Visibility"], "split": sp} for sp in ("train", "test", "test")]
     (shard / "meta.json").write_text(json.dumps(meta))
     (tmp_path / "manifest.json").write_text(json.dumps({
-        "schema": 1, "num_samples": 3, "splits": {"train": [100], "test": [101, 102]},
+        "schema": 1, "num_samples": 3, "splits": {"train": [0], "test": [1, 2]},
         "shards": [{"name": "shard-00000", "num": 3}]}))
     split = cli.DiskSplit(tmp_path, "test")
     assert len(split) == 2

@@ -148,9 +148,30 @@ def _nearest_free(free: np.ndarray, rc: tuple[int, int]) -> tuple[int, int] | No
 
 
 def grid_reference_traces(sample: Mapping, *, n_points: int = N_POINTS, embodiments: Sequence[int] = range(4)) -> np.ndarray:
-    """Optimal 8-connected grid traces ``[E, N, 2]`` (normalised) on each embodiment's traversability of
-    the sample's label map at cost-map resolution; start and goal snapped to the nearest traversable cell;
-    NaN rows where no path exists."""
+    """Optimal 8-connected grid traces ``[E, N, 2]`` (normalised), NaN rows where no path exists.
+
+    With ``cost_maps`` and ``data_pipeline.grid_planner``: its optimal grid path on the CE-RRT* cost J of
+    each embodiment's cost map (the labeler's own second GT). Otherwise: the optimal grid path on each
+    embodiment's traversable cells of ``seg64`` (``closed_loop.traversable_grid``); start and goal snapped
+    to the nearest traversable cell."""
+    cost = sample.get("cost_maps")
+    H, W = np.asarray(sample["seg"]).shape[:2]
+    if cost is not None and n_points == N_POINTS:
+        try:
+            from data_pipeline.grid_planner import grid_plan
+        except ImportError:
+            grid_plan = None
+        if grid_plan is not None:
+            cost = np.asarray(cost)
+            h, w = cost.shape[-2:]
+            scale = np.array([w / W, h / H])
+            out = np.full((max(embodiments) + 1, n_points, 2), np.nan)
+            for e in embodiments:
+                res = grid_plan(cost[e], np.asarray(sample["start_px"], np.float64) * scale,
+                                np.asarray(sample["goal_px"], np.float64) * scale)
+                if res.trace is not None:
+                    out[e] = res.trace
+            return out
     seg = sample.get("seg64")
     if seg is None:
         full = np.asarray(sample["seg"])
@@ -158,24 +179,16 @@ def grid_reference_traces(sample: Mapping, *, n_points: int = N_POINTS, embodime
         seg = full[step // 2 :: step, step // 2 :: step]
     seg = np.asarray(seg)
     h, w = seg.shape
-    H, W = np.asarray(sample["seg"]).shape[:2]
     start = np.asarray(sample["start_px"], dtype=np.float64) * [w / W, h / H]
     goal = np.asarray(sample["goal_px"], dtype=np.float64) * [w / W, h / H]
     to_rc = lambda p: (int(np.clip(np.floor(p[1]), 0, h - 1)), int(np.clip(np.floor(p[0]), 0, w - 1)))  # noqa: E731
-    cost = sample.get("cost_maps")
     out = np.full((max(embodiments) + 1 if len(embodiments) else 0, n_points, 2), np.nan)
     for e in embodiments:
         free = closed_loop.traversable_grid(seg, e)
         s, g = _nearest_free(free, to_rc(start)), _nearest_free(free, to_rc(goal))
         if s is None or g is None:
             continue
-        weights = None
-        if cost is not None:
-            c = np.asarray(cost[e], dtype=np.float64)
-            if c.shape == free.shape and np.isfinite(c[free]).all():
-                cmax = float(c[free].max()) if free.any() else 0.0
-                weights = 1.0 + (c / cmax if cmax > 0 else 0.0)
-        path = closed_loop.grid_path(free, s, g, weights)
+        path = closed_loop.grid_path(free, s, g)
         if path is None:
             continue
         px = np.stack([path[:, 1] + 0.5, path[:, 0] + 0.5], axis=-1)
@@ -319,16 +332,13 @@ class DiskSplit:
         wanted = self.manifest.get("splits", {}).get(split)
         if wanted is None:
             raise ValueError(f"--split: {split!r} not in the manifest's splits {sorted(self.manifest.get('splits', {}))}")
-        wanted = {int(i) for i in wanted}
+        wanted = {int(i) for i in wanted}  # global sample positions (shards in manifest order)
+        start = 0
         for k, sh in enumerate(self.manifest["shards"]):
-            meta = self._meta(k)
-            base = np.load(self.root / sh["name"] / "base.npz", allow_pickle=False)
-            index = base["index"] if "index" in base.files else None
             for r in range(int(sh["num"])):
-                in_split = meta[r].get("split") == split if meta and "split" in meta[r] else (
-                    int(index[r]) in wanted if index is not None else False)
-                if in_split:
+                if start + r in wanted:
                     self.items.append((k, r))
+            start += int(sh["num"])
 
     def _meta(self, k: int) -> list[dict]:
         p = self.root / self.manifest["shards"][k]["name"] / "meta.json"
@@ -362,21 +372,30 @@ class DiskSplit:
 
 
 def open_split(data_dir: str | os.PathLike, split: str = "test") -> Sequence[Mapping]:
-    """One split of a dataset as a sequence of sample dicts: through ``data_pipeline.dataset.open`` when it
-    offers a split view (``.split(name)``), else through ``DiskSplit``."""
+    """One split of a dataset as a sequence of sample dicts: ``data_pipeline.dataset.open(DIR)`` with its
+    ``split_indices(split)`` when importable, else ``DiskSplit``."""
     try:
         from data_pipeline import dataset as dpd
     except ImportError:
         dpd = None
     if dpd is not None and hasattr(dpd, "open"):
         ds = dpd.open(data_dir)
-        for attr in ("split", "get_split", "subset"):
-            fn = getattr(ds, attr, None)
-            if callable(fn):
-                view = fn(split)
-                if hasattr(view, "__len__") and hasattr(view, "__getitem__"):
-                    return view
+        if hasattr(ds, "split_indices"):
+            return SplitView(ds, ds.split_indices(split))
     return DiskSplit(data_dir, split)
+
+
+class SplitView:
+    """The samples of one split of a ``data_pipeline.dataset.Dataset`` (global indices ``indices``)."""
+
+    def __init__(self, dataset, indices):
+        self.dataset, self.indices = dataset, [int(i) for i in indices]
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int) -> dict:
+        return self.dataset[self.indices[i]]
 
 
 # ---------------------------------------------------------------- CLI
