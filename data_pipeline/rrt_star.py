@@ -1,0 +1,453 @@
+"""CE-RRT*: lockstep-batched NumPy RRT* on embodiment cost maps (paper Algorithm 1, eqs. 13-14).
+
+Path cost (eq. 13) of a discrete path P = (q_1..q_m) on cost map C_e:
+
+    J(P; C_e) = sum_{i=1}^{m-1} d(q_i, q_{i+1}) * w(q_{i+1}),   w(q) = 1 + eta * C_e(q) / C_max   (eq. 14)
+
+with d Euclidean and C_e(q) read from the pixel containing q ([x, y] = [col, row], pixel (r, c) covers
+[c, c+1) x [r, r+1), centre (c+0.5, r+0.5); docs/architecture.md). Algorithm 1, per iteration:
+
+    q_rand = g with probability p_goal, else uniform on [0, W) x [0, H)       (Sample)
+    q_near = argmin_{q in V} d(q, q_rand)                                     (Nearest)
+    q_new  = q_near + min(1, step / d) (q_rand - q_near)                      (Steer, step = Delta_step)
+    if every point sampled along (q_near, q_new) has C_e < C_obs:             (CollisionFree)
+        Q_near = {q in V : d(q, q_new) <= r}
+        q_best = argmin_{q in Q_near, edge (q, q_new) free} Cost(q) + d(q, q_new) w(q_new)   (choose parent)
+        add q_new with parent q_best
+        for q in Q_near: if Cost(q_new) + d(q_new, q) w(q) < Cost(q) and edge free: parent(q) = q_new  (Rewire)
+    path = ExtractPath(goal node); T* = ResampleAndNormalize(path, N)
+
+Goal connection: a goal sample within ``step`` of its nearest node steers exactly onto g; the first such
+collision-free node is the goal node and keeps improving through rewiring. Rewiring updates the cost of
+the whole subtree below a rewired node (exact costs at every iteration, as OMPL's RRTstar does).
+
+Lockstep batching: B independent plans advance together; every NumPy operation of an iteration serves the
+whole batch (nodes in a preallocated [B, iterations+1] array, unused slots parked far away so plain
+vectorised distances need no masks). A plan's result depends only on its own (cost map, start, goal,
+config, seed): its random numbers come from its own ``np.random.default_rng(seed)`` and every reduction is
+along its own row. Neighbour queries are vectorised distances over the preallocated node array; the near
+radius of the paper (60 px) covers a large part of a 64 px or 256 px image, so a bucket grid would save
+little.
+
+Choose-parent evaluates candidates lazily in increasing cost order (collision checks only until the first
+free edge; q_near is always free), rewiring checks only candidates that would improve. Simultaneous
+rewiring of all improving neighbours equals sequential rewiring in the order "descendants first".
+
+Deviations, all documented in docs/benchmarks_rrt.md: ``eta`` (not given in the paper) defaults to 4;
+``check_resolution`` (spacing of collision samples, not given) to 0.5 px; optional early stopping
+(``early_stop > 0``) is off by default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Sequence
+
+import numpy as np
+
+# status codes (also the "label_status" values of the dataset's labels layer)
+OK = 0
+NO_PATH = 1
+START_SNAPPED = 2
+GOAL_SNAPPED = 3
+BOTH_SNAPPED = 4
+NO_FREE_SPACE = 5
+STATUS_NAMES = {OK: "ok", NO_PATH: "no path", START_SNAPPED: "start snapped", GOAL_SNAPPED: "goal snapped",
+                BOTH_SNAPPED: "start and goal snapped", NO_FREE_SPACE: "no traversable pixel"}
+
+_FAR = np.float32(1e6)  # position of unused node slots
+
+
+@dataclasses.dataclass(frozen=True)
+class RRTConfig:
+    """Planner parameters; defaults are the paper's (section CE-RRT*), others marked "ours"."""
+
+    iterations: int = 10_000  # N_max
+    p_goal: float = 0.15  # goal-biased sampling probability
+    step: float = 25.0  # Delta_step [px]
+    radius: float = 60.0  # near radius r [px]
+    c_obs: float = 1.0  # C_obs, edge valid iff every sampled point has C < C_obs (= costs.toml c_obs)
+    c_max: float = 2.0  # C_max of eq. 14 (= costs.toml clip[1])
+    eta: float = 4.0  # eta of eq. 14 (ours; not given in the paper)
+    num_points: int = 8  # N waypoints of the resampled trace
+    check_resolution: float = 0.5  # spacing of collision samples along an edge [px] (ours)
+    early_stop: int = 0  # ours, 0 = off: stop a plan once it has a path and its J has not improved by
+    early_stop_tol: float = 1e-3  # more than this fraction for `early_stop` consecutive iterations
+
+    def __post_init__(self) -> None:
+        def bad(field: str, want: str) -> None:
+            raise ValueError(f"RRTConfig.{field}: expected {want}, got {getattr(self, field)!r}")
+
+        if not isinstance(self.iterations, int) or self.iterations < 1:
+            bad("iterations", "an integer >= 1")
+        if not 0.0 <= self.p_goal <= 1.0:
+            bad("p_goal", "a probability in [0, 1]")
+        for f in ("step", "radius", "c_obs", "c_max", "eta", "check_resolution"):
+            v = getattr(self, f)
+            if not np.isfinite(v) or v < 0 or (v == 0 and f != "eta"):
+                bad(f, "a finite number > 0" if f != "eta" else "a finite number >= 0")
+        if self.radius < self.step:
+            bad("radius", f"a radius >= step ({self.step})")
+        if not isinstance(self.num_points, int) or self.num_points < 2:
+            bad("num_points", "an integer >= 2")
+        if not isinstance(self.early_stop, int) or self.early_stop < 0:
+            bad("early_stop", "an integer >= 0 (0 = off)")
+
+
+PAPER = RRTConfig()
+# Reduced preset for `ctjax demo` and quick runs: far fewer iterations plus early stopping. Not the paper's
+# setting; labels are somewhat costlier (see docs/benchmarks_rrt.md for the J ratio against PAPER).
+FAST = RRTConfig(iterations=800, early_stop=200)
+PRESETS = {"paper": PAPER, "fast": FAST}
+
+
+def config_from_costs(cost_config: Any = None, base: RRTConfig = PAPER, **overrides: Any) -> RRTConfig:
+    """An RRTConfig whose c_obs and c_max match a costmap.CostConfig (default: packaged costs.toml)."""
+    from data_pipeline.costmap import load_cost_config
+
+    cc = load_cost_config() if cost_config is None else cost_config
+    return dataclasses.replace(base, c_obs=cc.params.c_obs, c_max=cc.params.clip[1], **overrides)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanResult:
+    """One plan. ``path`` f64[m, 2] pixels [x, y] (empty if no path); ``cost`` J of eq. 13 (inf if none);
+    ``trace`` f32[N, 2] in [-1, 1] or None; ``status`` one of the codes above; ``iterations`` used."""
+
+    path: np.ndarray
+    cost: float
+    trace: np.ndarray | None
+    status: int
+    iterations: int
+    start_snapped: bool
+    goal_snapped: bool
+    start: np.ndarray  # effective (possibly snapped) start [x, y]
+    goal: np.ndarray
+
+    @property
+    def ok(self) -> bool:
+        return self.trace is not None
+
+
+# ----------------------------------------------------------------------------------------------------
+# Path utilities (eqs. 13-14, ResampleAndNormalize)
+
+
+def pixel_lookup(cost_map_HxW: np.ndarray, pts_Px2: np.ndarray) -> np.ndarray:
+    """C(q) for points [x, y]: the pixel containing q (row floor(y), col floor(x))."""
+    h, w = cost_map_HxW.shape
+    pts = np.asarray(pts_Px2, np.float64)
+    col = np.minimum(np.floor(pts[..., 0]).astype(np.int64), w - 1)
+    row = np.minimum(np.floor(pts[..., 1]).astype(np.int64), h - 1)
+    return cost_map_HxW[row, col]
+
+
+def path_cost(path_Mx2: np.ndarray, cost_map_HxW: np.ndarray, *, eta: float, c_max: float) -> float:
+    """J(P; C) = sum d(q_i, q_{i+1}) * (1 + eta * C(q_{i+1}) / C_max)  (eqs. 13-14), in float64."""
+    p = np.asarray(path_Mx2, np.float64)
+    if len(p) < 2:
+        return 0.0
+    d = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    w = 1.0 + eta * pixel_lookup(cost_map_HxW, p[1:]).astype(np.float64) / c_max
+    return float((d * w).sum())
+
+
+def densify(path_Mx2: np.ndarray, spacing: float = 1.0) -> np.ndarray:
+    """Insert points so that consecutive points are at most ``spacing`` apart (same polyline)."""
+    p = np.asarray(path_Mx2, np.float64)
+    if len(p) < 2:
+        return p
+    out = [p[:1]]
+    for a, b in zip(p[:-1], p[1:]):
+        k = max(1, int(np.ceil(np.linalg.norm(b - a) / spacing)))
+        t = np.arange(1, k + 1)[:, None] / k
+        out.append(a + (b - a) * t)
+    return np.concatenate(out)
+
+
+def resample_normalize(path_Mx2: np.ndarray, num_points: int, width: int, height: int) -> np.ndarray:
+    """Uniform arc-length resampling to N points (endpoints kept), then x/W, y/H to [-1, 1]:
+    x_n = 2 u / W - 1, y_n = 2 v / H - 1 (inverse of u = (x+1)/2*W)."""
+    p = np.asarray(path_Mx2, np.float64)
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        q = np.repeat(p[:1], num_points, 0)
+    else:
+        t = np.linspace(0.0, s[-1], num_points)
+        q = np.stack([np.interp(t, s, p[:, 0]), np.interp(t, s, p[:, 1])], 1)
+    return np.stack([2 * q[:, 0] / width - 1, 2 * q[:, 1] / height - 1], 1).astype(np.float32)
+
+
+def snap_to_free(cost_map_HxW: np.ndarray, pt: np.ndarray, c_obs: float) -> tuple[np.ndarray | None, bool]:
+    """(point, snapped): ``pt`` itself if its pixel has C < C_obs, else the centre of the traversable pixel
+    nearest to it (first in raster order on ties); (None, True) if no pixel is traversable."""
+    if pixel_lookup(cost_map_HxW, pt[None])[0] < c_obs:
+        return np.asarray(pt, np.float64), False
+    rows, cols = np.nonzero(cost_map_HxW < c_obs)
+    if rows.size == 0:
+        return None, True
+    d2 = (cols + 0.5 - pt[0]) ** 2 + (rows + 0.5 - pt[1]) ** 2
+    i = int(np.argmin(d2))
+    return np.array([cols[i] + 0.5, rows[i] + 0.5]), True
+
+
+# ----------------------------------------------------------------------------------------------------
+# Input checks
+
+
+def _check_inputs(cost_maps: Any, starts: Any, goals: Any, seeds: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
+    c = np.asarray(cost_maps)
+    if c.ndim != 3 or min(c.shape) < 1:
+        raise ValueError(f"cost_maps: expected float [B, H, W], got shape {c.shape}")
+    if not np.issubdtype(c.dtype, np.floating):
+        raise TypeError(f"cost_maps: expected a float array, got dtype {c.dtype}")
+    c = np.ascontiguousarray(c, np.float32)
+    if not np.isfinite(c).all() or (c < 0).any():
+        raise ValueError("cost_maps: expected finite costs >= 0 (got NaN, inf or negative values)")
+    b, h, w = c.shape
+    out = []
+    for name, a in (("starts", starts), ("goals", goals)):
+        a = np.asarray(a, np.float64)
+        if a.shape != (b, 2):
+            raise ValueError(f"{name}: expected [B, 2] = [{b}, 2] pixels [x, y], got shape {a.shape}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"{name}: expected finite pixel coordinates")
+        inside = (a[:, 0] >= 0) & (a[:, 0] < w) & (a[:, 1] >= 0) & (a[:, 1] < h)
+        if not inside.all():
+            i = int(np.flatnonzero(~inside)[0])
+            raise ValueError(f"{name}[{i}] = {a[i].tolist()}: expected [x, y] with 0 <= x < {w}, 0 <= y < {h}")
+        out.append(a)
+    if isinstance(seeds, (int, np.integer)) or seeds is None:
+        raise TypeError("seeds: expected one seed per plan (a sequence of length B of ints or int sequences)")
+    seeds = list(seeds)
+    if len(seeds) != b:
+        raise ValueError(f"seeds: expected {b} seeds (one per plan), got {len(seeds)}")
+    return c, out[0], out[1], seeds
+
+
+# ----------------------------------------------------------------------------------------------------
+# The planner
+
+
+def plan(cost_map_HxW: Any, start_xy: Any, goal_xy: Any, *, seed: Any, config: RRTConfig | None = None) -> PlanResult:
+    """One CE-RRT* plan (a batch of one)."""
+    return plan_batch(np.asarray(cost_map_HxW)[None], np.asarray(start_xy, np.float64)[None],
+                      np.asarray(goal_xy, np.float64)[None], seeds=[seed], config=config)[0]
+
+
+def plan_batch(
+    cost_maps_BxHxW: Any, starts_Bx2: Any, goals_Bx2: Any, *, seeds: Sequence[Any], config: RRTConfig | None = None
+) -> list[PlanResult]:
+    """B independent CE-RRT* plans advanced in lockstep; see the module docstring."""
+    cfg = PAPER if config is None else config
+    cmap, starts, goals, seeds = _check_inputs(cost_maps_BxHxW, starts_Bx2, goals_Bx2, seeds)
+    B, H, W = cmap.shape
+    T = cfg.iterations
+    M = T + 1
+    cflat = cmap.reshape(-1)
+    hw = H * W
+
+    # --- snapping (start / goal in an obstacle) ---
+    s_eff = np.zeros((B, 2))
+    g_eff = np.zeros((B, 2))
+    s_snap = np.zeros(B, bool)
+    g_snap = np.zeros(B, bool)
+    usable = np.ones(B, bool)
+    for b in range(B):
+        s, s_snap[b] = snap_to_free(cmap[b], starts[b], cfg.c_obs)
+        g, g_snap[b] = snap_to_free(cmap[b], goals[b], cfg.c_obs)
+        if s is None or g is None:
+            usable[b] = False
+            s, g = starts[b], goals[b]
+        s_eff[b], g_eff[b] = s, g
+
+    # --- per-plan random streams: plan b draws only from default_rng(seeds[b]) ---
+    U = np.empty((B, T, 3), np.float32)
+    for b in range(B):
+        U[b] = np.random.default_rng(seeds[b]).random((T, 3), dtype=np.float32)
+    gx = g_eff[:, 0].astype(np.float32)
+    gy = g_eff[:, 1].astype(np.float32)
+
+    # --- tree in preallocated arrays ---
+    X = np.full((B, M), _FAR, np.float32)
+    Y = np.full((B, M), _FAR, np.float32)
+    C = np.zeros((B, M), np.float32)  # Cost(q), cost-to-come
+    E = np.zeros((B, M), np.float32)  # cost of the edge from the parent
+    Wn = np.ones((B, M), np.float32)  # w(q) of eq. 14 at the node
+    P = np.zeros((B, M), np.int64)  # parent as a flat index into the [B, M] arrays (root: itself)
+    rows_all = np.arange(B)
+    offs = rows_all * M
+    P[:] = offs[:, None]
+    X[:, 0] = s_eff[:, 0]
+    Y[:, 0] = s_eff[:, 1]
+    Wn[:, 0] = 1.0 + cfg.eta * cflat[rows_all * hw + _pix(s_eff[:, 0], s_eff[:, 1], W, H)] / cfg.c_max
+    n = np.ones(B, np.int64)
+    goal_idx = np.full(B, -1, np.int64)
+    trivial = usable & (np.hypot(*(g_eff - s_eff).T) < 1e-9)
+    active = usable & ~trivial
+    iters = np.zeros(B, np.int64)
+    best_j = np.full(B, np.inf)
+    since = np.zeros(B, np.int64)
+    cbase = rows_all * hw
+    k_step = int(np.ceil(cfg.step / cfg.check_resolution)) + 1
+    k_rad = int(np.ceil(cfg.radius / cfg.check_resolution)) + 1
+    t_step = np.linspace(0.0, 1.0, k_step, dtype=np.float32)
+    t_rad = np.linspace(0.0, 1.0, k_rad, dtype=np.float32)
+    r2 = np.float32(cfg.radius**2)
+    step = np.float32(cfg.step)
+    wscale = np.float32(cfg.eta / cfg.c_max)
+    Cf, Ef, Pf, Xf, Yf = C.reshape(-1), E.reshape(-1), P.reshape(-1), X.reshape(-1), Y.reshape(-1)
+    frontier = np.zeros(B * M, bool)
+    nch = np.zeros(B * M, np.int64)  # number of children of each node
+    c_obs = np.float32(cfg.c_obs)
+
+    def free(base, x0, y0, x1, y1, tk):
+        """True where every point sampled along (x0,y0)->(x1,y1) has C < C_obs; rows of one plan each."""
+        px = x0[:, None] + (x1 - x0)[:, None] * tk
+        py = y0[:, None] + (y1 - y0)[:, None] * tk
+        col = np.minimum(px.astype(np.int64), W - 1)
+        row = np.minimum(py.astype(np.int64), H - 1)
+        return (cflat[base[:, None] + row * W + col] < c_obs).all(1)
+
+    for t in range(T):
+        if not active.any():
+            break
+        iters += active
+        nm = int(n.max())
+        u = U[:, t]
+        is_goal = u[:, 0] < cfg.p_goal
+        qx = np.where(is_goal, gx, u[:, 1] * W)
+        qy = np.where(is_goal, gy, u[:, 2] * H)
+        Xs, Ys = X[:, :nm], Y[:, :nm]
+        # Nearest
+        dx = Xs - qx[:, None]
+        dy = Ys - qy[:, None]
+        d2 = dx * dx
+        d2 += dy * dy
+        near_i = d2.argmin(1)
+        dist = np.sqrt(d2[rows_all, near_i])
+        nx, ny = X[rows_all, near_i], Y[rows_all, near_i]
+        # Steer
+        reach = dist <= step
+        sc = np.where(reach, np.float32(1.0), step / np.maximum(dist, np.float32(1e-12)))
+        newx = np.where(reach, qx, nx + (qx - nx) * sc).astype(np.float32)
+        newy = np.where(reach, qy, ny + (qy - ny) * sc).astype(np.float32)
+        # CollisionFree(q_near, q_new)
+        valid = active & (dist > 1e-6)
+        valid &= free(cbase, nx, ny, newx, newy, t_step)
+        if not valid.any():
+            continue
+        # Q_near and choose-parent
+        dx = Xs - newx[:, None]
+        dy = Ys - newy[:, None]
+        d2 = dx * dx
+        d2 += dy * dy
+        near = d2 <= r2
+        dn = np.sqrt(d2)
+        c_new_pix = cflat[cbase + _pix(newx, newy, W, H)]
+        w_new = np.float32(1.0) + wscale * c_new_pix
+        cand = np.where(near, C[:, :nm] + dn * w_new[:, None], np.inf)
+        best = cand.argmin(1)
+        pending = valid & (best != near_i)
+        while pending.any():
+            r = np.flatnonzero(pending)
+            bi = best[r]
+            ok = free(cbase[r], X[r, bi], Y[r, bi], newx[r], newy[r], t_rad)
+            pending[r[ok]] = False
+            bad = r[~ok]
+            if bad.size:
+                cand[bad, best[bad]] = np.inf
+                best[bad] = cand[bad].argmin(1)
+                pending[bad] = best[bad] != near_i[bad]
+        # add q_new
+        vr = np.flatnonzero(valid)
+        slot = n[vr]
+        gnew = offs[vr] + slot
+        bv = best[vr]
+        c_new = cand[vr, bv]
+        Xf[gnew] = newx[vr]
+        Yf[gnew] = newy[vr]
+        Pf[gnew] = offs[vr] + bv
+        nch[offs[vr] + bv] += 1  # parents are distinct across rows
+        Ef[gnew] = dn[vr, bv] * w_new[vr]
+        Cf[gnew] = c_new
+        Wn.reshape(-1)[gnew] = w_new[vr]
+        n[vr] += 1
+        hit = valid & reach & is_goal & (goal_idx < 0)
+        goal_idx[hit] = n[hit] - 1
+        # Rewire
+        cn = np.zeros(B, np.float32)
+        cn[vr] = c_new
+        newc = cn[:, None] + dn * Wn[:, :nm]
+        # strict improvement with a relative margin: float32 sums along a path never decrease, so an
+        # ancestor of q_new can never pass this test (no cycles)
+        improve = near & (newc < C[:, :nm] * np.float32(1.0 - 1e-6))
+        improve[~valid] = False
+        flat = np.flatnonzero(improve)
+        rb, rj = np.divmod(flat, nm)
+        if rb.size:
+            ok = free(cbase[rb], newx[rb], newy[rb], X[rb, rj], Y[rb, rj], t_rad)
+            rb, rj = rb[ok], rj[ok]
+        if rb.size:
+            g = offs[rb] + rj
+            np.subtract.at(nch, Pf[g], 1)
+            gn = offs[rb] + n[rb] - 1
+            Pf[g] = gn
+            np.add.at(nch, gn, 1)
+            Ef[g] = dn[rb, rj] * Wn[rb, rj]
+            Cf[g] = newc[rb, rj]
+            # propagate the new costs down the rewired subtrees, level by level (only nodes with children)
+            nm1 = nm + 1
+            prev = g[nch[g] > 0]
+            while prev.size:
+                frontier[prev] = True
+                ch = frontier.take(P[:, :nm1]).ravel()
+                frontier[prev] = False
+                lr, lj = np.divmod(np.flatnonzero(ch), nm1)
+                gc = offs[lr] + lj
+                Cf[gc] = Cf[Pf[gc]] + Ef[gc]
+                prev = gc[nch[gc] > 0]
+        if cfg.early_stop:
+            has = goal_idx >= 0
+            jg = np.where(has, Cf[offs + np.maximum(goal_idx, 0)], np.inf)
+            improved = jg < best_j * (1.0 - cfg.early_stop_tol)
+            since = np.where(improved, 0, since + 1)
+            best_j = np.minimum(best_j, jg)
+            active &= ~(has & (since >= cfg.early_stop))
+
+    # --- ExtractPath, J, ResampleAndNormalize ---
+    results = []
+    for b in range(B):
+        status = OK
+        path = np.zeros((0, 2))
+        trace = None
+        cost = np.inf
+        if not usable[b]:
+            status = NO_FREE_SPACE
+        elif trivial[b]:
+            path = np.stack([s_eff[b], g_eff[b]])
+        elif goal_idx[b] < 0:
+            status = NO_PATH
+        else:
+            idx = [int(goal_idx[b])]
+            while idx[-1] != 0:
+                idx.append(int(P[b, idx[-1]] - offs[b]))
+            idx.reverse()
+            path = np.stack([X[b, idx], Y[b, idx]], 1).astype(np.float64)
+            path[0], path[-1] = s_eff[b], g_eff[b]
+        if status == OK:
+            cost = path_cost(path, cmap[b], eta=cfg.eta, c_max=cfg.c_max)
+            trace = resample_normalize(path, cfg.num_points, W, H)
+            status = (BOTH_SNAPPED if s_snap[b] and g_snap[b] else START_SNAPPED if s_snap[b]
+                      else GOAL_SNAPPED if g_snap[b] else OK)
+        results.append(PlanResult(path=path, cost=cost, trace=trace, status=status, iterations=int(iters[b]),
+                                  start_snapped=bool(s_snap[b]), goal_snapped=bool(g_snap[b]),
+                                  start=s_eff[b].copy(), goal=g_eff[b].copy()))
+    return results
+
+
+def _pix(x: np.ndarray, y: np.ndarray, w: int, h: int) -> np.ndarray:
+    col = np.minimum(np.asarray(x).astype(np.int64), w - 1)
+    row = np.minimum(np.asarray(y).astype(np.int64), h - 1)
+    return row * w + col

@@ -1,0 +1,210 @@
+"""CE-RRT* (Algorithm 1, eqs. 13-14) and the grid planner, against closed forms, brute force and invariants."""
+
+from __future__ import annotations
+
+import dataclasses
+import heapq
+
+import numpy as np
+import pytest
+
+from data_pipeline import rrt_star as rs
+from data_pipeline.grid_planner import grid_plan
+
+CFG = dataclasses.replace(rs.PAPER, iterations=400, step=10.0, radius=20.0)
+
+
+def _wall_map(h=48, w=48, gap=(30, 36), rows=(22, 26)):
+    c = np.zeros((h, w), np.float32)
+    c[rows[0]:rows[1], :] = 1.6
+    c[rows[0]:rows[1], gap[0]:gap[1]] = 0.2
+    return c
+
+
+def _assert_collision_free(path, cmap, c_obs):
+    dense = rs.densify(path, 0.05)
+    assert (rs.pixel_lookup(cmap, dense) < c_obs).all()
+
+
+def test_free_map_is_nearly_straight():
+    c = np.zeros((48, 48), np.float32)
+    s, g = np.array([24.0, 47.5]), np.array([5.5, 3.25])
+    r = rs.plan(c, s, g, seed=[0, 1], config=CFG)
+    d = np.linalg.norm(g - s)
+    assert r.status == rs.OK and r.ok
+    assert d - 1e-6 <= r.cost <= 1.02 * d  # J = length on a zero-cost map; straight line is optimal
+    np.testing.assert_allclose(r.path[0], s)
+    np.testing.assert_allclose(r.path[-1], g)
+
+
+def test_constant_cost_scales_length():
+    """On a constant map C = c, J = length * (1 + eta c / C_max) exactly (eq. 14)."""
+    c = np.full((40, 40), 0.5, np.float32)
+    r = rs.plan(c, [3.5, 3.5], [36.5, 30.5], seed=3, config=CFG)
+    length = np.linalg.norm(np.diff(r.path, axis=0), axis=1).sum()
+    assert r.cost == pytest.approx(length * (1 + CFG.eta * 0.5 / CFG.c_max), rel=1e-9)
+
+
+def test_path_cost_matches_loop():
+    rng = np.random.default_rng([0, 7])
+    c = rng.uniform(0, 2, (30, 20)).astype(np.float32)
+    p = rng.uniform(0, [20, 30], (9, 2))
+    want = 0.0
+    for a, b in zip(p[:-1], p[1:]):
+        want += np.hypot(*(b - a)) * (1 + 4.0 * float(c[int(b[1]), int(b[0])]) / 2.0)
+    assert rs.path_cost(p, c, eta=4.0, c_max=2.0) == pytest.approx(want, rel=1e-12)
+
+
+def test_wall_gap_valid_and_above_lower_bound():
+    c = _wall_map()
+    s, g = np.array([8.5, 46.5]), np.array([10.5, 3.5])
+    r = rs.plan(c, s, g, seed=11, config=CFG)
+    assert r.status == rs.OK
+    _assert_collision_free(r.path, c, CFG.c_obs)
+    # every path crosses the wall inside the gap: length >= min |s - q| + |q - p| + |p - g| over the gap edges
+    xs = np.linspace(30, 36, 601)
+    top = np.stack([xs, np.full_like(xs, 22.0)], 1)
+    bot = np.stack([xs, np.full_like(xs, 26.0)], 1)
+    lb = (np.linalg.norm(bot - s, axis=1)[:, None] + np.linalg.norm(bot[:, None] - top[None], axis=2)
+          + np.linalg.norm(top - g, axis=1)[None, :]).min()
+    length = np.linalg.norm(np.diff(r.path, axis=0), axis=1).sum()
+    assert length >= lb - 1e-6 and r.cost >= length
+    assert length <= 1.15 * lb  # and it found a reasonable route through the gap
+
+
+def test_plan_alone_equals_plan_in_batch():
+    rng = np.random.default_rng([5, 0])
+    maps = np.stack([_wall_map(), np.zeros((48, 48), np.float32), rng.uniform(0, 0.9, (48, 48)).astype(np.float32)])
+    starts = np.array([[8.5, 46.5], [24.0, 47.5], [40.0, 40.0]])
+    goals = np.array([[10.5, 3.5], [3.0, 8.0], [2.5, 2.5]])
+    seeds = [[1, 2], [3, 4], [5, 6]]
+    cfg = dataclasses.replace(CFG, iterations=250)
+    batch = rs.plan_batch(maps, starts, goals, seeds=seeds, config=cfg)
+    for b in range(3):
+        alone = rs.plan(maps[b], starts[b], goals[b], seed=seeds[b], config=cfg)
+        np.testing.assert_array_equal(alone.path, batch[b].path)
+        assert alone.cost == batch[b].cost and alone.iterations == batch[b].iterations
+        np.testing.assert_array_equal(alone.trace, batch[b].trace)
+    # batch order does not matter either
+    rev = rs.plan_batch(maps[::-1], starts[::-1], goals[::-1], seeds=seeds[::-1], config=cfg)
+    np.testing.assert_array_equal(rev[2].path, batch[0].path)
+
+
+def test_seed_reproducible_and_matters():
+    c = _wall_map()
+    a = rs.plan(c, [8.5, 46.5], [10.5, 3.5], seed=[9, 9], config=CFG)
+    b = rs.plan(c, [8.5, 46.5], [10.5, 3.5], seed=[9, 9], config=CFG)
+    d = rs.plan(c, [8.5, 46.5], [10.5, 3.5], seed=[9, 10], config=CFG)
+    np.testing.assert_array_equal(a.path, b.path)
+    assert not (a.path.shape == d.path.shape and np.array_equal(a.path, d.path))
+
+
+def test_snapping_start_and_goal_bruteforce():
+    c = _wall_map()
+    c[40:48, 0:14] = 1.8  # start region is an obstacle
+    s = np.array([3.2, 45.7])
+    g = np.array([33.0, 24.0])  # inside the gap pixels (0.2), not snapped
+    r = rs.plan(c, s, g, seed=0, config=CFG)
+    rows, cols = np.nonzero(c < CFG.c_obs)
+    d = np.hypot(cols + 0.5 - s[0], rows + 0.5 - s[1])
+    want = np.array([cols[d.argmin()] + 0.5, rows[d.argmin()] + 0.5])
+    assert r.start_snapped and not r.goal_snapped and r.status == rs.START_SNAPPED
+    np.testing.assert_allclose(r.start, want)
+    np.testing.assert_allclose(r.path[0], want)
+    g2 = np.array([5.0, 24.0])  # in the wall
+    r2 = rs.plan(c, [8.5, 10.5], g2, seed=0, config=CFG)
+    assert r2.goal_snapped and r2.status == rs.GOAL_SNAPPED
+    assert rs.pixel_lookup(c, r2.path[-1:])[0] < CFG.c_obs
+
+
+def test_no_path_and_no_free_space():
+    c = np.zeros((40, 40), np.float32)
+    c[10:30, 10:30] = 1.5
+    c[14:26, 14:26] = 0.0  # enclosed pocket
+    r = rs.plan(c, [20.0, 20.0], [2.5, 37.5], seed=0, config=dataclasses.replace(CFG, iterations=200))
+    assert r.status == rs.NO_PATH and r.trace is None and r.cost == np.inf and len(r.path) == 0
+    assert r.iterations == 200
+    g = grid_plan(c, [20.0, 20.0], [2.5, 37.5], config=CFG)
+    assert g.status == rs.NO_PATH and g.trace is None
+    r = rs.plan(np.full((8, 8), 1.5, np.float32), [1.0, 1.0], [6.0, 6.0], seed=0, config=CFG)
+    assert r.status == rs.NO_FREE_SPACE and r.trace is None
+
+
+def test_trace_is_uniform_arc_length_resampling():
+    c = _wall_map()
+    r = rs.plan(c, [8.5, 46.5], [10.5, 3.5], seed=2, config=CFG)
+    h, w = c.shape
+    px = np.stack([(r.trace[:, 0] + 1) / 2 * w, (r.trace[:, 1] + 1) / 2 * h], 1)  # u = (x+1)/2*W
+    dense = rs.densify(r.path, 0.01)
+    s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+    for k in range(CFG.num_points):
+        target = dense[np.argmin(np.abs(s - k * s[-1] / (CFG.num_points - 1)))]
+        np.testing.assert_allclose(px[k], target, atol=0.02)
+    assert r.trace.shape == (8, 2) and r.trace.dtype == np.float32 and np.abs(r.trace).max() <= 1
+
+
+def test_early_stop_uses_fewer_iterations():
+    c = np.zeros((40, 40), np.float32)
+    cfg = dataclasses.replace(CFG, iterations=2000, early_stop=50)
+    r = rs.plan(c, [20.0, 39.5], [20.0, 2.5], seed=0, config=cfg)
+    assert r.status == rs.OK and r.iterations < 2000
+    assert r.cost == pytest.approx(37.0, rel=0.02)
+
+
+def _heap_dijkstra(c, s, g, c_obs, eta, c_max):
+    h, w = c.shape
+    dist = {s: 0.0}
+    pq = [(0.0, s)]
+    while pq:
+        d, (r, cc) = heapq.heappop(pq)
+        if (r, cc) == g:
+            return d
+        if d > dist[(r, cc)]:
+            continue
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                rr, c2 = r + dr, cc + dc
+                if (dr or dc) and 0 <= rr < h and 0 <= c2 < w and c[rr, c2] < c_obs:
+                    nd = d + np.hypot(dr, dc) * (1 + eta * c[rr, c2] / c_max)
+                    if nd < dist.get((rr, c2), np.inf):
+                        dist[(rr, c2)] = nd
+                        heapq.heappush(pq, (nd, (rr, c2)))
+    return np.inf
+
+
+def test_grid_planner_is_optimal_vs_heap_dijkstra():
+    rng = np.random.default_rng([1, 2])
+    c = rng.uniform(0, 1.3, (18, 22)).astype(np.float32)
+    c[0, 0] = c[17, 21] = 0.0
+    r = grid_plan(c, [0.5, 0.5], [21.5, 17.5], config=CFG)
+    want = _heap_dijkstra(c.astype(np.float64), (0, 0), (17, 21), CFG.c_obs, CFG.eta, CFG.c_max)
+    assert r.status == rs.OK
+    assert r.cost == pytest.approx(want, rel=1e-9)
+    _assert_collision_free(r.path[1:-1], c, CFG.c_obs)
+
+
+def test_rrt_close_to_grid_optimum_on_free_map():
+    """Any-angle RRT* beats the 8-connected grid on an empty map; the grid cost is the octile distance."""
+    c = np.zeros((40, 40), np.float32)
+    r = rs.plan(c, [20.0, 39.5], [3.5, 2.5], seed=0, config=CFG)
+    g = grid_plan(c, [20.0, 39.5], [3.5, 2.5], config=CFG)
+    assert r.cost <= g.cost * 1.01
+    dr, dc = abs(39 - 2), abs(20 - 3)  # start pixel (39, 20), goal pixel (2, 3)
+    octile = max(dr, dc) + (np.sqrt(2) - 1) * min(dr, dc)
+    assert abs(g.cost - octile) <= 2 * np.sqrt(0.5)  # only the first/last segment differ (exact endpoints)
+
+
+def test_bad_inputs():
+    c = np.zeros((8, 8), np.float32)
+    with pytest.raises(ValueError, match="starts"):
+        rs.plan_batch(c[None], [[8.0, 1.0]], [[1.0, 1.0]], seeds=[0], config=CFG)
+    with pytest.raises(ValueError, match="goals"):
+        rs.plan_batch(c[None], [[1.0, 1.0]], [[np.nan, 1.0]], seeds=[0], config=CFG)
+    with pytest.raises(ValueError, match="cost_maps"):
+        rs.plan_batch(np.full((1, 8, 8), np.nan, np.float32), [[1.0, 1.0]], [[2.0, 2.0]], seeds=[0], config=CFG)
+    with pytest.raises(ValueError, match="seeds"):
+        rs.plan_batch(c[None], [[1.0, 1.0]], [[2.0, 2.0]], seeds=[0, 1], config=CFG)
+    with pytest.raises(ValueError, match="radius"):
+        rs.RRTConfig(step=30.0, radius=10.0)
+    with pytest.raises(ValueError, match="p_goal"):
+        rs.RRTConfig(p_goal=1.5)
