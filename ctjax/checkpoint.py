@@ -108,6 +108,8 @@ def restore(directory: str | Path, template, step: int | None = None):
         if hasattr(leaf, "dtype") and jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key):
             out.append(jax.random.wrap_key_data(jnp.asarray(arr)))
             continue
+        if np.shape(leaf) == () and arr.shape == (1,):  # safetensors stores 0-d arrays as [1]
+            arr = arr.reshape(())
         if tuple(arr.shape) != tuple(np.shape(leaf)):
             raise ValueError(f"checkpoint key {key}: expected shape {tuple(np.shape(leaf))}, got {tuple(arr.shape)}")
         out.append(jnp.asarray(arr, dtype=leaf.dtype))
