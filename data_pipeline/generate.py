@@ -1,0 +1,200 @@
+"""`ctjax generate`: render a synthetic dataset (scenes, tasks, camera, top-down maps) to disk.
+
+Sample i of a dataset with seed S is a pure function of (S, i): its scene is `scenes.sample_scene(S, i,
+attempt=a)` where a is the first attempt whose rendering yields a valid task (a visible candidate with
+a visible ground contact); its split is a function of its scene seed. Shards are generated one after
+another with a progress bar; a shard is complete only after its directory is renamed into place and
+recorded in the manifest, so an interrupted run resumes at the first missing shard.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from data_pipeline import dataset as D
+from data_pipeline import render as RD
+from data_pipeline import scenes as S
+from data_pipeline import tasks as TK
+
+MAX_ATTEMPTS = 12
+TRAIN_RESOLUTION = 64
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.floating, float)):
+        return float(round(float(x), 6))
+    if isinstance(x, (np.bool_,)):
+        return bool(x)
+    return x
+
+
+def resize_train(rgb: np.ndarray, seg: np.ndarray, size: int = TRAIN_RESOLUTION):
+    """Training copies: RGB by area resampling (cv2.INTER_AREA), labels by nearest neighbour."""
+    rgb_s = np.stack([cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA) for im in rgb])
+    seg_s = np.stack([cv2.resize(im, (size, size), interpolation=cv2.INTER_NEAREST) for im in seg])
+    return rgb_s, seg_s
+
+
+def generate_samples(seed: int, indices, cfg: S.SceneConfig, resolution: int, chunk: int | None = None,
+                     train_resolution: int = TRAIN_RESOLUTION):
+    """Render and task the samples `indices` of dataset `seed`: (base arrays dict, meta list)."""
+    indices = [int(i) for i in indices]
+    attempt = {i: 0 for i in indices}
+    done: dict[int, tuple] = {}
+    pending = list(indices)
+    while pending:
+        scenes = [S.sample_scene(seed, i, cfg, attempt=attempt[i]) for i in pending]
+        out = RD.render(S.stack(scenes), resolution, cfg, chunk=chunk)
+        again = []
+        for j, (i, sc) in enumerate(zip(pending, scenes)):
+            task = TK.make_task(sc, out["seg"][j], out["instance"][j], out["depth"][j],
+                                np.random.default_rng([seed, i, attempt[i], 1]))
+            if task is None:
+                attempt[i] += 1
+                if attempt[i] >= MAX_ATTEMPTS:
+                    raise RuntimeError(f"sample {i}: no valid task after {MAX_ATTEMPTS} scene attempts")
+                again.append(i)
+            else:
+                done[i] = (sc, task, {k: v[j] for k, v in out.items()})
+        pending = again
+    rows = [done[i] for i in indices]
+    rgb = np.stack([r[2]["rgb"] for r in rows])
+    seg = np.stack([r[2]["seg"] for r in rows])
+    rgb64, seg64 = resize_train(rgb, seg, train_resolution)
+    base = {
+        "rgb": rgb, "depth": np.stack([r[2]["depth"] for r in rows]).astype(np.float32), "seg": seg,
+        "instance": np.stack([r[2]["instance"] for r in rows]).astype(np.int32),
+        "rgb64": rgb64, "seg64": seg64,
+        "start_px": np.stack([r[1]["start_px"] for r in rows]).astype(np.float32),
+        "goal_px": np.stack([r[1]["goal_px"] for r in rows]).astype(np.float32),
+        "index": np.asarray(indices, np.int64),
+        "scene_seed": np.asarray([r[0].scene_seed for r in rows], np.int64),
+        "cam_K": np.stack([S.intrinsics(r[0].cam_fovy, resolution) for r in rows]),
+        "cam_T_world": np.stack([S.camera_pose(r[0].cam_height, r[0].cam_pitch) for r in rows]),
+        "topdown": np.stack([S.topdown(r[0], cfg) for r in rows]).astype(np.uint8),
+        "topdown_origin": np.stack([r[0].ground_origin for r in rows]).astype(np.float32),
+        "topdown_cell": np.asarray([r[0].ground_cell for r in rows], np.float32),
+        "layout_id": np.asarray([S.LAYOUTS.index(r[0].layout) for r in rows], np.int8),
+    }
+    meta = []
+    for i, (sc, task, _) in zip(indices, rows):
+        objs = [{k: o.get(k) for k in ("inst", "kind", "noun", "colour", "label", "xy", "radius", "base_z",
+                                         "support", "moving", "target")} | {"on_platform": bool(o.get("on_platform"))}
+                for o in sc.objects]
+        meta.append(_jsonable({
+            "index": i, "seed": seed, "attempt": sc.attempt, "scene_seed": sc.scene_seed,
+            "split": D.split_of(sc.scene_seed), "layout": sc.layout, "instruction": task["instruction"],
+            "categories": task["categories"], "target": task["target"], "candidates": task["candidates"],
+            "objects": objs, "flags": sc.flags,
+            "camera": {"height": sc.cam_height, "pitch": sc.cam_pitch, "fovy": sc.cam_fovy},
+        }))
+    return base, meta
+
+
+def generator_config(num, seed, resolution, shard_size, train_resolution, cfg: S.SceneConfig) -> dict:
+    return {"num": int(num), "seed": int(seed), "resolution": int(resolution), "shard_size": int(shard_size),
+            "train_resolution": int(train_resolution), "scene_config": _jsonable(dataclasses.asdict(cfg)),
+            "generator": "data_pipeline.generate", "version": 1}
+
+
+def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | None = None,
+             shard_size: int = 256, train_resolution: int = TRAIN_RESOLUTION, cfg: S.SceneConfig = S.SceneConfig(),
+             progress: bool = True) -> Path:
+    """Generate (or resume) a dataset at `out`; returns its path. See the module docstring."""
+    for name, v, lo in (("num", num, 1), ("seed", seed, 0), ("resolution", resolution, 8),
+                        ("shard_size", shard_size, 1), ("train_resolution", train_resolution, 4)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+            raise ValueError(f"generate: {name} must be an int >= {lo}, got {v!r}")
+    if chunk is not None and (not isinstance(chunk, int) or chunk < 1):
+        raise ValueError(f"generate: chunk must be an int >= 1, got {chunk!r}")
+    root = Path(out)
+    root.mkdir(parents=True, exist_ok=True)
+    gen = generator_config(num, seed, resolution, shard_size, train_resolution, cfg)
+    mpath = root / D.MANIFEST
+    if mpath.exists():
+        m = D.read_manifest(root)
+        if m["generator"] != gen:
+            diff = sorted(k for k in set(gen) | set(m["generator"]) if gen.get(k) != m["generator"].get(k))
+            raise ValueError(f"generate: {root} holds a dataset made with different settings ({', '.join(diff)}); "
+                             f"use another --out or the same settings to resume")
+    else:
+        scene_seeds = [int(np.random.default_rng([int(seed), i]).integers(0, 2**62)) for i in range(num)]
+        splits = {s: [i for i, ss in enumerate(scene_seeds) if D.split_of(ss) == s] for s in D.SPLITS}
+        m = {"schema": D.SCHEMA, "num_samples": int(num), "shard_size": int(shard_size),
+             "resolution": int(resolution), "train_resolution": int(train_resolution), "generator": gen,
+             "splits": splits, "shards": [], "layer_fields": {},
+             "label_names": {str(k): v for k, v in S.ID2LABEL.items()},
+             "layouts": list(S.LAYOUTS), "categories": list(TK.CATEGORIES)}
+        D.write_manifest(root, m)
+    for tmp in root.glob(".tmp-shard-*"):  # leftovers of an interrupted run
+        shutil.rmtree(tmp, ignore_errors=True)
+    n_shards = (num + shard_size - 1) // shard_size
+    recorded = {s["name"] for s in m["shards"]}
+    for k in range(n_shards):  # adopt shards renamed into place but not yet recorded
+        name = D.shard_name(k)
+        if name not in recorded and (root / name).is_dir():
+            want = min(shard_size, num - k * shard_size)
+            try:
+                meta = json.loads((root / name / "meta.json").read_text())
+                ok = len(meta) == want and (root / name / "base.npz").exists()
+            except (OSError, json.JSONDecodeError):
+                ok = False
+            if ok:
+                sha, size = D._file_record(root / name, ["base.npz", "meta.json"])
+                D.add_shard_to_manifest(root, {"name": name, "num": want, "sha256": sha, "bytes": size, "layers": []})
+                recorded.add(name)
+            else:
+                shutil.rmtree(root / name)
+    todo = [k for k in range(n_shards) if D.shard_name(k) not in recorded]
+    done_samples = sum(min(shard_size, num - k * shard_size) for k in range(n_shards) if k not in todo)
+    bar = tqdm(total=num, initial=done_samples, desc=f"generate {root.name}", unit="scene", disable=not progress)
+    t0 = time.time()
+    for k in todo:
+        idx = range(k * shard_size, min(num, (k + 1) * shard_size))
+        base, meta = generate_samples(seed, idx, cfg, resolution, chunk, train_resolution)
+        rec = D.write_shard(root, k, base, meta)
+        D.add_shard_to_manifest(root, rec)
+        bar.update(len(idx))
+    bar.close()
+    if progress and todo:
+        print(f"generate: {num - done_samples} scenes in {time.time() - t0:.1f} s -> {root}")
+    return root
+
+
+def add_arguments(parser: argparse.ArgumentParser):
+    parser.add_argument("--num", type=int, required=True, help="number of samples")
+    parser.add_argument("--out", type=Path, required=True, help="dataset directory (created or resumed)")
+    parser.add_argument("--seed", type=int, default=0, help="global seed; sample i is a function of (seed, i)")
+    parser.add_argument("--resolution", type=int, default=256, help="render resolution R (square), default 256")
+    parser.add_argument("--chunk", type=int, default=None, help="scenes per vmapped render chunk (default by R)")
+    parser.add_argument("--shard-size", type=int, default=256, help="samples per shard")
+    parser.add_argument("--train-resolution", type=int, default=TRAIN_RESOLUTION, help="size of rgb64/seg64 copies")
+    parser.add_argument("--layouts", type=str, default=",".join(S.LAYOUTS),
+                        help=f"comma-separated subset of {','.join(S.LAYOUTS)}")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    layouts = tuple(x.strip() for x in args.layouts.split(",") if x.strip())
+    cfg = S.SceneConfig(layouts=layouts)
+    generate(args.out, args.num, args.seed, args.resolution, args.chunk, args.shard_size, args.train_resolution,
+             cfg, progress=not args.no_progress)
+    return 0

@@ -1,0 +1,245 @@
+"""Navigation tasks for rendered scenes: target, goal pixel, start pixel, instruction, categories.
+
+For each scene the visible target-able objects are the *candidates*; one is the target. Its goal pixel
+is the ground contact in front of it (a point on its supporting surface just outside its footprint,
+towards the camera, that the image shows unoccluded). The English instruction names the target with
+the fewest words that single it out among the same-noun candidates (colour, side, distance, a relation
+to another object, the platform or the far side of the street), wrapped in varied templates with a
+truthful route prefix, so the words and not only the picture pick the goal. NaviTrace's scenario
+categories are tagged from what the rendered image contains.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from data_pipeline import scenes as S
+
+#: NaviTrace scenario category names, exactly as the benchmark spells them.
+CATEGORIES = ("Accessibility", "Dynamic Obstacle", "Geometric Terrain", "Semantic Terrain", "Social Norms",
+              "Stationary Obstacle", "Visibility")
+
+_STATIC_KINDS = {"bench", "trash_can", "hydrant", "mailbox", "pole", "street_light", "tree", "bush", "car", "table",
+                 "plant", "pillar", "counter", "bike_rack", "sign"}
+_SOFT_OR_SPECIAL = {S.L[n] for n in ("Terrain", "Sand", "Snow", "Water", "Bike Lane", "Parking")}
+
+_TEMPLATES = ("Navigate to {ref}.", "Go to {ref}.", "Walk to {ref}.", "Head to {ref}.", "Move to {ref}.",
+              "Take me to {ref}.", "Get to {ref}.", "Find {ref} and stop there.", "Stop next to {ref}.",
+              "Make your way to {ref}.")
+_THEN = ("go to {ref}.", "stop at {ref}.", "head for {ref}.", "continue to {ref}.")
+
+
+def start_pixel(resolution: int) -> np.ndarray:
+    """Bottom centre of the image in [x, y] = [col, row] pixels: (R/2, R - 0.5)."""
+    return np.array([resolution / 2, resolution - 0.5], np.float32)
+
+
+def project(scene: S.Scene, resolution: int, pts_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Project world points [N,3] to pixels [N,2] ([x, y] = [col, row]); also returns z-depth [N]."""
+    T = S.camera_pose(scene.cam_height, scene.cam_pitch).astype(np.float64)
+    K = S.intrinsics(scene.cam_fovy, resolution).astype(np.float64)
+    pc = (np.asarray(pts_world, np.float64) - T[:3, 3]) @ T[:3, :3]  # R^T (p - t)
+    z = pc[:, 2]
+    uv = (pc @ K.T)[:, :2] / np.maximum(z[:, None], 1e-9)
+    return uv, z
+
+
+def _contact(scene, obj, seg, inst, depth, R):
+    """Ground-contact goal pixel of `obj` or None: a point on its supporting surface just in front of it."""
+    ox, oy = obj["xy"]
+    away = np.array([-ox, -oy])
+    n = np.linalg.norm(away)
+    away = away / n if n > 1e-6 else np.array([0.0, -1.0])
+    for dist in (0.15, 0.3, 0.5, 0.8):
+        for ang in (0.0, 0.5, -0.5, 1.0, -1.0):
+            c, s = math.cos(ang), math.sin(ang)
+            d = np.array([c * away[0] - s * away[1], s * away[0] + c * away[1]])
+            p = np.array([[ox + d[0] * (obj["radius"] + dist), oy + d[1] * (obj["radius"] + dist), obj["base_z"]]])
+            uv, z = project(scene, R, p)
+            u, v = uv[0]
+            if not (z[0] > 0.05 and 0.5 <= u <= R - 0.5 and 0.5 <= v <= R - 0.5):
+                continue
+            col, row = int(u), int(v)
+            if inst[row, col] != obj["support"] or depth[row, col] <= 0:
+                continue
+            if obj["support"] == 0 and (seg[row, col] not in S.GROUND_LABELS or seg[row, col] == S.L["Water"]):
+                continue
+            if abs(depth[row, col] - z[0]) > 0.05 * z[0] + 0.05:
+                continue
+            return np.array([u, v], np.float32)
+    return None
+
+
+def _visible(scene, inst, R):
+    counts = np.bincount(inst.ravel(), minlength=len(scene.objects) + 1)
+    min_px = max(4, int(0.0008 * R * R))
+    return counts, min_px
+
+
+def _describe(scene, target, cands, rng, info):
+    """A referring expression that singles `target` out among `cands` (all visible candidates)."""
+    same = [c for c in cands if c["noun"] == target["noun"] and c["inst"] != target["inst"]]
+    noun = target["noun"]
+    col = target.get("colour")
+    opts: list[str] = []
+    if not same:
+        opts.append(f"the {noun}")
+    if col and all(c.get("colour") != col for c in same):
+        opts.append(f"the {col} {noun}")
+    # image side among same-noun candidates
+    cx = info[target["inst"]]["cx"]
+    if same:
+        others = [info[c["inst"]]["cx"] for c in same]
+        gap = 0.1 * info["R"]
+        if cx < min(others) - gap:
+            opts.append(f"the {noun} on the left")
+        if cx > max(others) + gap:
+            opts.append(f"the {noun} on the right")
+        dt = math.hypot(*target["xy"])
+        do = [math.hypot(*c["xy"]) for c in same]
+        if dt * 1.3 < min(do):
+            opts.append(f"the nearest {noun}")
+        if dt > 1.3 * max(do):
+            opts.append(f"the farthest {noun}")
+    # relation to a uniquely named anchor
+    nouns = [c["noun"] for c in cands]
+    for a in cands:
+        if a["noun"] == noun or nouns.count(a["noun"]) != 1:
+            continue
+        for rel in ("behind", "in front of", "next to"):
+            if _relation(target, a, rel) and not any(_relation(c, a, rel) for c in same):
+                an = a["noun"] if not a.get("colour") or rng.random() < 0.5 else f"{a['colour']} {a['noun']}"
+                opts.append(f"the {col + ' ' if col and rng.random() < 0.4 else ''}{noun} {rel} the {an}")
+    if target.get("on_platform") and not any(c.get("on_platform") for c in same):
+        opts.append(f"the {noun} on the platform")
+    if info.get("across") is not None:
+        ta = info["across"](target)
+        if ta and not any(info["across"](c) for c in same):
+            opts.append(f"the {noun} on the other side of the street")
+    if not opts:
+        return None
+    return str(rng.choice(opts))
+
+
+def _relation(o, a, rel) -> bool:
+    """Spatial relation of object `o` to anchor `a`, seen from the camera at the origin."""
+    po, pa = np.asarray(o["xy"]), np.asarray(a["xy"])
+    ro, ra = np.linalg.norm(po), np.linalg.norm(pa)
+    bo, ba = math.atan2(po[0], po[1]), math.atan2(pa[0], pa[1])
+    gap = np.linalg.norm(po - pa) - o["radius"] - a["radius"]
+    if rel == "behind":
+        return ro > ra + 0.8 and abs(bo - ba) < math.radians(12)
+    if rel == "in front of":
+        return ro < ra - 0.8 and abs(bo - ba) < math.radians(12)
+    if rel == "next to":
+        return gap < 1.2
+    raise ValueError(rel)
+
+
+def categories(scene: S.Scene, seg: np.ndarray, inst: np.ndarray, target: dict | None,
+               goal_px: np.ndarray | None = None) -> list[str]:
+    """NaviTrace scenario categories present in a rendered scene (subset of CATEGORIES, in that order)."""
+    R = seg.shape[0]
+    n = seg.size
+    frac = np.bincount(seg.ravel(), minlength=S.NUM_LABELS) / n
+    counts, min_px = _visible(scene, inst, R)
+    vis = [o for o in scene.objects if counts[o["inst"]] >= min_px]
+    kinds = {o["kind"] for o in vis}
+    tid = target["inst"] if target else -1
+    out = set()
+    if kinds & {"stairs", "ramp"} or frac[S.L["Curb Cut"]] > 0.002 or frac[S.L["Curb"]] > 0.005:
+        out.add("Accessibility")
+    if kinds & {"stairs", "ramp", "platform", "curb"}:
+        out.add("Geometric Terrain")
+    ground = [lab for lab in S.GROUND_LABELS if frac[lab] >= 0.03]
+    if (len(ground) >= 2 and any(lab in _SOFT_OR_SPECIAL or lab == S.L["Road"] for lab in ground)) or \
+            any(frac[lab] >= 0.02 for lab in _SOFT_OR_SPECIAL):
+        out.add("Semantic Terrain")
+    if any(o["moving"] and o["inst"] != tid for o in vis):
+        out.add("Dynamic Obstacle")
+    lower = inst[int(0.4 * R):]
+    low_counts = np.bincount(lower.ravel(), minlength=len(scene.objects) + 1)
+    if any(o["kind"] in _STATIC_KINDS and not o["moving"] and o["inst"] != tid and low_counts[o["inst"]] >= min_px
+           for o in vis):
+        out.add("Stationary Obstacle")
+    persons = sum(1 for o in vis if o["label"] in (S.L["Person"], S.L["Bicyclist"]))
+    if frac[S.L["Crosswalk - Plain"]] > 0.005 or frac[S.L["Bike Lane"]] > 0.01 or persons >= 2 or \
+            (frac[S.L["Road"]] > 0.02 and frac[S.L["Sidewalk"]] > 0.02):
+        out.add("Social Norms")
+    small = target is not None and counts[tid] < 0.002 * n
+    far = target is not None and math.hypot(*target["xy"]) > 12.0
+    if scene.flags.get("dusk") or scene.flags.get("fog") or small or far:
+        out.add("Visibility")
+    return [c for c in CATEGORIES if c in out]
+
+
+def _across_fn(scene):
+    if scene.layout != "street" or "curb_x" not in scene.flags:
+        return None
+    a, b = scene.flags["curb_x"]
+    near, far = (a, b) if abs(a) < abs(b) else (b, a)
+    sgn = 1.0 if near > 0 else -1.0
+    return lambda o: sgn * o["xy"][0] > abs(far)
+
+
+def _prefix(scene, target, goal_px, R, rng, across):
+    opts = []
+    u = goal_px[0] / R
+    if u < 0.3:
+        opts += ["Turn left, then", "Bear left and"]
+    elif u > 0.7:
+        opts += ["Turn right, then", "Bear right and"]
+    else:
+        opts += ["Go straight ahead and"]
+    if across is not None and across(target):
+        opts = ["Cross the street at the crosswalk, then" if "crosswalk" in scene.flags else "Cross the street, then"]
+    elif scene.layout == "street":
+        opts.append("Stay on the sidewalk and")
+    if target.get("on_platform"):
+        opts = ["Get up onto the platform, then", "Go up to the platform and"]
+    elif scene.layout == "park":
+        opts.append("Follow the path and")
+    elif scene.layout == "indoor":
+        opts.append("Walk through the hall and")
+    return str(rng.choice(opts))
+
+
+def make_task(scene: S.Scene, seg: np.ndarray, inst: np.ndarray, depth: np.ndarray,
+              rng: np.random.Generator) -> dict[str, Any] | None:
+    """The task of a rendered scene, or None when no visible candidate has a visible ground contact.
+
+    Returns start_px, goal_px (f32[2], [x, y] pixels at the render resolution), instruction, categories,
+    target (inst, kind, noun, colour, label, xy, description), candidates (instance ids).
+    """
+    R = seg.shape[0]
+    if seg.shape != (R, R) or inst.shape != (R, R) or depth.shape != (R, R):
+        raise ValueError(f"make_task: seg, instance, depth must be [R,R], got {seg.shape}, {inst.shape}, {depth.shape}")
+    counts, min_px = _visible(scene, inst, R)
+    cands = [o for o in scene.objects if o["target"] and counts[o["inst"]] >= min_px]
+    info: dict[Any, Any] = {"R": R, "across": _across_fn(scene)}
+    cols = np.broadcast_to(np.arange(R), (R, R))
+    for o in cands:
+        info[o["inst"]] = {"cx": float(cols[inst == o["inst"]].mean())}
+    order = list(rng.permutation(len(cands)))
+    for k in order:
+        t = cands[k]
+        goal = _contact(scene, t, seg, inst, depth, R)
+        if goal is None:
+            continue
+        ref = _describe(scene, t, cands, rng, info)
+        if ref is None:
+            continue
+        if rng.random() < 0.45:
+            instr = f"{_prefix(scene, t, goal, R, rng, info['across'])} {str(rng.choice(_THEN)).format(ref=ref)}"
+        else:
+            instr = str(rng.choice(_TEMPLATES)).format(ref=ref)
+            instr = instr[0].upper() + instr[1:]
+        cats = categories(scene, seg, inst, t, goal)
+        tgt = {k2: t.get(k2) for k2 in ("inst", "kind", "noun", "colour", "label", "label_name", "xy", "base_z")}
+        tgt["description"] = ref
+        return {"start_px": start_pixel(R), "goal_px": goal, "instruction": instr, "categories": cats,
+                "target": tgt, "candidates": [int(c["inst"]) for c in cands]}
+    return None
