@@ -265,7 +265,8 @@ def load_model(model_dir, *, verify: bool = True) -> Model:
 
 def model_from_params(cfg: ExperimentConfig, adapter_params, tracer_params=None) -> Model:
     """An in-memory Model (no directory), e.g. right after training."""
-    return Model(cfg=cfg, adapter_params=adapter_params, tracer_params=tracer_params,
+    dev = lambda t: None if t is None else jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
+    return Model(cfg=cfg, adapter_params=dev(adapter_params), tracer_params=dev(tracer_params),
                  proposer="straight" if tracer_params is None else "vl_tracer",
                  embodiments=tuple(cfg.data.embodiments))
 
