@@ -1,0 +1,274 @@
+"""`ctjax label --data DIR`: CE-RRT* labels for a whole dataset (layer "labels", docs/architecture.md).
+
+Per sample (render resolution R, start_px / goal_px in pixels [x, y]) and per embodiment e (ctjax order):
+  cost_maps       f32[n, E, 64, 64]  C_e (data_pipeline.costmap, eqs. 8-12) at R, area-resampled to 64x64
+                                     (cv2.INTER_AREA)
+  ref_traces      f32[n, E, N, 2]    CE-RRT* trace T_e* on C_e at R, normalised to [-1, 1]; zeros where no path
+  label_status    i8[n, E]           rrt_star status: 0 ok, 1 no path, 2 start snapped, 3 goal snapped,
+                                     4 both snapped, 5 no traversable pixel; usable iff status in {0, 2, 3, 4}
+  ref_cost        f32[n, E]          J of the raw RRT* path (eq. 13) on C_e at R; -1 where no path
+  agnostic_traces f32[n, N, 2]       RRT* trace on the embodiment-agnostic cost (hard obstacles only)
+  agnostic_status i8[n]
+  grid_traces     f32[n, E, N, 2]    optimal 8-connected grid trace on C_e at R (second GT); zeros where none
+  grid_status     i8[n, E]           its status (same codes)
+  grid_cost       f32[n, E]          its J; -1 where none
+
+Plan seeds are (seed, sample index, slot) with slot = embodiment id, 4 for agnostic, so labels do not
+depend on the number of workers, the batch size or the chunking. Work is split into chunks of samples,
+run in worker processes (spawn), and a shard's layer is written (atomically, by the main process) once
+all its chunks are back. Shards whose labels layer is already complete are skipped (resume); ``--force``
+relabels them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ctjax.embodiments import EMBODIMENTS
+from data_pipeline import costmap as cm
+from data_pipeline import rrt_star as rs
+from data_pipeline.grid_planner import grid_plan
+
+LAYER = "labels"
+TRAIN_RES = 64
+AGNOSTIC_SLOT = len(EMBODIMENTS)
+LABEL_KEYS = ("cost_maps", "ref_traces", "label_status", "ref_cost", "agnostic_traces", "agnostic_status",
+              "grid_traces", "grid_status", "grid_cost")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, type=Path, help="dataset directory (with manifest.json)")
+    p.add_argument("--preset", choices=sorted(rs.PRESETS), default="paper",
+                   help="planner preset: 'paper' (10,000 iterations) or 'fast' (reduced, for demos)")
+    p.add_argument("--iterations", type=int, default=None, help="override the preset's RRT* iterations")
+    p.add_argument("--early-stop", type=int, default=None, help="override early stopping patience (0 = off)")
+    p.add_argument("--costs", type=Path, default=None, help="cost config TOML (default: data_pipeline/costs.toml)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes")
+    p.add_argument("--batch", type=int, default=64, help="plans advanced in lockstep per NumPy batch")
+    p.add_argument("--chunk", type=int, default=16, help="samples per work unit")
+    p.add_argument("--seed", type=int, default=0, help="global planner seed")
+    p.add_argument("--force", action="store_true", help="relabel shards that already have a labels layer")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+# ----------------------------------------------------------------------------------------------------
+# Labeling of arrays (no I/O)
+
+
+def label_samples(
+    seg_nxRxR: np.ndarray,
+    start_px_nx2: np.ndarray,
+    goal_px_nx2: np.ndarray,
+    index_n: np.ndarray,
+    *,
+    rrt_config: rs.RRTConfig,
+    cost_config: cm.CostConfig,
+    seed: int = 0,
+    batch: int = 64,
+) -> dict[str, np.ndarray]:
+    """The labels-layer arrays (module docstring) for n samples."""
+    seg = np.asarray(seg_nxRxR)
+    if seg.ndim != 3:
+        raise ValueError(f"seg: expected [n, R, R] label images, got shape {seg.shape}")
+    n, h, w = seg.shape
+    E, N = len(EMBODIMENTS), rrt_config.num_points
+    slots = list(EMBODIMENTS) + [cm.AGNOSTIC]
+    maps = np.empty((n, E + 1, h, w), np.float32)
+    for i in range(n):
+        for k, e in enumerate(slots):
+            maps[i, k] = cm.cost_map(seg[i], e, cost_config)
+    jobs = [(i, k) for i in range(n) for k in range(E + 1)]
+    results: dict[tuple[int, int], rs.PlanResult] = {}
+    starts = np.asarray(start_px_nx2, np.float64)
+    goals = np.asarray(goal_px_nx2, np.float64)
+    for j0 in range(0, len(jobs), batch):
+        part = jobs[j0:j0 + batch]
+        res = rs.plan_batch(np.stack([maps[i, k] for i, k in part]), np.stack([starts[i] for i, _ in part]),
+                            np.stack([goals[i] for i, _ in part]),
+                            seeds=[[seed, int(index_n[i]), k] for i, k in part], config=rrt_config)
+        results.update(zip(part, res))
+    out = {
+        "cost_maps": np.empty((n, E, TRAIN_RES, TRAIN_RES), np.float32),
+        "ref_traces": np.zeros((n, E, N, 2), np.float32),
+        "label_status": np.zeros((n, E), np.int8),
+        "ref_cost": np.full((n, E), -1.0, np.float32),
+        "agnostic_traces": np.zeros((n, N, 2), np.float32),
+        "agnostic_status": np.zeros(n, np.int8),
+        "grid_traces": np.zeros((n, E, N, 2), np.float32),
+        "grid_status": np.zeros((n, E), np.int8),
+        "grid_cost": np.full((n, E), -1.0, np.float32),
+    }
+    for i in range(n):
+        for e in range(E):
+            out["cost_maps"][i, e] = (maps[i, e] if (h, w) == (TRAIN_RES, TRAIN_RES) else
+                                      cv2.resize(maps[i, e], (TRAIN_RES, TRAIN_RES), interpolation=cv2.INTER_AREA))
+            r = results[(i, e)]
+            out["label_status"][i, e] = r.status
+            if r.ok:
+                out["ref_traces"][i, e] = r.trace
+                out["ref_cost"][i, e] = r.cost
+            g = grid_plan(maps[i, e], starts[i], goals[i], config=rrt_config)
+            out["grid_status"][i, e] = g.status
+            if g.ok:
+                out["grid_traces"][i, e] = g.trace
+                out["grid_cost"][i, e] = g.cost
+        r = results[(i, AGNOSTIC_SLOT)]
+        out["agnostic_status"][i] = r.status
+        if r.ok:
+            out["agnostic_traces"][i] = r.trace
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# Dataset I/O (documented layout; data_pipeline.dataset when present)
+
+
+def _read_manifest(root: Path) -> dict:
+    p = root / "manifest.json"
+    if not p.exists():
+        raise FileNotFoundError(f"--data {root}: no manifest.json; expected a dataset written by `ctjax generate`")
+    return json.loads(p.read_text())
+
+
+def _load_base(root: Path, shard: str) -> dict[str, np.ndarray]:
+    with np.load(root / shard / "base.npz", allow_pickle=False) as z:
+        missing = [k for k in ("seg", "start_px", "goal_px") if k not in z.files]
+        if missing:
+            raise KeyError(f"{root / shard / 'base.npz'}: missing arrays {missing}")
+        d = {k: z[k] for k in ("seg", "start_px", "goal_px")}
+        d["index"] = z["index"] if "index" in z.files else None
+    return d
+
+
+def shard_done(root: Path, rec: dict) -> bool:
+    """True if the shard's labels layer is recorded in the manifest and its file has every key, n rows."""
+    p = root / rec["name"] / f"{LAYER}.npz"
+    if LAYER not in rec.get("layers", []) or not p.exists():
+        return False
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            return all(k in z.files and z[k].shape[:1] == (rec["num"],) for k in LABEL_KEYS)
+    except (OSError, ValueError, KeyError):
+        return False
+
+
+def _write_layer(root: Path, shard: str, arrays: dict[str, np.ndarray]) -> None:
+    try:
+        from data_pipeline.dataset import write_layer
+    except ImportError:
+        write_layer = None
+    if write_layer is not None:
+        write_layer(root, shard, LAYER, arrays)
+        return
+    # fallback for the documented layout: atomic file, atomic manifest update
+    d = root / shard
+    tmp = d / f".{LAYER}.npz.{os.getpid()}.tmp"
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    sha = hashlib.sha256(tmp.read_bytes()).hexdigest()
+    os.replace(tmp, d / f"{LAYER}.npz")
+    m = _read_manifest(root)
+    rec = next(s for s in m["shards"] if s["name"] == shard)
+    rec.setdefault("sha256", {})[f"{LAYER}.npz"] = sha
+    rec["layers"] = sorted(set(rec.get("layers", [])) | {LAYER})
+    mt = root / f".manifest.json.{os.getpid()}.tmp"
+    mt.write_text(json.dumps(m, indent=1))
+    os.replace(mt, root / "manifest.json")
+
+
+def _work(args: tuple) -> tuple[str, int, dict[str, np.ndarray]]:
+    root, shard, lo, hi, rrt_config, costs_path, seed, batch = args
+    base = _load_base(Path(root), shard)
+    idx = base["index"]
+    idx = np.arange(lo, hi) if idx is None else idx[lo:hi]
+    cc = cm.load_cost_config(costs_path)
+    arr = label_samples(base["seg"][lo:hi], base["start_px"][lo:hi], base["goal_px"][lo:hi], idx,
+                        rrt_config=rrt_config, cost_config=cc, seed=seed, batch=batch)
+    return shard, lo, arr
+
+
+def label_dataset(
+    root: str | Path,
+    *,
+    rrt_config: rs.RRTConfig | None = None,
+    costs_path: str | Path | None = None,
+    workers: int = 1,
+    batch: int = 64,
+    chunk: int = 16,
+    seed: int = 0,
+    force: bool = False,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Label every shard that lacks a complete labels layer; returns a summary (shards, samples, seconds)."""
+    from tqdm import tqdm
+
+    root = Path(root)
+    cc = cm.load_cost_config(costs_path)
+    rrt_config = rs.config_from_costs(cc) if rrt_config is None else rrt_config
+    if (rrt_config.c_obs, rrt_config.c_max) != (cc.params.c_obs, cc.params.clip[1]):
+        raise ValueError(f"rrt_config: c_obs/c_max {rrt_config.c_obs}/{rrt_config.c_max} differ from the cost "
+                         f"config's c_obs/clip[1] {cc.params.c_obs}/{cc.params.clip[1]}")
+    for name, v in (("workers", workers), ("batch", batch), ("chunk", chunk)):
+        if not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+    m = _read_manifest(root)
+    todo = [s for s in m["shards"] if force or not shard_done(root, s)]
+    skipped = len(m["shards"]) - len(todo)
+    units = [(str(root), s["name"], lo, min(lo + chunk, s["num"]), rrt_config,
+              None if costs_path is None else str(costs_path), seed, batch)
+             for s in todo for lo in range(0, s["num"], chunk)]
+    parts: dict[str, dict[int, dict]] = {s["name"]: {} for s in todo}
+    nchunks = {s["name"]: -(-s["num"] // chunk) for s in todo}
+    t0 = time.perf_counter()
+    bar = tqdm(total=sum(s["num"] for s in todo), unit="sample", desc="ctjax label", disable=not progress)
+
+    def collect(shard: str, lo: int, arr: dict) -> None:
+        parts[shard][lo] = arr
+        bar.update(len(arr["label_status"]))
+        if len(parts[shard]) == nchunks[shard]:
+            los = sorted(parts[shard])
+            full = {k: np.concatenate([parts[shard][l][k] for l in los]) for k in LABEL_KEYS}
+            _write_layer(root, shard, full)
+            del parts[shard]
+
+    if workers == 1 or len(units) <= 1:
+        for u in units:
+            collect(*_work(u))
+    else:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as ex:
+            for fut in as_completed([ex.submit(_work, u) for u in units]):
+                collect(*fut.result())
+    bar.close()
+    return {"shards_labeled": len(todo), "shards_skipped": skipped,
+            "samples": sum(s["num"] for s in todo), "seconds": time.perf_counter() - t0}
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = rs.PRESETS[args.preset]
+    over = {}
+    if args.iterations is not None:
+        over["iterations"] = args.iterations
+    if args.early_stop is not None:
+        over["early_stop"] = args.early_stop
+    cc = cm.load_cost_config(args.costs)
+    cfg = rs.config_from_costs(cc, base=dataclasses.replace(cfg, **over))
+    s = label_dataset(args.data, rrt_config=cfg, costs_path=args.costs, workers=args.workers, batch=args.batch,
+                      chunk=args.chunk, seed=args.seed, force=args.force, progress=not args.no_progress)
+    print(f"labeled {s['shards_labeled']} shards ({s['samples']} samples) in {s['seconds']:.1f} s; "
+          f"{s['shards_skipped']} already complete", file=sys.stderr)
+    return 0
