@@ -174,16 +174,22 @@ def test_evaluate_methods_scores_against_independent_gt_pixels():
     assert t["rows"][0]["values"]["Bicycle"] < 100.0  # the bent bicycle reference is not a straight line
 
 
-def test_grid_ground_truth_goes_around_a_wall():
+@pytest.mark.parametrize("planner", ["labeler", "fallback"])
+def test_grid_ground_truth_goes_around_a_wall(planner, monkeypatch):
+    if planner == "fallback":  # as without data_pipeline: shortest path over the traversable cells
+        monkeypatch.setitem(sys.modules, "data_pipeline.grid_planner", None)
+    else:
+        pytest.importorskip("data_pipeline.grid_planner")
     rng = np.random.default_rng(1)
     s = fake_sample(0, rng, wall=True)
     grid = cli.grid_reference_traces(s)
     assert grid.shape == (4, 8, 2) and np.isfinite(grid).all()
     px = cli.to_pixels(grid, R, R)
-    # endpoints: centres of the start and goal cells at 64x64, mapped back to the 48x48 frame
     for p, q in ((px[0, 0], s["start_px"]), (px[0, -1], s["goal_px"])):
-        cell = np.floor(q * 64 / R)
-        np.testing.assert_allclose(p, (cell + 0.5) * R / 64, atol=1e-9)
+        if planner == "labeler":  # the labeler's grid planner keeps the exact start and goal
+            np.testing.assert_allclose(p, q, atol=1e-4)
+        else:  # centres of the start and goal cells at 64x64, mapped back to the 48x48 frame
+            np.testing.assert_allclose(p, (np.floor(q * 64 / R) + 0.5) * R / 64, atol=1e-9)
     # the path passes the wall (rows 20..23, columns < 40) through the gap on the right
     crossing = px[0][(px[0, :, 1] > 19) & (px[0, :, 1] < 25)]
     assert len(crossing) == 0 or (crossing[:, 0] >= 39).all()
@@ -192,6 +198,20 @@ def test_grid_ground_truth_goes_around_a_wall():
     # with the grid GT, the embodiment without a labeler path is scored too
     res = cli.evaluate_methods([s], {"straight line": cli.straight_line}, grid_gt=True, progress=False)
     assert res.skipped == 0 and len(res.rows["straight line"]) == 4
+
+
+def test_score_resolution_scales_traces_and_upsamples_labels():
+    rng = np.random.default_rng(6)
+    s = fake_sample(0, rng, wall=True)
+    res = cli.evaluate_methods([s], {"straight line": cli.straight_line}, grid_gt=False, score_resolution=96,
+                               progress=False)
+    mask96 = np.repeat(np.repeat(s["seg"], 2, axis=0), 2, axis=1)  # exact 2x nearest upsampling
+    pred = np.linspace(s["start_px"], s["goal_px"], 8).astype(np.float64) * 2
+    for r in res.rows["straight line"]:
+        e = nt.NAVITRACE_NAMES.index(r.embodiment)
+        gt = (s["ref_traces"][e].astype(np.float64) + 1) / 2 * 96
+        assert r.score == pytest.approx(nt.score_sample(pred, [gt], mask96, e))
+    np.testing.assert_allclose(res.predictions["straight line"][0, 0], pred / 2)  # kept at render pixels
 
 
 def test_grid_ground_truth_on_cost_maps_uses_the_labelers_planner():

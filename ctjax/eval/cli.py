@@ -150,17 +150,25 @@ def _nearest_free(free: np.ndarray, rc: tuple[int, int]) -> tuple[int, int] | No
 def grid_reference_traces(sample: Mapping, *, n_points: int = N_POINTS, embodiments: Sequence[int] = range(4)) -> np.ndarray:
     """Optimal 8-connected grid traces ``[E, N, 2]`` (normalised), NaN rows where no path exists.
 
-    With ``cost_maps`` and ``data_pipeline.grid_planner``: its optimal grid path on the CE-RRT* cost J of
-    each embodiment's cost map (the labeler's own second GT). Otherwise: the optimal grid path on each
+    With ``data_pipeline.grid_planner``: its optimal grid path on the CE-RRT* cost J of each embodiment's
+    cost map (the labeler's own second GT), the sample's ``cost_maps`` or, for unlabeled samples,
+    ``data_pipeline.costmap.cost_maps(seg64)``. Without it: the shortest 8-connected path over each
     embodiment's traversable cells of ``seg64`` (``closed_loop.traversable_grid``); start and goal snapped
     to the nearest traversable cell."""
     cost = sample.get("cost_maps")
     H, W = np.asarray(sample["seg"]).shape[:2]
-    if cost is not None and n_points == N_POINTS:
+    try:
+        from data_pipeline.grid_planner import grid_plan
+    except ImportError:
+        grid_plan = None
+    if cost is None and grid_plan is not None and sample.get("seg64") is not None:
         try:
-            from data_pipeline.grid_planner import grid_plan
+            from data_pipeline.costmap import cost_maps as _cost_maps
         except ImportError:
-            grid_plan = None
+            pass
+        else:
+            cost = _cost_maps(np.asarray(sample["seg64"]))
+    if cost is not None and n_points == N_POINTS:
         if grid_plan is not None:
             cost = np.asarray(cost)
             h, w = cost.shape[-2:]
@@ -253,12 +261,17 @@ def evaluate_methods(
     embodiments: Iterable[int | str] = range(len(EMBODIMENTS)),
     grid_gt: bool = True,
     max_samples: int | None = None,
+    score_resolution: int | None = None,
     progress: bool = True,
 ) -> BenchmarkResult:
     """Score every method on every (sample, embodiment) of a split with the NaviTrace scorer.
 
     dataset_split: anything with ``len`` and integer indexing giving sample dicts (docs/architecture.md).
     methods: ``{name: callable(batch) -> pixel traces [B, E, N, 2]}`` (module docstring).
+    score_resolution: score in an S x S frame instead of the render resolution (traces scaled, labels
+    upsampled by nearest pixel centre). NaviTrace's normaliser 3234.75 and its 35 px radius are made for its
+    ~1000 px images, so at 256 px every score sits near 100; S = 1024 spreads them like the benchmark's.
+    ``predictions`` stay in render-resolution pixels.
     """
     from tqdm import tqdm
 
@@ -293,17 +306,24 @@ def evaluate_methods(
                                  f"[B={len(samples)}, E>={max(emb) + 1}, N, 2]")
             out[m] = tr
             preds[m].append(tr)
+        sw, sh = (w, h) if score_resolution is None else (int(score_resolution), int(score_resolution))
         for b, s in enumerate(samples):
             sid = _sample_id(s, lo + b)
             ids.append(sid)
             cats = tuple(navitrace.canonical_category(c) for c in (s.get("categories") or ()))
+            mask = np.asarray(s["seg"])
+            if (sw, sh) != (w, h):
+                rows_ = ((np.arange(sh) + 0.5) * h / sh).astype(np.int64)
+                cols_ = ((np.arange(sw) + 0.5) * w / sw).astype(np.int64)
+                mask = mask[rows_][:, cols_]
             for e in emb:
-                gts = ground_truths_px(s, e, w, h)
+                gts = ground_truths_px(s, e, sw, sh)
                 if not gts:
                     skipped += 1
                     continue
                 for m in methods:
-                    sc = navitrace.score_sample(out[m][b, e], gts, s["seg"], e)
+                    pred = out[m][b, e] * [sw / w, sh / h]
+                    sc = navitrace.score_sample(pred, gts, mask, e)
                     rows[m].append(navitrace.ScoredRow(sid, navitrace_name(e), cats, sc))
         bar.update(len(samples))
     bar.close()
@@ -410,6 +430,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-samples", type=int, default=None, help="evaluate at most this many samples")
     p.add_argument("--baselines-only", action="store_true", help="only the straight line and planner reference")
     p.add_argument("--no-grid-gt", action="store_true", help="score against the labeler's traces only")
+    p.add_argument("--score-resolution", type=int, default=None, metavar="S",
+                   help="score in an S x S frame (default: the render resolution; 1024 ~ NaviTrace's image scale)")
     p.add_argument("--closed-loop", action="store_true", help="also execute traces: SR / SPL / STT")
     p.add_argument("--closed-loop-methods", default=",".join(CLOSED_LOOP_DEFAULT),
                    help="comma-separated methods for the closed loop (default: VL-Tracer and CrossTracer)")
@@ -483,7 +505,8 @@ def run(args: argparse.Namespace) -> int:
     methods[PLANNER] = planner_reference
     split = open_split(args.data, args.split)
     result = evaluate_methods(split, methods, batch_size=args.batch_size, grid_gt=not args.no_grid_gt,
-                              max_samples=args.max_samples, progress=not args.no_progress)
+                              max_samples=args.max_samples, score_resolution=args.score_resolution,
+                              progress=not args.no_progress)
     from ctjax.eval import figures
 
     md, js = tables.write_table(result.table, out)
