@@ -383,3 +383,33 @@ def test_dtw_one_point_visits_every_cell():
     # for 1 x M the only warping path visits every cell: the sum of all distances
     b = np.array([(0.0, float(j)) for j in range(4)])
     assert nt.dtw(np.zeros((1, 2)), b) == pytest.approx(0 + 1 + 2 + 3)
+
+
+def test_cli_scores_a_navitrace_prediction_file(tmp_path, capsys):
+    import argparse
+
+    from ctjax.eval import cli
+
+    mask = np.full((40, 48), FREE, np.uint8)
+    mask[:, :10] = WALL
+    gt = [[[24.0, 39.0], [24.0, 5.0]]]
+    _write_parquet(tmp_path / "validation.parquet", [{
+        "sample_id": "s1", "task": "Go.", "embodiments": ["Human", "Legged Robot"],
+        "image": {"bytes": _png(np.zeros((40, 48, 3), np.uint8)), "path": None},
+        "segmentation_mask": {"bytes": _png(mask), "path": None},
+        "ground_truth": {"Human": gt, "Legged Robot": gt, "Wheeled Robot": None, "Bicycle": None},
+        "category": ["Visibility"],
+    }])
+    pred = np.array([[20.0, 39.0], [22.0, 5.0]])
+    nt.write_predictions(tmp_path / "p.tsv", [nt.PredictionRow("s1", "Human", ["Visibility"], prediction=pred),
+                                             nt.PredictionRow("s1", "Legged Robot", ["Visibility"])])
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    args = parser.parse_args(["--navitrace-predictions", str(tmp_path / "p.tsv"), "--navitrace-data",
+                              str(tmp_path / "validation.parquet"), "--out", str(tmp_path / "o"), "--no-progress"])
+    assert cli.run(args) == 0
+    table = json.loads((tmp_path / "o" / "navitrace.json").read_text())
+    want = nt.raw_to_score(reference_raw(pred, gt, mask, 0))
+    assert table["rows"][0]["values"]["Total Score"] == pytest.approx(want)
+    assert table["rows"][0]["invalid"] == 1 and table["rows"][0]["values"]["Legged Robot"] is None
+    assert "invalid predictions: 1" in capsys.readouterr().out
