@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from ctjax.embodiments import EMBODIMENTS, NAVITRACE_NAMES, embodiment_id, navitrace_name
+from ctjax.embodiments import EMBODIMENTS, embodiment_id, navitrace_name
 from ctjax.eval import closed_loop, navitrace, tables
 
 BatchMethod = Callable[[dict], np.ndarray]
