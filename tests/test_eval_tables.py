@@ -238,6 +238,33 @@ def test_load_model_methods_needs_ctjax_predict(tmp_path, monkeypatch):
         cli.load_model_methods(tmp_path / "missing")
 
 
+def test_methods_from_model_maps_the_paper_rows():
+    calls = []
+
+    def fake_predict(model, images, instructions, goal_px=None, embodiments=None):
+        calls.append(goal_px is not None)
+        b, k = len(images), len(embodiments)
+        base = np.arange(b, dtype=float)[:, None, None, None] + np.zeros((b, k, 8, 2))
+        emb = np.array([["human", "legged", "wheeled", "bicycle"].index(e) for e in embodiments], float)
+        trace = base + emb[None, :, None, None] * 10 + (100.0 if goal_px is not None else 0.0)
+        return {"trace_px": trace, "t_init_px": base[:, 0] - 1.0}
+
+    class Model:
+        proposer = "vl_tracer"
+
+    ds = [fake_sample(i, np.random.default_rng(7)) for i in range(3)]
+    methods = cli.methods_from_model(Model(), predict_fn=fake_predict)
+    assert list(methods) == list(tables.PAPER_METHODS[1:4])
+    batch = cli.collate(ds)
+    vl, ct, goal = (methods[m](batch) for m in tables.PAPER_METHODS[1:4])  # paper order
+    assert calls == [False, True]  # VL-Tracer and CrossTracer share one call per batch
+    np.testing.assert_array_equal(ct[2, 3], np.full((8, 2), 2 + 30))  # sample 2, bicycle
+    np.testing.assert_array_equal(vl[1], np.full((4, 8, 2), 1 - 1.0))  # one trace for every embodiment
+    np.testing.assert_array_equal(goal[0, 1], np.full((8, 2), 110.0))
+    Model.proposer = "straight"
+    assert list(cli.methods_from_model(Model(), predict_fn=fake_predict)) == [tables.PAPER_METHODS[3]]
+
+
 def test_disk_split_reads_the_documented_layout(tmp_path):
     rng = np.random.default_rng(3)
     samples = [fake_sample(i, rng) for i in range(3)]

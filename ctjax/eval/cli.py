@@ -101,14 +101,58 @@ def planner_reference(batch: Mapping) -> np.ndarray:
 BUILTIN_METHODS: dict[str, BatchMethod] = {STRAIGHT: straight_line, PLANNER: planner_reference}
 
 
+VL_TRACER, CROSSTRACER, CROSSTRACER_GOAL = tables.PAPER_METHODS[1:4]
+
+
+def methods_from_model(model, *, predict_fn: Callable | None = None) -> dict[str, BatchMethod]:
+    """The paper's three model rows from one loaded CrossTracer model (``ctjax.inference``):
+
+    * "CrossTracer": instruction only, CE-Adapter's traces ``trace_px`` for the four embodiments;
+    * "VL-Tracer (CrossTracer w/o CE-Adapter)": the same call's ``t_init_px``, one trace for all embodiments;
+    * "CrossTracer w/ goal pose": instruction and goal pixel.
+
+    ``predict_fn(model, images, instructions, goal_px=None, embodiments=None) -> {"trace_px" [B,K,N,2],
+    "t_init_px" [B,N,2]}`` defaults to ``ctjax.inference.predict``. A model with the straight-line proposer
+    (no VL-Tracer) needs a goal, so it gives the goal-pose row only.
+    """
+    if predict_fn is None:
+        from ctjax.inference import predict as predict_fn
+    names = list(EMBODIMENTS)
+    cache: dict[tuple[int, bool], dict] = {}
+
+    def call(batch, with_goal: bool) -> dict:
+        key = (id(batch), with_goal)
+        if key not in cache:
+            cache.clear()
+            goals = [np.asarray(g, np.float64) for g in batch["goal_px"]] if with_goal else None
+            cache[key] = predict_fn(model, [np.asarray(im) for im in batch["rgb"]], list(batch["instruction"]),
+                                    goal_px=goals, embodiments=names)
+        return cache[key]
+
+    def crosstracer(batch):
+        return np.asarray(call(batch, False)["trace_px"])
+
+    def vl_tracer(batch):
+        t = np.asarray(call(batch, False)["t_init_px"])
+        return np.repeat(t[:, None], len(names), axis=1)
+
+    def with_goal(batch):
+        return np.asarray(call(batch, True)["trace_px"])
+
+    if getattr(model, "proposer", None) == "straight":
+        return {CROSSTRACER_GOAL: with_goal}
+    return {VL_TRACER: vl_tracer, CROSSTRACER: crosstracer, CROSSTRACER_GOAL: with_goal}
+
+
 def load_model_methods(run_dir: str | os.PathLike) -> dict[str, BatchMethod]:
     """The trained methods of a run: VL-Tracer (CrossTracer w/o CE-Adapter), CrossTracer and CrossTracer
     with goal pose.
 
-    Contract (to be provided by ``ctjax.predict``): ``ctjax.predict.eval_methods(run_dir)`` returns
-    ``{method name: callable(batch) -> pixel traces [B, E, N, 2]}`` with the names of
-    ``tables.PAPER_METHODS``, each callable taking the batch described in this module's docstring. This
-    function imports ``ctjax.predict`` lazily and raises ``ImportError`` when it or the hook is missing.
+    Contract with ``ctjax.predict`` (imported lazily), first match wins:
+    ``ctjax.predict.eval_methods(run_dir)`` returning ``{method name: callable(batch) -> pixel traces
+    [B, E, N, 2]}`` (names of ``tables.PAPER_METHODS``, batch as in this module's docstring), or
+    ``ctjax.predict.load_model(run_dir)`` returning a model for ``methods_from_model``. Raises
+    ``ImportError`` when ``ctjax.predict`` or both hooks are missing.
     """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -121,12 +165,16 @@ def load_model_methods(run_dir: str | os.PathLike) -> dict[str, BatchMethod]:
             "CrossTracer w/ goal pose) cannot be loaded; run with --baselines-only for the built-in methods"
         ) from e
     hook = getattr(predict, "eval_methods", None)
-    if hook is None:
+    loader = getattr(predict, "load_model", None)
+    if hook is not None:
+        methods = dict(hook(run_dir))
+    elif loader is not None:
+        methods = methods_from_model(loader(run_dir))
+    else:
         raise ImportError(
-            "load_model_methods: ctjax.predict has no eval_methods(run_dir) -> {name: callable(batch) -> "
-            "pixel traces [B, E, N, 2]}; see ctjax/eval/cli.py"
+            "load_model_methods: ctjax.predict has neither eval_methods(run_dir) -> {name: callable(batch) -> "
+            "pixel traces [B, E, N, 2]} nor load_model(run_dir) -> model; see ctjax/eval/cli.py"
         )
-    methods = dict(hook(run_dir))
     for name, fn in methods.items():
         if not callable(fn):
             raise TypeError(f"ctjax.predict.eval_methods: method {name!r} is not callable")
