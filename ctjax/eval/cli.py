@@ -118,16 +118,14 @@ def methods_from_model(model, *, predict_fn: Callable | None = None) -> dict[str
     if predict_fn is None:
         from ctjax.inference import predict as predict_fn
     names = list(EMBODIMENTS)
-    cache: dict[tuple[int, bool], dict] = {}
+    cache: list = [None, None, None]  # (batch, with_goal, result); holding the batch keeps its identity
 
     def call(batch, with_goal: bool) -> dict:
-        key = (id(batch), with_goal)
-        if key not in cache:
-            cache.clear()
+        if cache[0] is not batch or cache[1] != with_goal:
             goals = [np.asarray(g, np.float64) for g in batch["goal_px"]] if with_goal else None
-            cache[key] = predict_fn(model, [np.asarray(im) for im in batch["rgb"]], list(batch["instruction"]),
-                                    goal_px=goals, embodiments=names)
-        return cache[key]
+            cache[:] = [batch, with_goal, predict_fn(model, [np.asarray(im) for im in batch["rgb"]],
+                                                     list(batch["instruction"]), goal_px=goals, embodiments=names)]
+        return cache[2]
 
     def crosstracer(batch):
         return np.asarray(call(batch, False)["trace_px"])
