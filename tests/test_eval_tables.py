@@ -224,6 +224,30 @@ def test_grid_ground_truth_on_cost_maps_uses_the_labelers_planner():
     assert np.interp(22.0, px[0, ::-1, 1], px[0, ::-1, 0]) >= 39.0  # through the gap
 
 
+def test_embodiment_spread_separates_pairs_by_cost_map_difference():
+    rng = np.random.default_rng(8)
+    ds = []
+    for i in range(2):
+        s = fake_sample(i, rng)
+        cm = np.zeros((4, 16, 16), np.float32)
+        cm[3, :8] = 1.5  # only the bicycle's cost map differs
+        s["cost_maps"] = cm
+        ds.append(s)
+
+    def aware(batch):  # moves the bicycle's trace by 3 px right, 4 px down
+        t = cli.straight_line(batch)
+        t[:, 3] += [3.0, 4.0]
+        return t
+
+    res = cli.evaluate_methods(ds, {"aware": aware, "blind": cli.straight_line}, grid_gt=False, progress=False)
+    assert res.cost_differs.shape == (2, 4, 4) and res.cost_differs[0, 0, 3] and not res.cost_differs[0, 0, 1]
+    a = cli.embodiment_spread(res.predictions["aware"], res.cost_differs)
+    b = cli.embodiment_spread(res.predictions["blind"], res.cost_differs)
+    assert (a["pairs_differing"], a["pairs_equal"]) == (2 * 3, 2 * 3)
+    assert a["differing_cost"] == pytest.approx(5.0) and a["equal_cost"] == 0.0
+    assert b["differing_cost"] == 0.0
+
+
 def test_method_with_wrong_shape_is_named():
     ds = [fake_sample(0, np.random.default_rng(2))]
     with pytest.raises(ValueError, match="method 'bad'"):

@@ -292,6 +292,7 @@ class BenchmarkResult:
     predictions: dict[str, np.ndarray]  # per method [S, E, N, 2] pixels at the scoring resolution
     sample_ids: list[str]
     skipped: int  # (sample, embodiment) pairs without any ground truth
+    cost_differs: np.ndarray | None = None  # [S, E, E] bool: cost maps of embodiments i, j differ (if known)
 
 
 def _sample_id(sample: Mapping, i: int) -> str:
@@ -328,6 +329,7 @@ def evaluate_methods(
     rows: dict[str, list[navitrace.ScoredRow]] = {m: [] for m in methods}
     preds: dict[str, list[np.ndarray]] = {m: [] for m in methods}
     ids: list[str] = []
+    differs: list[np.ndarray | None] = []
     skipped = 0
     bar = tqdm(total=n, desc="benchmark", unit="sample", disable=not progress)
     for lo in range(0, n, batch_size):
@@ -356,6 +358,7 @@ def evaluate_methods(
         for b, s in enumerate(samples):
             sid = _sample_id(s, lo + b)
             ids.append(sid)
+            differs.append(_cost_differs(s.get("cost_maps")))
             cats = tuple(navitrace.canonical_category(c) for c in (s.get("categories") or ()))
             mask = np.asarray(s["seg"])
             if (sw, sh) != (w, h):
@@ -374,7 +377,33 @@ def evaluate_methods(
         bar.update(len(samples))
     bar.close()
     table = tables.build_table(rows)
-    return BenchmarkResult(rows, table, {m: np.concatenate(v) for m, v in preds.items()}, ids, skipped)
+    cost_differs = np.stack(differs) if differs and all(d is not None for d in differs) else None
+    return BenchmarkResult(rows, table, {m: np.concatenate(v) for m, v in preds.items()}, ids, skipped, cost_differs)
+
+
+def _cost_differs(cost_maps, tol: float = 1e-6) -> np.ndarray | None:
+    if cost_maps is None:
+        return None
+    c = np.asarray(cost_maps, dtype=np.float64)
+    return np.abs(c[:, None] - c[None, :]).reshape(len(c), len(c), -1).max(-1) > tol
+
+
+def embodiment_spread(traces_px: np.ndarray, cost_differs: np.ndarray) -> dict:
+    """How much a method's traces differ between embodiments, split by whether the pair's cost maps differ.
+
+    traces_px ``[S, E, N, 2]``, cost_differs ``[S, E, E]`` bool. Returns the mean waypoint distance (pixels)
+    over embodiment pairs ``i < j`` whose cost maps differ (``"differing_cost"``) and whose cost maps are equal
+    (``"equal_cost"``), with the pair counts. An embodiment-aware method shows ``differing_cost > 0`` while an
+    embodiment-blind one (straight line, VL-Tracer) shows 0 everywhere.
+    """
+    t = np.asarray(traces_px, dtype=np.float64)
+    d = np.linalg.norm(t[:, :, None] - t[:, None, :], axis=-1).mean(-1)  # [S, E, E]
+    e = t.shape[1]
+    iu = np.triu_indices(e, 1)
+    dist, diff = d[:, iu[0], iu[1]].ravel(), np.asarray(cost_differs)[:, iu[0], iu[1]].ravel()
+    mean = lambda v: float(v.mean()) if v.size else math.nan  # noqa: E731
+    return {"differing_cost": mean(dist[diff]), "equal_cost": mean(dist[~diff]),
+            "pairs_differing": int(diff.sum()), "pairs_equal": int((~diff).sum())}
 
 
 # ---------------------------------------------------------------- dataset access
@@ -520,7 +549,15 @@ def _rerun_samples(split, result: BenchmarkResult, k: int) -> list[dict]:
     for i in range(min(k, len(result.sample_ids))):
         s = split[i]
         h, w = np.asarray(s["seg"]).shape[:2]
-        rec = {"image": np.asarray(s["rgb"]), "seg": s["seg"], "cost_maps": s.get("cost_maps"),
+        cost = s.get("cost_maps")
+        if cost is None and s.get("seg64") is not None:
+            try:
+                from data_pipeline.costmap import cost_maps as _cost_maps
+            except ImportError:
+                pass
+            else:
+                cost = _cost_maps(np.asarray(s["seg64"]))
+        rec = {"image": np.asarray(s["rgb"]), "seg": s["seg"], "cost_maps": cost,
                "predicted": {m: p[i] for m, p in result.predictions.items() if m != PLANNER},
                "sample_id": result.sample_ids[i]}
         if s.get("t_init") is not None:
@@ -555,6 +592,9 @@ def run(args: argparse.Namespace) -> int:
                               progress=not args.no_progress)
     from ctjax.eval import figures
 
+    if result.cost_differs is not None:
+        result.table["embodiment_spread"] = {m: embodiment_spread(p, result.cost_differs)
+                                             for m, p in result.predictions.items()}
     md, js = tables.write_table(result.table, out)
     figures.bar_chart(result.table, out / "bars_embodiments.png", columns=tables.COLUMNS[:5],
                       title="NaviTrace score: total and per embodiment")
@@ -567,6 +607,9 @@ def run(args: argparse.Namespace) -> int:
                                         title=f"{m}: {first.get('instruction', '')}"[:80])
     print(tables.to_markdown(result.table))
     print(f"{len(result.sample_ids)} samples, {result.skipped} (sample, embodiment) pairs without ground truth skipped")
+    for m, sp in result.table.get("embodiment_spread", {}).items():
+        print(f"{m}: traces differ by {sp['differing_cost']:.2f} px between embodiments whose cost maps differ "
+              f"({sp['pairs_differing']} pairs), {sp['equal_cost']:.2f} px where they are equal ({sp['pairs_equal']})")
     if args.rerun > 0:
         figures.write_rerun(out / "eval.rrd", _rerun_samples(split, result, args.rerun))
     if args.closed_loop:
