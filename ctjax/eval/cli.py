@@ -10,8 +10,9 @@ maps a batch (a dict, below) to pixel traces ``[B, E, N, 2]`` at the resolution 
 (``[x, y] = [col, row]``, centres at half-integers). Batch keys: ``rgb u8[B,R,R,3]``, ``rgb64``,
 ``instruction list[str]``, ``goal_px f32[B,2]``, ``start_px f32[B,2]`` (pixels at R), ``seg u8[B,R,R]``,
 ``categories list[list[str]]``, the ground truths ``ref_traces f32[B,E,N,2]`` and ``grid_traces
-f32[B,E,N,2]`` (normalised [-1,1], NaN where absent), and whatever else the samples carry (``seg64``,
-``cost_maps``, ``t_init``, ``label_status``, camera fields).
+f32[B,E,N,2]`` (normalised [-1,1], NaN where absent), ``cost_maps f32[B,E,64,64]`` (the labeler's, or
+``data_pipeline.costmap.cost_maps(seg64)`` for unlabeled samples) and whatever else the samples carry
+(``seg64``, ``t_init``, ``label_status``, camera fields).
 
 Ground truths scored against (the issue's "labeler, and an optimal grid planner as a second GT"), in this
 order: the labeler's trace (``ref_traces[e]`` unless ``label_status[e] == 1``, "no path") and the optimal
@@ -323,6 +324,10 @@ def evaluate_methods(
     from tqdm import tqdm
 
     emb = [embodiment_id(e) for e in embodiments]
+    try:
+        from data_pipeline.costmap import cost_maps as _labeler_cost_maps
+    except ImportError:
+        _labeler_cost_maps = None
     n = len(dataset_split) if max_samples is None else min(len(dataset_split), max_samples)
     if n == 0:
         raise ValueError("dataset_split: no samples to evaluate")
@@ -338,6 +343,8 @@ def evaluate_methods(
             for key in ("seg", "start_px", "goal_px"):
                 if key not in s:
                     raise KeyError(f"sample {s.get('index', '?')}: missing field {key!r}; see docs/architecture.md")
+            if s.get("cost_maps") is None and s.get("seg64") is not None and _labeler_cost_maps is not None:
+                s["cost_maps"] = _labeler_cost_maps(np.asarray(s["seg64"]))  # unlabeled: the labeler's C_e
             if grid_gt and s.get("grid_traces") is None:
                 s["grid_traces"] = grid_reference_traces(s, embodiments=emb)
             if s.get("grid_traces") is None:
@@ -393,7 +400,7 @@ def embodiment_spread(traces_px: np.ndarray, cost_differs: np.ndarray) -> dict:
 
     traces_px ``[S, E, N, 2]``, cost_differs ``[S, E, E]`` bool. Returns the mean waypoint distance (pixels)
     over embodiment pairs ``i < j`` whose cost maps differ (``"differing_cost"``) and whose cost maps are equal
-    (``"equal_cost"``), with the pair counts. An embodiment-aware method shows ``differing_cost > 0`` while an
+    (``"equal_cost"``), with the pair counts (pairs with a NaN trace left out). An embodiment-aware method shows ``differing_cost > 0`` while an
     embodiment-blind one (straight line, VL-Tracer) shows 0 everywhere.
     """
     t = np.asarray(traces_px, dtype=np.float64)
@@ -401,6 +408,8 @@ def embodiment_spread(traces_px: np.ndarray, cost_differs: np.ndarray) -> dict:
     e = t.shape[1]
     iu = np.triu_indices(e, 1)
     dist, diff = d[:, iu[0], iu[1]].ravel(), np.asarray(cost_differs)[:, iu[0], iu[1]].ravel()
+    ok = np.isfinite(dist)  # pairs with a missing trace (NaN) are left out
+    dist, diff = dist[ok], diff[ok]
     mean = lambda v: float(v.mean()) if v.size else math.nan  # noqa: E731
     return {"differing_cost": mean(dist[diff]), "equal_cost": mean(dist[~diff]),
             "pairs_differing": int(diff.sum()), "pairs_equal": int((~diff).sum())}
