@@ -1,1 +1,15 @@
-"""Evaluation: NaviTrace-compatible scoring, benchmark tables, closed-loop SR/SPL/STT, figures."""
+"""Evaluation: NaviTrace-compatible scoring, benchmark tables, closed-loop SR/SPL/STT, figures.
+
+* ``ctjax.eval.navitrace``: the official NaviTrace scorer reproduced (``score_sample``, ``raw_score``,
+  ``score_components``), ``summarize`` over (sample, embodiment) rows, the NaviTrace parquet loader
+  (``load_navitrace``) and the official prediction TSV (``read_predictions``, ``write_predictions``,
+  ``score_predictions``).
+* ``ctjax.eval.tables``: the paper's table layout (Total, four embodiments, seven categories) as Markdown
+  and JSON; the closed-loop table.
+* ``ctjax.eval.closed_loop``: lifting pixel traces to the ground, a per-embodiment unicycle controller,
+  the optimal-planner reference and the paper's SR, SPL and STT.
+* ``ctjax.eval.figures``: bar charts and the four-embodiment figure (OpenCV), ``write_rerun``.
+* ``ctjax.eval.cli``: ``ctjax eval`` and the benchmark seam ``evaluate_methods(split, methods)``.
+
+Submodules are imported on use, so importing ``ctjax.eval`` stays cheap.
+"""
