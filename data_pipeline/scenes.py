@@ -281,7 +281,8 @@ def template_xml(cfg: SceneConfig = SceneConfig()) -> str:
              "<geom name='ground' type='plane' size='0 0 1'/>", "<body name='props'><freejoint/>"]
     for i, t in enumerate(cfg.slot_types()[1:], start=1):
         size = {BOX: "0.1 0.1 0.1", CYLINDER: "0.1 0.1", CAPSULE: "0.1 0.1", SPHERE: "0.1"}[t]
-        parts.append(f"<geom name='g{i}' type='{TYPE_NAMES[t]}' size='{size}' pos='0 0 -10'/>")
+        # a non-trivial placeholder pose, so no "same frame as body" shortcut applies to any slot
+        parts.append(f"<geom name='g{i}' type='{TYPE_NAMES[t]}' size='{size}' pos='0 0 -10' quat='0.9 0.1 0.2 0.3'/>")
     parts += ["</body>", "</worldbody>", "</mujoco>"]
     return "\n".join(parts)
 
@@ -343,7 +344,7 @@ class _Builder:
         self.types = cfg.slot_types()
         g = cfg.num_geoms
         self.pos = np.zeros((g, 3))
-        self.pos[:, 2] = -10.0
+        self.pos[1:, 2] = -10.0  # unused slots parked below the ground (and invisible); the plane at z = 0
         self.quat = np.tile([1.0, 0, 0, 0], (g, 1))
         self.size = np.full((g, 3), 0.1)
         self.size[0] = (0, 0, 1)

@@ -1,0 +1,145 @@
+"""Ray caster against MuJoCo's own C ray casting (mj_multiRay) and kinematics, on the CPU."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from data_pipeline import render as RD
+from data_pipeline import scenes as S
+
+CFG = S.SceneConfig()
+RES = 32
+
+
+def _scenes():
+    return [S.sample_scene(7, i, CFG, layout=S.LAYOUTS[i % 4]) for i in range(8)]
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    sc = _scenes()
+    return sc, RD.render(S.stack(sc), RES, CFG, chunk=8)
+
+
+def _ground_lookup(scene, x, y):
+    T = scene.ground.shape[0]
+    j = np.clip(np.floor((x - scene.ground_origin[0]) / scene.ground_cell), 0, T - 1).astype(int)
+    i = np.clip(np.floor((y - scene.ground_origin[1]) / scene.ground_cell), 0, T - 1).astype(int)
+    return scene.ground[i, j]
+
+
+def _mujoco_oracle(scene, res):
+    """Labels and z-depth per pixel from MuJoCo: its camera (`ego` of scene_xml) and mj_multiRay."""
+    m = mujoco.MjModel.from_xml_string(S.scene_xml(scene, CFG))
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    cam = m.camera("ego").id
+    pos, xmat = d.cam_xpos[cam].copy(), d.cam_xmat[cam].reshape(3, 3).copy()
+    th = math.tan(math.radians(m.cam_fovy[cam]) / 2)
+    c = (np.arange(res) + 0.5) / res * 2 - 1  # pixel centres in NDC
+    xx, yy = np.meshgrid(c, -c)  # MuJoCo camera: x right, y up, looks along -z
+    d_cam = np.stack([xx.ravel() * th, yy.ravel() * th, -np.ones(res * res)], 1)
+    d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
+    vec = d_cam @ xmat.T
+    gid = np.zeros(res * res, np.int32)
+    dist = np.zeros(res * res)
+    mujoco.mj_multiRay(m, d, pos, vec.ravel(), None, 1, -1, gid, dist, None, res * res, 1e9)
+    slot = np.array([int(m.geom(g).name[1:]) if g >= 0 else -1 for g in gid])
+    hit = gid >= 0
+    pts = pos + dist[:, None] * vec
+    label = np.where(hit, np.where(slot == 0, _ground_lookup(scene, pts[:, 0], pts[:, 1]),
+                                   scene.geom_label[np.maximum(slot, 0)]), S.SKY)
+    zdepth = np.where(hit, dist * -d_cam[:, 2], 0.0)
+    inst = np.where(hit, scene.geom_inst[np.maximum(slot, 0)], 0)
+    return label.reshape(res, res), zdepth.reshape(res, res), inst.reshape(res, res)
+
+
+def test_labels_and_depth_match_mujoco_mj_ray(rendered):
+    sc, out = rendered
+    agree, total, depth_err = 0, 0, []
+    for k, scene in enumerate(sc):
+        lab, z, inst = _mujoco_oracle(scene, RES)
+        agree += int(np.sum(lab == out["seg"][k]))
+        total += lab.size
+        same = (lab == out["seg"][k]) & (z > 0)
+        depth_err.append(np.abs(z[same] - out["depth"][k][same]))
+        assert np.all((out["depth"][k] > 0) == (z > 0)) or np.mean((out["depth"][k] > 0) == (z > 0)) > 0.995
+        assert np.mean(inst == out["instance"][k]) > 0.99
+    assert agree / total >= 0.995, f"label agreement {agree / total:.4f}"
+    err = np.concatenate(depth_err)
+    assert np.quantile(err, 0.995) < 1e-3, f"depth error q99.5 = {np.quantile(err, 0.995)}"
+
+
+def test_mjx_kinematics_matches_mujoco_c_and_jax_fallback():
+    import jax.numpy as jnp
+
+    scene = _scenes()[2]
+    m = mujoco.MjModel.from_xml_string(S.template_xml(CFG))
+    m.geom_pos[1:] = scene.geom_pos[1:]
+    m.geom_quat[1:] = scene.geom_quat[1:]
+    m.geom_sameframe[:] = 0  # C kinematics would otherwise skip geom_quat of compile-time-aligned geoms
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    import jax
+
+    RD._mjx_template(CFG)  # put_model outside the trace
+    xpos, xmat = jax.jit(lambda p, q: RD.geometry_mjx(CFG, p, q))(scene.geom_pos, scene.geom_quat)
+    np.testing.assert_allclose(np.asarray(xpos)[1:], d.geom_xpos[1:], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(xmat)[1:], d.geom_xmat[1:].reshape(-1, 3, 3), atol=1e-5)
+    xp2, xm2 = RD.geometry_jax(CFG, jnp.asarray(scene.geom_pos), jnp.asarray(scene.geom_quat))
+    np.testing.assert_allclose(np.asarray(xm2)[1:], d.geom_xmat[1:].reshape(-1, 3, 3), atol=1e-5)
+
+
+def test_scan_and_dense_nearest_hit_agree_and_paths_agree(rendered):
+    sc, out = rendered
+    batch = S.stack(sc[:4])
+    dense = RD.render(batch, RES, CFG, chunk=4, hit_impl="dense", use_mjx=False)
+    for k in ("seg", "instance", "rgb"):
+        np.testing.assert_array_equal(dense[k], out[k][:4])
+    np.testing.assert_allclose(dense["depth"], out["depth"][:4], atol=1e-5)
+
+
+def test_sphere_depth_closed_form():
+    """A lone sphere straight ahead: per-pixel silhouette and z-depth from the closed-form ray-sphere hit."""
+    scene = S.sample_scene(0, 0, CFG, layout="park")
+    scene.geom_visible[1:] = False
+    g = CFG.slot_types().index(S.SPHERE)
+    scene.geom_visible[g] = True
+    scene.geom_inst[g] = 99
+    scene.cam_pitch, scene.cam_height = 0.0, 1.0
+    dist, r = 6.0, 0.8
+    scene.geom_pos[g] = (0.3, dist, 1.2)
+    scene.geom_size[g] = (r, 0, 0)
+    res = RES
+    out = RD.render(S.stack([scene]), res, CFG, chunk=8)  # same compiled function as the fixture
+    f = 0.5 * res / math.tan(0.5 * scene.cam_fovy)
+    u = (np.arange(res) + 0.5 - res / 2) / f
+    uu, vv = np.meshgrid(u, u)
+    dirs = np.stack([uu, np.ones_like(uu), -vv], -1)  # world: x right, y forward, z up (pitch 0)
+    dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+    centre = np.array([0.3, dist, 0.2])  # relative to the camera at height 1
+    b = dirs @ centre
+    disc = b * b - (centre @ centre - r * r)
+    expect = disc > 0
+    t = b - np.sqrt(np.maximum(disc, 0))
+    mine = out["instance"][0] == scene.geom_inst[g]
+    assert expect.sum() > 10
+    assert np.mean(mine == expect) > 0.995
+    both = mine & expect
+    np.testing.assert_allclose(out["depth"][0][both], (t * dirs[..., 1])[both], atol=1e-4)
+
+
+def test_render_rejects_bad_input():
+    sc = _scenes()[:1]
+    with pytest.raises(ValueError, match="resolution"):
+        RD.render_batch_fn(CFG, 0, 1)
+    with pytest.raises(ValueError, match="block"):
+        RD.render(S.stack(sc), RES, CFG, chunk=2, block=3)
+    with pytest.raises(ValueError, match="hit_impl"):
+        RD.render_batch_fn(CFG, 8, 1, hit_impl="bvh")
+    with pytest.raises(ValueError, match="geom slots"):
+        RD.render(S.stack(sc), RES, S.SceneConfig(n_box=3))
