@@ -250,7 +250,8 @@ def test_full_scorer_matches_kdtree_reference_on_random_cases():
 # ---------------------------------------------------------------- inputs, NaN handling, tables
 
 
-@pytest.mark.parametrize("bad", [None, "", "[]", "not a trace", "[[1, 2, 3]]", [[np.nan, 1.0], [2, 3]], []])
+@pytest.mark.parametrize("bad", [None, "", "[]", "not a trace", "[[1, 2, 3]]", [[np.nan, 1.0], [2, 3]], [],
+                                 [[0, 0], [1e12, 5]]])
 def test_invalid_predictions_are_nan(bad):
     mask = np.full((16, 16), FREE)
     assert math.isnan(nt.score_sample(bad, [[[1, 1], [9, 9]]], mask, "human"))

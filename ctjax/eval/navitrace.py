@@ -48,6 +48,7 @@ PENALTY_SCALE = 0.8
 DISTANCE_THRESHOLD = 35.0
 MAX_RAW = 3234.75
 NUM_LABELS = 65
+MAX_SEGMENT_PIXELS = 10_000_000  # longer prediction segments make the row invalid (see semantic_penalty)
 PENALTY_TABLE_PATH = Path(__file__).with_name("navitrace_category_penalty.tsv")
 
 #: Embodiment columns in the paper's table order.
@@ -185,6 +186,8 @@ def semantic_penalty(prediction_px: np.ndarray, penalty_HxW: np.ndarray) -> floa
     h, w = penalty_HxW.shape
     if not np.isfinite(prediction_px).all():  # a zero-length trace resampled by 0/0 (the original crashes)
         return math.nan
+    if np.abs(np.diff(np.asarray(prediction_px, dtype=np.float64), axis=0)).max(initial=0.0) > MAX_SEGMENT_PIXELS:
+        return math.nan  # the original would rasterise billions of pixels and run out of memory
     values = []
     for p1, p2 in zip(prediction_px[:-1], prediction_px[1:]):
         x1, y1 = int(round(p1[0])), int(round(p1[1]))
