@@ -21,6 +21,12 @@ behaviour for behaviour, its quirks included, so that a score computed here equa
 Distances to the GT pixels come from OpenCV's exact Euclidean distance transform
 (``cv2.DIST_L2`` with ``cv2.DIST_MASK_PRECISE``, Felzenszwalb's algorithm), equal to the official KD-tree
 query; the strict ``> 35`` test is done on the (integer) squared distance so it is exact.
+
+Where the original crashes, this module answers instead (documented deviations): a GT trace with no pixel
+inside the image raises ``ValueError`` (the original's KD-tree of no points fails); a prediction that is
+empty, unparseable, not a list of pairs or non-finite is NaN (invalid); a multi-point prediction of zero
+length (resampled by 0/0) and one with a segment longer than ``MAX_SEGMENT_PIXELS`` are NaN. DTW's local
+costs are ``sqrt(dx*dx + dy*dy)``, which can differ from ``np.linalg.norm`` in the last bit.
 """
 
 from __future__ import annotations
