@@ -114,7 +114,30 @@ def text_len(model) -> int:
     return model.cfg.tracer.max_text_len
 
 
-def infer_core(model, images, input_ids, text_mask, goal_xy, has_text, has_pose, embodiments) -> dict:
+def adapter_rows(model, images, t_init, embodiments, *, gather_free: bool = False) -> dict:
+    """CE-Adapter over rows (one embodiment id per row) -> trace/delta [B,N,2], cost_map [B,S,S], alpha [B].
+
+    ``gather_free`` selects the robot embedding by a one-hot product instead of an indexed gather (the
+    same numbers: one term is 1 * z_e, the rest exact zeros), for converters whose gather lowering
+    mishandles a dynamic batch (jax2onnx)."""
+    params, cfg = model.adapter_params, model.cfg
+    embodiments = jnp.asarray(embodiments).astype(jnp.int32)
+    if not gather_free:
+        fn = lambda im, t, e: adapter.apply_one(params, cfg, im, t, e)  # noqa: E731
+        return jax.vmap(fn)(images, t_init, embodiments)
+    table = params["robot_emb"]
+    idx = jnp.zeros_like(embodiments) if cfg.adapter.embodiment_agnostic else embodiments
+    onehot_BxE = (idx[:, None] == jnp.arange(table.shape[0])[None, :]).astype(table.dtype)
+    z_BxD = jnp.einsum("be,ed->bd", onehot_BxE, table)
+
+    def fn(im, t, z_D):
+        return adapter.apply_one({**params, "robot_emb": z_D[None]}, cfg, im, t, 0)
+
+    return jax.vmap(fn)(images, t_init, z_BxD)
+
+
+def infer_core(model, images, input_ids, text_mask, goal_xy, has_text, has_pose, embodiments, *,
+               gather_free: bool = False) -> dict:
     """Full CrossTracer on arrays (traceable; no host work). See the module docstring for the form."""
     from ctjax import tracer  # imported here so a straight-line model never needs the tracer's deps
 
@@ -130,12 +153,11 @@ def infer_core(model, images, input_ids, text_mask, goal_xy, has_text, has_pose,
     t_init = jnp.clip(t_init, -1.0, 1.0)
     if not cfg.use_adapter:  # ablation "without CE-Adapter": the proposer's trace is the output
         return {"trace": t_init, "t_init": t_init}
-    embodiments = jnp.asarray(embodiments).astype(jnp.int32)
-    fn = lambda im, t, e: adapter.apply_one(model.adapter_params, cfg, im, t, e)["trace"]  # noqa: E731
-    return {"trace": jax.vmap(fn)(images, t_init, embodiments), "t_init": t_init}
+    out = adapter_rows(model, images, t_init, embodiments, gather_free=gather_free)
+    return {"trace": out["trace"], "t_init": t_init}
 
 
-def make_infer_fn(model, *, jit: bool = True) -> Callable[..., dict]:
+def make_infer_fn(model, *, jit: bool = True, gather_free: bool = False) -> Callable[..., dict]:
     """A pure function ``(images, input_ids, text_mask, goal_xy, has_text, has_pose, embodiments) ->
     {"trace", "t_init"}`` with the model's weights closed over (jitted unless ``jit=False``).
 
@@ -144,7 +166,7 @@ def make_infer_fn(model, *, jit: bool = True) -> Callable[..., dict]:
     def infer(images, input_ids, text_mask, goal_xy, has_text, has_pose, embodiments):
         args = [jnp.asarray(a) for a in (images, input_ids, text_mask, goal_xy, has_text, has_pose, embodiments)]
         check_inputs(model, *args)
-        return infer_core(model, *args)
+        return infer_core(model, *args, gather_free=gather_free)
 
     if not jit:
         return infer

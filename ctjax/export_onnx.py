@@ -1,0 +1,95 @@
+"""ONNX conversion through jax2onnx, run as its own process (jax2onnx imports Flax; ctjax never does):
+
+    python -m ctjax.export_onnx MODEL_DIR --out DIR [--adapter-only]
+
+Writes ``DIR/ce_adapter.onnx``: the CE-Adapter inference (inputs ``images`` f32 [B, S, S, 3] in [0, 1],
+``t_init`` f32 [B, N, 2], ``embodiments`` i32 [B]; outputs ``trace`` [B, N, 2], ``cost_map`` [B, S, S],
+``alpha`` [B]), and, unless ``--adapter-only``, ``DIR/crosstracer.onnx``: the full inference function of
+``ctjax.inference`` (inputs as there, outputs ``trace``, ``t_init``), when jax2onnx can convert it.
+``DIR/onnx_export.json`` reports the files and, per model, any conversion error. B is dynamic.
+
+Importing this module imports nothing heavy; jax2onnx is imported inside ``main``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import traceback
+from pathlib import Path
+
+ADAPTER_INPUTS = ("images", "t_init", "embodiments")
+ADAPTER_OUTPUTS = ("trace", "cost_map", "alpha")
+
+
+def adapter_fn(model):
+    """(images, t_init, embodiments) -> (trace, cost_map, alpha), weights closed over."""
+    from ctjax import inference
+
+    def fn(images, t_init, embodiments):
+        out = inference.adapter_rows(model, images, t_init, embodiments, gather_free=True)
+        return out["trace"], out["cost_map"], out["alpha"]
+
+    return fn
+
+
+def full_fn(model):
+    from ctjax import inference
+
+    infer = inference.make_infer_fn(model, jit=False, gather_free=True)
+
+    def fn(images, input_ids, text_mask, goal_xy, has_text, has_pose, embodiments):
+        out = infer(images, input_ids, text_mask, goal_xy, has_text, has_pose, embodiments)
+        return out["trace"], out["t_init"]
+
+    return fn
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m ctjax.export_onnx", description=__doc__.splitlines()[0])
+    ap.add_argument("model_dir")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--adapter-only", action="store_true")
+    ap.add_argument("--opset", type=int, default=23, help="ONNX opset (jax2onnx emits opset >= 18 forms)")
+    args = ap.parse_args(argv)
+    try:
+        from jax2onnx import to_onnx
+    except ImportError as e:
+        print(f"export_onnx: jax2onnx is not installed ({e}); pip install 'ctjax[onnx]'", file=sys.stderr)
+        return 3
+    import jax
+    import jax.numpy as jnp
+
+    from ctjax import export, inference
+
+    model = export.load_model(args.model_dir)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    s, n, lt = model.cfg.data.image_size, model.cfg.data.num_waypoints, inference.text_len(model)
+    (b,) = jax.export.symbolic_shape("B")
+    report: dict = {"ce_adapter": None, "crosstracer": None, "errors": {}, "opset": args.opset,
+                    "embodiments": list(model.embodiments)}
+    specs = [jax.ShapeDtypeStruct((b, s, s, 3), jnp.float32), jax.ShapeDtypeStruct((b, n, 2), jnp.float32),
+             jax.ShapeDtypeStruct((b,), jnp.int32)]
+    jobs = [("ce_adapter", adapter_fn(model), specs, ADAPTER_INPUTS, ADAPTER_OUTPUTS)]
+    if not args.adapter_only:
+        jobs.append(("crosstracer", full_fn(model), inference.input_specs(model, b), inference.INPUT_NAMES,
+                     ("trace", "t_init")))
+    for name, fn, in_specs, in_names, out_names in jobs:
+        path = out / f"{name}.onnx"
+        try:
+            to_onnx(fn, in_specs, model_name=name, opset=args.opset, return_mode="file", output_path=str(path),
+                    input_names=list(in_names), output_names=list(out_names))
+            report[name] = str(path)
+        except Exception as e:  # noqa: BLE001 - reported, the other conversion still runs
+            report["errors"][name] = f"{type(e).__name__}: {e}"
+            traceback.print_exc()
+            path.unlink(missing_ok=True)
+    (out / "onnx_export.json").write_text(json.dumps(report, indent=1) + "\n")
+    print(json.dumps(report, indent=1))
+    return 0 if report["ce_adapter"] else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
