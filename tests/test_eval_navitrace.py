@@ -372,6 +372,21 @@ def test_reads_tsv_as_pandas_writes_it(tmp_path):
     assert json.loads(open(p).read().splitlines()[1].split("\t")[-1]) == [[1, 2], [3, 4]]
 
 
+def test_palette_mask_decodes_to_label_indices():
+    Image = pytest.importorskip("PIL.Image")
+    import io
+
+    labels = np.array([[6, 8, 13], [55, 0, 64]], np.uint8)
+    im = Image.fromarray(labels, mode="P")
+    im.putpalette(list(np.random.default_rng(0).integers(0, 255, 768)))  # colours unrelated to the ids
+    buf = io.BytesIO()
+    im.save(buf, format="PNG")
+    got = nt.decode_image({"bytes": buf.getvalue(), "path": None}, field="segmentation_mask", unchanged=True)
+    np.testing.assert_array_equal(got, labels)
+    with pytest.raises(ValueError, match="segmentation_mask"):
+        nt.decode_image({"bytes": b"not a png", "path": None}, field="segmentation_mask", unchanged=True)
+
+
 def test_loader_names_missing_columns(tmp_path):
     pa = pytest.importorskip("pyarrow")
     pq = pytest.importorskip("pyarrow.parquet")

@@ -424,15 +424,8 @@ def decode_image(value: Any, *, field: str, unchanged: bool = False) -> np.ndarr
     if isinstance(value, (str, os.PathLike)):
         value = Path(value).read_bytes()
     if isinstance(value, (bytes, bytearray, memoryview)):
-        buf = np.frombuffer(bytes(value), dtype=np.uint8)
-        img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise ValueError(f"{field}: bytes are not a decodable image; expected PNG/JPEG bytes")
-        if not unchanged and img.ndim == 3:
-            img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
-        elif not unchanged and img.ndim == 2:
-            img = np.repeat(img[..., None], 3, axis=2)
-        elif unchanged and img.ndim == 3:
+        img = _decode_bytes(bytes(value), field=field, unchanged=unchanged)
+        if unchanged and img.ndim == 3:
             # a colour-encoded label mask: all channels equal is the only form we accept
             if not (img == img[..., :1]).all():
                 raise ValueError(f"{field}: multi-channel mask with differing channels; expected one label channel")
@@ -441,6 +434,32 @@ def decode_image(value: Any, *, field: str, unchanged: bool = False) -> np.ndarr
     if value is None:
         raise ValueError(f"{field}: missing; expected image bytes {{'bytes': ..., 'path': ...}}")
     return np.asarray(value)
+
+
+def _decode_bytes(data: bytes, *, field: str, unchanged: bool) -> np.ndarray:
+    """Decode like ``np.array(PIL.Image.open(...))`` does for HF datasets (palette PNGs give their indices);
+    OpenCV when Pillow is absent."""
+    try:
+        from PIL import Image
+    except ImportError:  # pragma: no cover - Pillow comes with scikit-image
+        Image = None
+    if Image is not None:
+        try:
+            im = Image.open(io.BytesIO(data))
+            im.load()
+        except Exception as e:  # noqa: BLE001 - any decoder error is a bad field
+            raise ValueError(f"{field}: bytes are not a decodable image ({e}); expected PNG/JPEG bytes") from None
+        if not unchanged:
+            im = im.convert("RGB")
+        return np.array(im)
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ValueError(f"{field}: bytes are not a decodable image; expected PNG/JPEG bytes")
+    if not unchanged and img.ndim == 3:
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+    if not unchanged and img.ndim == 2:
+        return np.repeat(img[..., None], 3, axis=2)
+    return img
 
 
 @dataclasses.dataclass
