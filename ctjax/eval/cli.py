@@ -535,14 +535,17 @@ def _err(msg: str) -> int:
 def _run_navitrace(args, out: Path) -> int:
     if not args.navitrace_data:
         return _err("--navitrace-predictions needs --navitrace-data PARQUET (file or directory)")
-    preds = navitrace.read_predictions(args.navitrace_predictions)
-    samples = navitrace.load_navitrace(args.navitrace_data)
+    try:
+        preds = navitrace.read_predictions(args.navitrace_predictions)
+        samples = navitrace.load_navitrace(args.navitrace_data)
+    except (OSError, ValueError) as e:
+        return _err(str(e))
     scored = navitrace.score_predictions(preds, samples, progress=not args.no_progress)
     name = Path(args.navitrace_predictions).stem
     table = tables.build_table({name: scored})
     from ctjax.eval import figures
 
-    md, js = tables.write_table(table, out, stem="navitrace")
+    md, js = tables.write_table(table, out, stem="navitrace")  # creates out
     figures.bar_chart(table, out / "navitrace_bars.png")
     with open(out / "navitrace_scores.tsv", "w", encoding="utf-8") as f:
         f.write("sample_id\tembodiment\tscore\n")
@@ -581,7 +584,6 @@ def _rerun_samples(split, result: BenchmarkResult, k: int) -> list[dict]:
 
 def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else (Path(args.run) / "eval" if args.run else Path("eval"))
-    out.mkdir(parents=True, exist_ok=True)
     if args.navitrace_predictions:
         return _run_navitrace(args, out)
     if not args.data:
@@ -595,7 +597,12 @@ def run(args: argparse.Namespace) -> int:
         except (ImportError, FileNotFoundError) as e:
             return _err(str(e))
     methods[PLANNER] = planner_reference
-    split = open_split(args.data, args.split)
+    try:
+        split = open_split(args.data, args.split)
+    except (OSError, ValueError, KeyError) as e:  # DatasetError is a ValueError
+        return _err(f"--data {args.data} --split {args.split}: {e}")
+    if len(split) == 0:
+        return _err(f"--split {args.split}: no samples in {args.data}")
     result = evaluate_methods(split, methods, batch_size=args.batch_size, grid_gt=not args.no_grid_gt,
                               max_samples=args.max_samples, score_resolution=args.score_resolution,
                               progress=not args.no_progress)
