@@ -149,9 +149,11 @@ def load_model_methods(run_dir: str | os.PathLike) -> dict[str, BatchMethod]:
 
     Contract with ``ctjax.predict`` (imported lazily), first match wins:
     ``ctjax.predict.eval_methods(run_dir)`` returning ``{method name: callable(batch) -> pixel traces
-    [B, E, N, 2]}`` (names of ``tables.PAPER_METHODS``, batch as in this module's docstring), or
-    ``ctjax.predict.load_model(run_dir)`` returning a model for ``methods_from_model``. Raises
-    ``ImportError`` when ``ctjax.predict`` or both hooks are missing.
+    [B, E, N, 2]}`` (names of ``tables.PAPER_METHODS``, batch as in this module's docstring);
+    ``ctjax.predict.load_model(run_dir)`` returning a model for ``methods_from_model``; otherwise the model
+    ``ctjax predict`` itself loads, ``ctjax.export.load_model(run_dir)`` (``RUN/model`` or a model
+    directory), through ``methods_from_model``. Raises ``ImportError`` when ``ctjax.predict`` is missing
+    and nothing can load the model.
     """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -165,6 +167,11 @@ def load_model_methods(run_dir: str | os.PathLike) -> dict[str, BatchMethod]:
         ) from e
     hook = getattr(predict, "eval_methods", None)
     loader = getattr(predict, "load_model", None)
+    if loader is None:
+        try:
+            from ctjax.export import load_model as loader
+        except ImportError:
+            loader = None
     if hook is not None:
         methods = dict(hook(run_dir))
     elif loader is not None:
@@ -594,7 +601,7 @@ def run(args: argparse.Namespace) -> int:
             return _err("RUN is required to evaluate the trained methods (or pass --baselines-only)")
         try:
             methods.update(load_model_methods(args.run))
-        except (ImportError, FileNotFoundError) as e:
+        except (ImportError, FileNotFoundError, ValueError) as e:
             return _err(str(e))
     methods[PLANNER] = planner_reference
     try:
