@@ -264,8 +264,8 @@ def apply(
     input_ids, text_mask, goal_xy = jnp.asarray(input_ids), jnp.asarray(text_mask), jnp.asarray(goal_xy)
     has_text, has_pose = jnp.asarray(has_text).astype(bool), jnp.asarray(has_pose).astype(bool)
     _check_inputs(cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, has_pose)
-    return _forward(params, cfg, bcfg, image.astype(jnp.float32), input_ids, text_mask.astype(bool),
-                    goal_xy.astype(jnp.float32), has_text, has_pose)
+    return _forward_jit(params, cfg, bcfg, image.astype(jnp.float32), input_ids.astype(jnp.int32),
+                        text_mask.astype(bool), goal_xy.astype(jnp.float32), has_text, has_pose)
 
 
 def _forward(params, cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, has_pose):
@@ -292,6 +292,10 @@ def _forward(params, cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, 
     )
     h_pred = h[:, sequence_layout(cfg)["pred"]]
     return jnp.tanh(nn.mlp(tp["head"], h_pred))
+
+
+# Eager calls of ``apply`` run one compiled program per input shape; inside a caller's jit it inlines.
+_forward_jit = jax.jit(_forward, static_argnums=(1, 2))
 
 
 def modality_dropout(key, has_text: Array, has_pose: Array, p_drop: float) -> tuple[Array, Array]:

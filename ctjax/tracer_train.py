@@ -245,17 +245,15 @@ def predict_tinit(params: dict, cfg: ExperimentConfig, data: dict, batch_size: i
     # The public boundary: shapes and values of the goal inputs, once, on the host arrays.
     tracer._check_inputs(cfg, bcfg, None, ids, tmask, goal, ht, hp)
 
-    @jax.jit
-    def fwd(p, img_u8, i, tm, g, a, b):
-        return tracer._forward(p, cfg, bcfg, img_u8.astype(jnp.float32) / 255.0, i, tm, g, a, b)
-
     out = np.zeros((m, cfg.data.num_waypoints, 2), np.float32)
     bs = min(batch_size, m)
     for start in range(0, m, bs):
         sl = np.arange(start, start + bs)
         valid = sl < m
         sl = np.minimum(sl, m - 1)  # pad the last batch by repeating the final row (one compiled shape)
-        res = fwd(params, rgb[sl], ids[sl], tmask[sl], goal[sl], ht[sl], hp[sl])
+        img = jnp.asarray(rgb[sl]).astype(jnp.float32) / 255.0
+        res = tracer._forward_jit(params, cfg, bcfg, img, jnp.asarray(ids[sl]), jnp.asarray(tmask[sl]),
+                                  jnp.asarray(goal[sl]), jnp.asarray(ht[sl]), jnp.asarray(hp[sl]))
         out[sl[valid]] = np.asarray(res)[valid]
     return out
 
