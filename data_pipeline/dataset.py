@@ -35,6 +35,11 @@ MANIFEST = "manifest.json"
 SPLITS = ("train", "val", "test")
 #: Fractions of scenes per split; assignment is a function of the scene seed only.
 SPLIT_FRACTIONS = (0.8, 0.1, 0.1)
+#: Arrays of base.npz and keys of meta.json entries (layer keys may not shadow them).
+BASE_FIELDS = ("rgb", "depth", "seg", "instance", "rgb64", "seg64", "start_px", "goal_px", "index", "scene_seed",
+               "cam_K", "cam_T_world", "topdown", "topdown_origin", "topdown_cell", "layout_id")
+META_FIELDS = ("index", "seed", "attempt", "scene_seed", "split", "layout", "instruction", "categories", "target",
+               "candidates", "objects", "flags", "camera")
 _LAYER_RE = re.compile(r"^[a-z][a-z0-9_]{0,63}$")
 
 
@@ -234,7 +239,7 @@ def write_layer(root, shard, name: str, arrays: dict[str, np.ndarray]) -> dict:
             raise ValueError(f"write_layer: {name}.{k} has leading dim {v.shape[:1]}, shard {sname} has {rec['num']} samples")
         if v.dtype.kind in "fc" and not np.all(np.isfinite(v)):
             raise ValueError(f"write_layer: {name}.{k} contains NaN or inf")
-    taken = set(m.get("base_fields", []))
+    taken = set(BASE_FIELDS) | set(META_FIELDS)
     for lay, keys in m.get("layer_fields", {}).items():
         if lay != name:
             taken |= set(keys)

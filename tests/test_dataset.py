@@ -1,0 +1,156 @@
+"""On-disk dataset: generate, read, resume, corruption detection, layers, splits, training copies."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from data_pipeline import dataset as D
+from data_pipeline import generate as G
+from data_pipeline import scenes as S
+
+RES, NUM, SHARD = 32, 6, 4
+KW = dict(resolution=RES, chunk=8, shard_size=SHARD, train_resolution=8, progress=False)
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ds") / "d"
+    G.generate(root, NUM, seed=3, **KW)
+    return root
+
+
+def _copy(made, tmp_path):
+    dst = tmp_path / "copy"
+    shutil.copytree(made, dst)
+    return dst
+
+
+def test_layout_fields_and_shapes(made):
+    ds = D.open(made)
+    assert len(ds) == NUM
+    m = ds.manifest
+    assert [s["name"] for s in m["shards"]] == ["shard-00000", "shard-00001"]
+    assert m["resolution"] == RES and m["num_samples"] == NUM
+    s = ds[5]
+    shapes = {"rgb": ((RES, RES, 3), np.uint8), "depth": ((RES, RES), np.float32), "seg": ((RES, RES), np.uint8),
+              "instance": ((RES, RES), np.int32), "rgb64": ((8, 8, 3), np.uint8), "seg64": ((8, 8), np.uint8),
+              "start_px": ((2,), np.float32), "goal_px": ((2,), np.float32), "cam_K": ((3, 3), np.float32),
+              "cam_T_world": ((4, 4), np.float32), "topdown": ((64, 64), np.uint8), "topdown_origin": ((2,), np.float32)}
+    for k, (shape, dt) in shapes.items():
+        assert s[k].shape == shape and s[k].dtype == dt, k
+    assert int(s["index"]) == 5
+    assert isinstance(s["instruction"], str) and s["instruction"].endswith(".")
+    assert s["split"] == D.split_of(int(s["scene_seed"]))
+    assert np.all(np.isfinite(s["depth"])) and s["depth"].min() >= 0
+
+
+def test_training_copies_area_and_nearest(made):
+    ds = D.open(made)
+    for i in range(NUM):
+        s = ds[i]
+        block = s["rgb"].astype(np.float64).reshape(8, 4, 8, 4, 3).mean(axis=(1, 3))  # area = block mean
+        assert np.abs(block - s["rgb64"]).max() <= 1.0
+        np.testing.assert_array_equal(s["seg64"], s["seg"][::4, ::4])  # nearest picks floor(i * 4)
+
+
+def test_samples_reproducible_from_seed_and_index(made):
+    ds = D.open(made)
+    base, meta = G.generate_samples(3, [4], S.SceneConfig(), RES, chunk=8, train_resolution=8)
+    s = ds[4]
+    for k, v in base.items():
+        np.testing.assert_array_equal(s[k], v[0], err_msg=k)
+    assert s["instruction"] == meta[0]["instruction"]
+
+
+def test_splits_partition_by_scene_seed(made):
+    ds = D.open(made)
+    sp = ds.manifest["splits"]
+    allidx = sorted(sum((sp[k] for k in D.SPLITS), []))
+    assert allidx == list(range(NUM))
+    for name in D.SPLITS:
+        for i in sp[name]:
+            assert D.split_of(int(ds[i]["scene_seed"])) == name
+    arr = ds.arrays(["goal_px", "index"], split="train")
+    np.testing.assert_array_equal(arr["index"], sp["train"])
+
+
+def test_resume_regenerates_missing_shard_identically(made, tmp_path):
+    root = _copy(made, tmp_path)
+    m = json.loads((root / "manifest.json").read_text())
+    before = m["shards"][1]["sha256"]
+    shutil.rmtree(root / "shard-00001")
+    m["shards"] = m["shards"][:1]
+    (root / "manifest.json").write_text(json.dumps(m))
+    (root / ".tmp-shard-00001-999").mkdir()  # leftover of a crash
+    G.generate(root, NUM, seed=3, **KW)
+    after = D.read_manifest(root)["shards"][1]["sha256"]
+    assert after == before
+    assert not list(root.glob(".tmp-*"))
+    with pytest.raises(ValueError, match="resolution"):
+        G.generate(root, NUM, seed=3, **{**KW, "resolution": 16})
+
+
+def test_corrupt_and_partial_shards_are_named(made, tmp_path):
+    root = _copy(made, tmp_path)
+    p = root / "shard-00001" / "base.npz"
+    b = bytearray(p.read_bytes())
+    b[len(b) // 2] ^= 0xFF
+    p.write_bytes(bytes(b))
+    ds = D.open(root)
+    ds[0]  # shard 0 is fine
+    with pytest.raises(D.DatasetError, match="shard-00001.*base.npz"):
+        ds[4]
+    p.write_bytes(bytes(b[: len(b) // 2]))  # truncated
+    with pytest.raises(D.DatasetError, match="shard-00001.*base.npz"):
+        D.open(root)
+    shutil.rmtree(root / "shard-00000")
+    with pytest.raises(D.DatasetError, match="shard-00000"):
+        D.open(root)
+
+
+_LABELER = """
+import sys, numpy as np
+from data_pipeline import dataset as D
+root, shard, n = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+D.write_layer(root, shard, "labels", {"ref_traces": np.full((n, 4, 8, 2), shard, np.float32),
+                                      "label_status": np.zeros((n, 4), np.int8)})
+"""
+
+
+def test_write_layer_atomic_concurrent_and_validated(made, tmp_path):
+    root = _copy(made, tmp_path)
+    procs = [subprocess.Popen([sys.executable, "-c", _LABELER, str(root), str(k), str(n)])  # two labelers at once
+             for k, n in ((0, 4), (1, 2))]
+    assert [p.wait(timeout=60) for p in procs] == [0, 0]
+    m = D.read_manifest(root)
+    assert all(s["layers"] == ["labels"] and "labels.npz" in s["sha256"] for s in m["shards"])
+    ds = D.open(root)
+    assert ds[5]["ref_traces"].shape == (4, 8, 2) and np.all(ds[5]["ref_traces"] == 1)
+    assert ds.arrays(["label_status"])["label_status"].shape == (NUM, 4)
+    with pytest.raises(ValueError, match="leading dim"):
+        D.write_layer(root, 0, "labels", {"ref_traces": np.zeros((3, 4, 8, 2), np.float32)})
+    with pytest.raises(ValueError, match="NaN"):
+        D.write_layer(root, 0, "tinit", {"t_init": np.full((4, 8, 2), np.nan, np.float32)})
+    with pytest.raises(ValueError, match="clash"):
+        D.write_layer(root, 0, "extra", {"rgb": np.zeros((4, 1), np.float32)})
+    with pytest.raises(D.DatasetError, match="shard-00009"):
+        D.write_layer(root, 9, "tinit", {"t_init": np.zeros((4, 8, 2), np.float32)})
+    with pytest.raises(TypeError, match="object"):
+        D.write_layer(root, 0, "bad", {"x": np.array([None] * 4, dtype=object)})
+
+
+def test_cli_generate(tmp_path):
+    from ctjax.cli import main
+
+    out = tmp_path / "cli"
+    rc = main(["generate", "--num", "2", "--out", str(out), "--seed", "1", "--resolution", str(RES), "--chunk", "8",
+               "--shard-size", "4", "--train-resolution", "8", "--no-progress"])
+    assert rc == 0 and len(D.open(out)) == 2
+    with pytest.raises(ValueError, match="num"):
+        G.generate(tmp_path / "x", 0, **KW)
