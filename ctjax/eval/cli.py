@@ -405,10 +405,12 @@ def _cost_differs(cost_maps, tol: float = 1e-6) -> np.ndarray | None:
 def embodiment_spread(traces_px: np.ndarray, cost_differs: np.ndarray) -> dict:
     """How much a method's traces differ between embodiments, split by whether the pair's cost maps differ.
 
-    traces_px ``[S, E, N, 2]``, cost_differs ``[S, E, E]`` bool. Returns the mean waypoint distance (pixels)
-    over embodiment pairs ``i < j`` whose cost maps differ (``"differing_cost"``) and whose cost maps are equal
-    (``"equal_cost"``), with the pair counts (pairs with a NaN trace left out). An embodiment-aware method shows ``differing_cost > 0`` while an
-    embodiment-blind one (straight line, VL-Tracer) shows 0 everywhere.
+    traces_px ``[S, E, N, 2]``, cost_differs ``[S, E, E]`` bool. Returns the mean waypoint distance
+    (pixels) over embodiment pairs ``i < j`` whose cost maps differ (``"differing_cost"``) and whose cost
+    maps are equal (``"equal_cost"``), with the pair counts (pairs with a NaN trace left out). An
+    embodiment-aware method shows ``differing_cost > 0``; an embodiment-blind one (straight line,
+    VL-Tracer) shows 0 everywhere. This is the benchmark's check that CE-Adapter's traces differ across
+    embodiments where their cost maps differ.
     """
     t = np.asarray(traces_px, dtype=np.float64)
     d = np.linalg.norm(t[:, :, None] - t[:, None, :], axis=-1).mean(-1)  # [S, E, E]
