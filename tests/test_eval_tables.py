@@ -27,7 +27,8 @@ def _rows(scores, emb="Human", cats=("Visibility",)):
 
 def test_build_table_means_and_layout():
     results = {
-        "A": _rows([10.0, 20.0], "Human", ("Accessibility",)) + _rows([40.0], "Bicycle", ("Accessibility", "Visibility")),
+        "A": _rows([10.0, 20.0], "Human", ("Accessibility",))
+        + _rows([40.0], "Bicycle", ("Accessibility", "Visibility")),
         "B": _rows([math.nan, -5.0], "Wheeled Robot", ("Social Norms",)),
     }
     t = tables.build_table(results)

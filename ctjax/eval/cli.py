@@ -201,7 +201,9 @@ def _nearest_free(free: np.ndarray, rc: tuple[int, int]) -> tuple[int, int] | No
     return int(rr[k]), int(cc[k])
 
 
-def grid_reference_traces(sample: Mapping, *, n_points: int = N_POINTS, embodiments: Sequence[int] = range(4)) -> np.ndarray:
+def grid_reference_traces(
+    sample: Mapping, *, n_points: int = N_POINTS, embodiments: Sequence[int] = range(4)
+) -> np.ndarray:
     """Optimal 8-connected grid traces ``[E, N, 2]`` (normalised), NaN rows where no path exists.
 
     With ``data_pipeline.grid_planner``: its optimal grid path on the CE-RRT* cost J of each embodiment's
@@ -438,13 +440,15 @@ class DiskSplit:
         self.root = Path(root)
         mf = self.root / "manifest.json"
         if not mf.exists():
-            raise FileNotFoundError(f"--data: {self.root} has no manifest.json; expected a dataset from `ctjax generate`")
+            raise FileNotFoundError(
+                f"--data: {self.root} has no manifest.json; expected a dataset from `ctjax generate`")
         self.manifest = json.loads(mf.read_text())
         self._cache: tuple[int, dict] | None = None
         self.items: list[tuple[int, int]] = []  # (shard number, row)
         wanted = self.manifest.get("splits", {}).get(split)
         if wanted is None:
-            raise ValueError(f"--split: {split!r} not in the manifest's splits {sorted(self.manifest.get('splits', {}))}")
+            known = sorted(self.manifest.get("splits", {}))
+            raise ValueError(f"--split: {split!r} not in the manifest's splits {known}")
         wanted = {int(i) for i in wanted}  # global sample positions (shards in manifest order)
         start = 0
         for k, sh in enumerate(self.manifest["shards"]):
@@ -530,8 +534,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="comma-separated methods for the closed loop (default: VL-Tracer and CrossTracer)")
     p.add_argument("--trials", type=int, default=5, help="closed-loop trials (perturbed starts) per trace")
     p.add_argument("--camera-convention", default="opencv", choices=("opencv", "mujoco"))
-    p.add_argument("--rerun", type=int, default=16, metavar="K", help="record the first K samples in eval.rrd (0: none)")
-    p.add_argument("--navitrace-predictions", help="score a NaviTrace prediction TSV instead of the synthetic benchmark")
+    p.add_argument("--rerun", type=int, default=16, metavar="K",
+                   help="record the first K samples in eval.rrd (0: none)")
+    p.add_argument("--navitrace-predictions",
+                   help="score a NaviTrace prediction TSV instead of the synthetic benchmark")
     p.add_argument("--navitrace-data", help="NaviTrace parquet file or directory (with --navitrace-predictions)")
     p.add_argument("--no-progress", action="store_true")
 

@@ -90,7 +90,8 @@ def load_penalty_table(path: str | os.PathLike | None = None) -> np.ndarray:
     header, body = rows[0], [r for r in rows[1:] if r]
     missing = [c for c in ("id", "category", *NAVITRACE_NAMES) if c not in header]
     if missing:
-        raise ValueError(f"{path}: penalty table lacks column(s) {missing}; expected id, category, {list(NAVITRACE_NAMES)}")
+        raise ValueError(
+            f"{path}: penalty table lacks column(s) {missing}; expected id, category, {list(NAVITRACE_NAMES)}")
     table = np.full((NUM_LABELS, len(NAVITRACE_NAMES)), np.nan)
     for r in body:
         i = int(r[header.index("id")])
@@ -523,7 +524,8 @@ def load_navitrace(path: str | os.PathLike, *, split: str | None = None) -> dict
             if isinstance(gt_raw, str):
                 gt_raw = json.loads(gt_raw)
             if not isinstance(gt_raw, Mapping):
-                raise ValueError(f"{f}: sample {sid}: ground_truth must be keyed by embodiment name, got {type(gt_raw)}")
+                raise ValueError(
+                    f"{f}: sample {sid}: ground_truth must be keyed by embodiment name, got {type(gt_raw)}")
             gt = {
                 navitrace_name(k): (None if v is None else [np.asarray(t, dtype=np.float64) for t in v])
                 for k, v in gt_raw.items()
