@@ -110,19 +110,25 @@ def loss_fn(cfg: ExperimentConfig, params, hp: HParams, images, t_init, emb, ref
                            alpha_mean=alpha_mean)
 
 
-def make_train(cfg: ExperimentConfig):
+def make_train(cfg: ExperimentConfig, batch_sharding=None):
     """Returns ``(train_step, train_chunk)``.
 
     ``train_step(state, hp, data) -> (state, metrics)`` is one Adam step on the batch of ``state.step``.
     ``train_chunk(state, hp, data, num_steps)`` scans ``num_steps`` (static) steps and returns per-step
     metrics stacked on a leading axis. Both are pure and can be jitted and vmapped (over ``state`` and
     ``hp``; ``data`` is shared).
+
+    ``batch_sharding`` (``ndim -> Sharding``, e.g. ``distributed.batch_sharding(mesh)``) constrains every
+    batch array to be sharded along its batch axis: data parallelism with the same math.
     """
     opt = _optimizer(cfg)
     schedule = make_schedule(cfg.optim.schedule, 1.0, cfg.train.steps, cfg.optim.warmup_steps)
 
     def train_step(state: TrainState, hp: HParams, data: TrainData):
-        images, t_init, emb, ref, cost = gather_batch(cfg, data, state.key, state.step)
+        batch = gather_batch(cfg, data, state.key, state.step)
+        if batch_sharding is not None:
+            batch = tuple(jax.lax.with_sharding_constraint(x, batch_sharding(x.ndim)) for x in batch)
+        images, t_init, emb, ref, cost = batch
         (loss, terms), grads = jax.value_and_grad(
             lambda p: loss_fn(cfg, p, hp, images, t_init, emb, ref, cost), has_aux=True
         )(state.params)
@@ -179,45 +185,109 @@ class NonFiniteLoss(RuntimeError):
 
 
 def check_finite(metrics_host: dict, first_step: int) -> None:
-    """Raise naming the first step and loss term that is NaN or Inf."""
+    """Raise naming the first step and loss term that is NaN or Inf (a term before the total)."""
+    names = [k for k in metrics_host if k != "loss"] + (["loss"] if "loss" in metrics_host else [])
     for i in range(len(next(iter(metrics_host.values())))):
-        for name, values in metrics_host.items():
+        for name in names:
+            values = metrics_host[name]
             if not math.isfinite(float(values[i])):
                 raise NonFiniteLoss(f"non-finite loss at step {first_step + i}: term '{name}' = {float(values[i])}")
 
 
+class RerunLog:
+    """Scalar time series to a rerun recording (``RUN/run.rrd``); a no-op when ``path`` is None."""
+
+    def __init__(self, path: str | Path | None, name: str):
+        self.rec = None
+        if path is None:
+            return
+        import rerun as rr
+
+        self._rr = rr
+        self.rec = rr.RecordingStream(f"ctjax/{name}")
+        self.rec.save(str(path))
+
+    def log(self, step: int, values: dict, prefix: str = "train") -> None:
+        if self.rec is None:
+            return
+        self.rec.set_time("step", sequence=int(step))
+        for k, v in values.items():
+            if k not in ("step", "time") and math.isfinite(float(v)):
+                self.rec.log(f"{prefix}/{k}", self._rr.Scalars(float(v)))
+
+    def close(self) -> None:
+        if self.rec is not None:
+            self.rec.flush()
+            self.rec.disconnect()
+
+
+def checkpoint_metadata(cfg: ExperimentConfig, **extra) -> dict:
+    """What every checkpoint records besides the arrays: the resolved config (TOML) and the run name."""
+    return {"config": to_toml(cfg), "name": cfg.name, **extra}
+
+
 def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data: TrainData | None = None,
-        hp: HParams | None = None, resume: bool = True, progress: bool = True, stop_after: int | None = None):
+        hp: HParams | None = None, resume: bool = True, progress: bool = True, stop_after: int | None = None,
+        mesh=None, shard_samples: bool = False, rerun: bool | str | Path = False):
     """Train CE-Adapter for ``cfg.train.steps`` steps in scanned chunks, with metrics, checkpoints,
     resume and NaN/Inf checks. Returns the final ``TrainState``.
 
     ``run_dir`` gets ``config.toml``, ``metrics.jsonl`` and ``ckpt/``. With ``resume`` the latest
     checkpoint is restored and training continues from its step (bitwise the same trajectory on the
     CPU). ``stop_after`` ends the loop early after that many steps (for tests and time-boxed runs).
+    A checkpoint holds the whole ``TrainState`` (params, Adam state, base RNG key, step) and, in its JSON,
+    the resolved config. A NaN or Inf in any loss term raises ``NonFiniteLoss`` naming the step and the
+    term; the last good checkpoint stays in place (nothing is written after the bad chunk).
+
+    ``mesh`` (a ``jax.sharding.Mesh`` with a ``"data"`` axis, see ``ctjax.distributed``) trains data
+    parallel: state replicated, each batch sharded along its batch axis, the dataset replicated or, with
+    ``shard_samples``, sharded by sample. ``rerun`` (True or a path) also writes the scalar metrics to a
+    rerun recording, by default ``RUN/run.rrd``. Under multi-host only process 0 writes files.
     """
     from tqdm import tqdm
 
     run_dir = Path(run_dir)
     ckpt_dir = run_dir / "ckpt"
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.toml").write_text(to_toml(cfg))
+    main = jax.process_index() == 0
+    if main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.toml").write_text(to_toml(cfg))
     hp = hparams_from_config(cfg) if hp is None else hp
     state = init_state(cfg, jax.random.key(cfg.train.seed))
     if resume and checkpoint.latest_step(ckpt_dir) is not None:
         state, _ = checkpoint.restore(ckpt_dir, state)
-    _, train_chunk = make_train(cfg)
-    chunk = jax.jit(train_chunk, static_argnums=3, donate_argnums=0)
+    if mesh is None:
+        _, train_chunk = make_train(cfg)
+        chunk = jax.jit(train_chunk, static_argnums=3, donate_argnums=0)
+    else:
+        from ctjax import distributed
+
+        state, state_sh = distributed.put_state(state, mesh)
+        hp = distributed.put_replicated(hp, mesh)
+        data = distributed.put_data(data, mesh, shard_samples=shard_samples)
+        if val_data is not None:
+            val_data = distributed.put_data(val_data, mesh)
+        _, train_chunk = make_train(cfg, batch_sharding=distributed.batch_sharding(mesh))
+        chunk = jax.jit(train_chunk, static_argnums=3, donate_argnums=0,
+                        out_shardings=(state_sh, distributed.replicated(mesh)))
     evaluate = make_eval(cfg) if val_data is not None else None
     total = cfg.train.steps if stop_after is None else min(cfg.train.steps, stop_after)
     step = int(state.step)
     metrics_path = run_dir / "metrics.jsonl"
-    if step == 0 and metrics_path.exists():
+    if main and step == 0 and metrics_path.exists():
         metrics_path.unlink()
+    rr_path = None if not rerun else (run_dir / "run.rrd" if rerun is True else Path(rerun))
+    rlog = RerunLog(rr_path if main else None, cfg.name)
+    if rlog.rec is not None and metrics_path.exists():  # a resumed run: replay the history first
+        for line in metrics_path.read_text().splitlines():
+            rec = json.loads(line)
+            rlog.log(rec["step"], rec, "val" if any(k.startswith("val_") for k in rec) else "train")
     last_good = step
-    bar = tqdm(total=total, initial=step, desc=f"train {cfg.name}", unit="step", disable=not progress,
+    bar = tqdm(total=total, initial=step, desc=f"train {cfg.name}", unit="step", disable=not (progress and main),
                dynamic_ncols=True)
     t0 = time.perf_counter()
-    with open(metrics_path, "a") as mf:
+    mf = open(metrics_path, "a") if main else None
+    try:
         while step < total:
             n = min(cfg.train.chunk_steps, total - step)
             next_ckpt = (step // cfg.train.ckpt_every + 1) * cfg.train.ckpt_every
@@ -227,23 +297,32 @@ def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data
             try:
                 check_finite(host, step)
             except NonFiniteLoss as e:
-                bar.close()
                 raise NonFiniteLoss(f"{e}; last good checkpoint: step {last_good} in {ckpt_dir}") from None
             for i in range(n):
                 s = step + i + 1
                 if s % cfg.train.log_every == 0 or s == total:
                     rec = {"step": s, **{k: float(v[i]) for k, v in host.items()}, "time": time.perf_counter() - t0}
-                    mf.write(json.dumps(rec) + "\n")
+                    if main:
+                        mf.write(json.dumps(rec) + "\n")
+                    rlog.log(s, rec)
             step += n
             if evaluate is not None and (step % cfg.train.eval_every == 0 or step == total):
                 ev = evaluate(state.params, hp, val_data)
-                mf.write(json.dumps({"step": step, **{f"val_{k}": v for k, v in ev.items()}}) + "\n")
-            mf.flush()
+                if main:
+                    mf.write(json.dumps({"step": step, **{f"val_{k}": v for k, v in ev.items()}}) + "\n")
+                rlog.log(step, ev, "val")
+            if main:
+                mf.flush()
             if step % cfg.train.ckpt_every == 0 or step == total:
-                checkpoint.save(ckpt_dir, step, state, metadata={"config": to_toml(cfg), "name": cfg.name},
-                                keep=cfg.train.keep_checkpoints)
+                if main:
+                    checkpoint.save(ckpt_dir, step, state, metadata=checkpoint_metadata(cfg),
+                                    keep=cfg.train.keep_checkpoints)
                 last_good = step
             bar.update(n)
             bar.set_postfix(loss=f"{float(host['loss'][-1]):.4f}")
-    bar.close()
+    finally:
+        bar.close()
+        rlog.close()
+        if mf is not None:
+            mf.close()
     return state

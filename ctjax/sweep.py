@@ -1,0 +1,352 @@
+"""Vmapped hyperparameter sweeps: K training runs in ONE jitted program (STYLE.md habit 4).
+
+``ctjax sweep experiments/sweeps/<name>.toml [--data DIR] [--out DIR]``
+
+A sweep file is an experiment config (usually ``base = "../paper.toml"``) with a ``[sweep]`` table::
+
+    [sweep]
+    method = "grid"                 # or "random" (then num_samples and seed)
+    params = {lr = [1e-4, 3e-4], w_cost = [0.5, 1.0], seed = [0, 1]}
+    log_uniform = ["lr"]            # random only: sampled log-uniformly in [lo, hi]
+
+Sweepable names (short or dotted): ``lr`` (optim.lr), ``w_trace`` (loss.trace), ``w_trav`` (loss.trav),
+``w_cost`` (loss.cost), ``w_smooth`` (loss.smooth), ``delta_max`` (adapter.delta_max), ``seed``
+(train.seed). Grid: every combination, in the order given. Random: ``[lo, hi]`` per name, seeds drawn as
+integers in [lo, hi].
+
+Every varied value is a traced argument (``train.HParams``; the seed gives the per-run key), so the
+sweep is ``jit(vmap(train_chunk))`` over stacked ``HParams`` and stacked ``TrainState`` (init is vmapped
+over the seeds too); the dataset is shared. With a mesh the K axis is sharded over devices when K is a
+multiple of the device count. Run k of the sweep draws the same batches as the same run trained alone
+(batches are a pure function of (seed, step)), which ``tests/test_sweep.py`` checks.
+
+Outputs in ``--out``: ``sweep.json`` (the runs), ``metrics.jsonl`` (per run), ``ckpt/`` (the stacked
+state, for resume), ``results.json`` / ``results.md`` (final metrics per run, sorted by ``--metric``) and
+``best/`` (the best run's checkpoint, a plain single-run ``TrainState`` with its resolved config).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import time
+import tomllib
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ctjax import checkpoint, train
+from ctjax.config import ExperimentConfig, load_config, replace, to_toml
+
+# short name -> config field
+SWEEP_FIELDS = {
+    "lr": "optim.lr",
+    "w_trace": "loss.trace",
+    "w_trav": "loss.trav",
+    "w_cost": "loss.cost",
+    "w_smooth": "loss.smooth",
+    "delta_max": "adapter.delta_max",
+    "seed": "train.seed",
+}
+_DOTTED = {v: k for k, v in SWEEP_FIELDS.items()}
+
+
+def _short(name: str) -> str:
+    if name in SWEEP_FIELDS:
+        return name
+    if name in _DOTTED:
+        return _DOTTED[name]
+    raise ValueError(f"sweep.params: cannot sweep '{name}'; sweepable: {sorted(SWEEP_FIELDS)} "
+                     f"(or {sorted(_DOTTED)})")
+
+
+# ------------------------------------------------------------------------------------------ the runs
+def expand_runs(cfg: ExperimentConfig) -> list[dict]:
+    """The runs of ``cfg.sweep``: a list of {short name: value}; one empty run when nothing is swept."""
+    sw = cfg.sweep
+    params = {_short(k): v for k, v in sw.params.items()}
+    if not params:
+        return [{}]
+    if sw.method == "grid":
+        for k, v in params.items():
+            if not isinstance(v, (list, tuple)) or not v:
+                raise ValueError(f"sweep.params.{k}: grid needs a non-empty list of values, got {v!r}")
+        names = list(params)
+        return [dict(zip(names, combo)) for combo in itertools.product(*(params[n] for n in names))]
+    if sw.num_samples <= 0:
+        raise ValueError("sweep.num_samples: random search needs num_samples > 0")
+    rng = np.random.default_rng(sw.seed)
+    log_names = {_short(n) for n in sw.log_uniform}
+    runs = [{} for _ in range(sw.num_samples)]
+    for k, v in params.items():
+        if not isinstance(v, (list, tuple)) or len(v) != 2 or v[0] > v[1]:
+            raise ValueError(f"sweep.params.{k}: random needs [lo, hi] with lo <= hi, got {v!r}")
+        lo, hi = v
+        if k == "seed":
+            vals = rng.integers(int(lo), int(hi) + 1, sw.num_samples)
+        elif k in log_names:
+            if lo <= 0:
+                raise ValueError(f"sweep.params.{k}: log-uniform needs lo > 0, got {lo}")
+            vals = np.exp(rng.uniform(math.log(lo), math.log(hi), sw.num_samples))
+        else:
+            vals = rng.uniform(lo, hi, sw.num_samples)
+        for r, x in zip(runs, vals):
+            r[k] = int(x) if k == "seed" else float(x)
+    return runs
+
+
+def run_config(cfg: ExperimentConfig, run: dict, index: int | None = None) -> ExperimentConfig:
+    """The config of one sweep run trained alone (the sweep table emptied)."""
+    changes = {SWEEP_FIELDS[k]: (int(v) if k == "seed" else float(v)) for k, v in run.items()}
+    name = cfg.name if index is None else f"{cfg.name}-run{index:03d}"
+    return replace(cfg, name=name, **changes, **{"sweep.params": {}})
+
+
+def stack_hparams(cfg: ExperimentConfig, runs: list[dict]) -> train.HParams:
+    hps = [train.hparams_from_config(run_config(cfg, r)) for r in runs]
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *hps)
+
+
+def run_seeds(cfg: ExperimentConfig, runs: list[dict]) -> np.ndarray:
+    return np.asarray([int(r.get("seed", cfg.train.seed)) for r in runs], np.uint32)
+
+
+def init_states(cfg: ExperimentConfig, seeds) -> train.TrainState:
+    """``train.init_state`` vmapped over seeds: a ``TrainState`` with a leading K axis."""
+    return jax.jit(jax.vmap(lambda s: train.init_state(cfg, jax.random.key(s))))(jnp.asarray(seeds, jnp.uint32))
+
+
+def take_run(tree, k: int):
+    """Run k's slice of a stacked pytree (typed keys included)."""
+    return jax.tree_util.tree_map(lambda x: x[k], tree)
+
+
+def make_sweep_chunk(cfg: ExperimentConfig, mesh=None, k: int | None = None):
+    """``chunk(states, hps, data, num_steps) -> (states, metrics [K, num_steps])``, jitted, vmapped over
+    runs. With ``mesh`` (and ``k`` a multiple of its size) the run axis is sharded over the mesh."""
+    _, train_chunk = train.make_train(cfg)
+
+    def sweep_chunk(states, hps, data, num_steps: int):
+        return jax.vmap(lambda s, h: train_chunk(s, h, data, num_steps))(states, hps)
+
+    if mesh is None:
+        return jax.jit(sweep_chunk, static_argnums=3, donate_argnums=0)
+    from ctjax import distributed
+
+    n = distributed.mesh_size(mesh)
+    if k is None or k % n:
+        raise ValueError(f"sweep sharding: K={k} runs is not a multiple of the {n} devices of the mesh")
+    lead = lambda x: distributed.leading_sharding(mesh, np.ndim(x), "runs")  # noqa: E731
+    state_shape = jax.eval_shape(lambda: init_states(cfg, np.zeros(k, np.uint32)))
+    state_sh = jax.tree_util.tree_map(lead, state_shape)
+    metrics_sh = distributed.leading_sharding(mesh, 2, "runs")
+    return jax.jit(sweep_chunk, static_argnums=3, donate_argnums=0, out_shardings=(state_sh, metrics_sh))
+
+
+def place_runs(tree, mesh):
+    """Put a stacked pytree on ``mesh`` with its run axis sharded."""
+    from ctjax import distributed
+
+    return jax.tree_util.tree_map(
+        lambda x: jax.device_put(x, distributed.leading_sharding(mesh, np.ndim(x), "runs")), tree)
+
+
+# ------------------------------------------------------------------------------------------------ data
+def synthetic_data(cfg: ExperimentConfig, num_samples: int = 32, seed: int = 0) -> train.TrainData:
+    """A small random but learnable stage-2 dataset (for tests, benchmarks and ``--data synthetic``).
+
+    Images are smooth random fields; the cost map of embodiment e is a per-embodiment blend of the image
+    channels (so L_trav is learnable); T_init is a noisy straight line from the bottom centre to a random
+    goal; the reference trace of e bends T_init by an e-dependent lateral offset. Every pair is labeled.
+    """
+    rng = np.random.default_rng([seed, 6])
+    s, n, e = cfg.data.image_size, cfg.data.num_waypoints, len(cfg.data.embodiments)
+    coarse = rng.uniform(0, 1, (num_samples, 4, 4, 3))
+    img = np.repeat(np.repeat(coarse, s // 4, axis=1), s // 4, axis=2)
+    img = np.clip(img + 0.1 * rng.standard_normal(img.shape), 0, 1)
+    rgb = (img * 255).astype(np.uint8)
+    mix = rng.uniform(0, 1, (e, 3))
+    mix /= mix.sum(1, keepdims=True)
+    cost = np.einsum("mhwc,ec->mehw", rgb.astype(np.float32) / 255.0, mix).astype(np.float32)
+    t = np.linspace(0, 1, n)[None, :, None]
+    start = np.array([0.0, 0.95])
+    goal = np.stack([rng.uniform(-0.8, 0.8, num_samples), rng.uniform(-0.8, 0.0, num_samples)], -1)
+    t_init = start + t * (goal[:, None] - start) + 0.02 * rng.standard_normal((num_samples, n, 2))
+    bend = np.sin(np.pi * t[0, :, 0])[None, None, :, None] * np.linspace(-0.2, 0.2, e)[None, :, None, None]
+    ref = t_init[:, None] + np.concatenate([bend, np.zeros_like(bend)], -1)
+    return train.make_train_data(rgb, np.clip(t_init, -1, 1), np.clip(ref, -1, 1), cost,
+                                 np.ones((num_samples, e), bool))
+
+
+def load_data(cfg: ExperimentConfig, data_dir: str | None):
+    """(train, val) ``TrainData``: synthetic for ``None``/``"synthetic"``, else the stage-2 loader of
+    ``ctjax.train_cli`` (``load_stage2_data(cfg, data_dir) -> (train, val)``)."""
+    if data_dir in (None, "", "synthetic"):
+        return synthetic_data(cfg, 64, 0), synthetic_data(cfg, 16, 1)
+    try:
+        from ctjax.train_cli import load_stage2_data
+    except ImportError as e:
+        raise SystemExit(f"--data {data_dir}: needs ctjax.train_cli.load_stage2_data ({e}); "
+                         "use --data synthetic for a synthetic dataset") from None
+    return load_stage2_data(cfg, data_dir)
+
+
+def apply_overrides(cfg: ExperimentConfig, sets: list[str] | None) -> ExperimentConfig:
+    """``--set key.sub=VALUE`` overrides (VALUE parsed as TOML: 3, 1e-4, true, "x", [8, 16])."""
+    changes = {}
+    for item in sets or []:
+        if "=" not in item:
+            raise SystemExit(f"--set {item!r}: expected KEY=VALUE")
+        key, value = item.split("=", 1)
+        v = tomllib.loads(f"v = {value}")["v"]
+        changes[key.strip()] = tuple(v) if isinstance(v, list) else v
+    return replace(cfg, **changes) if changes else cfg
+
+
+# ------------------------------------------------------------------------------------------ host loop
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else f"{v:.4g}"
+    return str(v)
+
+
+def write_table(rows: list[dict], columns: list[str], path_md: Path, title: str) -> None:
+    lines = [f"# {title}", "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(_fmt(r.get(c, "")) for c in columns) + " |" for r in rows]
+    path_md.write_text("\n".join(lines) + "\n")
+
+
+def run_sweep(cfg: ExperimentConfig, data: train.TrainData, out_dir: str | Path, *,
+              val_data: train.TrainData | None = None, metric: str = "trace", mesh=None, resume: bool = True,
+              progress: bool = True, stop_after: int | None = None) -> dict:
+    """Train every run of ``cfg.sweep`` in one jitted vmapped program; returns
+    ``{"runs", "results" (sorted), "best", "states"}``. A run whose loss turns NaN/Inf is marked diverged
+    (step and term) and ranked last; the others are unaffected (runs are independent under vmap)."""
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = expand_runs(cfg)
+    k = len(runs)
+    (out / "sweep.json").write_text(json.dumps({"name": cfg.name, "runs": runs, "config": to_toml(cfg)}, indent=1))
+    hps = stack_hparams(cfg, runs)
+    states = init_states(cfg, run_seeds(cfg, runs))
+    ckpt_dir = out / "ckpt"
+    if resume and checkpoint.latest_step(ckpt_dir) is not None:
+        states, _ = checkpoint.restore(ckpt_dir, states)
+    use_mesh = mesh is not None and k % mesh.devices.size == 0
+    if mesh is not None and not use_mesh:
+        print(f"sweep: K={k} is not a multiple of {mesh.devices.size} devices; running on one device")
+    if use_mesh:
+        from ctjax import distributed
+
+        states, hps = place_runs(states, mesh), place_runs(hps, mesh)
+        data = distributed.put_data(data, mesh)
+    chunk = make_sweep_chunk(cfg, mesh if use_mesh else None, k)
+    total = cfg.train.steps if stop_after is None else min(cfg.train.steps, stop_after)
+    step = int(np.asarray(states.step)[0])
+    metrics_path = out / "metrics.jsonl"
+    if step == 0 and metrics_path.exists():
+        metrics_path.unlink()
+    diverged: dict[int, str] = {}
+    final_loss = np.full(k, np.nan)
+    bar = tqdm(total=total, initial=step, desc=f"sweep {cfg.name} (K={k})", unit="step", disable=not progress,
+               dynamic_ncols=True)
+    t0 = time.perf_counter()
+    with open(metrics_path, "a") as mf:
+        while step < total:
+            n = min(cfg.train.chunk_steps, total - step)
+            n = min(n, (step // cfg.train.ckpt_every + 1) * cfg.train.ckpt_every - step)
+            states, metrics = chunk(states, hps, data, n)
+            host = jax.tree_util.tree_map(np.asarray, metrics)  # each [K, n]
+            for r in range(k):
+                if r in diverged:
+                    continue
+                try:
+                    train.check_finite({name: v[r] for name, v in host.items()}, step)
+                except train.NonFiniteLoss as e:
+                    diverged[r] = str(e)
+                    tqdm.write(f"sweep run {r} ({runs[r]}): {e}")
+            for i in range(n):
+                s = step + i + 1
+                if s % cfg.train.log_every == 0 or s == total:
+                    el = time.perf_counter() - t0
+                    for r in range(k):
+                        mf.write(json.dumps({"step": s, "run": r, **{m: float(v[r, i]) for m, v in host.items()},
+                                             "time": el}) + "\n")
+            final_loss = host["loss"][:, -1]
+            step += n
+            mf.flush()
+            if step % cfg.train.ckpt_every == 0 or step == total:
+                checkpoint.save(ckpt_dir, step, states, metadata={"config": to_toml(cfg), "runs": runs},
+                                keep=cfg.train.keep_checkpoints)
+            bar.update(n)
+            bar.set_postfix(best_loss=f"{np.nanmin(final_loss) if np.isfinite(final_loss).any() else float('nan'):.4f}",
+                            diverged=len(diverged))
+    bar.close()
+
+    evaluate = train.make_eval(cfg)
+    eval_data = val_data if val_data is not None else data
+    prefix = "val_" if val_data is not None else "train_"
+    results = []
+    for r in range(k):
+        row = {"run": r, **{kk: runs[r][kk] for kk in runs[r]}, "loss": float(final_loss[r])}
+        if r in diverged:
+            row["diverged"] = diverged[r]
+        else:
+            ev = evaluate(take_run(states.params, r), take_run(hps, r), eval_data)
+            row.update({prefix + kk: float(v) for kk, v in ev.items()})
+        results.append(row)
+    key = prefix + metric
+
+    def rank(row):
+        v = row.get(key, float("nan"))
+        return (1, 0.0) if (row.get("diverged") or not math.isfinite(v)) else (0, v)
+
+    results.sort(key=rank)
+    best = results[0]["run"]
+    best_cfg = run_config(cfg, runs[best], best)
+    best_state = take_run(states, best)
+    checkpoint.save(out / "best", step, best_state,
+                    metadata=train.checkpoint_metadata(best_cfg, sweep_run=best, hparams=runs[best],
+                                                       results=results[0]), keep=1)
+    (out / "best" / "config.toml").write_text(to_toml(best_cfg))
+    (out / "results.json").write_text(json.dumps({"metric": key, "steps": step, "results": results}, indent=1))
+    swept = sorted({kk for r in runs for kk in r})
+    cols = ["run", *swept, "loss"] + [c for c in (prefix + m for m in ("trace", "trav", "cost", "smooth", "init_trace"))
+                                      if any(c in row for row in results)]
+    write_table(results, cols, out / "results.md", f"Sweep {cfg.name}: {k} runs, {step} steps, sorted by {key}")
+    return {"runs": runs, "results": results, "best": best, "states": states}
+
+
+# ------------------------------------------------------------------------------------------------- CLI
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("config", help="sweep TOML (an experiment config with a [sweep] table)")
+    p.add_argument("--data", default="synthetic", help="dataset directory, or 'synthetic' (default)")
+    p.add_argument("--out", default=None, help="output directory (default runs/sweeps/<name>)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
+    p.add_argument("--metric", default="trace", help="validation term to rank runs by (default trace)")
+    p.add_argument("--shard", action="store_true", help="shard the K runs over all devices (K a multiple of them)")
+    p.add_argument("--no-resume", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(args) -> int:
+    mesh = None
+    if args.shard:
+        from ctjax import distributed
+
+        distributed.initialize_from_env()  # before any device is touched
+        mesh = distributed.make_mesh()
+    cfg = apply_overrides(load_config(args.config), args.set)
+    out = Path(args.out or Path("runs") / "sweeps" / cfg.name)
+    data, val = load_data(cfg, args.data)
+    res = run_sweep(cfg, data, out, val_data=val, metric=args.metric, mesh=mesh, resume=not args.no_resume,
+                    progress=not args.no_progress)
+    print((out / "results.md").read_text())
+    print(f"best run {res['best']}: checkpoint in {out / 'best'}")
+    return 0

@@ -1,0 +1,106 @@
+"""Vmapped sweeps: every run of ``jit(vmap(train_chunk))`` equals the same run trained alone."""
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import make_tiny_cfg
+from ctjax import adapter, checkpoint, sweep, train
+from ctjax.config import replace
+from ctjax.nn import flatten_params
+
+jax.config.update("jax_compilation_cache_dir", os.environ.get("CTJAX_JAX_CACHE", "/tmp/ctjax-jax-cache"))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def assert_params_close(a, b, rtol=2e-4, atol=5e-6):
+    """Parameters equal within float tolerance, except attention key biases: softmax is invariant to a
+    per-query constant, so their gradient is exactly zero and Adam turns rounding noise (any change of
+    summation order, e.g. vmapped or sharded convolutions) into +-lr steps that do not change the model.
+    Callers compare model outputs as well."""
+    fa, fb = flatten_params(a), flatten_params(b)
+    assert fa.keys() == fb.keys()
+    for k in fa:
+        if k.endswith("attn.k.b"):
+            continue
+        np.testing.assert_allclose(np.asarray(fa[k]), np.asarray(fb[k]), rtol=rtol, atol=atol, err_msg=k)
+
+
+def _sweep_cfg(params, method="grid", **kw):
+    cfg = make_tiny_cfg(**{"train.steps": 20, "train.chunk_steps": 10, "train.ckpt_every": 10})
+    return replace(cfg, name="tiny-sweep", **{"sweep.params": params, "sweep.method": method},
+                   **{f"sweep.{k}": v for k, v in kw.items()})
+
+
+def test_expand_runs_grid_and_random():
+    runs = sweep.expand_runs(_sweep_cfg({"lr": [1e-4, 3e-4], "loss.cost": [0.5, 1.0, 2.0]}))
+    assert runs == [{"lr": a, "w_cost": b} for a in (1e-4, 3e-4) for b in (0.5, 1.0, 2.0)]
+    cfg = _sweep_cfg({"lr": [1e-5, 1e-2], "w_smooth": [0.0, 0.1], "seed": [0, 9]}, method="random",
+                     num_samples=200, seed=3)
+    runs = sweep.expand_runs(cfg)
+    assert runs == sweep.expand_runs(cfg) and len(runs) == 200
+    lr = np.array([r["lr"] for r in runs])
+    assert lr.min() >= 1e-5 and lr.max() <= 1e-2
+    # log-uniform: about half the samples below the geometric mean (a uniform draw would put ~3% there)
+    assert 0.35 < np.mean(lr < np.sqrt(1e-5 * 1e-2)) < 0.65
+    assert {r["seed"] for r in runs} <= set(range(10)) and all(isinstance(r["seed"], int) for r in runs)
+    with pytest.raises(ValueError, match="cannot sweep 'optim.b1'"):
+        sweep.expand_runs(_sweep_cfg({"optim.b1": [0.9]}))
+    # stacked hparams carry each run's values
+    hps = sweep.stack_hparams(_sweep_cfg({"lr": [1e-4, 3e-4], "delta_max": [0.25]}), [{"lr": 1e-4}, {"delta_max": 0.25}])
+    np.testing.assert_allclose(np.asarray(hps.lr), [1e-4, 1e-4])
+    np.testing.assert_allclose(np.asarray(hps.delta_max), [0.5, 0.25])
+
+
+def test_vmapped_sweep_matches_each_run_alone(tmp_path):
+    cfg = _sweep_cfg({"lr": [1e-3, 3e-3], "w_cost": [0.5], "seed": [0, 1]})
+    data = sweep.synthetic_data(cfg, 16, 0)
+    val = sweep.synthetic_data(cfg, 8, 1)
+    res = sweep.run_sweep(cfg, data, tmp_path, val_data=val, progress=False)
+    runs, states = res["runs"], res["states"]
+    assert len(runs) == 4 and np.all(np.asarray(states.step) == 20)
+
+    # the oracle: each run trained alone with the unvmapped training function and its own config
+    _, train_chunk = train.make_train(cfg)
+    alone_chunk = jax.jit(train_chunk, static_argnums=3)
+    evaluate = train.make_eval(cfg)
+    alone_val = {}
+    for r, run in enumerate(runs):
+        rcfg = sweep.run_config(cfg, run)
+        assert rcfg.train.seed == run["seed"] and rcfg.optim.lr == run["lr"]
+        st = train.init_state(rcfg, jax.random.key(rcfg.train.seed))
+        hp = train.hparams_from_config(rcfg)
+        for _ in range(2):
+            st, _ = alone_chunk(st, hp, data, 10)
+        got = sweep.take_run(states.params, r)
+        assert_params_close(got, st.params)
+        images = val.rgb[:4].astype(jnp.float32) / 255.0
+        out_sweep = adapter.apply(got, cfg, images, val.t_init[:4], jnp.arange(4) % 4, hp.delta_max)
+        out_alone = adapter.apply(st.params, cfg, images, val.t_init[:4], jnp.arange(4) % 4, hp.delta_max)
+        for name in ("trace", "cost_map", "alpha"):
+            np.testing.assert_allclose(out_sweep[name], out_alone[name], rtol=1e-4, atol=1e-5, err_msg=name)
+        # the runs really differ from each other (the test would catch a sweep that ignores hparams)
+        if r:
+            first = jax.tree_util.tree_leaves(sweep.take_run(states.params, 0))
+            assert max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(first, jax.tree_util.tree_leaves(got))) > 1e-3
+        alone_val[r] = evaluate(st.params, hp, val)["trace"]
+
+    # table sorted by val trace error, values those of the runs alone; best checkpoint = best run alone
+    table = json.loads((tmp_path / "results.json").read_text())["results"]
+    vals = [row["val_trace"] for row in table]
+    assert vals == sorted(vals) and [row["run"] for row in table] != [] and len(table) == 4
+    for row in table:
+        np.testing.assert_allclose(row["val_trace"], alone_val[row["run"]], rtol=1e-3)
+    best = table[0]["run"]
+    assert best == min(alone_val, key=alone_val.get)
+    template = train.init_state(cfg, jax.random.key(0))
+    restored, meta = checkpoint.restore(tmp_path / "best", template)
+    assert int(restored.step) == 20 and meta["metadata"]["sweep_run"] == best
+    assert f"seed = {runs[best]['seed']}" in meta["metadata"]["config"]
+    for a, b in zip(jax.tree_util.tree_leaves(restored.params), jax.tree_util.tree_leaves(sweep.take_run(states.params, best))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert "| run |" in (tmp_path / "results.md").read_text()
