@@ -533,6 +533,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--closed-loop-methods", default=",".join(CLOSED_LOOP_DEFAULT),
                    help="comma-separated methods for the closed loop (default: VL-Tracer and CrossTracer)")
     p.add_argument("--trials", type=int, default=5, help="closed-loop trials (perturbed starts) per trace")
+    p.add_argument("--closed-loop-samples", type=int, default=200, metavar="K",
+                   help="closed loop on the first K evaluated samples (default 200)")
     p.add_argument("--camera-convention", default="opencv", choices=("opencv", "mujoco"))
     p.add_argument("--rerun", type=int, default=16, metavar="K",
                    help="record the first K samples in eval.rrd (0: none)")
@@ -647,8 +649,9 @@ def run(args: argparse.Namespace) -> int:
         wanted = [m.strip() for m in args.closed_loop_methods.split(",") if m.strip()]
         chosen = {m: result.predictions[m] for m in wanted if m in result.predictions} or {
             STRAIGHT: result.predictions[STRAIGHT]}
-        n = len(result.sample_ids)
+        n = min(len(result.sample_ids), max(1, args.closed_loop_samples))
         scenes = [split[i] for i in range(n)]
+        chosen = {m: p[:n] for m, p in chosen.items()}
         try:
             cl = closed_loop.evaluate_closed_loop(chosen, scenes, n_trials=args.trials,
                                                   convention=args.camera_convention, progress=not args.no_progress)
