@@ -333,3 +333,9 @@ def test_cli_writes_tables_figures_and_recording(tmp_path, monkeypatch, capsys):
     # without --baselines-only, RUN is required
     args = parser.parse_args(["--data", str(tmp_path), "--out", str(out)])
     assert cli.run(args) == 2
+    # the closed loop needs the camera and the top-down map: a clear error naming the field
+    args = parser.parse_args(["--data", str(tmp_path), "--baselines-only", "--out", str(out), "--no-progress",
+                              "--rerun", "0", "--closed-loop"])
+    capsys.readouterr()
+    assert cli.run(args) == 2
+    assert "cam_K" in capsys.readouterr().err
