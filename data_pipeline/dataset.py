@@ -37,7 +37,7 @@ SPLITS = ("train", "val", "test")
 SPLIT_FRACTIONS = (0.8, 0.1, 0.1)
 #: Arrays of base.npz and keys of meta.json entries (layer keys may not shadow them).
 BASE_FIELDS = ("rgb", "depth", "seg", "instance", "rgb64", "seg64", "start_px", "goal_px", "index", "scene_seed",
-               "cam_K", "cam_T_world", "topdown", "topdown_origin", "topdown_cell", "layout_id")
+               "cam_K", "cam_T_world", "topdown", "topdown_height", "topdown_origin", "topdown_cell", "layout_id")
 META_FIELDS = ("index", "seed", "attempt", "scene_seed", "split", "layout", "instruction", "categories", "target",
                "candidates", "objects", "flags", "camera")
 _LAYER_RE = re.compile(r"^[a-z][a-z0-9_]{0,63}$")

@@ -79,6 +79,7 @@ def generate_samples(seed: int, indices, cfg: S.SceneConfig, resolution: int, ch
     rgb = np.stack([r[2]["rgb"] for r in rows])
     seg = np.stack([r[2]["seg"] for r in rows])
     rgb64, seg64 = resize_train(rgb, seg, train_resolution)
+    tds = [S.topdown_maps(r[0], cfg) for r in rows]
     base = {
         "rgb": rgb, "depth": np.stack([r[2]["depth"] for r in rows]).astype(np.float32), "seg": seg,
         "instance": np.stack([r[2]["instance"] for r in rows]).astype(np.int32),
@@ -89,7 +90,8 @@ def generate_samples(seed: int, indices, cfg: S.SceneConfig, resolution: int, ch
         "scene_seed": np.asarray([r[0].scene_seed for r in rows], np.int64),
         "cam_K": np.stack([S.intrinsics(r[0].cam_fovy, resolution) for r in rows]),
         "cam_T_world": np.stack([S.camera_pose(r[0].cam_height, r[0].cam_pitch) for r in rows]),
-        "topdown": np.stack([S.topdown(r[0], cfg) for r in rows]).astype(np.uint8),
+        "topdown": np.stack([td[0] for td in tds]).astype(np.uint8),
+        "topdown_height": np.stack([td[1] for td in tds]).astype(np.float32),
         "topdown_origin": np.stack([r[0].ground_origin for r in rows]).astype(np.float32),
         "topdown_cell": np.asarray([r[0].ground_cell for r in rows], np.float32),
         "layout_id": np.asarray([S.LAYOUTS.index(r[0].layout) for r in rows], np.int8),

@@ -802,7 +802,7 @@ def sample_scene(seed: int, index: int, cfg: SceneConfig = SceneConfig(), attemp
         b.class_rgb[L["Bike Lane"]] = np.clip(np.array([0.25, 0.5, 0.3]) * rng.uniform(0.85, 1.12, 3), 0, 1)
     # camera: height of the carrying embodiment's sensor, pitch, field of view
     height = rng.uniform(0.45, 1.7)
-    pitch = math.radians(rng.uniform(12.0, 30.0))
+    pitch = math.radians(rng.uniform(6.0, 24.0))
     fovy = math.radians(rng.uniform(55.0, 80.0))
     b.view_tan = math.tan(fovy / 2)
     {"street": _street, "park": _park, "plaza": _plaza, "indoor": _indoor}[layout](b)
@@ -855,7 +855,14 @@ def sample_scene(seed: int, index: int, cfg: SceneConfig = SceneConfig(), attemp
 
 
 def topdown(scene: Scene, cfg: SceneConfig = SceneConfig(), clearance: float = 1.0) -> np.ndarray:
-    """Bird's-eye semantic map u8[T,T] on the ground grid: ground classes with obstacle footprints.
+    """Bird's-eye semantic map u8[T,T] (see `topdown_maps`)."""
+    return topdown_maps(scene, cfg, clearance)[0]
+
+
+def topdown_maps(scene: Scene, cfg: SceneConfig = SceneConfig(), clearance: float = 1.0):
+    """Bird's-eye maps on the ground grid: (classes u8[T,T], top-surface height f32[T,T] in metres).
+
+    Classes are the ground classes with obstacle footprints.
 
     Every visible geom whose bottom is below `clearance` metres paints the cells whose centres lie
     inside its footprint (its horizontal cross-section's bounding shape: a rotated rectangle for boxes,
@@ -886,6 +893,7 @@ def topdown(scene: Scene, cfg: SceneConfig = SceneConfig(), clearance: float = 1
         if bottom >= clearance:
             continue
         items.append((top, g, t, R, s, p))
+    height = np.zeros(out.shape, np.float32)
     for top, g, t, R, s, p in sorted(items, key=lambda x: x[0]):
         dx, dy = cx - p[0], cy - p[1]
         if t == BOX:
@@ -903,4 +911,5 @@ def topdown(scene: Scene, cfg: SceneConfig = SceneConfig(), clearance: float = 1
                 r = s[0]
             m = dx * dx + dy * dy <= r * r
         out[m] = scene.geom_label[g]
-    return out
+        height[m] = top
+    return out, height

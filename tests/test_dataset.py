@@ -41,7 +41,8 @@ def test_layout_fields_and_shapes(made):
     shapes = {"rgb": ((RES, RES, 3), np.uint8), "depth": ((RES, RES), np.float32), "seg": ((RES, RES), np.uint8),
               "instance": ((RES, RES), np.int32), "rgb64": ((8, 8, 3), np.uint8), "seg64": ((8, 8), np.uint8),
               "start_px": ((2,), np.float32), "goal_px": ((2,), np.float32), "cam_K": ((3, 3), np.float32),
-              "cam_T_world": ((4, 4), np.float32), "topdown": ((64, 64), np.uint8), "topdown_origin": ((2,), np.float32)}
+              "cam_T_world": ((4, 4), np.float32), "topdown": ((64, 64), np.uint8),
+              "topdown_height": ((64, 64), np.float32), "topdown_origin": ((2,), np.float32)}
     for k, (shape, dt) in shapes.items():
         assert s[k].shape == shape and s[k].dtype == dt, k
     assert int(s["index"]) == 5

@@ -89,7 +89,7 @@ def test_camera_pose_and_intrinsics_match_mujoco_camera():
 
 
 def test_topdown_matches_mujoco_rays_from_above():
-    """Bird's-eye map = class of the first surface a vertical ray from above hits (MuJoCo mj_ray)."""
+    """Bird's-eye map = class and height of the first surface a vertical ray from above hits (mj_ray)."""
     agree = total = 0
     for i in range(8):
         sc = S.sample_scene(4, i, CFG, layout=S.LAYOUTS[i % 4])
@@ -98,7 +98,8 @@ def test_topdown_matches_mujoco_rays_from_above():
             if o["kind"] in ("ceiling", "tree", "dog"):
                 keep[o["slots"]] = False
         sc2 = S.Scene(**{**sc.__dict__, "geom_visible": keep})
-        td = S.topdown(sc2, CFG)
+        td, th = S.topdown_maps(sc2, CFG)
+        ramp = {g for o in sc.objects if o["kind"] == "ramp" for g in o["slots"]}
         m = mujoco.MjModel.from_xml_string(S.scene_xml(sc2, CFG))
         d = mujoco.MjData(m)
         mujoco.mj_forward(m, d)
@@ -107,10 +108,13 @@ def test_topdown_matches_mujoco_rays_from_above():
         for ii in range(0, Tn, 2):
             for jj in range(0, Tn, 2):
                 x, y = sc.ground_origin[0] + (jj + 0.5) * c, sc.ground_origin[1] + (ii + 0.5) * c
-                mujoco.mj_ray(m, d, np.array([x, y, 50.0]), np.array([0, 0, -1.0]), None, 1, -1, gid)
+                dist = mujoco.mj_ray(m, d, np.array([x, y, 50.0]), np.array([0, 0, -1.0]), None, 1, -1, gid)
                 slot = int(m.geom(gid[0]).name[1:])
                 want = sc.ground[ii, jj] if slot == 0 else sc.geom_label[slot]
-                agree += int(td[ii, jj] == want)
+                ok = td[ii, jj] == want
+                if ok and slot not in ramp:  # a ramp's map height is its top end, not the local height
+                    ok = abs(th[ii, jj] - (50.0 - dist)) < 1e-3
+                agree += int(ok)
                 total += 1
     assert agree / total > 0.99, agree / total
 
