@@ -327,6 +327,7 @@ def bert_apply(
     attention_mask: Array | None = None,
     *,
     token_type_ids: Array | None = None,
+    position_ids: Array | None = None,
     inputs_embeds: Array | None = None,
     lora: dict | None = None,
     lora_scale: float = 1.0,
@@ -336,8 +337,9 @@ def bert_apply(
     input_ids: int [B, L] (or None when ``inputs_embeds`` [B, L, D] is given; these replace the word
     embedding lookup and still get position + token-type embeddings and the embedding LayerNorm, as in
     Hugging Face). attention_mask: [B, L], nonzero/True = a real token that others may attend to
-    (padding and absent modalities are 0); None = all valid. lora: a ``ctjax.lora`` tree; ``lora_scale``
-    = alpha / rank.
+    (padding and absent modalities are 0); None = all valid. position_ids: int [L] or [B, L] rows of the
+    position table (default 0..L-1, as Hugging Face). lora: a ``ctjax.lora`` tree; ``lora_scale`` =
+    alpha / rank.
     """
     if inputs_embeds is None:
         if input_ids is None:
@@ -363,7 +365,14 @@ def bert_apply(
 
     emb = params["embeddings"]
     eps = cfg.layer_norm_eps
-    x = x + emb["position"]["table"][:seq][None] + jnp.take(emb["token_type"]["table"], token_type_ids, axis=0)
+    if position_ids is None:
+        pos = emb["position"]["table"][:seq][None]
+    else:
+        if tuple(position_ids.shape) not in ((seq,), (b, seq)):
+            raise ValueError(f"bert_apply: position_ids must be [L] or [B, L] with L = {seq}, got {tuple(position_ids.shape)}")
+        pos = jnp.take(emb["position"]["table"], position_ids, axis=0)
+        pos = pos[None] if pos.ndim == 2 else pos
+    x = x + pos + jnp.take(emb["token_type"]["table"], token_type_ids, axis=0)
     x_BxLxD = nn.layer_norm(emb["ln"], x, eps=eps)
 
     # Additive mask as in Hugging Face: 0 for valid keys, the most negative float for masked keys.

@@ -7,8 +7,8 @@
     h   = Backbone([X_V || X_L || X_P || Q]; modality mask m)     frozen BERT + LoRA
     w_t = tanh(MLP_head(h_t)),  t = 1..N                           T_init [B, N, 2] in [-1,1]
 
-The backbone adds its position embeddings (0..M-1 over the whole sequence) and embedding LayerNorm to
-every token, as for text. The modality mask is a key mask: absent language (or padding) and absent pose
+The backbone adds its position embeddings and embedding LayerNorm to every token, as for text; the
+instruction keeps its pretrained positions 0..L-1 and the other tokens follow (``position_ids``). The modality mask is a key mask: absent language (or padding) and absent pose
 tokens are never attended to, so they cannot influence the prediction tokens at all (a masked pose value,
 even NaN, is replaced by 0 before the MLP). The layout is fixed (language always occupies
 ``tracer.max_text_len`` slots), so language-only, pose-only and both are the same network with
@@ -96,6 +96,23 @@ def sequence_layout(cfg: ExperimentConfig) -> dict[str, slice]:
         "pose": slice(mv + ml, mv + ml + 1),
         "pred": slice(mv + ml + 1, mv + ml + 1 + n),
     }
+
+
+def position_ids(cfg: ExperimentConfig) -> np.ndarray:
+    """Backbone position ids of the sequence [X_V || X_L || X_P || Q] (int32 [M]).
+
+    The instruction keeps the positions 0..L-1 it had in the backbone's pretraining ([CLS] at 0), so the
+    pretrained text prior is not shifted by the visual tokens in front of it; the visual, pose and
+    prediction tokens take the positions after it (ours; the order of the sequence is the paper's, and
+    for a bidirectional encoder only the position ids, not the order, carry meaning)."""
+    lay = sequence_layout(cfg)
+    mv, ml = num_visual_tokens(cfg), cfg.tracer.max_text_len
+    pos = np.zeros((lay["pred"].stop,), np.int32)
+    pos[lay["language"]] = np.arange(ml)
+    pos[lay["visual"]] = ml + np.arange(mv)
+    pos[lay["pose"]] = ml + mv
+    pos[lay["pred"]] = ml + mv + 1 + np.arange(cfg.data.num_waypoints)
+    return pos
 
 
 def check_config(cfg: ExperimentConfig, bcfg: bert.BertConfig | None = None) -> bert.BertConfig:
@@ -287,7 +304,7 @@ def _forward(params, cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, 
         axis=1,
     )
     h = bert.bert_apply(
-        frozen, bcfg, None, mask, inputs_embeds=x, lora=tp["lora"],
+        frozen, bcfg, None, mask, inputs_embeds=x, position_ids=jnp.asarray(position_ids(cfg)), lora=tp["lora"],
         lora_scale=lora.scale(cfg.tracer.lora_rank, cfg.tracer.lora_alpha),
     )
     h_pred = h[:, sequence_layout(cfg)["pred"]]

@@ -90,8 +90,18 @@ def test_any_bert_checkpoint_by_path_prefixed_keys_and_pooler(tmp_path):
     assert jax.tree_util.tree_all(jax.tree_util.tree_map(lambda a, b: bool(np.array_equal(a, b)), params, loaded))
     ids, mask = _tiny_inputs()
     ours = np.asarray(bert.bert_apply(loaded, cfg, jnp.asarray(ids), jnp.asarray(mask)))
-    ref = _hf_forward(_hf_model(tmp_path), ids, mask)
+    model = _hf_model(tmp_path)
+    ref = _hf_forward(model, ids, mask)
     assert np.abs(ours - ref).max() <= 1e-4
+    # explicit position ids (the tracer keeps text at its pretrained positions) match HF's position_ids
+    import torch
+
+    pos = (np.arange(ids.shape[1]) + 5)[::-1].copy()
+    with torch.no_grad():
+        ref_pos = model(input_ids=torch.tensor(ids, dtype=torch.long), attention_mask=torch.tensor(mask.astype(np.int64)),
+                        position_ids=torch.tensor(pos[None], dtype=torch.long)).last_hidden_state.numpy()
+    ours_pos = np.asarray(bert.bert_apply(loaded, cfg, jnp.asarray(ids), jnp.asarray(mask), position_ids=jnp.asarray(pos)))
+    assert np.abs(ours_pos - ref_pos).max() <= 1e-4 and np.abs(ref_pos - ref).max() > 1e-3
 
     pre = tmp_path / "prefixed"
     pre.mkdir()

@@ -119,6 +119,8 @@ def test_default_minilm_backbone_paper_sizes():
     cfg = ExperimentConfig()
     assert cfg.tracer.backbone == "minilm" and cfg.data.image_size == 64
     assert tracer.sequence_layout(cfg)["pred"] == slice(64 + 32 + 1, 64 + 32 + 1 + 8)
+    pos = tracer.position_ids(cfg)  # a permutation of 0..M-1 with the text at 0..31
+    assert sorted(pos.tolist()) == list(range(105)) and pos[64:96].tolist() == list(range(32))
     p = tracer.init(jax.random.key(0), cfg)
     assert p["frozen"]["embeddings"]["word"]["table"].shape == (30522, 384)
     assert p["train"]["lora"]["layer5"]["value"]["a"].shape == (384, 8)
