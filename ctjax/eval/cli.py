@@ -15,9 +15,10 @@ f32[B,E,N,2]`` (normalised [-1,1], NaN where absent), ``cost_maps f32[B,E,64,64]
 (``seg64``, ``t_init``, ``label_status``, camera fields).
 
 Ground truths scored against (the issue's "labeler, and an optimal grid planner as a second GT"), in this
-order: the labeler's trace (``ref_traces[e]`` unless ``label_status[e] == 1``, "no path") and the optimal
-8-connected grid path on the embodiment's traversability of ``seg64`` (weights ``1 + C_e / max C_e`` when
-``cost_maps`` exist), resampled by arc length to N points. A (sample, embodiment) with neither is skipped.
+order: the labeler's trace (``ref_traces[e]`` unless ``label_status[e]`` is 1 "no path" or 5 "no free
+space", or the trace is not finite), then the optimal 8-connected grid path of
+``data_pipeline.grid_planner`` on the embodiment's cost map (``grid_reference_traces``). A (sample,
+embodiment) with neither is skipped and counted.
 """
 
 from __future__ import annotations
@@ -38,7 +39,8 @@ from ctjax.embodiments import EMBODIMENTS, embodiment_id, navitrace_name
 from ctjax.eval import closed_loop, navitrace, tables
 
 BatchMethod = Callable[[dict], np.ndarray]
-NO_PATH = 1  # label_status value of the labeler meaning "no path"
+NO_PATH, NO_FREE_SPACE = 1, 5  # label_status codes without a trace (data_pipeline.rrt_star)
+NO_TRACE_STATUS = (NO_PATH, NO_FREE_SPACE)
 N_POINTS = 8
 
 STRAIGHT = "straight line"
@@ -87,12 +89,12 @@ def straight_line(batch: Mapping, n_points: int = N_POINTS) -> np.ndarray:
 
 def planner_reference(batch: Mapping) -> np.ndarray:
     """The labels themselves (the benchmark's upper bound): the labeler's reference traces in pixels, the
-    grid planner's trace where the labeler found no path (``label_status == 1``) or gave NaN."""
+    grid planner's trace where the labeler found no path (``label_status`` 1 or 5) or gave NaN."""
     h, w = np.asarray(batch["seg"]).shape[1:3]
     ref = np.array(batch["ref_traces"], dtype=np.float64)
     bad = ~np.isfinite(ref).all(axis=(-1, -2))
     if batch.get("label_status") is not None:
-        bad |= np.asarray(batch["label_status"]) == NO_PATH
+        bad |= np.isin(np.asarray(batch["label_status"]), NO_TRACE_STATUS)
     if batch.get("grid_traces") is not None:
         grid = np.asarray(batch["grid_traces"], dtype=np.float64)
         ref[bad] = grid[bad]
@@ -265,7 +267,7 @@ def ground_truths_px(sample: Mapping, e: int, width: int, height: int) -> list[n
     gts = []
     ref = sample.get("ref_traces")
     status = sample.get("label_status")
-    if ref is not None and (status is None or int(np.asarray(status)[e]) != NO_PATH):
+    if ref is not None and (status is None or int(np.asarray(status)[e]) not in NO_TRACE_STATUS):
         t = np.asarray(ref[e], dtype=np.float64)
         if np.isfinite(t).all():
             gts.append(to_pixels(t, width, height))
