@@ -293,6 +293,10 @@ def test_summarize_counts_rows_in_each_category_and_excludes_nan():
     assert s["category"]["Visibility"] == pytest.approx(20.0)
     assert s["category"]["Social Norms"] == -20.0 and s["category_count"]["Social Norms"] == 1
     assert list(s["category"])[:7] == list(nt.CATEGORIES)
+    # as pandas' explode does, a category listed twice weighs its row twice
+    dup = nt.summarize([nt.ScoredRow("a", "Human", ("Visibility", "Visibility"), 10.0),
+                        nt.ScoredRow("b", "Human", ("Visibility",), 40.0)])
+    assert dup["category"]["Visibility"] == pytest.approx((10 + 10 + 40) / 3) and dup["total"] == 25.0
 
 
 # ---------------------------------------------------------------- files: parquet and TSV

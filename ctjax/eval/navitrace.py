@@ -392,7 +392,7 @@ def summarize(rows: Iterable[ScoredRow]) -> dict:
     by_c: dict[str, list[float]] = {c: [] for c in CATEGORIES}
     for r in rows:
         by_e.setdefault(r.embodiment, []).append(r.score)
-        for c in dict.fromkeys(r.categories):
+        for c in r.categories:  # like the original's pandas explode: a repeated category counts twice
             by_c.setdefault(c, []).append(r.score)
     scores = [r.score for r in rows]
     return {
