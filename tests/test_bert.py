@@ -83,7 +83,8 @@ def test_any_bert_checkpoint_by_path_prefixed_keys_and_pooler(tmp_path):
     """A tiny random BERT written in the HF layout (with a task-model 'bert.' prefix) loads back exactly
     and matches transformers' BertModel on it."""
     params = bert.random_init(jax.random.key(3), TINY)
-    params = jax.tree_util.tree_map(lambda x: x + 0.05 * jax.random.normal(jax.random.key(4), x.shape), params)
+    rng = np.random.default_rng(4)
+    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x + 0.05 * rng.standard_normal(x.shape), jnp.float32), params)
     _save_hf_checkpoint(tmp_path, params, TINY)
     loaded, cfg = bert.load_bert(tmp_path)
     assert cfg == TINY
@@ -179,7 +180,8 @@ def test_lora_equals_merged_weights(targets):
     """W x + (alpha/r) B A x applied on the fly == the frozen model with W + (alpha/r) A B folded in."""
     params = bert.random_init(jax.random.key(0), TINY)
     lp = lora.init(jax.random.key(1), TINY, 4, targets)
-    lp = jax.tree_util.tree_map(lambda x: x if x.shape[0] != 4 else 0.3 * jax.random.normal(jax.random.key(2), x.shape), lp)
+    rng = np.random.default_rng(2)
+    lp = jax.tree_util.tree_map(lambda x: x if x.shape[0] != 4 else jnp.asarray(0.3 * rng.standard_normal(x.shape), jnp.float32), lp)
     s = lora.scale(4, 8.0)
     assert s == 2.0
     ids, mask = _tiny_inputs()
