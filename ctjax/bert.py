@@ -268,14 +268,19 @@ def load_bert(path: str | Path = "minilm") -> tuple[dict, BertConfig]:
 
 
 # ------------------------------------------------------------------------------------------ tokenizer
-@functools.lru_cache(maxsize=8)
-def _tokenizer(path: str):
+@functools.lru_cache(maxsize=16)
+def _tokenizer(path: str, max_len: int, pad_id: int):
+    """One configured ``tokenizers.Tokenizer`` per (checkpoint, max_len): nothing is reconfigured per
+    call, so concurrent callers (a server's threads) share it safely."""
     from tokenizers import Tokenizer
 
     f = Path(path) / "tokenizer.json"
     if not f.is_file():
         raise FileNotFoundError(f"tokenize: {Path(path)} has no tokenizer.json (for the 'tokenizers' library)")
-    return Tokenizer.from_file(str(f))
+    tok = Tokenizer.from_file(str(f))
+    tok.enable_truncation(max_length=max_len)
+    tok.enable_padding(length=max_len, pad_id=pad_id)
+    return tok
 
 
 def tokenize(texts, path: str | Path = "minilm", max_len: int = 32) -> tuple[np.ndarray, np.ndarray]:
@@ -293,10 +298,7 @@ def tokenize(texts, path: str | Path = "minilm", max_len: int = 32) -> tuple[np.
     if max_len < 2:
         raise ValueError(f"tokenize: max_len must be >= 2 (room for [CLS] and [SEP]), got {max_len}")
     p = resolve_path(path)
-    tok = _tokenizer(str(p.resolve()))
-    cfg = load_config(p)
-    tok.enable_truncation(max_length=max_len)
-    tok.enable_padding(length=max_len, pad_id=cfg.pad_token_id)
+    tok = _tokenizer(str(p.resolve()), int(max_len), load_config(p).pad_token_id)
     if not texts:
         return np.zeros((0, max_len), np.int32), np.zeros((0, max_len), bool)
     enc = tok.encode_batch(texts)
