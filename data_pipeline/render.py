@@ -351,8 +351,10 @@ def _cached_fn(cfg, resolution, chunk, use_mjx, hit_impl="scan"):
 
 
 def default_chunk(resolution: int) -> int:
-    """Scenes per vmapped chunk so that chunk x pixels stays near 2^18 (bounded memory on CPU)."""
-    return max(1, min(64, (1 << 18) // (resolution * resolution)))
+    """Scenes per vmapped chunk: chunk x pixels near 2^16 on CPU (cache-sized, fastest there) and 2^24
+    on accelerators (enough parallel work per scan step)."""
+    budget = 1 << 16 if jax.default_backend() == "cpu" else 1 << 24
+    return max(1, budget // (resolution * resolution))
 
 
 def render(batch: S.SceneBatch, resolution: int = 256, cfg: S.SceneConfig = S.SceneConfig(),
