@@ -146,7 +146,7 @@ class MicroBatcher:
         self.buckets = tuple(sorted(set(buckets))) if buckets else default_buckets(self.max_batch)
         if self.buckets[-1] < self.max_batch:
             raise ValueError(f"buckets: the largest bucket {self.buckets[-1]} must be >= max_batch {self.max_batch}")
-        self.fn = inference.make_infer_fn(model).jitted
+        self.fn = inference.cached_infer_fn(model).jitted  # shared jit cache per model
         self.q: queue.Queue = queue.Queue()
         self.stats = {"batches": 0, "rows": 0, "requests": 0, "max_rows_in_batch": 0}
         self._stop = threading.Event()
