@@ -71,6 +71,7 @@ class RRTConfig:
     eta: float = 4.0  # eta of eq. 14 (ours; not given in the paper)
     num_points: int = 8  # N waypoints of the resampled trace
     check_resolution: float = 0.5  # spacing of collision samples along an edge [px] (ours)
+    max_parent_checks: int = 0  # ours, 0 = exact choose-parent; else check at most this many candidates
     early_stop: int = 0  # ours, 0 = off: stop a plan once it has a path and its J has not improved by
     early_stop_tol: float = 1e-3  # more than this fraction for `early_stop` consecutive iterations
 
@@ -90,6 +91,8 @@ class RRTConfig:
             bad("radius", f"a radius >= step ({self.step})")
         if not isinstance(self.num_points, int) or self.num_points < 2:
             bad("num_points", "an integer >= 2")
+        if not isinstance(self.max_parent_checks, int) or self.max_parent_checks < 0:
+            bad("max_parent_checks", "an integer >= 0 (0 = exact)")
         if not isinstance(self.early_stop, int) or self.early_stop < 0:
             bad("early_stop", "an integer >= 0 (0 = off)")
 
@@ -275,9 +278,13 @@ def plan_batch(
     C = np.zeros((B, M), np.float32)  # Cost(q), cost-to-come
     E = np.zeros((B, M), np.float32)  # cost of the edge from the parent
     Wn = np.ones((B, M), np.float32)  # w(q) of eq. 14 at the node
-    P = np.zeros((B, M), np.int64)  # parent as a flat index into the [B, M] arrays (root: itself)
+    if B * M >= 2**31:
+        raise ValueError(f"cost_maps: batch of {B} plans x {M} nodes too large; split it below 2**31 nodes")
+    P = np.zeros((B, M), np.int32)  # parent as a flat index into the [B, M] arrays (root: itself)
+    Ct = np.zeros((B, M), np.float32)  # C * (1 - 1e-6), the rewire threshold
+    shrink = np.float32(1.0 - 1e-6)
     rows_all = np.arange(B)
-    offs = rows_all * M
+    offs = (rows_all * M).astype(np.int32)
     P[:] = offs[:, None]
     X[:, 0] = s_eff[:, 0]
     Y[:, 0] = s_eff[:, 1]
@@ -286,39 +293,61 @@ def plan_batch(
     goal_idx = np.full(B, -1, np.int64)
     trivial = usable & (np.hypot(*(g_eff - s_eff).T) < 1e-9)
     active = usable & ~trivial
-    iters = np.zeros(B, np.int64)
+    early = cfg.early_stop > 0
     best_j = np.full(B, np.inf)
     since = np.zeros(B, np.int64)
-    cbase = rows_all * hw
-    k_step = int(np.ceil(cfg.step / cfg.check_resolution)) + 1
-    k_rad = int(np.ceil(cfg.radius / cfg.check_resolution)) + 1
+    cbase = (rows_all * hw).astype(np.int32)
+    if B * hw >= 2**31:
+        raise ValueError(f"cost_maps: batch too large ({B} x {H} x {W} pixels); split it below 2**31 pixels")
+    blocked = cflat >= np.float32(cfg.c_obs)  # the planner's obstacle set, flat over the batch
+    k_step = 16 * int(np.ceil(cfg.step / cfg.check_resolution / 16)) + 1  # spacing <= check_resolution
+    k_rad = 16 * int(np.ceil(cfg.radius / cfg.check_resolution / 16)) + 1
     t_step = np.linspace(0.0, 1.0, k_step, dtype=np.float32)
     t_rad = np.linspace(0.0, 1.0, k_rad, dtype=np.float32)
     r2 = np.float32(cfg.radius**2)
     step = np.float32(cfg.step)
     wscale = np.float32(cfg.eta / cfg.c_max)
-    Cf, Ef, Pf, Xf, Yf = C.reshape(-1), E.reshape(-1), P.reshape(-1), X.reshape(-1), Y.reshape(-1)
+    Cf, Ef, Pf, Xf, Yf, Ctf = (a.reshape(-1) for a in (C, E, P, X, Y, Ct))
     frontier = np.zeros(B * M, bool)
     nch = np.zeros(B * M, np.int64)  # number of children of each node
     c_obs = np.float32(cfg.c_obs)
 
     def free(base, x0, y0, x1, y1, tk):
-        """True where every point sampled along (x0,y0)->(x1,y1) has C < C_obs; rows of one plan each."""
-        px = x0[:, None] + (x1 - x0)[:, None] * tk
-        py = y0[:, None] + (y1 - y0)[:, None] * tk
-        col = np.minimum(px.astype(np.int64), W - 1)
-        row = np.minimum(py.astype(np.int64), H - 1)
-        return (cflat[base[:, None] + row * W + col] < c_obs).all(1)
+        """True where every point sampled along (x0,y0)->(x1,y1) has C < C_obs; one edge per row.
+        Points at parameters tk (16 m + 1 of them); the coarse subsets tk[::16] and tk[::4] reject most
+        blocked edges early, which gives the same answer as checking every point."""
+        ok = np.ones(len(x0), bool)
+        todo = np.arange(len(x0))
+        levels = (tk[::16], tk[::4], tk) if len(x0) * len(tk) > 16384 else (tk,)  # small: one pass
+        for sub in levels:
+            bx, by = x0[todo], y0[todo]
+            px = bx[:, None] + (x1[todo] - bx)[:, None] * sub
+            py = by[:, None] + (y1[todo] - by)[:, None] * sub
+            col = np.minimum(px.astype(np.int32), W - 1)
+            row = np.minimum(py.astype(np.int32), H - 1)
+            row *= W
+            row += col
+            row += base[todo, None]
+            hit = blocked[row].any(1)
+            ok[todo[hit]] = False
+            todo = todo[~hit]
+            if todo.size == 0:
+                break
+        return ok
 
+    # Sample(Omega, g, p_goal) for every iteration at once
+    IS_GOAL = U[:, :, 0] < cfg.p_goal
+    QX = np.where(IS_GOAL, gx[:, None], U[:, :, 1] * np.float32(W)).T.copy()  # [T, B]
+    QY = np.where(IS_GOAL, gy[:, None], U[:, :, 2] * np.float32(H)).T.copy()
+    IS_GOAL = IS_GOAL.T.copy()
+    del U
+    stopped_at = np.full(B, T, np.int64)
+    stopped_at[~active] = 0
     for t in range(T):
         if not active.any():
             break
-        iters += active
         nm = int(n.max())
-        u = U[:, t]
-        is_goal = u[:, 0] < cfg.p_goal
-        qx = np.where(is_goal, gx, u[:, 1] * W)
-        qy = np.where(is_goal, gy, u[:, 2] * H)
+        is_goal, qx, qy = IS_GOAL[t], QX[t], QY[t]
         Xs, Ys = X[:, :nm], Y[:, :nm]
         # Nearest
         dx = Xs - qx[:, None]
@@ -343,23 +372,46 @@ def plan_batch(
         dy = Ys - newy[:, None]
         d2 = dx * dx
         d2 += dy * dy
-        near = d2 <= r2
-        dn = np.sqrt(d2)
+        dn = np.where(d2 <= r2, d2, np.float32(np.inf))  # distance within Q_near, +inf outside
+        np.sqrt(dn, out=dn)
         c_new_pix = cflat[cbase + _pix(newx, newy, W, H)]
         w_new = np.float32(1.0) + wscale * c_new_pix
-        cand = np.where(near, C[:, :nm] + dn * w_new[:, None], np.inf)
+        cand = dn * w_new[:, None]
+        cand += C[:, :nm]
         best = cand.argmin(1)
-        pending = valid & (best != near_i)
-        while pending.any():
+        pending = valid & (best != near_i)  # q_near itself is known to be free
+        if pending.any():
             r = np.flatnonzero(pending)
-            bi = best[r]
-            ok = free(cbase[r], X[r, bi], Y[r, bi], newx[r], newy[r], t_rad)
-            pending[r[ok]] = False
-            bad = r[~ok]
-            if bad.size:
-                cand[bad, best[bad]] = np.inf
-                best[bad] = cand[bad].argmin(1)
-                pending[bad] = best[bad] != near_i[bad]
+            ok = free(cbase[r], X[r, best[r]], Y[r, best[r]], newx[r], newy[r], t_rad)
+            rows = r[~ok]
+            if rows.size:
+                cand[rows, best[rows]] = np.inf
+            k, checked = 16, 1
+            while rows.size:  # the k cheapest remaining candidates at once, cheapest free one wins
+                if cfg.max_parent_checks and checked >= cfg.max_parent_checks:
+                    best[rows] = near_i[rows]  # bounded search: fall back to q_near (free)
+                    break
+                if cfg.max_parent_checks:
+                    k = min(k, cfg.max_parent_checks - checked)
+                sub = cand[rows]
+                kk = min(k, nm)
+                part = np.argpartition(sub, kk - 1, axis=1)[:, :kk]
+                vals = np.take_along_axis(sub, part, 1)
+                o = np.argsort(vals, axis=1, kind="stable")
+                part = np.take_along_axis(part, o, 1)
+                vals = np.take_along_axis(vals, o, 1)
+                rr = np.repeat(rows, kk)
+                pj = part.ravel()
+                ok = free(cbase[rr], X[rr, pj], Y[rr, pj], newx[rr], newy[rr], t_rad).reshape(-1, kk)
+                ok |= part == near_i[rows][:, None]
+                ok &= np.isfinite(vals)
+                has = ok.any(1)
+                best[rows[has]] = part[has, ok[has].argmax(1)]
+                rows, part = rows[~has], part[~has]
+                if rows.size:
+                    cand[rows[:, None], part] = np.inf
+                checked += kk
+                k *= 4
         # add q_new
         vr = np.flatnonzero(valid)
         slot = n[vr]
@@ -372,19 +424,19 @@ def plan_batch(
         nch[offs[vr] + bv] += 1  # parents are distinct across rows
         Ef[gnew] = dn[vr, bv] * w_new[vr]
         Cf[gnew] = c_new
+        Ctf[gnew] = c_new * shrink
         Wn.reshape(-1)[gnew] = w_new[vr]
         n[vr] += 1
         hit = valid & reach & is_goal & (goal_idx < 0)
         goal_idx[hit] = n[hit] - 1
         # Rewire
-        cn = np.zeros(B, np.float32)
+        cn = np.full(B, np.inf, np.float32)
         cn[vr] = c_new
-        newc = cn[:, None] + dn * Wn[:, :nm]
-        # strict improvement with a relative margin: float32 sums along a path never decrease, so an
-        # ancestor of q_new can never pass this test (no cycles)
-        improve = near & (newc < C[:, :nm] * np.float32(1.0 - 1e-6))
-        improve[~valid] = False
-        flat = np.flatnonzero(improve)
+        newc = dn * Wn[:, :nm]
+        newc += cn[:, None]
+        # strict improvement with a relative margin (Ct = C * (1 - 1e-6)): float32 sums along a path never
+        # decrease, so an ancestor of q_new can never pass this test (no cycles)
+        flat = np.flatnonzero(newc < Ct[:, :nm])
         rb, rj = np.divmod(flat, nm)
         if rb.size:
             ok = free(cbase[rb], newx[rb], newy[rb], X[rb, rj], Y[rb, rj], t_rad)
@@ -397,6 +449,7 @@ def plan_batch(
             np.add.at(nch, gn, 1)
             Ef[g] = dn[rb, rj] * Wn[rb, rj]
             Cf[g] = newc[rb, rj]
+            Ctf[g] = Cf[g] * shrink
             # propagate the new costs down the rewired subtrees, level by level (only nodes with children)
             nm1 = nm + 1
             prev = g[nch[g] > 0]
@@ -407,6 +460,7 @@ def plan_batch(
                 lr, lj = np.divmod(np.flatnonzero(ch), nm1)
                 gc = offs[lr] + lj
                 Cf[gc] = Cf[Pf[gc]] + Ef[gc]
+                Ctf[gc] = Cf[gc] * shrink
                 prev = gc[nch[gc] > 0]
         if cfg.early_stop:
             has = goal_idx >= 0
@@ -414,7 +468,9 @@ def plan_batch(
             improved = jg < best_j * (1.0 - cfg.early_stop_tol)
             since = np.where(improved, 0, since + 1)
             best_j = np.minimum(best_j, jg)
-            active &= ~(has & (since >= cfg.early_stop))
+            stop = active & has & (since >= cfg.early_stop)
+            stopped_at[stop] = t + 1
+            active &= ~stop
 
     # --- ExtractPath, J, ResampleAndNormalize ---
     results = []
@@ -441,7 +497,7 @@ def plan_batch(
             trace = resample_normalize(path, cfg.num_points, W, H)
             status = (BOTH_SNAPPED if s_snap[b] and g_snap[b] else START_SNAPPED if s_snap[b]
                       else GOAL_SNAPPED if g_snap[b] else OK)
-        results.append(PlanResult(path=path, cost=cost, trace=trace, status=status, iterations=int(iters[b]),
+        results.append(PlanResult(path=path, cost=cost, trace=trace, status=status, iterations=int(stopped_at[b]),
                                   start_snapped=bool(s_snap[b]), goal_snapped=bool(g_snap[b]),
                                   start=s_eff[b].copy(), goal=g_eff[b].copy()))
     return results
