@@ -37,6 +37,7 @@ from __future__ import annotations
 import base64
 import binascii
 import concurrent.futures
+import http
 import http.server
 import ipaddress
 import json
@@ -394,6 +395,9 @@ def _make_handler(service: TraceService, max_body_bytes: int, verbose: bool):
                 self.close_connection = True
             self.end_headers()
             self.wfile.write(data)
+
+        def send_error(self, code, message=None, explain=None):  # protocol-level errors, as JSON too
+            self._send(int(code), {"error": message or http.HTTPStatus(code).phrase, "status": int(code)}, close=True)
 
         def _error(self, status: int, message: str, *, close: bool = False) -> None:
             self._send(status, {"error": message, "status": status}, close=close)
