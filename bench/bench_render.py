@@ -1,7 +1,8 @@
 """Benchmark: frames/s of the JAX ray caster vs MuJoCo's renderers on the same procedural scenes.
 
 Ours: `render.render_batch_fn` (jit, vmap over `chunk` scenes, lax.map over chunks), a device-resident
-batch of `batch` scenes with 32 geom slots, both nearest-hit implementations (`scan`, `dense`).
+batch of `batch` scenes with 32 geom slots, each nearest-hit implementation (`cull`: one scene at a time with
+screen-space culling, the CPU default; `scan` and `dense`: vmapped chunks, for accelerators).
 Baselines, measured in the same run on the same scenes (compiled per scene from `scenes.scene_xml`):
 - `mujoco.Renderer` offscreen (RGB + depth + segmentation passes), tried with MUJOCO_GL=egl, then
   osmesa, then glfw, each in a subprocess; reported as unavailable with the reason when none works;
@@ -165,7 +166,7 @@ def bench_ours(res, batch, chunk, impl, repeats, distinct, use_mjx):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--res", type=int, nargs="+", default=[64, 256])
-    ap.add_argument("--impl", nargs="+", default=["scan", "dense"], choices=["scan", "dense"])
+    ap.add_argument("--impl", nargs="+", default=["cull", "scan", "dense"], choices=["cull", "scan", "dense"])
     ap.add_argument("--chunk-pixels", type=int, default=None, help="pixels per vmapped chunk (default 2^18 CPU, 2^24 GPU)")
     ap.add_argument("--batch-pixels", type=int, default=None, help="pixels per timed batch (default 4 chunks)")
     ap.add_argument("--repeats", type=int, default=5)

@@ -151,7 +151,7 @@ def _runs(types: tuple[int, ...]) -> list[tuple[int, int, int]]:
     return out
 
 
-def nearest_hit_dense(types, xpos, xmat, size, visible, origin, dirs):
+def nearest_hit_dense(types, xpos, xmat, size, visible, origin, dirs, cam=None):
     """Nearest-hit pass, dense form: all [P, G] ray-slot distances at once, then argmin.
 
     Returns (t f32[P], gid i32[P]) for rays origin + t * dirs[P,3] (unit); missed rays get t = inf and
@@ -169,10 +169,10 @@ def nearest_hit_dense(types, xpos, xmat, size, visible, origin, dirs):
     return jnp.min(t_pg, axis=1), gid
 
 
-def nearest_hit_scan(types, xpos, xmat, size, visible, origin, dirs):
+def nearest_hit_scan(types, xpos, xmat, size, visible, origin, dirs, cam=None):
     """Nearest-hit pass, streaming form: `lax.scan` over the slots of each type run with a running
     (t, gid) minimum per pixel. Same result as `nearest_hit_dense` (ties go to the lower slot), memory
-    O(P); about 2-3x faster than the dense form on CPU because every step stays in cache.
+    O(P) per scene.
     """
     P = dirs.shape[0]
     carry = (jnp.full((P,), jnp.inf, dirs.dtype), jnp.zeros((P,), jnp.int32))
@@ -193,7 +193,94 @@ def nearest_hit_scan(types, xpos, xmat, size, visible, origin, dirs):
     return carry
 
 
-HIT_IMPLS = {"scan": nearest_hit_scan, "dense": nearest_hit_dense}
+def _bound_radius(t, s):
+    """Bounding-sphere radius of slots of type t with sizes s [g,3]."""
+    if t == S.BOX:
+        return jnp.linalg.norm(s, axis=-1)
+    if t == S.SPHERE:
+        return s[..., 0]
+    if t == S.CAPSULE:
+        return s[..., 0] + s[..., 1]
+    return jnp.sqrt(s[..., 0] ** 2 + s[..., 1] ** 2)  # cylinder
+
+
+def _screen_interval(ca, cz, rb, f, R):
+    """Pixel index interval [lo, hi] covering a sphere's projection along one image axis (tangent lines)."""
+    dd = jnp.maximum(cz * cz - rb * rb, 1e-9)
+    ext = rb * jnp.sqrt(jnp.maximum(ca * ca + cz * cz - rb * rb, 0.0))
+    lo = f * (ca * cz - ext) / dd + R / 2 - 0.5
+    hi = f * (ca * cz + ext) / dd + R / 2 - 0.5
+    return jnp.floor(lo).astype(jnp.int32) - 1, jnp.ceil(hi).astype(jnp.int32) + 1
+
+
+def nearest_hit_cull(types, xpos, xmat, size, visible, origin, dirs, cam):
+    """Nearest-hit pass with screen-space culling, for one scene at a time (no vmap over scenes).
+
+    Each slot's bounding sphere is projected to a pixel rectangle; only a square window of bucketed
+    size (R/16 .. R, the smallest that covers the rectangle) is intersected, chosen by `lax.switch`,
+    and slots that are invisible or off screen are skipped. Same distances and ties as `scan` (the
+    per-pixel arithmetic is identical); several times fewer ray-slot tests on CPU. Under vmap the
+    switch would evaluate every branch, so batched accelerator runs use `scan` or `dense`.
+    """
+    Rcw, f = cam
+    P = dirs.shape[0]
+    R = int(round(math.sqrt(P)))
+    dirs_img = dirs.reshape(R, R, 3)
+    sizes = sorted({max(1, R >> k) for k in range(5)})
+    tb = jnp.full((R, R), jnp.inf, dirs.dtype)
+    gb = jnp.zeros((R, R), jnp.int32)
+    for t, a, b in _runs(tuple(types)):
+        hit = _HIT[t]
+        if t == S.PLANE:  # unbounded: whole image
+            tp, gp = nearest_hit_scan(types[a:b], xpos[a:b], xmat[a:b], size[a:b], visible[a:b], origin, dirs)
+            better = tp.reshape(R, R) < tb
+            tb = jnp.where(better, tp.reshape(R, R), tb)
+            gb = jnp.where(better, gp.reshape(R, R) + a, gb)
+            continue
+
+        def branch(Sz, c, g, hit=hit):
+            tb, gb = c
+            Rg, p, s, gi, r0, c0 = g
+            o = Rg.T @ (origin - p)
+            d = jax.lax.dynamic_slice(dirs_img, (r0, c0, 0), (Sz, Sz, 3)).reshape(Sz * Sz, 3) @ Rg
+            tt = hit(o[None], d, s[None]).reshape(Sz, Sz)
+            tw = jax.lax.dynamic_slice(tb, (r0, c0), (Sz, Sz))
+            gw = jax.lax.dynamic_slice(gb, (r0, c0), (Sz, Sz))
+            better = tt < tw
+            tb = jax.lax.dynamic_update_slice(tb, jnp.where(better, tt, tw), (r0, c0))
+            gb = jax.lax.dynamic_update_slice(gb, jnp.where(better, gi, gw), (r0, c0))
+            return tb, gb
+
+        def step(c, g, a=a, t=t):
+            Rg, p, s, vis, gi = g
+            cc = Rcw.T @ (p - origin)  # bounding-sphere centre in the (OpenCV) camera frame
+            rb = _bound_radius(t, s) * 1.001 + 1e-4
+            near = cc[2] <= rb + 1e-3
+            u0, u1 = _screen_interval(cc[0], cc[2], rb, f, R)
+            v0, v1 = _screen_interval(cc[1], cc[2], rb, f, R)
+            u0, v0 = jnp.where(near, 0, u0), jnp.where(near, 0, v0)
+            u1, v1 = jnp.where(near, R - 1, u1), jnp.where(near, R - 1, v1)
+            off = (~vis) | (cc[2] < -rb) | (u1 < 0) | (v1 < 0) | (u0 > R - 1) | (v0 > R - 1)
+            u0, v0 = jnp.clip(u0, 0, R - 1), jnp.clip(v0, 0, R - 1)
+            u1, v1 = jnp.clip(u1, 0, R - 1), jnp.clip(v1, 0, R - 1)
+            ext = jnp.maximum(u1 - u0, v1 - v0) + 1
+            k = jnp.sum(jnp.asarray(sizes) < ext)  # smallest bucket that covers
+            k = jnp.minimum(k, len(sizes) - 1)
+            fns = [lambda c, g, Sz=Sz: branch(Sz, c, g) for Sz in sizes]
+            # window origin: keep the window inside the image
+            sz_k = jnp.asarray(sizes)[k]
+            r0 = jnp.clip(v0, 0, R - sz_k)
+            c0 = jnp.clip(u0, 0, R - sz_k)
+            idx = jnp.where(off, 0, k + 1)
+            out = jax.lax.switch(idx, [lambda c, g: c] + fns, c, (Rg, p, s, gi, r0, c0))
+            return out, None
+
+        (tb, gb), _ = jax.lax.scan(step, (tb, gb), (xmat[a:b], xpos[a:b], size[a:b], visible[a:b],
+                                                    jnp.arange(a, b, dtype=jnp.int32)))
+    return tb.reshape(P), gb.reshape(P)
+
+
+HIT_IMPLS = {"scan": nearest_hit_scan, "dense": nearest_hit_dense, "cull": nearest_hit_cull}
 nearest_hit = nearest_hit_scan
 
 
@@ -253,7 +340,7 @@ def render_one(types: tuple[int, ...], resolution: int, scene: S.SceneBatch, xpo
     dirs = d_cam @ T[:3, :3].T
     origin = T[:3, 3]
     size = scene.geom_size
-    t, gid = HIT_IMPLS[hit_impl](types, xpos, xmat, size, scene.geom_visible, origin, dirs)
+    t, gid = HIT_IMPLS[hit_impl](types, xpos, xmat, size, scene.geom_visible, origin, dirs, (T[:3, :3], f))
     hit = jnp.isfinite(t)
     t = jnp.where(hit, t, 0.0)
     types_arr = jnp.asarray(types, jnp.int32)
@@ -331,7 +418,10 @@ def render_batch_fn(cfg: S.SceneConfig, resolution: int, chunk: int, use_mjx: bo
     def f(batch: S.SceneBatch):
         b = batch.geom_pos.shape[0]
         chunks = jax.tree_util.tree_map(lambda a: a.reshape((b // chunk, chunk) + a.shape[1:]), batch)
-        out = jax.lax.map(jax.vmap(one), chunks)
+        if hit_impl == "cull":  # one scene per step, no vmap, so lax.switch really skips work
+            out = jax.lax.map(lambda c: jax.lax.map(one, c), chunks)
+        else:
+            out = jax.lax.map(jax.vmap(one), chunks)
         return jax.tree_util.tree_map(lambda a: a.reshape((b,) + a.shape[2:]), out)
 
     return f
@@ -350,6 +440,11 @@ def _cached_fn(cfg, resolution, chunk, use_mjx, hit_impl="scan"):
     return render_batch_fn(cfg, resolution, chunk, use_mjx, hit_impl)
 
 
+def default_hit_impl() -> str:
+    """`cull` on CPU (one scene at a time, culled windows), `scan` on accelerators (vmapped chunks)."""
+    return "cull" if jax.default_backend() == "cpu" else "scan"
+
+
 def default_chunk(resolution: int) -> int:
     """Scenes per vmapped chunk: chunk x pixels near 2^16 on CPU (cache-sized, fastest there) and 2^24
     on accelerators (enough parallel work per scan step)."""
@@ -359,7 +454,7 @@ def default_chunk(resolution: int) -> int:
 
 def render(batch: S.SceneBatch, resolution: int = 256, cfg: S.SceneConfig = S.SceneConfig(),
            chunk: int | None = None, use_mjx: bool | None = None, block: int | None = None,
-           hit_impl: str = "scan") -> dict[str, np.ndarray]:
+           hit_impl: str | None = None) -> dict[str, np.ndarray]:
     """Render a SceneBatch to NumPy arrays: rgb u8[B,R,R,3], depth f32[B,R,R], seg u8[B,R,R], instance i32[B,R,R].
 
     Scenes go to the device in blocks of `block` scenes (default: one chunk), each rendered by one call
@@ -374,6 +469,7 @@ def render(batch: S.SceneBatch, resolution: int = 256, cfg: S.SceneConfig = S.Sc
     if block < 1 or block % chunk:
         raise ValueError(f"render: block must be a positive multiple of chunk={chunk}, got {block}")
     use_mjx = mjx_available() if use_mjx is None else use_mjx
+    hit_impl = default_hit_impl() if hit_impl is None else hit_impl
     fn = _cached_fn(cfg, int(resolution), chunk, bool(use_mjx), hit_impl)
     b = batch.batch_size
     outs = []

@@ -155,3 +155,21 @@ def test_cli_generate(tmp_path):
     assert rc == 0 and len(D.open(out)) == 2
     with pytest.raises(ValueError, match="num"):
         G.generate(tmp_path / "x", 0, **KW)
+
+
+def test_viz_writes_sheets_and_recording(made, tmp_path):
+    import cv2
+
+    from data_pipeline import viz
+
+    ds = D.open(made)
+    paths = viz.contact_sheets(ds, range(NUM), tmp_path / "v", tile=40)
+    rgb = cv2.imread(str(tmp_path / "v" / "rgb.png"))[..., ::-1]
+    assert rgb.shape == (2 * 40, 3 * 40, 3)  # 6 samples -> 3 x 2 grid
+    labels = cv2.imread(str(tmp_path / "v" / "labels.png"))[..., ::-1]
+    pal = viz.palette()
+    seg0 = cv2.resize(pal[ds[0]["seg"]], (40, 40), interpolation=cv2.INTER_NEAREST)
+    np.testing.assert_array_equal(labels[:40, :40], seg0)  # colour-coded labels of sample 0
+    assert len(set(map(tuple, pal[: 65]))) == 65  # every class has its own colour
+    rrd = viz.recording(ds, range(2), tmp_path / "v" / "d.rrd")
+    assert rrd.stat().st_size > 1000 and all(p.exists() for p in paths)

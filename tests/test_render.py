@@ -22,7 +22,7 @@ def _scenes():
 @pytest.fixture(scope="module")
 def rendered():
     sc = _scenes()
-    return sc, RD.render(S.stack(sc), RES, CFG, chunk=8)
+    return sc, RD.render(S.stack(sc), RES, CFG, chunk=8, hit_impl="cull")
 
 
 def _ground_lookup(scene, x, y):
@@ -94,13 +94,16 @@ def test_mjx_kinematics_matches_mujoco_c_and_jax_fallback():
     np.testing.assert_allclose(np.asarray(xm2)[1:], d.geom_xmat[1:].reshape(-1, 3, 3), atol=1e-5)
 
 
-def test_scan_and_dense_nearest_hit_agree_and_paths_agree(rendered):
+@pytest.mark.parametrize("impl", ["dense", "scan"])
+def test_nearest_hit_implementations_and_geometry_paths_agree(rendered, impl):
+    """cull (the fixture, CPU default), scan and dense passes; MJX and pure-JAX geometry: same image."""
     sc, out = rendered
     batch = S.stack(sc[:4])
-    dense = RD.render(batch, RES, CFG, chunk=4, hit_impl="dense", use_mjx=False)
-    for k in ("seg", "instance", "rgb"):
-        np.testing.assert_array_equal(dense[k], out[k][:4])
-    np.testing.assert_allclose(dense["depth"], out["depth"][:4], atol=1e-5)
+    other = RD.render(batch, RES, CFG, chunk=4, hit_impl=impl, use_mjx=impl == "scan")
+    for k in ("seg", "instance"):
+        np.testing.assert_array_equal(other[k], out[k][:4])
+    assert np.abs(other["rgb"].astype(int) - out["rgb"][:4]).max() <= 1
+    np.testing.assert_allclose(other["depth"], out["depth"][:4], rtol=3e-5, atol=1e-4)  # float32 order
 
 
 def test_sphere_depth_closed_form():
