@@ -27,9 +27,11 @@ field or embodiment, 404, 405, 411 no Content-Length, 413 body over the limit, 4
 422 image of the wrong size); the server never goes down for a request.
 
 Micro-batching: handler threads decode and tokenize, then put their rows (one per embodiment) on a
-queue; one batching thread takes what arrives within ``max_wait_ms`` of the first request (or up to
-``max_batch`` rows), pads to the next bucket size (powers of two up to ``max_batch``) so ``jit`` never
-recompiles after warm-up, runs one device call and hands each request its rows back.
+queue; one batching thread takes the first request, then whatever else is queued or still being
+decoded, waiting at most ``max_wait_ms`` (a lone request does not wait) and up to ``max_batch`` rows,
+pads to the next bucket size (powers of two up to ``max_batch``) so ``jit`` never recompiles after
+warm-up, runs one device call and hands each request its rows back. Rows are independent
+(GroupNorm/LayerNorm are per sample), so batching and padding never change a result.
 """
 
 from __future__ import annotations
@@ -152,6 +154,8 @@ class MicroBatcher:
         self.stats = {"batches": 0, "rows": 0, "requests": 0, "max_rows_in_batch": 0}
         self._stop = threading.Event()
         self._carry: _Job | None = None
+        self._arriving = 0  # requests being parsed now: worth waiting for, up to max_wait
+        self._arriving_lock = threading.Lock()
         self._thread = threading.Thread(target=self._loop, name="ctjax-batcher", daemon=True)
         self._thread.start()
 
@@ -173,6 +177,12 @@ class MicroBatcher:
             out = self.fn(*self.dummy_rows(b))
             np.asarray(out["trace"])
         return time.perf_counter() - t0
+
+    def arriving(self, delta: int) -> None:
+        """Request threads announce (+1) and retire (-1) a request they are decoding; the batcher
+        waits for more rows only while some are on their way (so a lone request never waits)."""
+        with self._arriving_lock:
+            self._arriving += delta
 
     def submit(self, rows: list[np.ndarray]) -> concurrent.futures.Future:
         if self._stop.is_set():
@@ -207,8 +217,13 @@ class MicroBatcher:
         while n < self.max_batch:
             remaining = deadline - time.perf_counter()
             try:
-                job = self.q.get(timeout=remaining) if remaining > 0 else self.q.get_nowait()
+                if remaining > 0 and self._arriving > 0:
+                    job = self.q.get(timeout=min(remaining, 5e-4))
+                else:
+                    job = self.q.get_nowait()
             except queue.Empty:
+                if remaining > 0 and self._arriving > 0:
+                    continue
                 break
             if n + job.n > self.max_batch:
                 self._carry = job  # first in the next batch
@@ -272,7 +287,11 @@ class TraceService:
                 "max_text_len": inference.text_len(self.model)}
 
     def health(self) -> dict:
+        import jax
+
+        dev = jax.devices()[0]
         return {"status": "ok", "model": self.model_info(), "buckets": list(self.batcher.buckets),
+                "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
                 "max_batch": self.batcher.max_batch, "stats": dict(self.batcher.stats),
                 "uptime_s": round(time.time() - self.t_start, 3)}
 
@@ -318,6 +337,23 @@ class TraceService:
         return {"image": body, "instruction": q.get("instruction", [None])[-1], "goal_px": goal, "embodiments": embs}
 
     def trace(self, req: dict, t0: float) -> dict:
+        self.batcher.arriving(+1)
+        announced = True
+        try:
+            rows, info, t_dec = self._prepare(req)
+            self.batcher.arriving(-1)
+            announced = False
+            fut = self.batcher.submit(rows)
+        finally:
+            if announced:
+                self.batcher.arriving(-1)
+        try:
+            trace, t_init, timing = fut.result(timeout=self.request_timeout_s)
+        except concurrent.futures.TimeoutError:
+            raise RequestError(503, f"inference did not finish within {self.request_timeout_s} s") from None
+        return self._answer(trace, t_init, timing, info, t0, t_dec)
+
+    def _prepare(self, req: dict):
         instruction, goal, embs = req["instruction"], req["goal_px"], req["embodiments"]
         if instruction is not None and not isinstance(instruction, str):
             raise RequestError(400, "instruction: expected a string or null")
@@ -342,12 +378,9 @@ class TraceService:
             rows, info = inference.prepare_rows(self.model, [image], [instruction], [goal], ids)
         except ValueError as e:
             raise RequestError(400, str(e)) from None
-        t_dec = time.perf_counter()
-        fut = self.batcher.submit(rows)
-        try:
-            trace, t_init, timing = fut.result(timeout=self.request_timeout_s)
-        except concurrent.futures.TimeoutError:
-            raise RequestError(503, f"inference did not finish within {self.request_timeout_s} s") from None
+        return rows, info, time.perf_counter()
+
+    def _answer(self, trace, t_init, timing, info, t0, t_dec) -> dict:
         w, h = info["sizes"][0]
         names = self.model.embodiments
         traces = {}
@@ -380,6 +413,7 @@ def _make_handler(service: TraceService, max_body_bytes: int, verbose: bool):
         protocol_version = "HTTP/1.1"
         server_version = "ctjax-serve/1"
         timeout = 30  # seconds a connection may idle or dribble; frees the thread
+        disable_nagle_algorithm = True  # TCP_NODELAY: no 40 ms Nagle/delayed-ACK stall per answer
 
         def log_message(self, fmt, *args):  # quiet unless asked
             if verbose:
@@ -393,8 +427,11 @@ def _make_handler(service: TraceService, max_body_bytes: int, verbose: bool):
             if close:
                 self.send_header("Connection", "close")
                 self.close_connection = True
-            self.end_headers()
-            self.wfile.write(data)
+            if not hasattr(self, "_headers_buffer"):  # HTTP/0.9 request: no headers at all
+                self.wfile.write(data)
+                return
+            self._headers_buffer += [b"\r\n", data]  # headers and body in one write
+            self.flush_headers()
 
         def send_error(self, code, message=None, explain=None):  # protocol-level errors, as JSON too
             self._send(int(code), {"error": message or http.HTTPStatus(code).phrase, "status": int(code)}, close=True)
