@@ -193,10 +193,14 @@ def main(argv=None):
         chunk = max(1, chunk_px // (res * res))
         batch = max(chunk, (a.batch_pixels or 4 * chunk_px) // (res * res) // chunk * chunk)
         row = {"res": res}
-        mj = bench_mj_ray(res, a.baseline_scenes, max(1, a.repeats // 2))
-        row["mj_multiRay_fps"] = 1 / mj
-        print(f"[{res}x{res}] mujoco mj_multiRay (C, 1 thread, depth+geom id only): {1 / mj:10.1f} frames/s")
-        if not a.skip_gl:
+        try:
+            mj = bench_mj_ray(res, a.baseline_scenes, max(1, a.repeats // 2))
+            row["mj_multiRay_fps"] = 1 / mj
+            print(f"[{res}x{res}] mujoco mj_multiRay (C, 1 thread, depth+geom id only): {1 / mj:10.1f} frames/s")
+        except ImportError as e:  # a machine without mujoco: ours only (run with --no-mjx)
+            mj = None
+            print(f"[{res}x{res}] mujoco unavailable ({e}); baselines skipped")
+        if not a.skip_gl and mj is not None:
             backend, gl, errs = bench_gl(res, a.baseline_scenes, max(1, a.repeats // 2))
             if gl is None:
                 row["gl"] = {"unavailable": errs}
@@ -206,12 +210,15 @@ def main(argv=None):
                 print(f"[{res}x{res}] mujoco.Renderer ({backend}): rgb {1 / gl['rgb']:10.1f} frames/s, "
                       f"rgb+depth+seg {1 / gl['rgb+depth+seg']:10.1f} frames/s")
         for impl in a.impl:
-            r = bench_ours(res, batch, chunk, impl, a.repeats, a.distinct, not a.no_mjx)
+            if impl == "cull" and gpu:
+                continue  # per-scene lax.switch; meant for CPU
+            ch = max(1, chunk // 8) if impl == "dense" and gpu else chunk  # dense holds P x G per scene
+            r = bench_ours(res, batch, ch, impl, a.repeats, a.distinct, not a.no_mjx)
             row[impl] = r
-            ratios = f"x{r['fps'] * mj:.1f} vs mj_multiRay"
+            ratios = f"x{r['fps'] * mj:.1f} vs mj_multiRay" if mj else "no baseline"
             if isinstance(row.get("gl"), dict) and "rgb_depth_seg_fps" in row["gl"]:
                 ratios += f", x{r['fps'] / row['gl']['rgb_depth_seg_fps']:.2f} vs Renderer rgb+depth+seg"
-            print(f"[{res}x{res}] ours ({impl}, batch {batch}, chunk {chunk}): median {r['median_s'] * 1e3:9.1f} ms "
+            print(f"[{res}x{res}] ours ({impl}, batch {batch}, chunk {ch}): median {r['median_s'] * 1e3:9.1f} ms "
                   f"-> {r['fps']:10.1f} frames/s ({ratios}); compile {r['compile_s']:.1f} s; "
                   f"62k frames in {62000 / r['fps']:.1f} s")
         info["results"].append(row)

@@ -169,12 +169,18 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
     done_samples = sum(min(shard_size, num - k * shard_size) for k in range(n_shards) if k not in todo)
     bar = tqdm(total=num, initial=done_samples, desc=f"generate {root.name}", unit="scene", disable=not progress)
     t0 = time.time()
+    piece = 64  # progress granularity inside a shard
     for k in todo:
-        idx = range(k * shard_size, min(num, (k + 1) * shard_size))
-        base, meta = generate_samples(seed, idx, cfg, resolution, chunk, train_resolution)
+        idx = list(range(k * shard_size, min(num, (k + 1) * shard_size)))
+        bases, meta = [], []
+        for lo in range(0, len(idx), piece):
+            b, m_ = generate_samples(seed, idx[lo:lo + piece], cfg, resolution, chunk, train_resolution)
+            bases.append(b)
+            meta += m_
+            bar.update(len(m_))
+        base = {key: np.concatenate([b[key] for b in bases]) for key in bases[0]}
         rec = D.write_shard(root, k, base, meta)
         D.add_shard_to_manifest(root, rec)
-        bar.update(len(idx))
     bar.close()
     if progress and todo:
         print(f"generate: {num - done_samples} scenes in {time.time() - t0:.1f} s -> {root}")
