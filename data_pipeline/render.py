@@ -217,7 +217,7 @@ def nearest_hit_cull(types, xpos, xmat, size, visible, origin, dirs, cam):
     """Nearest-hit pass with screen-space culling, for one scene at a time (no vmap over scenes).
 
     Each slot's bounding sphere is projected to a pixel rectangle; only a square window of bucketed
-    size (R/16 .. R, the smallest that covers the rectangle) is intersected, chosen by `lax.switch`,
+    size (R/8 .. R, the smallest that covers the rectangle) is intersected, chosen by `lax.switch`,
     and slots that are invisible or off screen are skipped. Same distances and ties as `scan` (the
     per-pixel arithmetic is identical); several times fewer ray-slot tests on CPU. Under vmap the
     switch would evaluate every branch, so batched accelerator runs use `scan` or `dense`.
@@ -226,7 +226,7 @@ def nearest_hit_cull(types, xpos, xmat, size, visible, origin, dirs, cam):
     P = dirs.shape[0]
     R = int(round(math.sqrt(P)))
     dirs_img = dirs.reshape(R, R, 3)
-    sizes = sorted({max(1, R >> k) for k in range(5)})
+    sizes = sorted({max(1, R >> k) for k in range(4)})
     tb = jnp.full((R, R), jnp.inf, dirs.dtype)
     gb = jnp.zeros((R, R), jnp.int32)
     for t, a, b in _runs(tuple(types)):
@@ -464,6 +464,13 @@ def render(batch: S.SceneBatch, resolution: int = 256, cfg: S.SceneConfig = S.Sc
     """
     if batch.geom_pos.shape[1] != cfg.num_geoms:
         raise ValueError(f"render: batch has {batch.geom_pos.shape[1]} geom slots, cfg expects {cfg.num_geoms}")
+    for name in ("geom_pos", "geom_quat", "geom_size", "geom_rgb", "cam_T_world", "cam_fovy", "light_dir"):
+        a = np.asarray(getattr(batch, name))
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"render: SceneBatch.{name} contains NaN or inf (expected finite floats)")
+    fovy = np.asarray(batch.cam_fovy)
+    if np.any((fovy <= 0) | (fovy >= np.pi)):
+        raise ValueError("render: SceneBatch.cam_fovy must be in (0, pi) radians")
     chunk = default_chunk(resolution) if chunk is None else int(chunk)
     block = chunk if block is None else int(block)
     if block < 1 or block % chunk:

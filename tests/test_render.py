@@ -144,5 +144,9 @@ def test_render_rejects_bad_input():
         RD.render(S.stack(sc), RES, CFG, chunk=2, block=3)
     with pytest.raises(ValueError, match="hit_impl"):
         RD.render_batch_fn(CFG, 8, 1, hit_impl="bvh")
+    bad = S.stack(sc)
+    bad.geom_pos[0, 3, 1] = np.nan
+    with pytest.raises(ValueError, match="geom_pos"):
+        RD.render(bad, RES, CFG, chunk=8)
     with pytest.raises(ValueError, match="geom slots"):
         RD.render(S.stack(sc), RES, S.SceneConfig(n_box=3))
