@@ -135,16 +135,24 @@ def make_sweep_chunk(cfg: ExperimentConfig, mesh=None, k: int | None = None):
 
     if mesh is None:
         return jax.jit(sweep_chunk, static_argnums=3, donate_argnums=0)
+    from jax.sharding import PartitionSpec as P
+
     from ctjax import distributed
 
     n = distributed.mesh_size(mesh)
     if k is None or k % n:
         raise ValueError(f"sweep sharding: K={k} runs is not a multiple of the {n} devices of the mesh")
-    lead = lambda x: distributed.leading_sharding(mesh, np.ndim(x), "runs")  # noqa: E731
-    state_shape = jax.eval_shape(lambda: init_states(cfg, np.zeros(k, np.uint32)))
-    state_sh = jax.tree_util.tree_map(lead, state_shape)
-    metrics_sh = distributed.leading_sharding(mesh, 2, "runs")
-    return jax.jit(sweep_chunk, static_argnums=3, donate_argnums=0, out_shardings=(state_sh, metrics_sh))
+    # shard_map, not automatic partitioning: every device runs vmap over its own K/n runs with no
+    # communication at all. (XLA's SPMD partitioner of jax 0.10.2 on CPU miscomputes vmapped 1x1
+    # convolutions -- batched weights become a grouped convolution -- sharded over the group axis.)
+    runs_spec = P(distributed.RULES["runs"])
+
+    def sharded_chunk(states, hps, data, num_steps: int):
+        local = lambda s, h, d: sweep_chunk(s, h, d, num_steps)  # noqa: E731
+        return jax.shard_map(local, mesh=mesh, in_specs=(runs_spec, runs_spec, P()),
+                             out_specs=(runs_spec, runs_spec))(states, hps, data)
+
+    return jax.jit(sharded_chunk, static_argnums=3, donate_argnums=0)
 
 
 def place_runs(tree, mesh):

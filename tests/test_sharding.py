@@ -1,0 +1,86 @@
+"""Data-parallel training over 8 forced CPU devices equals single-device training.
+
+Runs in a subprocess because ``--xla_force_host_platform_device_count`` must be set before jax is
+imported. The oracle is ``train.fit`` on one device with the same config, seed and data.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SCRIPT = textwrap.dedent(r'''
+    import json, os, sys
+    sys.path.insert(0, os.path.join(sys.argv[1], "tests"))
+    import jax, jax.numpy as jnp, numpy as np
+    jax.config.update("jax_compilation_cache_dir", os.environ.get("CTJAX_JAX_CACHE", "/tmp/ctjax-jax-cache"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    from conftest import make_tiny_cfg
+    from ctjax import distributed, sweep, train
+    from ctjax.config import replace
+    from ctjax.nn import flatten_params
+
+    out = sys.argv[2]
+    assert jax.device_count() == 8, jax.devices()
+    cfg = make_tiny_cfg(**{"train.steps": 10, "train.chunk_steps": 10, "train.ckpt_every": 10,
+                           "train.batch_size": 8, "train.log_every": 1})
+    data = sweep.synthetic_data(cfg, 12, 0)   # 12 samples: sample sharding pads to 16
+    single = train.fit(cfg, data, out + "/single", progress=False)
+    mesh = distributed.make_mesh()
+    dp = train.fit(cfg, data, out + "/dp", progress=False, mesh=mesh)
+    dps = train.fit(cfg, data, out + "/dps", progress=False, mesh=mesh, shard_samples=True)
+    leaf = dp.params["tokens"]["proj"]["w"]
+    report = {"replicated": bool(leaf.sharding.is_fully_replicated), "ndev": len(leaf.sharding.device_set)}
+    # the batch really is split: the lowered program constrains the batch to 8 shards
+    _, chunk = train.make_train(cfg, batch_sharding=distributed.batch_sharding(mesh))
+    hlo = jax.jit(chunk, static_argnums=3).lower(dp, train.hparams_from_config(cfg),
+                                                 distributed.put_data(data, mesh), 1).as_text()
+    import re  # Shardy ({"data"} on the image batch) or GSPMD (devices=[8,...]) annotations
+    report["batch_sharded"] = bool(re.search(r'\{"data"\}[^\n]*tensor<8x32x32x3xf32>', hlo)) or "devices=[8" in hlo
+    # sweep runs sharded over a 2-device mesh: run 0 is the single-device run (seed 0, paper lr)
+    scfg = replace(cfg, **{"sweep.params": {"seed": [0, 1]}})
+    res = sweep.run_sweep(scfg, data, out + "/sweep", mesh=distributed.make_mesh(jax.devices()[:2]), progress=False)
+    report["sweep_ndev"] = len(res["states"].step.sharding.device_set)
+    np.savez(out + "/params.npz", **{f"{name}/{k}": np.asarray(v) for name, st in
+             (("single", single), ("dp", dp), ("dps", dps), ("sweep0", sweep.take_run(res["states"], 0)))
+             for k, v in flatten_params(st.params).items()})
+    json.dump(report, open(out + "/report.json", "w"))
+''')
+
+
+def test_data_parallel_equals_single_device(tmp_path):
+    import numpy as np
+
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=8 --xla_cpu_multi_thread_eigen=false"
+    env["JAX_PLATFORMS"] = "cpu"
+    script = tmp_path / "dp.py"
+    script.write_text(SCRIPT)
+    proc = subprocess.run([sys.executable, str(script), str(ROOT), str(tmp_path)], env=env, cwd=ROOT,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report == {"replicated": True, "ndev": 8, "batch_sharded": True, "sweep_ndev": 2}
+    p = np.load(tmp_path / "params.npz")
+    keys = [k.split("/", 1)[1] for k in p.files if k.startswith("single/")]
+    assert len(keys) > 20
+    for other in ("dp", "dps", "sweep0"):
+        for k in keys:
+            if k.endswith("attn.k.b"):  # exactly-zero gradient; Adam amplifies rounding noise (test_sweep.py)
+                continue
+            np.testing.assert_allclose(p[f"{other}/{k}"], p[f"single/{k}"], rtol=2e-4, atol=5e-6, err_msg=f"{other}: {k}")
+    # training moved the parameters (so equality is not trivially that of the initial state)
+    init_like = abs(p["single/tokens.proj.b"]).max()
+    assert init_like > 1e-5
+    # the loss curves agree step by step
+    curves = {}
+    for name in ("single", "dp", "dps"):
+        recs = [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+        curves[name] = np.array([r["loss"] for r in recs if "loss" in r])
+    assert len(curves["single"]) == 10
+    np.testing.assert_allclose(curves["dp"], curves["single"], rtol=1e-5)
+    np.testing.assert_allclose(curves["dps"], curves["single"], rtol=1e-5)
