@@ -10,7 +10,9 @@ default k-nearest rewiring; ours uses the paper's fixed r = 60 px.
 Reports (medians over plans that both planners solved):
   J ratio      ours / OMPL, ours / grid (J on the raw paths, eq. 13)
   J_dense      J of the paths densified to 1 px steps (comparable to the grid path, whose steps are 1 px)
-  plans/s/core ours (lockstep batch in one process, one thread) vs OMPL (one plan at a time, from Python)
+  plans/s/core ours (lockstep batch in one process, one thread) vs OMPL (one plan at a time, from Python),
+               from process CPU time (both are single-threaded), so other load on the machine does not
+               distort it; ours' wall time is printed too
 
 Runs on any machine with NumPy (the planner is CPU code; no accelerator is used):
   python bench/bench_rrt.py --sizes 64 256 --num 64 --ompl-num 8
@@ -118,9 +120,9 @@ def ompl_plan(cost, start, goal, cfg: rs.RRTConfig):
     pl.setProblemDefinition(pdef)
     pl.setup()
     n = cfg.iterations
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     status = pl.solve(ob.PlannerTerminationCondition(lambda: pl.numIterations() >= n))
-    dt = time.perf_counter() - t0
+    dt = time.process_time() - t0
     if "Exact" not in str(status):
         return None, dt
     p = pdef.getSolutionPath()
@@ -137,6 +139,7 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", choices=sorted(rs.PRESETS), default="paper")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--compare-fast", action="store_true", help="also run the 'fast' preset on the same problems")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     cfg = rs.config_from_costs(base=dataclasses.replace(rs.PRESETS[args.preset], iterations=args.iterations))
@@ -147,9 +150,9 @@ def main(argv=None) -> int:
     except ImportError:
         have_ompl = False
         print("ompl not importable (pip install ompl); OMPL columns skipped", file=sys.stderr)
-    from ompl import util as ou  # noqa: E402
-
     if have_ompl:
+        from ompl import util as ou
+
         ou.setLogLevel(ou.LogLevel.LOG_ERROR)
     out = {"device": platform.processor() or platform.machine(), "cpu": _cpu_name(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
            "config": dataclasses.asdict(cfg), "sizes": {}}
@@ -158,20 +161,32 @@ def main(argv=None) -> int:
     for size in args.sizes:
         maps, starts, goals = make_problems(size, args.num, args.seed, cfg)
         seeds = [[args.seed, size, i] for i in range(len(maps))]
-        t0 = time.perf_counter()
+        t0, w0 = time.process_time(), time.perf_counter()
         ours = []
         for b0 in range(0, len(maps), args.batch):
             sl = slice(b0, b0 + args.batch)
             ours += rs.plan_batch(maps[sl], starts[sl], goals[sl], seeds=seeds[sl], config=cfg)
-        t_ours = (time.perf_counter() - t0) / len(maps)
+        t_ours = (time.process_time() - t0) / len(maps)
+        wall_ours = (time.perf_counter() - w0) / len(maps)
         grid = [grid_plan(maps[i], starts[i], goals[i], config=cfg) for i in range(len(maps))]
         dense = lambda p, i: rs.path_cost(rs.densify(p, 1.0), maps[i], eta=cfg.eta, c_max=cfg.c_max)  # noqa: E731
         r_grid = [ours[i].cost / grid[i].cost for i in range(len(maps)) if ours[i].ok]
         r_grid_dense = [dense(ours[i].path, i) / grid[i].cost for i in range(len(maps)) if ours[i].ok]
-        res = {"num": len(maps), "ours_solved": sum(r.ok for r in ours), "ours_s_per_plan": t_ours,
-               "ours_plans_per_s": 1 / t_ours, "J_ours_over_grid_median": float(np.median(r_grid)),
+        res = {"num": len(maps), "ours_solved": sum(r.ok for r in ours), "ours_cpu_s_per_plan": t_ours,
+               "ours_wall_s_per_plan": wall_ours, "ours_plans_per_cpu_s": 1 / t_ours, "J_ours_over_grid_median": float(np.median(r_grid)),
                "Jdense_ours_over_grid_median": float(np.median(r_grid_dense)),
                "ours_iterations_median": float(np.median([r.iterations for r in ours]))}
+        if args.compare_fast:
+            fast = rs.config_from_costs(base=rs.FAST)
+            t0 = time.process_time()
+            fr = []
+            for b0 in range(0, len(maps), args.batch):
+                sl = slice(b0, b0 + args.batch)
+                fr += rs.plan_batch(maps[sl], starts[sl], goals[sl], seeds=seeds[sl], config=fast)
+            t_fast = (time.process_time() - t0) / len(maps)
+            rf = [fr[i].cost / ours[i].cost for i in range(len(maps)) if fr[i].ok and ours[i].ok]
+            res.update({"fast_cpu_s_per_plan": t_fast, "fast_speedup_vs_paper": t_ours / t_fast,
+                        "J_fast_over_paper_median": float(np.median(rf)), "fast_solved": sum(r.ok for r in fr)})
         if have_ompl and args.ompl_num:
             t_om, r_om, r_om_dense, om_grid, om_solved = [], [], [], [], 0
             for i in range(min(args.ompl_num, len(maps))):
@@ -186,8 +201,8 @@ def main(argv=None) -> int:
                     r_om.append(ours[i].cost / j_om)
                     r_om_dense.append(dense(ours[i].path, i) / dense(p, i))
             t_o = float(np.median(t_om))
-            res.update({"ompl_num": len(t_om), "ompl_solved": om_solved, "ompl_s_per_plan_median": t_o,
-                        "ompl_plans_per_s": 1 / t_o, "speedup_plans_per_s": t_o / t_ours,
+            res.update({"ompl_num": len(t_om), "ompl_solved": om_solved, "ompl_cpu_s_per_plan_median": t_o,
+                        "ompl_plans_per_cpu_s": 1 / t_o, "speedup_plans_per_cpu_s": t_o / t_ours,
                         "J_ours_over_ompl_median": float(np.median(r_om)) if r_om else None,
                         "Jdense_ours_over_ompl_median": float(np.median(r_om_dense)) if r_om_dense else None,
                         "J_ompl_over_grid_median": float(np.median(om_grid)) if om_grid else None})
@@ -198,7 +213,9 @@ def main(argv=None) -> int:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)
-    return 0
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)  # skip interpreter teardown: OMPL's nanobind bindings print leak reports at exit
 
 
 def _cpu_name() -> str:

@@ -57,8 +57,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--early-stop", type=int, default=None, help="override early stopping patience (0 = off)")
     p.add_argument("--costs", type=Path, default=None, help="cost config TOML (default: data_pipeline/costs.toml)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes")
-    p.add_argument("--batch", type=int, default=64, help="plans advanced in lockstep per NumPy batch")
-    p.add_argument("--chunk", type=int, default=16, help="samples per work unit")
+    p.add_argument("--batch", type=int, default=128, help="plans advanced in lockstep per NumPy batch")
+    p.add_argument("--chunk", type=int, default=24, help="samples per work unit (x5 plans: 4 embodiments + agnostic)")
     p.add_argument("--seed", type=int, default=0, help="global planner seed")
     p.add_argument("--force", action="store_true", help="relabel shards that already have a labels layer")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -77,7 +77,7 @@ def label_samples(
     rrt_config: rs.RRTConfig,
     cost_config: cm.CostConfig,
     seed: int = 0,
-    batch: int = 64,
+    batch: int = 128,
 ) -> dict[str, np.ndarray]:
     """The labels-layer arrays (module docstring) for n samples."""
     seg = np.asarray(seg_nxRxR)
@@ -208,8 +208,8 @@ def label_dataset(
     rrt_config: rs.RRTConfig | None = None,
     costs_path: str | Path | None = None,
     workers: int = 1,
-    batch: int = 64,
-    chunk: int = 16,
+    batch: int = 128,
+    chunk: int = 24,
     seed: int = 0,
     force: bool = False,
     progress: bool = True,
