@@ -141,6 +141,11 @@ _HIT = {S.PLANE: _hit_plane, S.SPHERE: _hit_sphere, S.BOX: _hit_box, S.CYLINDER:
         S.CAPSULE: _hit_capsule}
 
 
+def _to_local(dirs, R):
+    """Rows of `dirs` [N,3] in a geom frame (R^T d), written as fusible multiply-adds, not a matmul."""
+    return dirs[:, 0:1] * R[0][None] + dirs[:, 1:2] * R[1][None] + dirs[:, 2:3] * R[2][None]
+
+
 def _runs(types: tuple[int, ...]) -> list[tuple[int, int, int]]:
     """Contiguous runs (type, start, stop) of equal slot types."""
     out, start = [], 0
@@ -183,7 +188,7 @@ def nearest_hit_scan(types, xpos, xmat, size, visible, origin, dirs, cam=None):
             tb, gb = c
             R, p, s, vis, gi = g
             o = R.T @ (origin - p)
-            d = dirs @ R  # rows: R^T d
+            d = _to_local(dirs, R)
             tt = jnp.where(vis, hit(o[None], d, s[None]), jnp.inf)
             better = tt < tb
             return (jnp.where(better, tt, tb), jnp.where(better, gi, gb)), None
@@ -242,7 +247,7 @@ def nearest_hit_cull(types, xpos, xmat, size, visible, origin, dirs, cam):
             tb, gb = c
             Rg, p, s, gi, r0, c0 = g
             o = Rg.T @ (origin - p)
-            d = jax.lax.dynamic_slice(dirs_img, (r0, c0, 0), (Sz, Sz, 3)).reshape(Sz * Sz, 3) @ Rg
+            d = _to_local(jax.lax.dynamic_slice(dirs_img, (r0, c0, 0), (Sz, Sz, 3)).reshape(Sz * Sz, 3), Rg)
             tt = hit(o[None], d, s[None]).reshape(Sz, Sz)
             tw = jax.lax.dynamic_slice(tb, (r0, c0), (Sz, Sz))
             gw = jax.lax.dynamic_slice(gb, (r0, c0), (Sz, Sz))

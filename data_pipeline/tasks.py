@@ -139,6 +139,53 @@ def _relation(o, a, rel) -> bool:
     raise ValueError(rel)
 
 
+def _extent(t, size):
+    if t == S.BOX:
+        return np.asarray(size, np.float64)
+    if t == S.SPHERE:
+        return np.full(3, size[0], np.float64)
+    if t == S.CAPSULE:
+        return np.array([size[0], size[0], size[1] + size[0]], np.float64)
+    return np.array([size[0], size[0], size[1]], np.float64)  # cylinder
+
+
+def occluded_fraction(scene: S.Scene, obj: dict, inst: np.ndarray) -> float | None:
+    """1 - (visible pixels of `obj`) / (pixels its projected bounding box would cover, x 0.7 fill).
+
+    A rough occlusion measure (None when part of the object is behind the camera); near 0 for a
+    fully visible object, near 1 for a mostly hidden one.
+    """
+    R = inst.shape[0]
+    rects = []
+    for g in obj["slots"]:
+        t = scene_types(scene)[g]
+        e = _extent(t, scene.geom_size[g])
+        Rg = S._quat_to_mat(scene.geom_quat[g])
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
+        uv, z = project(scene, R, scene.geom_pos[g] + (signs * e) @ Rg.T)
+        if np.any(z <= 0.05):
+            return None
+        rects.append((np.clip(uv.min(0), 0, R), np.clip(uv.max(0), 0, R)))
+    lo = np.min([r[0] for r in rects], 0)
+    hi = np.max([r[1] for r in rects], 0)
+    union = float(np.prod(np.maximum(hi - lo, 0)))
+    parts = sum(float(np.prod(np.maximum(b - a, 0))) for a, b in rects)
+    area = min(union, parts) * 0.7  # parts of one object (pole + board) cover little of their union
+    if area < 4:
+        return None
+    vis = float(np.sum(inst == obj["inst"]))
+    return float(np.clip(1.0 - vis / area, 0.0, 1.0))
+
+
+def scene_types(scene: S.Scene) -> tuple[int, ...]:
+    """Slot types of a scene (its SceneConfig is implied by the slot count and type-run layout)."""
+    g = scene.geom_pos.shape[0]
+    cfg = S.SceneConfig()
+    if cfg.num_geoms != g:
+        raise ValueError(f"scene has {g} slots; pass scenes of the default SceneConfig or set slot_types")
+    return cfg.slot_types()
+
+
 def categories(scene: S.Scene, seg: np.ndarray, inst: np.ndarray, target: dict | None,
                goal_px: np.ndarray | None = None) -> list[str]:
     """NaviTrace scenario categories present in a rendered scene (subset of CATEGORIES, in that order)."""
@@ -171,7 +218,11 @@ def categories(scene: S.Scene, seg: np.ndarray, inst: np.ndarray, target: dict |
         out.add("Social Norms")
     small = target is not None and counts[tid] < 0.002 * n
     far = target is not None and math.hypot(*target["xy"]) > 12.0
-    if scene.flags.get("dusk") or scene.flags.get("fog") or small or far:
+    hidden = False
+    if target is not None and "slots" in target:
+        occ = occluded_fraction(scene, target, inst)
+        hidden = occ is not None and occ > 0.5
+    if scene.flags.get("dusk") or scene.flags.get("fog") or small or far or hidden:
         out.add("Visibility")
     return [c for c in CATEGORIES if c in out]
 
@@ -237,7 +288,7 @@ def make_task(scene: S.Scene, seg: np.ndarray, inst: np.ndarray, depth: np.ndarr
         else:
             instr = str(rng.choice(_TEMPLATES)).format(ref=ref)
             instr = instr[0].upper() + instr[1:]
-        cats = categories(scene, seg, inst, t, goal)
+        cats = categories(scene, seg, inst, t, goal)  # t: the full object record (with slots)
         tgt = {k2: t.get(k2) for k2 in ("inst", "kind", "noun", "colour", "label", "label_name", "xy", "base_z")}
         tgt["description"] = ref
         return {"start_px": start_pixel(R), "goal_px": goal, "instruction": instr, "categories": cats,

@@ -154,3 +154,34 @@ def test_tasks_goal_on_visible_ground_and_words_pick_the_target():
         assert set(task["categories"]) <= set(TK.CATEGORIES)
         np.testing.assert_allclose(task["start_px"], [16, 31.5])
     assert n_ok >= 6
+
+
+def test_occlusion_estimate_against_rendering_the_object_alone():
+    """Visibility's occlusion measure vs the truth from re-rendering each candidate with nothing else."""
+    import dataclasses
+
+    from data_pipeline import render as RD
+
+    res = 32
+    sc = [S.sample_scene(11, i, CFG, layout=S.LAYOUTS[i % 4]) for i in range(8)]
+    full = RD.render(S.stack(sc), res, CFG, chunk=8)
+    alone, keys = [], []
+    for k, scene in enumerate(sc):
+        for o in scene.objects:
+            if o["target"] and np.sum(full["instance"][k] == o["inst"]) >= 3:
+                vis = np.zeros_like(scene.geom_visible)
+                vis[0] = True
+                vis[o["slots"]] = True
+                alone.append(dataclasses.replace(scene, geom_visible=vis))
+                keys.append((k, o))
+    out = RD.render(S.stack(alone), res, CFG, chunk=8)
+    decided = agree = 0
+    for j, (k, o) in enumerate(keys):
+        n_alone = np.sum(out["instance"][j] == o["inst"])
+        true_occ = 1 - np.sum(full["instance"][k] == o["inst"]) / max(n_alone, 1)
+        est = TK.occluded_fraction(sc[k], o, full["instance"][k])
+        if est is None or n_alone < 8 or 0.1 < true_occ < 0.8:
+            continue
+        decided += 1
+        agree += int((est > 0.5) == (true_occ >= 0.8))
+    assert decided >= 10 and agree / decided >= 0.85, (agree, decided)
