@@ -455,9 +455,15 @@ def plan_batch(
             prev = g[nch[g] > 0]
             while prev.size:
                 frontier[prev] = True
-                ch = frontier.take(P[:, :nm1]).ravel()
+                rws = np.unique(prev // M)
+                if 3 * len(rws) < B:  # few plans involved: scan only their rows
+                    ch = frontier.take(P[rws, :nm1]).ravel()
+                    lr, lj = np.divmod(np.flatnonzero(ch), nm1)
+                    lr = rws[lr]
+                else:
+                    ch = frontier.take(P[:, :nm1]).ravel()
+                    lr, lj = np.divmod(np.flatnonzero(ch), nm1)
                 frontier[prev] = False
-                lr, lj = np.divmod(np.flatnonzero(ch), nm1)
                 gc = offs[lr] + lj
                 Cf[gc] = Cf[Pf[gc]] + Ef[gc]
                 Ctf[gc] = Cf[gc] * shrink
