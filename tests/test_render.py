@@ -59,19 +59,27 @@ def _mujoco_oracle(scene, res):
 
 
 def test_labels_and_depth_match_mujoco_mj_ray(rendered):
+    """>= 99.5% of labels agree; z-depth within 1e-3 m on every agreeing pixel closer than 50 m.
+
+    Beyond that (ground rays grazing the horizon, hundreds of metres out) the hit distance is
+    ill-conditioned in float32 (t = h / d_z with d_z ~ 1e-4), so there only a relative bound holds.
+    """
     sc, out = rendered
-    agree, total, depth_err = 0, 0, []
+    agree, total, near_err, rel_err = 0, 0, [], []
     for k, scene in enumerate(sc):
         lab, z, inst = _mujoco_oracle(scene, RES)
         agree += int(np.sum(lab == out["seg"][k]))
         total += lab.size
         same = (lab == out["seg"][k]) & (z > 0)
-        depth_err.append(np.abs(z[same] - out["depth"][k][same]))
-        assert np.all((out["depth"][k] > 0) == (z > 0)) or np.mean((out["depth"][k] > 0) == (z > 0)) > 0.995
+        near = same & (z < 50.0)
+        near_err.append(np.abs(z[near] - out["depth"][k][near]))
+        rel_err.append(np.abs(z[same] - out["depth"][k][same]) / z[same])
+        assert np.mean((out["depth"][k] > 0) == (z > 0)) > 0.995
         assert np.mean(inst == out["instance"][k]) > 0.99
     assert agree / total >= 0.995, f"label agreement {agree / total:.4f}"
-    err = np.concatenate(depth_err)
-    assert np.quantile(err, 0.995) < 1e-3, f"depth error q99.5 = {np.quantile(err, 0.995)}"
+    err = np.concatenate(near_err)
+    assert err.size > 0.5 * total and err.max() < 1e-3, f"depth error max {err.max()}"
+    assert np.concatenate(rel_err).max() < 1e-2
 
 
 def test_mjx_kinematics_matches_mujoco_c_and_jax_fallback():
