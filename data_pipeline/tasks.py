@@ -29,7 +29,7 @@ _SOFT_OR_SPECIAL = {S.L[n] for n in ("Terrain", "Sand", "Snow", "Water", "Bike L
 _TEMPLATES = ("Navigate to {ref}.", "Go to {ref}.", "Walk to {ref}.", "Head to {ref}.", "Move to {ref}.",
               "Take me to {ref}.", "Get to {ref}.", "Find {ref} and stop there.", "Stop next to {ref}.",
               "Make your way to {ref}.")
-_THEN = ("go to {ref}.", "stop at {ref}.", "head for {ref}.", "continue to {ref}.")
+_THEN = ("walk to {ref}.", "stop at {ref}.", "head for {ref}.", "continue to {ref}.", "make your way to {ref}.")
 
 
 def start_pixel(resolution: int) -> np.ndarray:
