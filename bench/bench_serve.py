@@ -15,6 +15,7 @@ PNG frame, an instruction, a goal pixel and ``--embodiments`` embodiments per re
 
 Prints (and with ``--json`` writes) latency p50/p90/p99/mean/max in ms, throughput, the server-side
 medians (queue, infer) and the mean rows per device call. Exits 1 if any request failed.
+``--direct`` instead times the jitted inference function in-process at batch sizes 1, 4 and 16.
 """
 
 from __future__ import annotations
@@ -44,8 +45,8 @@ def build_model(config: str, proposer: str, out_dir: Path) -> Path:
     from ctjax.config import load_config, replace
 
     cfg = load_config(config)
-    if proposer == "vl_tracer" and not cfg.tracer.backbone:
-        cfg = replace(cfg, **{"tracer.backbone": "minilm"})
+    if proposer == "straight":
+        cfg = replace(cfg, **{"proposer.kind": "straight"})
     m = export.random_model(cfg, 0, proposer=proposer)
     export.save_model(out_dir, cfg, m.adapter_params, m.tracer_params)
     return out_dir
@@ -135,6 +136,30 @@ def run_load(url: str, args) -> dict:
     }
 
 
+def direct(model_dir: Path, args) -> dict:
+    """The jitted inference function alone (no HTTP, no batching thread), per batch size."""
+    from ctjax import export, inference
+
+    model = export.load_model(model_dir)
+    fn = inference.cached_infer_fn(model)
+    rng = np.random.default_rng(0)
+    s = args.image_size
+    out = {}
+    for b in (1, 4, 16):
+        frames = [(rng.random((s, s, 3)) * 255).astype(np.uint8) for _ in range(b)]
+        goals = [[float(rng.uniform(4, s - 4)), float(rng.uniform(4, s / 2))] for _ in range(b)]
+        rows, _ = inference.prepare_rows(model, frames, ["go to the red door"] * b, goals, ["wheeled"])
+        np.asarray(fn(*rows)["trace"])  # compile
+        times = []
+        for _ in range(args.direct_repeats):
+            t0 = time.perf_counter()
+            np.asarray(fn(*rows)["trace"])
+            times.append((time.perf_counter() - t0) * 1000.0)
+        out[b] = {"median_ms": float(np.median(times)), "per_row_ms": float(np.median(times)) / b}
+        print(f"direct B={b:<3} median {out[b]['median_ms']:.1f} ms  ({out[b]['per_row_ms']:.1f} ms/row)", flush=True)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", help="run or model directory (default: random weights for --config)")
@@ -151,7 +176,16 @@ def main(argv=None) -> int:
     ap.add_argument("--max-wait-ms", type=float, default=2.0)
     ap.add_argument("--startup-timeout", type=float, default=900.0)
     ap.add_argument("--json", help="write the result here")
+    ap.add_argument("--direct", action="store_true", help="time the jitted inference function in-process instead")
+    ap.add_argument("--direct-repeats", type=int, default=20)
     args = ap.parse_args(argv)
+    if args.direct:
+        tmp = Path(tempfile.mkdtemp(prefix="ctjax-bench-"))
+        model_dir = Path(args.model) if args.model else build_model(args.config, args.proposer, tmp / "model")
+        res = direct(model_dir, args)
+        if args.json:
+            Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
+        return 0
 
     proc = None
     try:

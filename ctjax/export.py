@@ -35,6 +35,7 @@ import shutil
 import subprocess
 import sys
 import tomllib
+import warnings
 from pathlib import Path
 
 import jax
@@ -89,6 +90,7 @@ def _write_safetensors(path: Path, tree) -> dict:
     flat = {k: np.ascontiguousarray(np.asarray(v)) for k, v in nn.flatten_params(tree).items()}
     tmp = path.with_name(path.name + ".tmp")
     save_file(flat, str(tmp), metadata={"format": FORMAT})
+    os.chmod(tmp, 0o644)
     os.replace(tmp, path)
     return {"file": path.name, "sha256": _sha256(path), "num_tensors": len(flat),
             "num_params": int(sum(v.size for v in flat.values()))}
@@ -160,6 +162,10 @@ def save_model(model_dir, cfg: ExperimentConfig, adapter_params, tracer_train_pa
     if isinstance(tracer_train_params, dict) and set(tracer_train_params) == {"frozen", "train"}:
         frozen, tracer_train_params = tracer_train_params["frozen"], tracer_train_params["train"]
     proposer = "straight" if tracer_train_params is None else "vl_tracer"
+    if proposer == "straight" and cfg.proposer.kind != "straight":
+        warnings.warn(
+            f"save_model: proposer.kind is {cfg.proposer.kind!r} but no VL-Tracer params were given; the model "
+            "will propose straight lines (bottom centre -> goal pixel) at inference", stacklevel=2)
     if proposer == "vl_tracer":
         spec = cfg.tracer.backbone if backbone is None else str(backbone)
         if spec != "minilm" and not spec.startswith("random:"):

@@ -24,6 +24,7 @@ entry points require a goal for this proposer.
 
 from __future__ import annotations
 
+import functools
 import threading
 import weakref
 from collections.abc import Callable, Sequence
@@ -170,7 +171,13 @@ def make_infer_fn(model, *, jit: bool = True, gather_free: bool = False) -> Call
 
     if not jit:
         return infer
-    jitted = jax.jit(infer)
+    # Jitted with the weights as arguments (not constants): one compile per (config, proposer, batch
+    # size) shared by every model of that config, and no weight copy inside the executable.
+    static = (model.cfg, model.proposer, bool(gather_free))
+    weights = (model.adapter_params, model.tracer_params)
+
+    def jitted(*args):
+        return _infer_jit(static, weights, *args)
 
     def infer_jit(images, input_ids, text_mask, goal_xy, has_text, has_pose, embodiments):
         args = [np.asarray(a) if not isinstance(a, jax.Array) else a
@@ -180,6 +187,21 @@ def make_infer_fn(model, *, jit: bool = True, gather_free: bool = False) -> Call
 
     infer_jit.jitted = jitted
     return infer_jit
+
+
+class _Weights:
+    """What ``infer_core`` reads from a model, rebuilt inside jit from static parts and traced weights."""
+
+    def __init__(self, static, weights):
+        self.cfg, self.proposer, _ = static
+        self.adapter_params, self.tracer_params = weights
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _infer_jit(static, weights, *args):
+    m = _Weights(static, weights)
+    check_inputs(m, *args)
+    return infer_core(m, *args, gather_free=static[2])
 
 
 _FN_CACHE: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()

@@ -24,6 +24,10 @@ ROOT = Path(__file__).resolve().parents[1]
 TINY_BACKBONE = "random:vocab_size=30522,hidden=32,layers=1,heads=2,intermediate=64,max_position=64"
 
 
+def straight_cfg(**changes):
+    return make_tiny_cfg(**{"proposer.kind": "straight", **changes})
+
+
 def tracer_cfg(**changes):
     return make_tiny_cfg(**{"tracer.backbone": TINY_BACKBONE, "tracer.max_text_len": 8, **changes})
 
@@ -44,8 +48,9 @@ def vl_model(vl_model_dir):
 
 
 def _adapter_oracle(model):
-    """``adapter.apply`` jitted (the eager vmap would compile op by op)."""
-    return jax.jit(lambda im, t, e: adapter.apply(model.adapter_params, model.cfg, im, t, e))
+    """``adapter.apply`` jitted (the eager vmap would compile op by op); weights as arguments."""
+    fn = jax.jit(adapter.apply, static_argnums=1)
+    return lambda im, t, e: fn(model.adapter_params, model.cfg, im, t, e)
 
 
 def _rows(model, b, seed=0):
@@ -60,7 +65,7 @@ def _rows(model, b, seed=0):
 
 # ------------------------------------------------------------------------------------ model directory
 def test_save_load_round_trip_straight(tmp_path):
-    cfg = make_tiny_cfg()
+    cfg = straight_cfg()
     m = export.random_model(cfg, 1)
     export.save_model(tmp_path, cfg, m.adapter_params)
     meta = json.loads((tmp_path / "model.json").read_text())
@@ -123,7 +128,7 @@ def _corrupt(mdir: Path, edit):
     ],
 )
 def test_load_rejects_bad_keys_by_name(tmp_path, edit, names):
-    cfg = make_tiny_cfg()
+    cfg = straight_cfg()
     export.save_model(tmp_path, cfg, export.random_model(cfg, 0).adapter_params)
     _corrupt(tmp_path, edit)
     with pytest.raises(ValueError, match="sha256"):
@@ -135,7 +140,7 @@ def test_load_rejects_bad_keys_by_name(tmp_path, edit, names):
 
 
 def test_save_rejects_wrong_tree_and_unreferenceable_backbone(tmp_path):
-    cfg = make_tiny_cfg()
+    cfg = straight_cfg()
     ap = export.random_params(export.adapter_template(cfg), 0)
     ap["trace"]["pos"] = np.zeros((9, 32), np.float32)
     with pytest.raises(ValueError, match=r"trace\.pos: expected \(8, 32\), got \(9, 32\)"):
@@ -166,7 +171,7 @@ def test_stablehlo_symbolic_batch_matches_live_function(vl_model_dir, vl_model, 
     assert (tmp_path / "crosstracer.mlir.bc").stat().st_size > 0
     exp = jax.export.deserialize(bytearray((tmp_path / "crosstracer.stablehlo").read_bytes()))
     live = inference.cached_infer_fn(vl_model)
-    for b in (1, 3):
+    for b in (1, 2):
         rows = _rows(vl_model, b, seed=b)
         got, want = exp.call(*rows), live(*rows)
         assert got["trace"].shape == (b, 8, 2)
@@ -186,7 +191,7 @@ def test_torch_reference_reproduces_adapter(tmp_path, changes):
         from torch_ce_adapter import TorchCEAdapter
     finally:
         sys.path.remove(str(ROOT / "examples"))
-    cfg = make_tiny_cfg(**changes)
+    cfg = straight_cfg(**changes)
     export.save_model(tmp_path, cfg, export.random_model(cfg, 7).adapter_params)
     model = export.load_model(tmp_path)
     net = TorchCEAdapter.from_model_dir(tmp_path).eval()
@@ -214,7 +219,7 @@ def test_onnx_matches_onnxruntime(vl_model_dir, vl_model, tmp_path):
     live = inference.cached_infer_fn(vl_model)
     oracle = _adapter_oracle(vl_model)
     rng = np.random.default_rng(2)
-    for b in (1, 3):
+    for b in (1, 2):
         im = rng.random((b, 32, 32, 3), dtype=np.float32)
         t = rng.uniform(-1, 1, (b, 8, 2)).astype(np.float32)
         e = (np.arange(b) + 1).astype(np.int32) % 4
@@ -235,3 +240,10 @@ def test_core_modules_never_import_flax():
             "if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_save_warns_when_the_proposer_is_silently_replaced(tmp_path):
+    cfg = make_tiny_cfg()  # proposer.kind = "vl_tracer", but no tracer params given
+    with pytest.warns(UserWarning, match="straight lines"):
+        export.save_model(tmp_path, cfg, export.random_model(cfg, 0).adapter_params)
+    assert export.load_model(tmp_path).proposer == "straight"

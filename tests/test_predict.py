@@ -15,12 +15,13 @@ from conftest import make_tiny_cfg
 from ctjax import adapter, bert, cli, export, inference, tracer
 from ctjax.config import replace
 
+APPLY = jax.jit(adapter.apply, static_argnums=1)  # the oracle, weights as arguments
 TINY_BACKBONE = "random:vocab_size=30522,hidden=32,layers=1,heads=2,intermediate=64,max_position=64"
 
 
 @pytest.fixture(scope="module")
 def straight_model():
-    return export.random_model(make_tiny_cfg(), 3)
+    return export.random_model(make_tiny_cfg(**{"proposer.kind": "straight"}), 3)
 
 
 @pytest.fixture(scope="module")
@@ -62,8 +63,8 @@ def test_predict_equals_model_functions_on_resized_image(straight_model):
     g = np.array([2 * 50.0 / 70 - 1, 2 * 10.0 / 45 - 1], np.float32)
     start = np.array([0.0, 1 - 1 / 32], np.float32)
     t_init = start + np.linspace(0, 1, 8)[:, None] * (g - start)
-    want = jax.jit(lambda a, b, c: adapter.apply(m.adapter_params, m.cfg, a, b, c))(
-        np.stack([small, small]), np.stack([t_init, t_init]).astype(np.float32), np.array([1, 3]))
+    want = APPLY(m.adapter_params, m.cfg, np.stack([small, small]), np.stack([t_init, t_init]).astype(np.float32),
+                 np.array([1, 3]))
     np.testing.assert_allclose(out["trace"][0], np.asarray(want["trace"]), atol=1e-5)
     u = (np.asarray(want["trace"])[..., 0] + 1) / 2 * 70
     v = (np.asarray(want["trace"])[..., 1] + 1) / 2 * 45
@@ -82,10 +83,10 @@ def test_vl_tracer_pipeline_matches_direct_calls(vl_model):
     mask = np.concatenate([mask, np.zeros_like(mask)])
     small = np.stack([cv2.resize(i, (32, 32), interpolation=cv2.INTER_AREA) for i in ims]).astype(np.float32) / 255
     goal_xy = np.array([[0, 0], [2 * 10 / 48 - 1, 2 * 20 / 64 - 1]], np.float32)
-    t_init = jax.jit(lambda *a: tracer.apply(m.tracer_params, m.cfg, *a))(
-        small, ids, mask, goal_xy, np.array([True, False]), np.array([False, True]))
+    t_init = jax.jit(tracer.apply, static_argnums=1)(
+        m.tracer_params, m.cfg, small, ids, mask, goal_xy, np.array([True, False]), np.array([False, True]))
     np.testing.assert_allclose(out["t_init"], np.asarray(t_init), atol=1e-5)
-    want = jax.jit(lambda *a: adapter.apply(m.adapter_params, m.cfg, *a))(small, t_init, np.array([2, 2]))
+    want = APPLY(m.adapter_params, m.cfg, small, t_init, np.array([2, 2]))
     np.testing.assert_allclose(out["trace"][:, 0], np.asarray(want["trace"]), atol=1e-5)
 
 
@@ -99,7 +100,7 @@ def test_absent_language_ignores_token_contents(vl_model):
 
 
 def test_without_adapter_the_trace_is_t_init():
-    cfg = replace(make_tiny_cfg(), use_adapter=False)
+    cfg = replace(make_tiny_cfg(**{"proposer.kind": "straight"}), use_adapter=False)
     m = export.random_model(cfg, 0)
     out = inference.predict(m, _image(32, 32), None, [5.0, 5.0], ["human", "bicycle"])
     np.testing.assert_array_equal(out["trace"][0, 0], out["t_init"][0])
