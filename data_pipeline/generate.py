@@ -119,8 +119,13 @@ def generator_config(num, seed, resolution, shard_size, train_resolution, cfg: S
 
 def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | None = None,
              shard_size: int = 256, train_resolution: int = TRAIN_RESOLUTION, cfg: S.SceneConfig = S.SceneConfig(),
-             progress: bool = True) -> Path:
-    """Generate (or resume) a dataset at `out`; returns its path. See the module docstring."""
+             progress: bool = True, shards: tuple[int, int] | None = None) -> Path:
+    """Generate (or resume) a dataset at `out`; returns its path. See the module docstring.
+
+    `shards = (start, stop)` generates only those shard indices, so several processes (or machines
+    sharing the directory) can fill disjoint ranges of one dataset; the manifest is updated under a
+    file lock and the result is the same as one process making everything.
+    """
     for name, v, lo in (("num", num, 1), ("seed", seed, 0), ("resolution", resolution, 8),
                         ("shard_size", shard_size, 1), ("train_resolution", train_resolution, 4)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
@@ -150,7 +155,7 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
         shutil.rmtree(tmp, ignore_errors=True)
     n_shards = (num + shard_size - 1) // shard_size
     recorded = {s["name"] for s in m["shards"]}
-    for k in range(n_shards):  # adopt shards renamed into place but not yet recorded
+    for k in range(n_shards):  # adopt shards renamed into place but not yet recorded (crash in between)
         name = D.shard_name(k)
         if name not in recorded and (root / name).is_dir():
             want = min(shard_size, num - k * shard_size)
@@ -165,9 +170,13 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
                 recorded.add(name)
             else:
                 shutil.rmtree(root / name)
-    todo = [k for k in range(n_shards) if D.shard_name(k) not in recorded]
-    done_samples = sum(min(shard_size, num - k * shard_size) for k in range(n_shards) if k not in todo)
-    bar = tqdm(total=num, initial=done_samples, desc=f"generate {root.name}", unit="scene", disable=not progress)
+    lo_k, hi_k = (0, n_shards) if shards is None else shards
+    if not (0 <= lo_k < hi_k <= n_shards):
+        raise ValueError(f"generate: shards must be START:STOP with 0 <= START < STOP <= {n_shards}, got {lo_k}:{hi_k}")
+    todo = [k for k in range(lo_k, hi_k) if D.shard_name(k) not in recorded]
+    span = sum(min(shard_size, num - k * shard_size) for k in range(lo_k, hi_k))
+    done_samples = span - sum(min(shard_size, num - k * shard_size) for k in todo)
+    bar = tqdm(total=span, initial=done_samples, desc=f"generate {root.name}", unit="scene", disable=not progress)
     t0 = time.time()
     piece = 64  # progress granularity inside a shard
     for k in todo:
@@ -183,7 +192,7 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
         D.add_shard_to_manifest(root, rec)
     bar.close()
     if progress and todo:
-        print(f"generate: {num - done_samples} scenes in {time.time() - t0:.1f} s -> {root}")
+        print(f"generate: {span - done_samples} scenes in {time.time() - t0:.1f} s -> {root}")
     return root
 
 
@@ -197,12 +206,21 @@ def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--train-resolution", type=int, default=TRAIN_RESOLUTION, help="size of rgb64/seg64 copies")
     parser.add_argument("--layouts", type=str, default=",".join(S.LAYOUTS),
                         help=f"comma-separated subset of {','.join(S.LAYOUTS)}")
+    parser.add_argument("--shards", type=str, default=None, metavar="START:STOP",
+                        help="only these shard indices (run several processes on disjoint ranges)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args) -> int:
     layouts = tuple(x.strip() for x in args.layouts.split(",") if x.strip())
     cfg = S.SceneConfig(layouts=layouts)
+    shards = None
+    if args.shards:
+        try:
+            a, b = (int(x) for x in args.shards.split(":"))
+        except ValueError:
+            raise ValueError(f"--shards: expected START:STOP (two integers), got {args.shards!r}") from None
+        shards = (a, b)
     generate(args.out, args.num, args.seed, args.resolution, args.chunk, args.shard_size, args.train_resolution,
-             cfg, progress=not args.no_progress)
+             cfg, progress=not args.no_progress, shards=shards)
     return 0

@@ -97,6 +97,18 @@ def test_resume_regenerates_missing_shard_identically(made, tmp_path):
         G.generate(root, NUM, seed=3, **{**KW, "resolution": 16})
 
 
+def test_disjoint_shard_ranges_make_the_same_dataset(made, tmp_path):
+    root = tmp_path / "parts"
+    G.generate(root, NUM, seed=3, shards=(1, 2), **KW)
+    assert [s["name"] for s in D.read_manifest(root)["shards"]] == ["shard-00001"]
+    G.generate(root, NUM, seed=3, shards=(0, 1), **KW)
+    a, b = D.read_manifest(root), D.read_manifest(made)
+    assert [s["sha256"] for s in a["shards"]] == [s["sha256"] for s in b["shards"]]
+    assert a["splits"] == b["splits"]
+    with pytest.raises(ValueError, match="shards"):
+        G.generate(root, NUM, seed=3, shards=(2, 5), **KW)
+
+
 def test_corrupt_and_partial_shards_are_named(made, tmp_path):
     root = _copy(made, tmp_path)
     p = root / "shard-00001" / "base.npz"
