@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import shutil
 import time
 from pathlib import Path
@@ -111,6 +112,22 @@ def generate_samples(seed: int, indices, cfg: S.SceneConfig, resolution: int, ch
     return base, meta
 
 
+def _pid_alive(pid: str) -> bool:
+    try:
+        p = int(pid)
+    except ValueError:
+        return False
+    if p == os.getpid():
+        return False
+    try:
+        os.kill(p, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def generator_config(num, seed, resolution, shard_size, train_resolution, cfg: S.SceneConfig) -> dict:
     return {"num": int(num), "seed": int(seed), "resolution": int(resolution), "shard_size": int(shard_size),
             "train_resolution": int(train_resolution), "scene_config": _jsonable(dataclasses.asdict(cfg)),
@@ -151,8 +168,9 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
              "label_names": {str(k): v for k, v in S.ID2LABEL.items()},
              "layouts": list(S.LAYOUTS), "categories": list(TK.CATEGORIES)}
         D.write_manifest(root, m)
-    for tmp in root.glob(".tmp-shard-*"):  # leftovers of an interrupted run
-        shutil.rmtree(tmp, ignore_errors=True)
+    for tmp in root.glob(".tmp-shard-*"):  # leftovers of an interrupted run (not of a live process)
+        if not _pid_alive(tmp.name.rsplit("-", 1)[-1]):
+            shutil.rmtree(tmp, ignore_errors=True)
     n_shards = (num + shard_size - 1) // shard_size
     recorded = {s["name"] for s in m["shards"]}
     for k in range(n_shards):  # adopt shards renamed into place but not yet recorded (crash in between)

@@ -88,7 +88,7 @@ def test_resume_regenerates_missing_shard_identically(made, tmp_path):
     shutil.rmtree(root / "shard-00001")
     m["shards"] = m["shards"][:1]
     (root / "manifest.json").write_text(json.dumps(m))
-    (root / ".tmp-shard-00001-999").mkdir()  # leftover of a crash
+    (root / ".tmp-shard-00001-4194305").mkdir()  # leftover of a crashed process (pid > pid_max)
     G.generate(root, NUM, seed=3, **KW)
     after = D.read_manifest(root)["shards"][1]["sha256"]
     assert after == before
