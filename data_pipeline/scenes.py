@@ -859,21 +859,21 @@ def topdown(scene: Scene, cfg: SceneConfig = SceneConfig(), clearance: float = 1
     return topdown_maps(scene, cfg, clearance)[0]
 
 
-def topdown_maps(scene: Scene, cfg: SceneConfig = SceneConfig(), clearance: float = 1.0):
+def topdown_maps(scene: Scene, cfg: SceneConfig = SceneConfig(), clearance: float = 1.0, sub: int = 3):
     """Bird's-eye maps on the ground grid: (classes u8[T,T], top-surface height f32[T,T] in metres).
 
-    Classes are the ground classes with obstacle footprints.
-
-    Every visible geom whose bottom is below `clearance` metres paints the cells whose centres lie
-    inside its footprint (its horizontal cross-section's bounding shape: a rotated rectangle for boxes,
-    a disc otherwise) with its class, lower tops first, so the map shows the top-most surface (a
-    platform's slab over its walls, a ramp over the ground). Overhangs (tree crowns) are left out.
+    Classes are the ground classes with obstacle footprints. Every visible geom whose bottom is below
+    `clearance` metres paints each cell whose `sub` x `sub` sample points (at the centres of a regular
+    sub-grid) include one inside its footprint (its horizontal cross-section's bounding shape: a
+    rotated rectangle for boxes, a disc otherwise), lower tops first, so the map shows the top-most
+    surface (a platform's slab over its walls, a ramp over the ground) and thin things (a 0.15 m curb,
+    a 0.07 m pole) always mark a cell (sample spacing 0.083 m at 0.25 m cells). Overhangs (tree crowns,
+    ceilings) are left out. The ground class is the class at the cell centre.
     """
     T, c = cfg.grid_cells, scene.ground_cell
+    ox, oy = float(scene.ground_origin[0]), float(scene.ground_origin[1])
     out = scene.ground.copy()
-    jj, ii = np.meshgrid(np.arange(T), np.arange(T))
-    cx = scene.ground_origin[0] + (jj + 0.5) * c
-    cy = scene.ground_origin[1] + (ii + 0.5) * c
+    offs = (np.arange(sub) + 0.5) / sub * c  # sample offsets inside a cell
     types = cfg.slot_types()
     items = []
     for g in range(1, len(types)):
@@ -895,21 +895,32 @@ def topdown_maps(scene: Scene, cfg: SceneConfig = SceneConfig(), clearance: floa
         items.append((top, g, t, R, s, p))
     height = np.zeros(out.shape, np.float32)
     for top, g, t, R, s, p in sorted(items, key=lambda x: x[0]):
-        dx, dy = cx - p[0], cy - p[1]
         if t == BOX:
             # footprint = rectangle in the box's yaw frame bounding the box's horizontal projection
             # (exact for yaw-only boxes and for ramps pitched about their local x axis)
             yaw = math.atan2(R[1, 0], R[0, 0])
             cu, su = math.cos(yaw), math.sin(yaw)
-            ex = np.abs(cu * R[0] + su * R[1]) @ s
-            ey = np.abs(-su * R[0] + cu * R[1]) @ s
+            ex = float(np.abs(cu * R[0] + su * R[1]) @ s)
+            ey = float(np.abs(-su * R[0] + cu * R[1]) @ s)
+            reach = math.hypot(ex, ey)
+        else:
+            r = s[0] + s[1] if (t == CAPSULE and abs(R[2, 2]) < 0.5) else s[0]  # lying capsule: its length
+            reach = r
+        j0 = max(0, int(math.floor((p[0] - reach - ox) / c)))
+        j1 = min(T, int(math.floor((p[0] + reach - ox) / c)) + 1)
+        i0 = max(0, int(math.floor((p[1] - reach - oy) / c)))
+        i1 = min(T, int(math.floor((p[1] + reach - oy) / c)) + 1)
+        if j0 >= j1 or i0 >= i1:
+            continue
+        xs = ox + np.arange(j0, j1)[:, None] * c + offs[None, :]  # [nj, sub]
+        ys = oy + np.arange(i0, i1)[:, None] * c + offs[None, :]  # [ni, sub]
+        dx = xs[None, :, None, :] - p[0]  # [1, nj, 1, sub]
+        dy = ys[:, None, :, None] - p[1]  # [ni, 1, sub, 1]
+        if t == BOX:
             m = (np.abs(cu * dx + su * dy) <= ex) & (np.abs(-su * dx + cu * dy) <= ey)
         else:
-            if t == CAPSULE and abs(R[2, 2]) < 0.5:  # lying capsule: footprint radius covers its length
-                r = s[0] + s[1]
-            else:
-                r = s[0]
             m = dx * dx + dy * dy <= r * r
-        out[m] = scene.geom_label[g]
-        height[m] = top
+        m = m.any(axis=(2, 3))  # [ni, nj]
+        out[i0:i1, j0:j1][m] = scene.geom_label[g]
+        height[i0:i1, j0:j1][m] = top
     return out, height

@@ -89,8 +89,11 @@ def test_camera_pose_and_intrinsics_match_mujoco_camera():
 
 
 def test_topdown_matches_mujoco_rays_from_above():
-    """Bird's-eye map = class and height of the first surface a vertical ray from above hits (mj_ray)."""
+    """Bird's-eye map vs MuJoCo mj_ray cast straight down at each cell's 3 x 3 sample points: the cell
+    shows the class of the highest thing any sample hits (else the ground class at its centre), and
+    that thing's top height; thin curbs and poles are never lost between cell centres."""
     agree = total = 0
+    poles = 0
     for i in range(8):
         sc = S.sample_scene(4, i, CFG, layout=S.LAYOUTS[i % 4])
         keep = sc.geom_visible.copy()
@@ -99,24 +102,48 @@ def test_topdown_matches_mujoco_rays_from_above():
                 keep[o["slots"]] = False
         sc2 = S.Scene(**{**sc.__dict__, "geom_visible": keep})
         td, th = S.topdown_maps(sc2, CFG)
-        ramp = {g for o in sc.objects if o["kind"] == "ramp" for g in o["slots"]}
+        rounded = {g for o in sc.objects if o["kind"] in ("ramp", "person", "hydrant") for g in o["slots"]}
         m = mujoco.MjModel.from_xml_string(S.scene_xml(sc2, CFG))
         d = mujoco.MjData(m)
         mujoco.mj_forward(m, d)
         Tn, c = sc.ground.shape[0], sc.ground_cell
         gid = np.zeros(1, np.int32)
+        offs = (np.arange(3) + 0.5) / 3 * c
         for ii in range(0, Tn, 2):
             for jj in range(0, Tn, 2):
-                x, y = sc.ground_origin[0] + (jj + 0.5) * c, sc.ground_origin[1] + (ii + 0.5) * c
-                dist = mujoco.mj_ray(m, d, np.array([x, y, 50.0]), np.array([0, 0, -1.0]), None, 1, -1, gid)
-                slot = int(m.geom(gid[0]).name[1:])
+                best = (-1.0, 0)
+                for a in offs:
+                    for b in offs:
+                        x, y = sc.ground_origin[0] + jj * c + a, sc.ground_origin[1] + ii * c + b
+                        dist = mujoco.mj_ray(m, d, np.array([x, y, 50.0]), np.array([0, 0, -1.0]), None, 1, -1, gid)
+                        slot = int(m.geom(gid[0]).name[1:])
+                        if slot != 0 and 50.0 - dist > best[0]:
+                            best = (50.0 - dist, slot)
+                slot = best[1]
                 want = sc.ground[ii, jj] if slot == 0 else sc.geom_label[slot]
                 ok = td[ii, jj] == want
-                if ok and slot not in ramp:  # a ramp's map height is its top end, not the local height
-                    ok = abs(th[ii, jj] - (50.0 - dist)) < 1e-3
+                poles += int(slot != 0 and sc.geom_label[slot] in (S.L["Pole"], S.L["Street Light"]))
+                if ok and slot != 0 and slot not in rounded:  # boxes / cylinders: the hit is the top
+                    ok = abs(th[ii, jj] - best[0]) < 1e-3
                 agree += int(ok)
                 total += 1
     assert agree / total > 0.99, agree / total
+
+
+def test_topdown_never_loses_thin_poles_and_curbs():
+    n = 0
+    for i in range(24):
+        sc = S.sample_scene(8, i, CFG, layout="street" if i % 2 else "plaza")
+        td, _ = S.topdown_maps(sc, CFG)
+        for o in sc.objects:
+            if o["kind"] in ("pole", "street_light", "curb"):
+                x, y = sc.geom_pos[o["slots"][0]][:2]
+                j = int((x - sc.ground_origin[0]) // sc.ground_cell)
+                k = int((y - sc.ground_origin[1]) // sc.ground_cell)
+                if 0 <= j < td.shape[1] and 0 <= k < td.shape[0]:
+                    assert td[k, j] == o["label"], (o["kind"], i)
+                    n += 1
+    assert n >= 20
 
 
 def test_tasks_goal_on_visible_ground_and_words_pick_the_target():
