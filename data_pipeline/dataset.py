@@ -270,6 +270,8 @@ def write_layer(root, shard, name: str, arrays: dict[str, np.ndarray]) -> dict:
 class Dataset:
     """Random access to a dataset directory: `ds[i]` is a dict; `ds.arrays(names, split)` bulk arrays.
 
+    Arrays of `ds[i]` are read-only views of the memory-mapped shard files (copy before modifying).
+
     Sample dicts hold the base arrays (rgb, depth, seg, instance, rgb64, seg64, start_px, goal_px,
     cam_K, cam_T_world, topdown, ...), the per-sample meta (instruction, categories, target, split, ...)
     and every layer's arrays (cost_maps, ref_traces, label_status, ... once labeled).
@@ -374,7 +376,14 @@ class Dataset:
                 if n not in arrs:
                     raise KeyError(f"arrays: {n!r} not in shard {s['name']} (has {sorted(arrs)})")
                 parts[n].append(np.asarray(arrs[n][sel]))
-        return {n: (np.concatenate(v) if v else np.zeros((0,))) for n, v in parts.items()}
+        out = {}
+        for n, v in parts.items():
+            if v:
+                out[n] = np.concatenate(v)
+            else:  # empty split: keep the trailing shape and dtype
+                a = self._shard(0)["arrays"].get(n) if self.manifest["shards"] else None
+                out[n] = np.zeros((0,) + (a.shape[1:] if a is not None else ()), a.dtype if a is not None else np.float32)
+        return out
 
     def meta(self, split: str | None = None) -> list[dict]:
         idx = np.arange(self._n) if split is None else self.split_indices(split)
