@@ -29,13 +29,18 @@ along its own row. Neighbour queries are vectorised distances over the prealloca
 radius of the paper (60 px) covers a large part of a 64 px or 256 px image, so a bucket grid would save
 little.
 
-Choose-parent evaluates candidates lazily in increasing cost order (collision checks only until the first
-free edge; q_near is always free), rewiring checks only candidates that would improve. Simultaneous
-rewiring of all improving neighbours equals sequential rewiring in the order "descendants first".
+Choose-parent evaluates candidates lazily in increasing cost order: the cheapest one first, then the k
+cheapest remaining ones at a time (k = 16, 64, ...), so collision checks run only until the first free
+edge (q_near is always free). Edge checks go coarse to fine (every 16th, every 4th, every sample point),
+which rejects most blocked edges early and gives the same answer as checking every point. Rewiring
+checks only candidates that would improve. Simultaneous rewiring of all improving neighbours equals
+sequential rewiring in the order "descendants first".
 
-Deviations, all documented in docs/benchmarks_rrt.md: ``eta`` (not given in the paper) defaults to 4;
-``check_resolution`` (spacing of collision samples, not given) to 0.5 px; optional early stopping
-(``early_stop > 0``) is off by default.
+Deviations and choices, documented in docs/benchmarks_rrt.md: ``eta`` (not given in the paper) defaults
+to 4; ``check_resolution`` (spacing of collision samples, not given) to 0.5 px; Algorithm 1 line 10 has
+no collision test on (q_best, q_new), we require one (else edges could cross obstacles); optional
+bounded parent search (``max_parent_checks > 0``) and early stopping (``early_stop > 0``) are off in the
+paper preset.
 """
 
 from __future__ import annotations
@@ -98,8 +103,9 @@ class RRTConfig:
 
 
 PAPER = RRTConfig()
-# Reduced preset for `ctjax demo` and quick runs: far fewer iterations plus early stopping. Not the paper's
-# setting; labels are somewhat costlier (see docs/benchmarks_rrt.md for the J ratio against PAPER).
+# Reduced preset for `ctjax demo` and quick runs (`ctjax label --preset fast`): 800 iterations and early
+# stopping after 200 iterations without a 0.1 % gain. Not the paper's setting: ~100x faster, median J ~2-3 %
+# above PAPER's (docs/benchmarks_rrt.md); somewhat more "no path" results in narrow passages.
 FAST = RRTConfig(iterations=800, early_stop=200)
 PRESETS = {"paper": PAPER, "fast": FAST}
 
