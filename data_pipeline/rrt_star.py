@@ -372,6 +372,8 @@ def plan_batch(
         valid = active & (dist > 1e-6)
         valid &= free(cbase, nx, ny, newx, newy, t_step)
         if not valid.any():
+            if early:
+                active, since, best_j = _early_stop(cfg, t, active, since, best_j, goal_idx, Cf, offs, stopped_at)
             continue
         # Q_near and choose-parent
         dx = Xs - newx[:, None]
@@ -416,7 +418,7 @@ def plan_batch(
                 rows, part = rows[~has], part[~has]
                 if rows.size:
                     cand[rows[:, None], part] = np.inf
-                checked += kk
+                checked += k  # nominal k: the same for every plan, whatever the batch
                 k *= 4
         # add q_new
         vr = np.flatnonzero(valid)
@@ -474,15 +476,8 @@ def plan_batch(
                 Cf[gc] = Cf[Pf[gc]] + Ef[gc]
                 Ctf[gc] = Cf[gc] * shrink
                 prev = gc[nch[gc] > 0]
-        if cfg.early_stop:
-            has = goal_idx >= 0
-            jg = np.where(has, Cf[offs + np.maximum(goal_idx, 0)], np.inf)
-            improved = jg < best_j * (1.0 - cfg.early_stop_tol)
-            since = np.where(improved, 0, since + 1)
-            best_j = np.minimum(best_j, jg)
-            stop = active & has & (since >= cfg.early_stop)
-            stopped_at[stop] = t + 1
-            active &= ~stop
+        if early:
+            active, since, best_j = _early_stop(cfg, t, active, since, best_j, goal_idx, Cf, offs, stopped_at)
 
     # --- ExtractPath, J, ResampleAndNormalize ---
     results = []
@@ -513,6 +508,18 @@ def plan_batch(
                                   start_snapped=bool(s_snap[b]), goal_snapped=bool(g_snap[b]),
                                   start=s_eff[b].copy(), goal=g_eff[b].copy()))
     return results
+
+
+def _early_stop(cfg, t, active, since, best_j, goal_idx, Cf, offs, stopped_at):
+    """Per-plan patience counter, run after every iteration t (also when no plan of the batch moved)."""
+    has = goal_idx >= 0
+    jg = np.where(has, Cf[offs + np.maximum(goal_idx, 0)], np.inf)
+    improved = jg < best_j * (1.0 - cfg.early_stop_tol)
+    since = np.where(improved, 0, since + 1)
+    best_j = np.minimum(best_j, jg)
+    stop = active & has & (since >= cfg.early_stop)
+    stopped_at[stop] = t + 1
+    return active & ~stop, since, best_j
 
 
 def _pix(x: np.ndarray, y: np.ndarray, w: int, h: int) -> np.ndarray:

@@ -208,3 +208,35 @@ def test_bad_inputs():
         rs.RRTConfig(step=30.0, radius=10.0)
     with pytest.raises(ValueError, match="p_goal"):
         rs.RRTConfig(p_goal=1.5)
+
+
+@pytest.mark.parametrize("max_parent_checks", [0, 20])
+def test_random_cost_maps_paths_are_valid(max_parent_checks):
+    """Invariants on cost maps from real segmentations: collision free, right endpoints, J = eq. 13."""
+    from data_pipeline import costmap as cm
+
+    rng = np.random.default_rng([3, 3])
+    names = ["Sidewalk", "Road", "Car", "Building", "Curb", "Sand", "Terrain"]
+    maps, starts, goals = [], [], []
+    for i in range(6):
+        seg = np.full((48, 48), cm.CLASS_ID["Sidewalk"], np.uint8)
+        rr, cc = np.mgrid[:48, :48]
+        for _ in range(5):
+            r0, c0, rad = rng.uniform(0, 48), rng.uniform(0, 48), rng.uniform(3, 9)
+            seg[(rr - r0) ** 2 + (cc - c0) ** 2 < rad**2] = cm.CLASS_ID[names[rng.integers(len(names))]]
+        maps.append(cm.cost_map(seg, i % 4))
+        starts.append([24.0, 47.5])
+        goals.append(rng.uniform(1, 47, 2))
+    cfg = dataclasses.replace(CFG, iterations=300, early_stop=60, max_parent_checks=max_parent_checks)
+    res = rs.plan_batch(np.stack(maps), np.array(starts), np.array(goals), seeds=list(range(6)), config=cfg)
+    for i, r in enumerate(res):
+        alone = rs.plan(maps[i], starts[i], goals[i], seed=i, config=cfg)  # early stop rows finish apart
+        np.testing.assert_array_equal(alone.path, r.path)
+        assert alone.iterations == r.iterations
+        if r.ok:
+            _assert_collision_free(r.path, maps[i], cfg.c_obs)
+            np.testing.assert_allclose(r.path[0], r.start)
+            np.testing.assert_allclose(r.path[-1], r.goal)
+            assert r.cost == pytest.approx(rs.path_cost(r.path, maps[i], eta=cfg.eta, c_max=cfg.c_max))
+        else:
+            assert r.status in (rs.NO_PATH, rs.NO_FREE_SPACE)
