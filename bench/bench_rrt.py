@@ -134,7 +134,7 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", type=int, nargs="+", default=[64, 256])
     ap.add_argument("--num", type=int, default=32, help="problems per size for our planner and the grid")
     ap.add_argument("--ompl-num", type=int, default=8, help="of those, how many also go to OMPL (slow)")
-    ap.add_argument("--batch", type=int, default=32, help="lockstep batch size of our planner")
+    ap.add_argument("--batch", type=int, default=128, help="lockstep batch size of our planner")
     ap.add_argument("--iterations", type=int, default=rs.PAPER.iterations)
     ap.add_argument("--preset", choices=sorted(rs.PRESETS), default="paper")
     ap.add_argument("--seed", type=int, default=0)
