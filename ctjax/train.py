@@ -85,10 +85,13 @@ def _optimizer(cfg: ExperimentConfig):
     return adam(o.b1, o.b2, o.eps, clip_norm=o.clip_norm or None, weight_decay=o.weight_decay)
 
 
+_jit_init = jax.jit(adapter.init, static_argnums=1)  # one compiled program instead of ~100 eager ops
+
+
 def init_state(cfg: ExperimentConfig, key) -> TrainState:
     """Initial state from a typed key (``jax.random.key(seed)``)."""
     k_init, k_data = jax.random.split(key)
-    params = adapter.init(k_init, cfg)
+    params = _jit_init(k_init, cfg)
     return TrainState(params, _optimizer(cfg).init(params), k_data, jnp.zeros((), jnp.int32))
 
 
@@ -137,8 +140,8 @@ def make_train(cfg: ExperimentConfig, batch_sharding=None):
         metrics = {"loss": loss, **terms}
         return TrainState(params, opt_state, state.key, state.step + 1), metrics
 
-    def train_chunk(state: TrainState, hp: HParams, data: TrainData, num_steps: int):
-        return jax.lax.scan(lambda s, _: train_step(s, hp, data), state, None, length=num_steps)
+    def train_chunk(state: TrainState, hp: HParams, data: TrainData, num_steps: int, unroll: int | bool = 1):
+        return jax.lax.scan(lambda s, _: train_step(s, hp, data), state, None, length=num_steps, unroll=unroll)
 
     return train_step, train_chunk
 
@@ -184,14 +187,20 @@ class NonFiniteLoss(RuntimeError):
     pass
 
 
+TERM_ORDER = ("trace", "trav", "cost", "cost_weighted", "smooth", "alpha")
+
+
 def check_finite(metrics_host: dict, first_step: int) -> None:
-    """Raise naming the first step and loss term that is NaN or Inf (a term before the total)."""
-    names = [k for k in metrics_host if k != "loss"] + (["loss"] if "loss" in metrics_host else [])
-    for i in range(len(next(iter(metrics_host.values())))):
-        for name in names:
-            values = metrics_host[name]
-            if not math.isfinite(float(values[i])):
-                raise NonFiniteLoss(f"non-finite loss at step {first_step + i}: term '{name}' = {float(values[i])}")
+    """Raise naming the first step with a NaN or Inf, and its first non-finite loss term in the order of
+    L_CE (trace, trav, cost, smooth; the total last), listing the other non-finite ones."""
+    names = [k for k in TERM_ORDER if k in metrics_host]
+    names += sorted(k for k in metrics_host if k not in names and k != "loss") + (["loss"] if "loss" in metrics_host else [])
+    for i in range(len(metrics_host[names[0]])):
+        bad = [n for n in names if not math.isfinite(float(metrics_host[n][i]))]
+        if bad:
+            also = f" (also non-finite: {', '.join(bad[1:])})" if len(bad) > 1 else ""
+            raise NonFiniteLoss(f"non-finite loss at step {first_step + i}: term '{bad[0]}' = "
+                                f"{float(metrics_host[bad[0]][i])}{also}")
 
 
 class RerunLog:
@@ -204,7 +213,7 @@ class RerunLog:
         import rerun as rr
 
         self._rr = rr
-        self.rec = rr.RecordingStream(f"ctjax/{name}")
+        self.rec = rr.RecordingStream("ctjax", recording_id=name)
         self.rec.save(str(path))
 
     def log(self, step: int, values: dict, prefix: str = "train") -> None:
@@ -219,6 +228,13 @@ class RerunLog:
         if self.rec is not None:
             self.rec.flush()
             self.rec.disconnect()
+
+
+def _record_step(line: str) -> float:
+    try:
+        return json.loads(line)["step"]
+    except (ValueError, KeyError, TypeError):
+        return math.inf
 
 
 def checkpoint_metadata(cfg: ExperimentConfig, **extra) -> dict:
@@ -258,7 +274,7 @@ def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data
         state, _ = checkpoint.restore(ckpt_dir, state)
     if mesh is None:
         _, train_chunk = make_train(cfg)
-        chunk = jax.jit(train_chunk, static_argnums=3, donate_argnums=0)
+        chunk = jax.jit(train_chunk, static_argnums=(3, 4), donate_argnums=0)
     else:
         from ctjax import distributed
 
@@ -268,14 +284,30 @@ def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data
         if val_data is not None:
             val_data = distributed.put_data(val_data, mesh)
         _, train_chunk = make_train(cfg, batch_sharding=distributed.batch_sharding(mesh))
-        chunk = jax.jit(train_chunk, static_argnums=3, donate_argnums=0,
+        chunk = jax.jit(train_chunk, static_argnums=(3, 4), donate_argnums=0,
                         out_shardings=(state_sh, distributed.replicated(mesh)))
+    # XLA:CPU runs the convolutions of this model ~20x slower inside a while loop (lax.scan, even with a
+    # one-step unrolled body) than in a plain jitted step (measured with jax 0.10.2, see
+    # docs/benchmarks.md), so on the CPU each call is one jitted step; accelerators scan whole chunks.
+    cpu = jax.default_backend() == "cpu" if cfg.train.loop == "auto" else cfg.train.loop == "python"
+    chunk_steps, unroll = (1, 1) if cpu else (cfg.train.chunk_steps, 1)
+    if cpu:
+        train_step, _ = make_train(cfg) if mesh is None else make_train(
+            cfg, batch_sharding=distributed.batch_sharding(mesh))
+        step_jit = jax.jit(train_step, donate_argnums=0)
+
+        def chunk(state, hp, data, n, unroll):  # noqa: F811 - the CPU replacement of the scanned chunk
+            state, m = step_jit(state, hp, data)
+            return state, jax.tree_util.tree_map(lambda x: x[None], m)
     evaluate = make_eval(cfg) if val_data is not None else None
     total = cfg.train.steps if stop_after is None else min(cfg.train.steps, stop_after)
     step = int(state.step)
     metrics_path = run_dir / "metrics.jsonl"
-    if main and step == 0 and metrics_path.exists():
-        metrics_path.unlink()
+    if main and metrics_path.exists():
+        # a run killed after its last checkpoint may have logged steps past it; they will be redone
+        # (and a partly written last line)
+        keep = [ln for ln in metrics_path.read_text().splitlines() if _record_step(ln) <= step]
+        metrics_path.write_text("".join(ln + "\n" for ln in keep))
     rr_path = None if not rerun else (run_dir / "run.rrd" if rerun is True else Path(rerun))
     rlog = RerunLog(rr_path if main else None, cfg.name)
     if rlog.rec is not None and metrics_path.exists():  # a resumed run: replay the history first
@@ -289,10 +321,10 @@ def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data
     mf = open(metrics_path, "a") if main else None
     try:
         while step < total:
-            n = min(cfg.train.chunk_steps, total - step)
+            n = min(chunk_steps, total - step)
             next_ckpt = (step // cfg.train.ckpt_every + 1) * cfg.train.ckpt_every
             n = min(n, next_ckpt - step)
-            state, metrics = chunk(state, hp, data, n)
+            state, metrics = chunk(state, hp, data, n, unroll)
             host = jax.tree_util.tree_map(np.asarray, metrics)
             try:
                 check_finite(host, step)
