@@ -83,6 +83,7 @@ class TrainConfig:
     ckpt_every: int = 1000
     keep_checkpoints: int = 3
     chunk_steps: int = 100  # steps per jitted lax.scan chunk (host work happens between chunks)
+    loop: str = "auto"  # "auto" (scan on accelerators, one unrolled step per call on CPU) | "scan" | "python"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -255,6 +256,8 @@ def _check_semantics(cfg: ExperimentConfig, source: str) -> None:
         bad("optim.schedule", "expected 'constant' or 'cosine'")
     if cfg.proposer.kind not in ("vl_tracer", "straight", "file"):
         bad("proposer.kind", "expected 'vl_tracer', 'straight' or 'file'")
+    if cfg.train.loop not in ("auto", "scan", "python"):
+        bad("train.loop", "expected 'auto', 'scan' or 'python'")
     if cfg.sweep.method not in ("grid", "random"):
         bad("sweep.method", "expected 'grid' or 'random'")
     for key in ("batch_size", "steps", "chunk_steps"):
