@@ -137,9 +137,8 @@ def adapter_rows(model, images, t_init, embodiments, *, gather_free: bool = Fals
     return jax.vmap(fn)(images, t_init, z_BxD)
 
 
-def infer_core(model, images, input_ids, text_mask, goal_xy, has_text, has_pose, embodiments, *,
-               gather_free: bool = False) -> dict:
-    """Full CrossTracer on arrays (traceable; no host work). See the module docstring for the form."""
+def propose(model, images, input_ids, text_mask, goal_xy, has_text, has_pose):
+    """T_init [B, N, 2] of the model's proposer (VL-Tracer or straight line), clipped to [-1, 1]."""
     from ctjax import tracer  # imported here so a straight-line model never needs the tracer's deps
 
     cfg = model.cfg
@@ -151,11 +150,21 @@ def infer_core(model, images, input_ids, text_mask, goal_xy, has_text, has_pose,
                               goal_xy, has_text, has_pose)
     else:
         t_init = straight_line(goal_xy, cfg.data.num_waypoints, cfg.data.image_size, has_pose)
-    t_init = jnp.clip(t_init, -1.0, 1.0)
-    if not cfg.use_adapter:  # ablation "without CE-Adapter": the proposer's trace is the output
-        return {"trace": t_init, "t_init": t_init}
-    out = adapter_rows(model, images, t_init, embodiments, gather_free=gather_free)
-    return {"trace": out["trace"], "t_init": t_init}
+    return jnp.clip(t_init, -1.0, 1.0)
+
+
+def refine(model, images, t_init, embodiments, *, gather_free: bool = False):
+    """T_e [B, N, 2]: CE-Adapter on (image, T_init, embodiment) rows (T_init itself without the adapter)."""
+    if not model.cfg.use_adapter:  # ablation "without CE-Adapter": the proposer's trace is the output
+        return jnp.asarray(t_init, jnp.float32)
+    return adapter_rows(model, jnp.asarray(images, jnp.float32), t_init, embodiments, gather_free=gather_free)["trace"]
+
+
+def infer_core(model, images, input_ids, text_mask, goal_xy, has_text, has_pose, embodiments, *,
+               gather_free: bool = False) -> dict:
+    """Full CrossTracer on arrays (traceable; no host work). See the module docstring for the form."""
+    t_init = propose(model, images, input_ids, text_mask, goal_xy, has_text, has_pose)
+    return {"trace": refine(model, images, t_init, embodiments, gather_free=gather_free), "t_init": t_init}
 
 
 def make_infer_fn(model, *, jit: bool = True, gather_free: bool = False) -> Callable[..., dict]:
@@ -202,6 +211,26 @@ def _infer_jit(static, weights, *args):
     m = _Weights(static, weights)
     check_inputs(m, *args)
     return infer_core(m, *args, gather_free=static[2])
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _propose_jit(static, weights, *args):
+    return propose(_Weights(static, weights), *args)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _refine_jit(static, weights, images, t_init, embodiments):
+    return refine(_Weights(static, weights), images, t_init, embodiments, gather_free=static[2])
+
+
+def make_stage_fns(model) -> tuple[Callable, Callable]:
+    """The two halves of the inference function, jitted separately (weights as arguments), for callers
+    that run the proposer once per image and the CE-Adapter once per (image, embodiment) row:
+    ``propose(images, input_ids, text_mask, goal_xy, has_text, has_pose) -> t_init`` and
+    ``refine(images, t_init, embodiments) -> trace``. No input checks (use ``prepare_rows``)."""
+    static = (model.cfg, model.proposer, False)
+    weights = (model.adapter_params, model.tracer_params)
+    return (lambda *a: _propose_jit(static, weights, *a)), (lambda *a: _refine_jit(static, weights, *a))
 
 
 _FN_CACHE: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
@@ -304,7 +333,8 @@ def _is_pixel(g) -> bool:
 
 def prepare_rows(model, images_uint8, instructions, goal_px, embodiments) -> tuple[list[np.ndarray], dict]:
     """Host preprocessing: per image a uint8 array of any size, an instruction (or None) and a goal pixel
-    (or None) in that image's pixels; every image is paired with every embodiment (rows image-major).
+    (or None) in that image's pixels (one string / one [x, y] applies to every image); every image is
+    paired with every embodiment (rows image-major).
 
     Returns (the seven inference inputs for B*K rows, info with sizes and embodiment ids)."""
     s = model.cfg.data.image_size
@@ -322,7 +352,7 @@ def prepare_rows(model, images_uint8, instructions, goal_px, embodiments) -> tup
     if goal_px is None:
         goals = [None] * b
     else:
-        goals = [goal_px] if _is_pixel(goal_px) else list(goal_px)
+        goals = [goal_px] * b if _is_pixel(goal_px) else list(goal_px)  # one pixel: the same for every image
         if len(goals) != b:
             raise ValueError(f"goal_px: expected one [x, y] pixel (or null) per image ({b}), got {len(goals)}")
     emb_ids = [resolve_embodiment(model, e) for e in (embodiments if embodiments is not None else model.embodiments)]

@@ -29,8 +29,9 @@ field or embodiment, 404, 405, 411 no Content-Length, 413 body over the limit, 4
 Micro-batching: handler threads decode and tokenize, then put their rows (one per embodiment) on a
 queue; one batching thread takes the first request, then whatever else is queued or still being
 decoded, waiting at most ``max_wait_ms`` (a lone request does not wait) and up to ``max_batch`` rows,
-pads to the next bucket size (powers of two up to ``max_batch``) so ``jit`` never recompiles after
-warm-up, runs one device call and hands each request its rows back. Rows are independent
+runs the proposer once per image and the CE-Adapter once per (image, embodiment) row, each padded to
+the next bucket size (powers of two up to ``max_batch``) so ``jit`` never recompiles after warm-up,
+and hands each request its rows back. Rows are independent
 (GroupNorm/LayerNorm are per sample), so batching and padding never change a result.
 """
 
@@ -149,7 +150,7 @@ class MicroBatcher:
         self.buckets = tuple(sorted(set(buckets))) if buckets else default_buckets(self.max_batch)
         if self.buckets[-1] < self.max_batch:
             raise ValueError(f"buckets: the largest bucket {self.buckets[-1]} must be >= max_batch {self.max_batch}")
-        self.fn = inference.cached_infer_fn(model).jitted  # shared jit cache per model
+        self.propose, self.refine = inference.make_stage_fns(model)  # jit caches shared per config
         self.q: queue.Queue = queue.Queue()
         self.stats = {"batches": 0, "rows": 0, "requests": 0, "max_rows_in_batch": 0}
         self._stop = threading.Event()
@@ -174,9 +175,27 @@ class MicroBatcher:
         """Compile every bucket now (so no request waits for XLA); returns the seconds it took."""
         t0 = time.perf_counter()
         for b in self.buckets:
-            out = self.fn(*self.dummy_rows(b))
-            np.asarray(out["trace"])
+            rows = self.dummy_rows(b)
+            t_init = np.asarray(self.propose(*rows[:6]))
+            np.asarray(self.refine(rows[0], t_init, rows[6]))
         return time.perf_counter() - t0
+
+    def run_rows(self, jobs: list[_Job]) -> tuple[np.ndarray, np.ndarray, int, int]:
+        """One batch: the proposer once per job (a job is one image with its k embodiment rows), then
+        the CE-Adapter on every row, each call padded to its bucket. Returns (trace [R], t_init [R],
+        rows, bucket)."""
+        pad = lambda arrs, b: [np.concatenate([a, np.repeat(a[:1], b - len(a), axis=0)]) if b > len(a) else a  # noqa: E731
+                               for a in arrs]
+        u = len(jobs)
+        firsts = [np.concatenate([j.rows[i][:1] for j in jobs]) for i in range(6)]
+        t_init_u = np.asarray(self.propose(*pad(firsts, self.bucket(u))))[:u]
+        t_init = np.repeat(t_init_u, [j.n for j in jobs], axis=0)
+        images = np.concatenate([j.rows[0] for j in jobs])
+        emb = np.concatenate([j.rows[6] for j in jobs])
+        n = len(emb)
+        b = self.bucket(n)
+        trace = np.asarray(self.refine(*pad([images, t_init, emb], b)))[:n]
+        return trace, t_init, n, b
 
     def arriving(self, delta: int) -> None:
         """Request threads announce (+1) and retire (-1) a request they are decoding; the batcher
@@ -239,13 +258,7 @@ class MicroBatcher:
                 continue
             t_start = time.perf_counter()
             try:
-                n = sum(j.n for j in jobs)
-                b = self.bucket(n)
-                rows = [np.concatenate([j.rows[i] for j in jobs]) for i in range(len(jobs[0].rows))]
-                if b > n:  # pad with copies of the first row (valid inputs; results dropped)
-                    rows = [np.concatenate([r, np.repeat(r[:1], b - n, axis=0)]) for r in rows]
-                out = self.fn(*rows)
-                trace, t_init = np.asarray(out["trace"]), np.asarray(out["t_init"])
+                trace, t_init, n, b = self.run_rows(jobs)  # padding: copies of the first row, dropped
                 infer_ms = (time.perf_counter() - t_start) * 1000.0
                 self.stats["batches"] += 1
                 self.stats["rows"] += n
