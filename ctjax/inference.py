@@ -3,12 +3,15 @@
     T_init = F_prop(I, G)                       VL-Tracer (``ctjax.tracer``) or the straight-line proposer
     T_e    = T_init + Delta T_e                 CE-Adapter (``ctjax.adapter``), one embodiment per row
 
-``make_infer_fn(model)`` returns a pure function of arrays only (the weights are closed over), so the same
-function is jitted by the server, exported to StableHLO by ``ctjax.export`` and converted to ONNX by
-``ctjax.export_onnx``:
+``make_infer_fn(model)`` returns a pure function of arrays only (the weights are closed over), the one
+``predict`` jits, ``ctjax.export`` exports to StableHLO and ``ctjax.export_onnx`` converts to ONNX:
 
     infer(images_BxSxSx3 f32 [0,1], input_ids_BxL i32, text_mask_BxL bool, goal_xy_Bx2 f32 [-1,1],
           has_text_B bool, has_pose_B bool, embodiments_B i32) -> {"trace": [B,N,2], "t_init": [B,N,2]}
+
+Its halves ``propose`` (T_init per image) and ``refine`` (T_e per row) are also jitted apart
+(``make_stage_fns``), for the server, which runs the proposer once per image however many embodiments
+a request asks for.
 
 The host side (``prepare_rows``, ``predict``) resizes uint8 images of any size to the model size with
 ``cv2.INTER_AREA``, tokenizes instructions with the backbone's tokenizer and converts pixels: a goal pixel
