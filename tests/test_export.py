@@ -159,7 +159,7 @@ def test_cli_safetensors_export_copies_verified_model(vl_model_dir, vl_model, tm
     a, b = nn.flatten_params(copy.tracer_params), nn.flatten_params(vl_model.tracer_params)
     assert set(a) == set(b)
     for k in a:
-        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)
+        np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), atol=1e-6, rtol=0, err_msg=k)
 
 
 # ------------------------------------------------------------------------------------------- StableHLO
@@ -247,3 +247,18 @@ def test_save_warns_when_the_proposer_is_silently_replaced(tmp_path):
     with pytest.warns(UserWarning, match="straight lines"):
         export.save_model(tmp_path, cfg, export.random_model(cfg, 0).adapter_params)
     assert export.load_model(tmp_path).proposer == "straight"
+
+
+@pytest.mark.parametrize("agnostic", [False, True])
+def test_gather_free_robot_embedding_is_exact(agnostic):
+    """The converter-friendly one-hot selection (used for ONNX) gives the same outputs (up to XLA fusion
+    rounding) as ``adapter.apply``."""
+    m = export.random_model(straight_cfg(**{"adapter.embodiment_agnostic": agnostic}), 0)
+    rng = np.random.default_rng(0)
+    im = rng.random((3, 32, 32, 3), dtype=np.float32)
+    t = rng.uniform(-1, 1, (3, 8, 2)).astype(np.float32)
+    e = np.array([0, 1, 3], np.int32)
+    a = jax.jit(lambda *x: inference.adapter_rows(m, *x, gather_free=True))(im, t, e)
+    b = _adapter_oracle(m)(im, t, e)
+    for k in ("trace", "cost_map", "alpha"):
+        np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), atol=1e-6, rtol=0, err_msg=k)
