@@ -64,7 +64,7 @@ def init(key, cfg: ExperimentConfig) -> Params:
     keys = iter(jax.random.split(key, 64))
     chans = a.stage_channels
     enc: Params = {
-        "stem": nn.conv2d_init(next(keys), 3, a.stem_channels, 3, bias=False),
+        "stem": nn.conv2d_init(next(keys), 3, a.stem_channels, a.stem_kernel, bias=False),
         "stem_norm": nn.group_norm_init(a.stem_channels),
     }
     c_in = a.stem_channels
@@ -122,12 +122,27 @@ def _film(p: Params, z_D: jax.Array, f_HxWxC: jax.Array) -> jax.Array:
     return gamma * f_HxWxC + beta
 
 
-def _block(p: Params, x, stride: int, groups: int):
-    h = nn.conv2d(p["conv1"], x, stride=stride)
-    h = jax.nn.relu(nn.group_norm(p["norm1"], h, groups=groups))
-    h = nn.group_norm(p["norm2"], nn.conv2d(p["conv2"], h), groups=groups)
+def _conv(a, p: Params, x, stride: int = 1):
+    """Encoder conv: XLA "SAME" padding, or torchvision's symmetric k//2 (``adapter.padding``)."""
+    if a.padding == "torch":
+        k = p["w"].shape[0] // 2
+        return nn.conv2d(p, x, stride=stride, padding=((k, k), (k, k)))
+    return nn.conv2d(p, x, stride=stride)
+
+
+def _norm(a, p: Params, x):
+    """Encoder norm: GroupNorm, or a per-channel affine with BatchNorm statistics folded in
+    ("frozen_bn", used with pretrained torchvision weights; see ``ctjax.pretrained``)."""
+    if a.norm == "frozen_bn":
+        return x * p["scale"] + p["bias"]
+    return nn.group_norm(p, x, groups=a.groups)
+
+
+def _block(p: Params, x, stride: int, a):
+    h = jax.nn.relu(_norm(a, p["norm1"], _conv(a, p["conv1"], x, stride)))
+    h = _norm(a, p["norm2"], _conv(a, p["conv2"], h))
     if "down" in p:
-        x = nn.group_norm(p["down_norm"], nn.conv2d(p["down"], x, stride=stride), groups=groups)
+        x = _norm(a, p["down_norm"], _conv(a, p["down"], x, stride))
     return jax.nn.relu(x + h)
 
 
@@ -137,12 +152,12 @@ def encode(params: Params, cfg: ExperimentConfig, image_HxWx3: jax.Array, z_D: j
     use_film = a.film if film is None else film
     enc = params["encoder"]
     x = image_HxWx3[None]  # [1, H, W, 3]
-    x = jax.nn.relu(nn.group_norm(enc["stem_norm"], nn.conv2d(enc["stem"], x, stride=a.stem_stride), groups=a.groups))
+    x = jax.nn.relu(_norm(a, enc["stem_norm"], _conv(a, enc["stem"], x, a.stem_stride)))
     feats = []
     for i, nb in enumerate(a.blocks_per_stage):
         stage = enc[f"stage{i}"]
         for j in range(nb):
-            x = _block(stage[f"block{j}"], x, 2 if (j == 0 and i > 0) else 1, a.groups)
+            x = _block(stage[f"block{j}"], x, 2 if (j == 0 and i > 0) else 1, a)
         if use_film:
             x = _film(stage["film"], z_D, x)
         feats.append(x[0])

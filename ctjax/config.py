@@ -49,6 +49,9 @@ class AdapterConfig:
     embodiment_agnostic: bool = False  # ablation: one shared embedding for all embodiments
     film_init_scale: float = 0.01  # gamma = 1 + small, beta = small at init (near identity)
     pretrained: str = ""  # optional torchvision ResNet state dict (.safetensors or .pt, weights only)
+    norm: str = "group"  # encoder norm: "group" (GroupNorm) | "frozen_bn" (per-channel affine, BN folded in)
+    stem_kernel: int = 3  # 7 for torchvision ResNet weights
+    padding: str = "same"  # conv padding: "same" (XLA SAME) | "torch" (symmetric k//2, as torchvision)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -245,6 +248,12 @@ def _check_semantics(cfg: ExperimentConfig, source: str) -> None:
         bad("adapter.groups", "must divide every channel count")
     if not a.delta_max > 0:
         bad("adapter.delta_max", "must be > 0")
+    if a.norm not in ("group", "frozen_bn"):
+        bad("adapter.norm", "expected 'group' or 'frozen_bn'")
+    if a.padding not in ("same", "torch"):
+        bad("adapter.padding", "expected 'same' or 'torch'")
+    if a.stem_kernel < 1 or a.stem_kernel % 2 == 0:
+        bad("adapter.stem_kernel", "must be an odd integer >= 1")
     if cfg.loss.sensitivity not in SENSITIVITY_FORMS:
         bad("loss.sensitivity", f"expected one of {SENSITIVITY_FORMS}")
     down = a.stem_stride * 2 ** (len(a.stage_channels) - 1)

@@ -92,6 +92,10 @@ def init_state(cfg: ExperimentConfig, key) -> TrainState:
     """Initial state from a typed key (``jax.random.key(seed)``)."""
     k_init, k_data = jax.random.split(key)
     params = _jit_init(k_init, cfg)
+    if cfg.adapter.pretrained:  # a user's torchvision ResNet for the visual branch (paper: pretrained ResNet)
+        from ctjax import pretrained
+
+        params = pretrained.load_into(params, cfg)
     return TrainState(params, _optimizer(cfg).init(params), k_data, jnp.zeros((), jnp.int32))
 
 
