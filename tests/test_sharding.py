@@ -41,6 +41,13 @@ SCRIPT = textwrap.dedent(r'''
                                                  distributed.put_data(data, mesh), 1).as_text()
     import re  # Shardy ({"data"} on the image batch) or GSPMD (devices=[8,...]) annotations
     report["batch_sharded"] = bool(re.search(r'\{"data"\}[^\n]*tensor<8x32x32x3xf32>', hlo)) or "devices=[8" in hlo
+    # per-host loading: this process's slice (here all 12 samples) assembled into the global sharded array
+    lo, hi = distributed.host_sample_range(12, multiple=8)
+    local = {k: np.asarray(getattr(data, k))[lo:hi] for k in ("rgb", "t_init", "ref_traces", "cost_maps")}
+    g = distributed.make_global_data(local, np.asarray(data.pairs), mesh, 12)
+    placed = distributed.put_data(data, mesh, shard_samples=True)
+    report["global_data"] = all(np.array_equal(np.asarray(a), np.asarray(b)) and len(a.sharding.device_set) == 8
+                                and not a.sharding.is_fully_replicated for a, b in zip(g[:4], placed[:4]))
     # sweep runs sharded over a 2-device mesh: run 0 is the single-device run (seed 0, paper lr)
     scfg = replace(cfg, **{"sweep.params": {"seed": [0, 1]}})
     res = sweep.run_sweep(scfg, data, out + "/sweep", mesh=distributed.make_mesh(jax.devices()[:2]), progress=False)
@@ -64,7 +71,8 @@ def test_data_parallel_equals_single_device(tmp_path):
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-4000:]
     report = json.loads((tmp_path / "report.json").read_text())
-    assert report == {"replicated": True, "ndev": 8, "batch_sharded": True, "sweep_ndev": 2}
+    assert report == {"replicated": True, "ndev": 8, "batch_sharded": True, "global_data": True,
+                      "sweep_ndev": 2}
     p = np.load(tmp_path / "params.npz")
     keys = [k.split("/", 1)[1] for k in p.files if k.startswith("single/")]
     assert len(keys) > 20
@@ -84,3 +92,32 @@ def test_data_parallel_equals_single_device(tmp_path):
     assert len(curves["single"]) == 10
     np.testing.assert_allclose(curves["dp"], curves["single"], rtol=1e-5)
     np.testing.assert_allclose(curves["dps"], curves["single"], rtol=1e-5)
+
+
+def test_host_sample_ranges_partition_the_padded_samples():
+    from ctjax import distributed
+
+    for num, procs, mult in ((62000, 4, 8), (10, 3, 1), (5, 8, 2)):
+        ranges = [distributed.host_sample_range(num, i, procs, mult) for i in range(procs)]
+        sizes = {hi - lo for lo, hi in ranges}
+        assert len(sizes) == 1 and sizes.pop() % mult == 0  # equal, device-divisible slices
+        assert ranges[0][0] == 0 and all(a[1] == b[0] for a, b in zip(ranges, ranges[1:]))
+        assert ranges[-1][1] >= num and ranges[-1][1] - num < procs * mult  # covers all, minimal padding
+
+
+def test_cluster_env_reads_the_usual_variables(monkeypatch):
+    from ctjax import distributed
+
+    for var in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID", "JAX_LOCAL_DEVICE_IDS",
+                "JAX_DISTRIBUTED", "SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE"):
+        monkeypatch.delenv(var, raising=False)
+    assert distributed.cluster_env() == {}
+    assert distributed.initialize_from_env() is False  # single process: nothing to do
+    monkeypatch.setenv("SLURM_NTASKS", "4")
+    assert distributed.cluster_env() == {"auto": True}
+    monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", "10.0.0.1:1234")
+    monkeypatch.setenv("JAX_NUM_PROCESSES", "2")
+    monkeypatch.setenv("JAX_PROCESS_ID", "1")
+    monkeypatch.setenv("JAX_LOCAL_DEVICE_IDS", "0,1")
+    assert distributed.cluster_env() == {"coordinator_address": "10.0.0.1:1234", "num_processes": 2,
+                                         "process_id": 1, "local_device_ids": [0, 1]}
