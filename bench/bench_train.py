@@ -108,7 +108,7 @@ def bench_torch(cfg, data_np, steps: int, warmup: int, precision: str, compiled:
     model = CEAdapter(a, d).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, betas=(cfg.optim.b1, cfg.optim.b2), eps=cfg.optim.eps,
                            **({"fused": True} if device.startswith("cuda") else {"foreach": True}))
-    rgb, t_init, ref, cost, pairs = (torch.as_tensor(np.asarray(x)).to(device) for x in data_np)
+    rgb, t_init, ref, cost, pairs = (torch.as_tensor(np.array(x)).to(device) for x in data_np)
     cost = cost.float()
     pairs = pairs.long()
     b = cfg.train.batch_size
@@ -162,6 +162,7 @@ def main(argv=None) -> int:
     p.add_argument("--precision", default="fp32", choices=("fp32", "tf32", "bf16"))
     p.add_argument("--peak-tflops", type=float, default=None, help="device peak for the utilisation figure")
     p.add_argument("--torch-device", default=None, help="default: cuda if available, else cpu")
+    p.add_argument("--torch-threads", type=int, default=None, help="torch.set_num_threads (CPU runs)")
     p.add_argument("--json", default=None, help="write the results here")
     args = p.parse_args(argv)
 
@@ -190,6 +191,8 @@ def main(argv=None) -> int:
             import torch
 
             tdev = args.torch_device or ("cuda" if torch.cuda.is_available() else "cpu")
+            if args.torch_threads:
+                torch.set_num_threads(args.torch_threads)
             r = bench_torch(cfg, data_np, args.steps, args.reps, args.precision, fw == "torch_compile", tdev)
             r["device"] = tdev
         results.append(r)

@@ -80,7 +80,10 @@ def test_data_parallel_equals_single_device(tmp_path):
         for k in keys:
             if k.endswith("attn.k.b"):  # exactly-zero gradient; Adam amplifies rounding noise (test_sweep.py)
                 continue
-            np.testing.assert_allclose(p[f"{other}/{k}"], p[f"single/{k}"], rtol=2e-4, atol=5e-6, err_msg=f"{other}: {k}")
+            # leaf-wise relative L2 and a loose elementwise bound (see test_sweep.assert_params_close)
+            x, y = p[f"{other}/{k}"].astype(np.float64), p[f"single/{k}"].astype(np.float64)
+            assert np.linalg.norm(x - y) <= 2e-4 * np.linalg.norm(y) + 1e-7, f"{other}: {k}"
+            np.testing.assert_allclose(x, y, rtol=0, atol=5e-5, err_msg=f"{other}: {k}")
     # training moved the parameters (so equality is not trivially that of the initial state)
     init_like = abs(p["single/tokens.proj.b"]).max()
     assert init_like > 1e-5

@@ -17,17 +17,23 @@ jax.config.update("jax_compilation_cache_dir", os.environ.get("CTJAX_JAX_CACHE",
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
-def assert_params_close(a, b, rtol=2e-4, atol=5e-6):
-    """Parameters equal within float tolerance, except attention key biases: softmax is invariant to a
-    per-query constant, so their gradient is exactly zero and Adam turns rounding noise (any change of
-    summation order, e.g. vmapped or sharded convolutions) into +-lr steps that do not change the model.
-    Callers compare model outputs as well."""
+def assert_params_close(a, b, rel=2e-4, atol=5e-5):
+    """Parameters equal within float tolerance: each leaf's relative L2 difference below ``rel`` and every
+    element within ``atol`` (far below the ~lr * steps that training moves a weight).
+
+    Adam divides by sqrt(v): for an element whose gradient is at rounding level, a change of summation
+    order (vmapped or sharded convolutions) flips the sign of its update, so isolated elements may differ
+    by a few lr-sized steps; the L2 criterion keeps the comparison tight for the leaf as a whole.
+    Attention key biases are skipped: softmax is invariant to a per-query constant, so their gradient is
+    exactly zero and their updates are pure rounding noise. Callers compare model outputs as well."""
     fa, fb = flatten_params(a), flatten_params(b)
     assert fa.keys() == fb.keys()
     for k in fa:
         if k.endswith("attn.k.b"):
             continue
-        np.testing.assert_allclose(np.asarray(fa[k]), np.asarray(fb[k]), rtol=rtol, atol=atol, err_msg=k)
+        x, y = np.asarray(fa[k], np.float64), np.asarray(fb[k], np.float64)
+        assert np.linalg.norm(x - y) <= rel * np.linalg.norm(y) + 1e-7, k
+        np.testing.assert_allclose(x, y, rtol=0, atol=atol, err_msg=k)
 
 
 def _sweep_cfg(params, method="grid", **kw):
