@@ -1,0 +1,64 @@
+"""`ctjax demo` at its smallest size writes every artefact it promises, and they are consistent."""
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from ctjax.eval import tables
+
+
+@pytest.fixture(scope="module")
+def demo_out(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    r = subprocess.run([sys.executable, "-m", "ctjax.cli", "demo", "--scale", "tiny", "--out", str(out), "--no-progress",
+                        "--workers", "1"], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return out, r.stdout
+
+
+def test_demo_writes_every_artefact(demo_out):
+    out, stdout = demo_out
+    for rel in ("summary.json", "config.toml", "eval/table.md", "eval/table.json", "eval/bars_embodiments.png",
+                "eval/bars_categories.png", "eval/closed_loop.json", "eval/closed_loop.md", "eval/eval.rrd",
+                "data_viz/rgb.png", "data_viz/labels.png", "data_viz/depth.png", "data_viz/dataset.rrd",
+                "runs/stage1/final_metrics.json", "runs/crosstracer/model/model.json",
+                "runs/crosstracer/model/adapter.safetensors", "runs/crosstracer/model/tracer.safetensors",
+                "runs/crosstracer/metrics.jsonl"):
+        p = out / rel
+        assert p.is_file() and p.stat().st_size > 0, rel
+    for png in out.glob("**/*.png"):
+        im = cv2.imread(str(png))
+        assert im is not None and im.size > 0 and im.std() > 0, png  # a real picture, not a blank
+    assert list((out / "eval").glob("four_embodiments_*.png"))
+
+
+def test_demo_table_has_the_papers_rows_and_columns(demo_out):
+    out, stdout = demo_out
+    table = json.loads((out / "eval" / "table.json").read_text())
+    methods = [row["method"] for row in table["rows"]] if "rows" in table else list(table["methods"])
+    for m in tables.PAPER_METHODS[:4]:
+        assert m in methods, (m, methods)
+    md = (out / "eval" / "table.md").read_text()
+    for col in ("Total Score", "Bicycle", "Human", "Legged Robot", "Wheeled Robot", "Accessibility", "Visibility"):
+        assert col in md
+    assert "Total Score" in stdout  # the table is printed too
+    cl = json.loads((out / "eval" / "closed_loop.json").read_text())
+    for method in cl.values():
+        for m in method.values():
+            assert 0.0 <= m["SR"] <= 1.0 and 0.0 <= m["SPL"] <= m["SR"] + 1e-9
+
+
+def test_demo_model_reloads_and_predicts(demo_out):
+    from ctjax import export
+    from ctjax.inference import predict
+
+    out, _ = demo_out
+    model = export.load_model(out / "runs" / "crosstracer")
+    img = (np.random.default_rng(0).uniform(0, 255, (64, 64, 3))).astype(np.uint8)
+    res = predict(model, [img], ["go to the red car"], embodiments=["human", "bicycle"])
+    t = np.asarray(res["trace"])
+    assert t.shape == (1, 2, 8, 2) and np.all(np.isfinite(t))
