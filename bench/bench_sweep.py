@@ -3,7 +3,7 @@
     python bench/bench_sweep.py --size paper --steps 100                 # on one H100 (target: 16 runs <= 2x one)
     python bench/bench_sweep.py --size tiny --ks 1,4 --steps 10          # CPU smoke run
 
-For each K: the wall time of ``jit(vmap(train_chunk))`` over K stacked ``HParams`` and states (K different
+For each K: the wall time (init + steps) of ``jit(vmap(train_chunk))`` over K stacked ``HParams`` and states (K different
 learning rates and seeds, shared device-resident data) for ``--steps`` steps, against K sequential runs of
 the single-run ``jit(train_chunk)`` with the same steps (measured for K <= ``--max-sequential``, beyond that
 extrapolated from the measured mean per run and marked so). Compilation is excluded (each program runs
@@ -31,8 +31,10 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=100, help="training steps per timed run")
     p.add_argument("--batch", type=int, default=None)
     p.add_argument("--samples", type=int, default=1024, help="synthetic dataset size (device resident)")
+    p.add_argument("--reps", type=int, default=2, help="timed repetitions of each measurement (fastest kept)")
     p.add_argument("--max-sequential", type=int, default=16, help="measure sequential runs up to this K")
     p.add_argument("--precision", default="fp32", choices=("fp32", "tf32", "bf16"))
+    p.add_argument("--group", type=int, default=0, help="sweep.make_sweep_chunk group (0: vmap all K runs)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
 
@@ -61,41 +63,47 @@ def main(argv=None) -> int:
     _, chunk_fn = train.make_train(cfg)
     single = jax.jit(chunk_fn, static_argnums=3, donate_argnums=0)
 
-    def one_run(run):
+    init_one = jax.jit(lambda seed: train.init_state(cfg, jax.random.key(seed)))
+
+    def one_run(run):  # init (jitted) + n steps, as in the vmapped measurement
         rcfg = sweep.run_config(cfg, run)
-        st = train.init_state(rcfg, jax.random.key(rcfg.train.seed))
+        st = init_one(jnp.uint32(rcfg.train.seed))
         st, m = single(st, train.hparams_from_config(rcfg), data, n)
         jax.block_until_ready(m)
 
     t0 = time.perf_counter()
     one_run(runs_for(1)[0])
     compile_single = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    one_run(runs_for(1)[0])
-    t_one = time.perf_counter() - t0
+    def best_of(fn):
+        times = []
+        for _ in range(max(1, args.reps)):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    t_one = best_of(lambda: one_run(runs_for(1)[0]))
 
     def measure_k(k):
         runs = runs_for(k)
         hps = sweep.stack_hparams(cfg, runs)
-        chunk = sweep.make_sweep_chunk(cfg)
+        chunk = sweep.make_sweep_chunk(cfg, group=args.group)
         states = sweep.init_states(cfg, sweep.run_seeds(cfg, runs))
         t0 = time.perf_counter()
         states, m = chunk(states, hps, data, n)
         jax.block_until_ready(m)
         compile_k = time.perf_counter() - t0
-        states = sweep.init_states(cfg, sweep.run_seeds(cfg, runs))
-        jax.block_until_ready(states)
-        t0 = time.perf_counter()
-        states, m = chunk(states, hps, data, n)
-        jax.block_until_ready(m)
-        t_vmap = time.perf_counter() - t0
+        seeds = sweep.run_seeds(cfg, runs)
         finite = int(jnp.sum(jnp.isfinite(m["loss"][:, -1])))
         del states, m
+
+        def vmapped():
+            st, mm = chunk(sweep.init_states(cfg, seeds), hps, data, n)
+            jax.block_until_ready(mm)
+
+        t_vmap = best_of(vmapped)
         if k <= args.max_sequential:
-            t0 = time.perf_counter()
-            for run in runs:
-                one_run(run)
-            t_seq, extrapolated = time.perf_counter() - t0, False
+            t_seq, extrapolated = best_of(lambda: [one_run(run) for run in runs]), False
         else:
             t_seq, extrapolated = k * t_one, True
         return {"K": k, "vmapped_s": t_vmap, "sequential_s": t_seq, "sequential_extrapolated": extrapolated,
@@ -115,7 +123,7 @@ def main(argv=None) -> int:
 
     kind = getattr(dev, "device_kind", dev.platform)
     print(f"\nvmapped sweep, size={args.size}, batch={cfg.train.batch_size}, {n} steps per run, device={kind}, "
-          f"precision={args.precision}; one run alone: {t_one:.3f} s (compile {compile_single:.1f} s)")
+          f"precision={args.precision}, group={args.group}; one run alone: {t_one:.3f} s (compile {compile_single:.1f} s)")
     print(f"{'K':>4} {'vmapped s':>10} {'sequential s':>13} {'speedup':>8} {'vs one run':>11} {'samples/s':>11}")
     for r in rows:
         if "error" in r:
@@ -128,7 +136,7 @@ def main(argv=None) -> int:
         print("* extrapolated: K x the single-run time")
     if args.json:
         Path(args.json).write_text(json.dumps({"device": kind, "size": args.size, "steps": n,
-                                               "batch": cfg.train.batch_size, "precision": args.precision,
+                                               "batch": cfg.train.batch_size, "precision": args.precision, "group": args.group,
                                                "one_run_s": t_one, "rows": rows}, indent=1))
     return 0
 

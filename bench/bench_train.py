@@ -163,6 +163,7 @@ def main(argv=None) -> int:
     p.add_argument("--peak-tflops", type=float, default=None, help="device peak for the utilisation figure")
     p.add_argument("--torch-device", default=None, help="default: cuda if available, else cpu")
     p.add_argument("--torch-threads", type=int, default=None, help="torch.set_num_threads (CPU runs)")
+    p.add_argument("--flops-only", action="store_true", help="print XLA's FLOPs per training sample and exit")
     p.add_argument("--json", default=None, help="write the results here")
     args = p.parse_args(argv)
 
@@ -179,6 +180,18 @@ def main(argv=None) -> int:
     data_np = tuple(jax.device_get(x) for x in data)
     dev = jax.devices()[0]
     kind = getattr(dev, "device_kind", dev.platform)
+    if args.flops_only:
+        from ctjax import train
+
+        d = train.TrainData(*(jax.device_put(x) for x in data_np))
+        st = train.init_state(cfg, jax.random.key(0))
+        step_fn, _ = train.make_train(cfg)
+        f = flops_of(jax.jit(step_fn).lower(st, train.hparams_from_config(cfg), d).compile())
+        b = cfg.train.batch_size
+        print(json.dumps({"device": kind, "size": args.size, "batch": b, "flops_per_step": f,
+                          "flops_per_sample_train": f / b,
+                          "params": int(sum(x.size for x in jax.tree_util.tree_leaves(st.params)))}))
+        return 0
     peak = args.peak_tflops or peak_tflops(kind, args.precision)
     results = []
     fws = [f.strip() for f in args.frameworks.split(",") if f.strip()]

@@ -28,6 +28,7 @@ state, for resume), ``results.json`` / ``results.md`` (final metrics per run, so
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 import json
 import math
@@ -115,9 +116,15 @@ def run_seeds(cfg: ExperimentConfig, runs: list[dict]) -> np.ndarray:
     return np.asarray([int(r.get("seed", cfg.train.seed)) for r in runs], np.uint32)
 
 
+@functools.lru_cache(maxsize=16)
+def _init_fn(cfg: ExperimentConfig):
+    return jax.jit(jax.vmap(lambda s: train.init_state(cfg, jax.random.key(s))))
+
+
 def init_states(cfg: ExperimentConfig, seeds) -> train.TrainState:
-    """``train.init_state`` vmapped over seeds: a ``TrainState`` with a leading K axis."""
-    return jax.jit(jax.vmap(lambda s: train.init_state(cfg, jax.random.key(s))))(jnp.asarray(seeds, jnp.uint32))
+    """``train.init_state`` vmapped over seeds (jitted once per config): a ``TrainState`` with a leading K
+    axis."""
+    return _init_fn(cfg)(jnp.asarray(seeds, jnp.uint32))
 
 
 def take_run(tree, k: int):
@@ -125,13 +132,20 @@ def take_run(tree, k: int):
     return jax.tree_util.tree_map(lambda x: x[k], tree)
 
 
-def make_sweep_chunk(cfg: ExperimentConfig, mesh=None, k: int | None = None):
+def make_sweep_chunk(cfg: ExperimentConfig, mesh=None, k: int | None = None, group: int = 0):
     """``chunk(states, hps, data, num_steps) -> (states, metrics [K, num_steps])``, jitted, vmapped over
-    runs. With ``mesh`` (and ``k`` a multiple of its size) the run axis is sharded over the mesh."""
+    runs. With ``mesh`` (and ``k`` a multiple of its size) the run axis is sharded over the mesh.
+
+    ``group`` > 0 vmaps groups of that many runs and loops over the groups inside the same program
+    (``lax.map(..., batch_size=group)``): per-run weights make every vmapped convolution a grouped one,
+    which some backends run slower than ``group`` separate ones; 0 vmaps all K at once."""
     _, train_chunk = train.make_train(cfg)
 
     def sweep_chunk(states, hps, data, num_steps: int):
-        return jax.vmap(lambda s, h: train_chunk(s, h, data, num_steps))(states, hps)
+        one = lambda s, h: train_chunk(s, h, data, num_steps)  # noqa: E731
+        if group > 0:
+            return jax.lax.map(lambda sh: one(*sh), (states, hps), batch_size=group)
+        return jax.vmap(one)(states, hps)
 
     if mesh is None:
         return jax.jit(sweep_chunk, static_argnums=3, donate_argnums=0)
@@ -230,7 +244,7 @@ def write_table(rows: list[dict], columns: list[str], path_md: Path, title: str)
 
 def run_sweep(cfg: ExperimentConfig, data: train.TrainData, out_dir: str | Path, *,
               val_data: train.TrainData | None = None, metric: str = "trace", mesh=None, resume: bool = True,
-              progress: bool = True, stop_after: int | None = None) -> dict:
+              progress: bool = True, stop_after: int | None = None, group: int = 0) -> dict:
     """Train every run of ``cfg.sweep`` in one jitted vmapped program; returns
     ``{"runs", "results" (sorted), "best", "states"}``. A run whose loss turns NaN/Inf is marked diverged
     (step and term) and ranked last; the others are unaffected (runs are independent under vmap)."""
@@ -254,7 +268,7 @@ def run_sweep(cfg: ExperimentConfig, data: train.TrainData, out_dir: str | Path,
 
         states, hps = place_runs(states, mesh), place_runs(hps, mesh)
         data = distributed.put_data(data, mesh)
-    chunk = make_sweep_chunk(cfg, mesh if use_mesh else None, k)
+    chunk = make_sweep_chunk(cfg, mesh if use_mesh else None, k, group=group)
     total = cfg.train.steps if stop_after is None else min(cfg.train.steps, stop_after)
     step = int(np.asarray(states.step)[0])
     metrics_path = out / "metrics.jsonl"
@@ -339,6 +353,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
     p.add_argument("--metric", default="trace", help="validation term to rank runs by (default trace)")
     p.add_argument("--shard", action="store_true", help="shard the K runs over all devices (K a multiple of them)")
+    p.add_argument("--group", type=int, default=0,
+                   help="vmap groups of this many runs, looped in the same program (0: all K at once)")
     p.add_argument("--no-resume", action="store_true")
     p.add_argument("--no-progress", action="store_true")
 
@@ -354,7 +370,7 @@ def run(args) -> int:
     out = Path(args.out or Path("runs") / "sweeps" / cfg.name)
     data, val = load_data(cfg, args.data)
     res = run_sweep(cfg, data, out, val_data=val, metric=args.metric, mesh=mesh, resume=not args.no_resume,
-                    progress=not args.no_progress)
+                    progress=not args.no_progress, group=args.group)
     print((out / "results.md").read_text())
     print(f"best run {res['best']}: checkpoint in {out / 'best'}")
     return 0
