@@ -16,8 +16,9 @@ integers in [lo, hi].
 
 Every varied value is a traced argument (``train.HParams``; the seed gives the per-run key), so the
 sweep is ``jit(vmap(train_chunk))`` over stacked ``HParams`` and stacked ``TrainState`` (init is vmapped
-over the seeds too); the dataset is shared. With a mesh the K axis is sharded over devices when K is a
-multiple of the device count. Run k of the sweep draws the same batches as the same run trained alone
+over the seeds too); the dataset is shared. With a mesh (``--shard``) the K axis is split over the
+devices of one host with ``shard_map`` when K is a multiple of the device count (multi-host sweeps are
+not supported yet: checkpoints are written from host-local arrays). Run k of the sweep draws the same batches as the same run trained alone
 (batches are a pure function of (seed, step)), which ``tests/test_sweep.py`` checks.
 
 Outputs in ``--out``: ``sweep.json`` (the runs), ``metrics.jsonl`` (per run), ``ckpt/`` (the stacked
@@ -204,17 +205,24 @@ def synthetic_data(cfg: ExperimentConfig, num_samples: int = 32, seed: int = 0) 
                                  np.ones((num_samples, e), bool))
 
 
-def load_data(cfg: ExperimentConfig, data_dir: str | None):
-    """(train, val) ``TrainData``: synthetic for ``None``/``"synthetic"``, else the stage-2 loader of
-    ``ctjax.train_cli`` (``load_stage2_data(cfg, data_dir) -> (train, val)``)."""
+def load_data(cfg: ExperimentConfig, data_dir: str | None, stage1_dir: str | None = None):
+    """(train, val) ``TrainData``: synthetic for ``None``/``"synthetic"``, else the labeled dataset through
+    the stage-2 loader of ``ctjax.train_cli`` (``load_stage2_data(cfg, data_dir, stage1_dir)`` when it
+    exists, else its dataset helpers), with T_init from ``proposer`` (a stage-1 run for "vl_tracer")."""
     if data_dir in (None, "", "synthetic"):
         return synthetic_data(cfg, 64, 0), synthetic_data(cfg, 16, 1)
-    try:
-        from ctjax.train_cli import load_stage2_data
-    except ImportError as e:
-        raise SystemExit(f"--data {data_dir}: needs ctjax.train_cli.load_stage2_data ({e}); "
-                         "use --data synthetic for a synthetic dataset") from None
-    return load_stage2_data(cfg, data_dir)
+    from ctjax import train_cli
+
+    if hasattr(train_cli, "load_stage2_data"):
+        return train_cli.load_stage2_data(cfg, data_dir, stage1_dir)
+    ds = train_cli._open(data_dir)
+    train_cli._require_labels(ds, data_dir)
+    stage1_dir = stage1_dir or (cfg.proposer.path or None)
+    t_init = train_cli.compute_t_init(cfg, ds, stage1_dir=stage1_dir)
+    data = train_cli._stage2_data(cfg, ds, "train", t_init)
+    if data is None:
+        raise SystemExit(f"--data {data_dir}: the train split has no labeled (sample, embodiment) pair")
+    return data, train_cli._stage2_data(cfg, ds, "val", t_init)
 
 
 def apply_overrides(cfg: ExperimentConfig, sets: list[str] | None) -> ExperimentConfig:
@@ -350,6 +358,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("config", help="sweep TOML (an experiment config with a [sweep] table)")
     p.add_argument("--data", default="synthetic", help="dataset directory, or 'synthetic' (default)")
     p.add_argument("--out", default=None, help="output directory (default runs/sweeps/<name>)")
+    p.add_argument("--stage1", default=None, help="stage-1 run directory (T_init from VL-Tracer) for real data")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
     p.add_argument("--metric", default="trace", help="validation term to rank runs by (default trace)")
     p.add_argument("--shard", action="store_true", help="shard the K runs over all devices (K a multiple of them)")
@@ -368,7 +377,7 @@ def run(args) -> int:
         mesh = distributed.make_mesh()
     cfg = apply_overrides(load_config(args.config), args.set)
     out = Path(args.out or Path("runs") / "sweeps" / cfg.name)
-    data, val = load_data(cfg, args.data)
+    data, val = load_data(cfg, args.data, args.stage1)
     res = run_sweep(cfg, data, out, val_data=val, metric=args.metric, mesh=mesh, resume=not args.no_resume,
                     progress=not args.no_progress, group=args.group)
     print((out / "results.md").read_text())
