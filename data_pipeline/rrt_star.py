@@ -306,6 +306,7 @@ def plan_batch(
     if B * hw >= 2**31:
         raise ValueError(f"cost_maps: batch too large ({B} x {H} x {W} pixels); split it below 2**31 pixels")
     blocked = cflat >= np.float32(cfg.c_obs)  # the planner's obstacle set, flat over the batch
+    clear = _clearance(blocked.reshape(B, H, W)).reshape(-1)  # lower bound: distance to the nearest blocked pixel
     k_step = 16 * int(np.ceil(cfg.step / cfg.check_resolution / 16)) + 1  # spacing <= check_resolution
     k_rad = 16 * int(np.ceil(cfg.radius / cfg.check_resolution / 16)) + 1
     t_step = np.linspace(0.0, 1.0, k_step, dtype=np.float32)
@@ -313,19 +314,34 @@ def plan_batch(
     r2 = np.float32(cfg.radius**2)
     step = np.float32(cfg.step)
     wscale = np.float32(cfg.eta / cfg.c_max)
-    Cf, Ef, Pf, Xf, Yf, Ctf = (a.reshape(-1) for a in (C, E, P, X, Y, Ct))
+    inf32 = np.float32(np.inf)
+    Cf, Ef, Pf, Xf, Yf, Ctf, Wf = (a.reshape(-1) for a in (C, E, P, X, Y, Ct, Wn))
     frontier = np.zeros(B * M, bool)
     nch = np.zeros(B * M, np.int64)  # number of children of each node
-    c_obs = np.float32(cfg.c_obs)
+    margin = np.float32(1e-3)
+    # preallocated work buffers of the row-blocked passes (blocks of ~_BLOCK elements stay in cache)
+    wa = np.empty(max(_BLOCK, M), np.float32)
+    wb = np.empty(max(_BLOCK, M), np.float32)
+    wm = np.empty(max(_BLOCK, M), bool)
+    near_i = np.zeros(B, np.int64)
+    near_d2 = np.zeros(B, np.float32)
+    best = np.zeros(B, np.int64)
+    cmin = np.zeros(B, np.float32)
 
     def free(base, x0, y0, x1, y1, tk):
         """True where every point sampled along (x0,y0)->(x1,y1) has C < C_obs; one edge per row.
-        Points at parameters tk (16 m + 1 of them); the coarse subsets tk[::16] and tk[::4] reject most
-        blocked edges early, which gives the same answer as checking every point."""
+        Edges shorter than the clearance of their end points (every point of the segment is then farther
+        than that from any blocked pixel) are free without sampling; the others are sampled at parameters
+        tk (16 m + 1 of them), coarse subsets tk[::16] and tk[::4] first, which rejects most blocked edges
+        early and gives the same answer as checking every point."""
         ok = np.ones(len(x0), bool)
-        todo = np.arange(len(x0))
-        levels = (tk[::16], tk[::4], tk) if len(x0) * len(tk) > 16384 else (tk,)  # small: one pass
-        for sub in levels:
+        ex, ey = x1 - x0, y1 - y0
+        ln = np.sqrt(ex * ex + ey * ey)
+        todo = np.flatnonzero(clear[base + _pix(x0, y0, W, H)] + clear[base + _pix(x1, y1, W, H)] <= ln + margin)
+        if todo.size == 0:
+            return ok
+        levels = (tk[::16], tk[::4], tk) if todo.size * len(tk) > 4096 else (tk,)  # small: one pass
+        for li, sub in enumerate(levels):
             bx, by = x0[todo], y0[todo]
             px = bx[:, None] + (x1[todo] - bx)[:, None] * sub
             py = by[:, None] + (y1[todo] - by)[:, None] * sub
@@ -337,9 +353,44 @@ def plan_batch(
             hit = blocked[row].any(1)
             ok[todo[hit]] = False
             todo = todo[~hit]
+            if todo.size == 0 or li == len(levels) - 1:
+                break
+            # free between consecutive samples whose clearances sum to more than their spacing: such
+            # edges need no finer samples
+            cl = clear[row[~hit]]
+            gap = ln[todo] * np.float32(sub[1]) + margin
+            sure = ((cl[:, 1:] + cl[:, :-1]) > gap[:, None]).all(1)
+            todo = todo[~sure]
             if todo.size == 0:
                 break
         return ok
+
+    def sq_dist(xs, ys, px, py, out, tmp):
+        """out = (xs - px)^2 + (ys - py)^2 in float32, the same operations everywhere (bitwise equal)."""
+        np.subtract(xs, px, out=out)
+        np.multiply(out, out, out=out)
+        np.subtract(ys, py, out=tmp)
+        np.multiply(tmp, tmp, out=tmp)
+        out += tmp
+        return out
+
+    def near_costs(rows, nm):
+        """dn (distance to q_new, +inf outside the radius) and cand = Cost(q) + dn w(q_new) for some plans."""
+        k = len(rows)
+        d2 = sq_dist(X[rows, :nm], Y[rows, :nm], newx[rows, None], newy[rows, None],
+                     np.empty((k, nm), np.float32), np.empty((k, nm), np.float32))
+        d2[d2 > r2] = inf32
+        np.sqrt(d2, out=d2)
+        return d2, d2 * w_new[rows, None] + C[rows, :nm]
+
+    def edge_len(rows, j):
+        """dn of single (plan, node) pairs, bitwise equal to the blocked pass."""
+        ex = X[rows, j] - newx[rows]
+        ey = Y[rows, j] - newy[rows]
+        ex *= ex
+        ey *= ey
+        ex += ey
+        return np.sqrt(ex)
 
     # Sample(Omega, g, p_goal) for every iteration at once
     IS_GOAL = U[:, :, 0] < cfg.p_goal
@@ -349,19 +400,24 @@ def plan_batch(
     del U
     stopped_at = np.full(B, T, np.int64)
     stopped_at[~active] = 0
+    lim_rank = cfg.max_parent_checks - 1 if cfg.max_parent_checks else M  # ranks after the first check
+    err = np.seterr(divide="ignore")
     for t in range(T):
         if not active.any():
             break
         nm = int(n.max())
         is_goal, qx, qy = IS_GOAL[t], QX[t], QY[t]
-        Xs, Ys = X[:, :nm], Y[:, :nm]
-        # Nearest
-        dx = Xs - qx[:, None]
-        dy = Ys - qy[:, None]
-        d2 = dx * dx
-        d2 += dy * dy
-        near_i = d2.argmin(1)
-        dist = np.sqrt(d2[rows_all, near_i])
+        rb_ = max(1, min(B, _BLOCK // nm))  # plans per block
+        # Nearest (blocks of plans, so that the temporaries stay in cache)
+        for a in range(0, B, rb_):
+            e = min(B, a + rb_)
+            k = e - a
+            d2 = sq_dist(X[a:e, :nm], Y[a:e, :nm], qx[a:e, None], qy[a:e, None],
+                         wa[: k * nm].reshape(k, nm), wb[: k * nm].reshape(k, nm))
+            ni = d2.argmin(1)
+            near_i[a:e] = ni
+            near_d2[a:e] = d2[np.arange(k), ni]
+        dist = np.sqrt(near_d2)
         nx, ny = X[rows_all, near_i], Y[rows_all, near_i]
         # Steer
         reach = dist <= step
@@ -375,89 +431,124 @@ def plan_batch(
             if early:
                 active, since, best_j = _early_stop(cfg, t, active, since, best_j, goal_idx, Cf, offs, stopped_at)
             continue
-        # Q_near and choose-parent
-        dx = Xs - newx[:, None]
-        dy = Ys - newy[:, None]
-        d2 = dx * dx
-        d2 += dy * dy
-        dn = np.where(d2 <= r2, d2, np.float32(np.inf))  # distance within Q_near, +inf outside
-        np.sqrt(dn, out=dn)
         c_new_pix = cflat[cbase + _pix(newx, newy, W, H)]
         w_new = np.float32(1.0) + wscale * c_new_pix
-        cand = dn * w_new[:, None]
-        cand += C[:, :nm]
-        best = cand.argmin(1)
-        pending = valid & (best != near_i)  # q_near itself is known to be free
+        # Q_near: unconstrained argmin of Cost(q) + d w(q_new) (choose-parent) and the rewire candidates
+        # {q : d w(q) + min cand < Cost(q) (1 - 1e-6)}, a superset of the exact rewire test (Cost(q_new) >=
+        # min cand, float32 rounding is monotone), in one blocked pass
+        rew_b, rew_j = [], []
+        for a in range(0, B, rb_):
+            e = min(B, a + rb_)
+            k = e - a
+            dn = sq_dist(X[a:e, :nm], Y[a:e, :nm], newx[a:e, None], newy[a:e, None],
+                         wa[: k * nm].reshape(k, nm), wb[: k * nm].reshape(k, nm))
+            msk = wm[: k * nm].reshape(k, nm)
+            np.less_equal(dn, r2, out=msk)
+            np.divide(dn, msk, out=dn)  # d2 / 1 inside the radius, d2 / 0 = +inf outside (a masked copy is slower)
+            np.sqrt(dn, out=dn)
+            cand = np.multiply(dn, w_new[a:e, None], out=wb[: k * nm].reshape(k, nm))
+            cand += C[a:e, :nm]
+            bi = cand.argmin(1)
+            best[a:e] = bi
+            cm = cand[np.arange(k), bi]
+            cmin[a:e] = cm
+            cm[~valid[a:e]] = inf32
+            newc = np.multiply(dn, Wn[a:e, :nm], out=cand)
+            newc += cm[:, None]
+            np.less(newc, Ct[a:e, :nm], out=msk)
+            f = np.flatnonzero(msk)
+            if f.size:
+                fb, fj = np.divmod(f, nm)
+                rew_b.append(fb + a)
+                rew_j.append(fj)
+        # choose-parent: the cheapest candidate whose edge to q_new is free (q_near is known to be free)
+        pending = valid & (best != near_i)
         if pending.any():
             r = np.flatnonzero(pending)
             ok = free(cbase[r], X[r, best[r]], Y[r, best[r]], newx[r], newy[r], t_rad)
             rows = r[~ok]
-            if rows.size:
-                cand[rows, best[rows]] = np.inf
-            k, checked = 16, 1
-            while rows.size:  # the k cheapest remaining candidates at once, cheapest free one wins
-                if cfg.max_parent_checks and checked >= cfg.max_parent_checks:
-                    best[rows] = near_i[rows]  # bounded search: fall back to q_near (free)
-                    break
-                if cfg.max_parent_checks:
-                    k = min(k, cfg.max_parent_checks - checked)
-                sub = cand[rows]
-                kk = min(k, nm)
-                part = np.argpartition(sub, kk - 1, axis=1)[:, :kk]
-                vals = np.take_along_axis(sub, part, 1)
-                o = np.argsort(vals, axis=1, kind="stable")
-                part = np.take_along_axis(part, o, 1)
-                vals = np.take_along_axis(vals, o, 1)
-                rr = np.repeat(rows, kk)
-                pj = part.ravel()
-                ok = free(cbase[rr], X[rr, pj], Y[rr, pj], newx[rr], newy[rr], t_rad).reshape(-1, kk)
-                ok |= part == near_i[rows][:, None]
-                ok &= np.isfinite(vals)
-                has = ok.any(1)
-                best[rows[has]] = part[has, ok[has].argmax(1)]
-                rows, part = rows[~has], part[~has]
-                if rows.size:
-                    cand[rows[:, None], part] = np.inf
-                checked += k  # nominal k: the same for every plan, whatever the batch
-                k *= 4
+            if rows.size and lim_rank <= 0:
+                best[rows] = near_i[rows]  # bounded search: fall back to q_near (free)
+            elif rows.size:
+                # candidates no dearer than q_near, cheapest first (ties: lower index), checked lazily in
+                # rounds of _ROUND0, x _ROUNDF, ... per plan until each plan has its first free one
+                nr = len(rows)
+                ar = np.arange(nr)
+                _, cr = near_costs(rows, nm)
+                lim = cr[ar, near_i[rows]]
+                cr[ar, best[rows]] = inf32  # checked above: blocked
+                li, lj = np.nonzero(cr <= lim[:, None])  # includes q_near
+                o = np.argsort(cr[li, lj], kind="stable")  # by cost; equal costs keep index order
+                o = o[np.argsort(li[o].astype(np.int16 if nr < 2**15 else np.int64), kind="stable")]  # then plan
+                li, lj = li[o], lj[o]
+                rank = np.arange(len(li)) - np.searchsorted(li, ar)[li]
+                res = near_i[rows].copy()
+                done = np.zeros(nr, bool)
+                lo, kk = 0, _ROUND0
+                while lo < lim_rank:
+                    hi = min(lo + kk, lim_rank)
+                    s = np.flatnonzero((rank >= lo) & (rank < hi))
+                    s = s[~done[li[s]]]
+                    if s.size == 0:
+                        break
+                    pi, pj = li[s], lj[s]
+                    rr = rows[pi]
+                    okk = pj == near_i[rr]
+                    chk = np.flatnonzero(~okk)
+                    if chk.size:
+                        rc = rr[chk]
+                        okk[chk] = free(cbase[rc], X[rc, pj[chk]], Y[rc, pj[chk]], newx[rc], newy[rc], t_rad)
+                    fs = s[okk]  # sorted by plan, then cost
+                    if fs.size:
+                        fr = li[fs]
+                        first = np.flatnonzero(np.r_[True, fr[1:] != fr[:-1]])
+                        res[fr[first]] = lj[fs[first]]
+                        done[fr[first]] = True
+                    lo, kk = hi, kk * _ROUNDF
+                best[rows] = res
         # add q_new
         vr = np.flatnonzero(valid)
         slot = n[vr]
         gnew = offs[vr] + slot
         bv = best[vr]
-        c_new = cand[vr, bv]
+        e_new = edge_len(vr, bv) * w_new[vr]
+        c_new = e_new + C[vr, bv]
         Xf[gnew] = newx[vr]
         Yf[gnew] = newy[vr]
         Pf[gnew] = offs[vr] + bv
         nch[offs[vr] + bv] += 1  # parents are distinct across rows
-        Ef[gnew] = dn[vr, bv] * w_new[vr]
+        Ef[gnew] = e_new
         Cf[gnew] = c_new
         Ctf[gnew] = c_new * shrink
-        Wn.reshape(-1)[gnew] = w_new[vr]
+        Wf[gnew] = w_new[vr]
         n[vr] += 1
         hit = valid & reach & is_goal & (goal_idx < 0)
         goal_idx[hit] = n[hit] - 1
-        # Rewire
-        cn = np.full(B, np.inf, np.float32)
-        cn[vr] = c_new
-        newc = dn * Wn[:, :nm]
-        newc += cn[:, None]
-        # strict improvement with a relative margin (Ct = C * (1 - 1e-6)): float32 sums along a path never
-        # decrease, so an ancestor of q_new can never pass this test (no cycles)
-        flat = np.flatnonzero(newc < Ct[:, :nm])
-        rb, rj = np.divmod(flat, nm)
-        if rb.size:
-            ok = free(cbase[rb], newx[rb], newy[rb], X[rb, rj], Y[rb, rj], t_rad)
-            rb, rj = rb[ok], rj[ok]
+        # Rewire: exact test Cost(q_new) + d w(q) < Cost(q) (1 - 1e-6) on the candidates, then collisions.
+        # The relative margin makes it a strict improvement; float32 sums along a path never decrease, so an
+        # ancestor of q_new can never pass it (no cycles)
+        if rew_b:
+            rb, rj = np.concatenate(rew_b), np.concatenate(rew_j)
+            cn = np.full(B, inf32, np.float32)
+            cn[vr] = c_new
+            de = edge_len(rb, rj) * Wn[rb, rj]
+            nc = de + cn[rb]
+            keep = nc < Ct[rb, rj]
+            rb, rj, de, nc = rb[keep], rj[keep], de[keep], nc[keep]
+            if rb.size:
+                ok = free(cbase[rb], newx[rb], newy[rb], X[rb, rj], Y[rb, rj], t_rad)
+                rb, rj, de, nc = rb[ok], rj[ok], de[ok], nc[ok]
+        else:
+            rb = rj = np.zeros(0, np.int64)
         if rb.size:
             g = offs[rb] + rj
             np.subtract.at(nch, Pf[g], 1)
             gn = offs[rb] + n[rb] - 1
             Pf[g] = gn
             np.add.at(nch, gn, 1)
-            Ef[g] = dn[rb, rj] * Wn[rb, rj]
-            Cf[g] = newc[rb, rj]
-            Ctf[g] = Cf[g] * shrink
+            Ef[g] = de
+            Cf[g] = nc
+            Ctf[g] = nc * shrink
             # propagate the new costs down the rewired subtrees, level by level (only nodes with children)
             nm1 = nm + 1
             prev = g[nch[g] > 0]
@@ -478,6 +569,8 @@ def plan_batch(
                 prev = gc[nch[gc] > 0]
         if early:
             active, since, best_j = _early_stop(cfg, t, active, since, best_j, goal_idx, Cf, offs, stopped_at)
+
+    np.seterr(**err)
 
     # --- ExtractPath, J, ResampleAndNormalize ---
     results = []
@@ -520,6 +613,22 @@ def _early_stop(cfg, t, active, since, best_j, goal_idx, Cf, offs, stopped_at):
     stop = active & has & (since >= cfg.early_stop)
     stopped_at[stop] = t + 1
     return active & ~stop, since, best_j
+
+
+_ROUND0, _ROUNDF = 16, 8  # lazy choose-parent: candidates per plan in the first round, growth factor
+_BLOCK = 1 << 16  # elements per block of the row-blocked passes over the nodes (temporaries stay in L2)
+
+
+def _clearance(blocked_BxHxW: np.ndarray) -> np.ndarray:
+    """f32[B, H, W]: a lower bound on the distance from any point of a pixel to any blocked pixel (the
+    Euclidean distance between pixel centres minus sqrt(2)), 1e9 on maps without blocked pixels."""
+    from scipy.ndimage import distance_transform_edt
+
+    out = np.full(blocked_BxHxW.shape, 1e9, np.float32)
+    for b, blk in enumerate(blocked_BxHxW):
+        if blk.any():
+            out[b] = np.maximum(distance_transform_edt(~blk) - np.sqrt(2.0), 0.0)
+    return out
 
 
 def _pix(x: np.ndarray, y: np.ndarray, w: int, h: int) -> np.ndarray:
