@@ -251,6 +251,18 @@ def plan_batch(
     """B independent CE-RRT* plans advanced in lockstep; see the module docstring."""
     cfg = PAPER if config is None else config
     cmap, starts, goals, seeds = _check_inputs(cost_maps_BxHxW, starts_Bx2, goals_Bx2, seeds)
+    # Plans with similar tree sizes side by side (the node passes run over blocks of plans, each up to its
+    # own largest tree): order by the traversable fraction of the map, which the tree growth follows.
+    # Results do not depend on the order (every plan is computed on its own row).
+    order = np.argsort(-(cmap < np.float32(cfg.c_obs)).mean((1, 2)), kind="stable")
+    res = _plan_core(cmap[order], starts[order], goals[order], [seeds[i] for i in order], cfg)
+    out: list[PlanResult] = [None] * len(order)  # type: ignore[list-item]
+    for k, i in enumerate(order):
+        out[i] = res[k]
+    return out
+
+
+def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: list, cfg: RRTConfig) -> list[PlanResult]:
     B, H, W = cmap.shape
     T = cfg.iterations
     M = T + 1
@@ -408,15 +420,45 @@ def plan_batch(
         nm = int(n.max())
         is_goal, qx, qy = IS_GOAL[t], QX[t], QY[t]
         rb_ = max(1, min(B, _BLOCK // nm))  # plans per block
-        # Nearest (blocks of plans, so that the temporaries stay in cache)
+        # Nearest, and where q_rand is within one step (q_new = q_rand, the usual case once the tree covers
+        # the map) in the same pass over the nodes: Q_near, the unconstrained argmin of Cost(q) + d w(q_new)
+        # (choose-parent) and the rewire candidates {q : d w(q) + min cand < Cost(q) (1 - 1e-6)}, a superset
+        # of the exact rewire test (Cost(q_new) >= min cand; float32 rounding is monotone). Blocks of plans,
+        # each up to its own largest tree (the slots beyond are parked far away), keep temporaries in cache.
+        w_q = np.float32(1.0) + wscale * cflat[cbase + _pix(qx, qy, W, H)]  # w(q_rand)
+        rew_b, rew_j = [], []
         for a in range(0, B, rb_):
             e = min(B, a + rb_)
             k = e - a
-            d2 = sq_dist(X[a:e, :nm], Y[a:e, :nm], qx[a:e, None], qy[a:e, None],
-                         wa[: k * nm].reshape(k, nm), wb[: k * nm].reshape(k, nm))
+            nb = int(n[a:e].max())
+            ar = np.arange(k)
+            d2 = sq_dist(X[a:e, :nb], Y[a:e, :nb], qx[a:e, None], qy[a:e, None],
+                         wa[: k * nb].reshape(k, nb), wb[: k * nb].reshape(k, nb))
             ni = d2.argmin(1)
             near_i[a:e] = ni
-            near_d2[a:e] = d2[np.arange(k), ni]
+            nd = d2[ar, ni]
+            near_d2[a:e] = nd
+            rch = np.sqrt(nd) <= step  # = reach below
+            if not rch.any():
+                continue
+            msk = wm[: k * nb].reshape(k, nb)
+            np.less_equal(d2, r2, out=msk)
+            dn = np.divide(d2, msk, out=d2)  # d2 / 1 inside the radius, d2 / 0 = +inf outside (faster than a masked copy)
+            np.sqrt(dn, out=dn)
+            cand = np.multiply(dn, w_q[a:e, None], out=wb[: k * nb].reshape(k, nb))
+            cand += C[a:e, :nb]
+            bi = cand.argmin(1)
+            best[a:e] = bi
+            cm = cand[ar, bi]
+            cm[~(rch & active[a:e])] = inf32
+            newc = np.multiply(dn, Wn[a:e, :nb], out=cand)
+            newc += cm[:, None]
+            np.less(newc, Ct[a:e, :nb], out=msk)
+            f = np.flatnonzero(msk)
+            if f.size:
+                fb, fj = np.divmod(f, nb)
+                rew_b.append(fb + a)
+                rew_j.append(fj)
         dist = np.sqrt(near_d2)
         nx, ny = X[rows_all, near_i], Y[rows_all, near_i]
         # Steer
@@ -432,34 +474,18 @@ def plan_batch(
                 active, since, best_j = _early_stop(cfg, t, active, since, best_j, goal_idx, Cf, offs, stopped_at)
             continue
         c_new_pix = cflat[cbase + _pix(newx, newy, W, H)]
-        w_new = np.float32(1.0) + wscale * c_new_pix
-        # Q_near: unconstrained argmin of Cost(q) + d w(q_new) (choose-parent) and the rewire candidates
-        # {q : d w(q) + min cand < Cost(q) (1 - 1e-6)}, a superset of the exact rewire test (Cost(q_new) >=
-        # min cand, float32 rounding is monotone), in one blocked pass
-        rew_b, rew_j = [], []
-        for a in range(0, B, rb_):
-            e = min(B, a + rb_)
-            k = e - a
-            dn = sq_dist(X[a:e, :nm], Y[a:e, :nm], newx[a:e, None], newy[a:e, None],
-                         wa[: k * nm].reshape(k, nm), wb[: k * nm].reshape(k, nm))
-            msk = wm[: k * nm].reshape(k, nm)
-            np.less_equal(dn, r2, out=msk)
-            np.divide(dn, msk, out=dn)  # d2 / 1 inside the radius, d2 / 0 = +inf outside (a masked copy is slower)
-            np.sqrt(dn, out=dn)
-            cand = np.multiply(dn, w_new[a:e, None], out=wb[: k * nm].reshape(k, nm))
-            cand += C[a:e, :nm]
+        w_new = np.float32(1.0) + wscale * c_new_pix  # = w_q where reached
+        far = np.flatnonzero(valid & ~reach)  # q_new short of q_rand: the same quantities for these plans
+        if far.size:
+            nbf = int(n[far].max())
+            dn, cand = near_costs(far, nbf)
             bi = cand.argmin(1)
-            best[a:e] = bi
-            cm = cand[np.arange(k), bi]
-            cmin[a:e] = cm
-            cm[~valid[a:e]] = inf32
-            newc = np.multiply(dn, Wn[a:e, :nm], out=cand)
-            newc += cm[:, None]
-            np.less(newc, Ct[a:e, :nm], out=msk)
-            f = np.flatnonzero(msk)
+            best[far] = bi
+            cm = cand[np.arange(far.size), bi]
+            f = np.flatnonzero(dn * Wn[far, :nbf] + cm[:, None] < Ct[far, :nbf])
             if f.size:
-                fb, fj = np.divmod(f, nm)
-                rew_b.append(fb + a)
+                fb, fj = np.divmod(f, nbf)
+                rew_b.append(far[fb])
                 rew_j.append(fj)
         # choose-parent: the cheapest candidate whose edge to q_new is free (q_near is known to be free)
         pending = valid & (best != near_i)
