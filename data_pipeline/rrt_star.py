@@ -507,6 +507,22 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                 o = np.argsort(cr[li, lj], kind="stable")  # by cost; equal costs keep index order
                 o = o[np.argsort(li[o].astype(np.int16 if nr < 2**15 else np.int64), kind="stable")]  # then plan
                 li, lj = li[o], lj[o]
+                if not cfg.max_parent_checks:
+                    # drop the candidates with a blocked sample at t = 1/4, 1/2 or 3/4 of their edge (sample
+                    # points of the full check, so such edges are blocked), all at once; this leaves the
+                    # cheapest free candidate unchanged
+                    rl = rows[li]
+                    bx, by = X[rl, lj], Y[rl, lj]
+                    tq = t_rad[len(t_rad) // 4:: len(t_rad) // 4][:3, None].T
+                    px = bx[:, None] + (newx[rl] - bx)[:, None] * tq
+                    py = by[:, None] + (newy[rl] - by)[:, None] * tq
+                    col = np.minimum(px.astype(np.int32), W - 1)
+                    row = np.minimum(py.astype(np.int32), H - 1)
+                    row *= W
+                    row += col
+                    row += cbase[rl, None]
+                    keep = ~blocked[row].any(1) | (lj == near_i[rl])
+                    li, lj = li[keep], lj[keep]
                 rank = np.arange(len(li)) - np.searchsorted(li, ar)[li]
                 res = near_i[rows].copy()
                 done = np.zeros(nr, bool)
