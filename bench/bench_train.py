@@ -55,7 +55,7 @@ def flops_of(compiled) -> float:
 
 
 # ------------------------------------------------------------------------------------------------- jax
-def bench_jax(cfg, data_np, steps: int, warmup: int, precision: str) -> dict:
+def bench_jax(cfg, data_np, steps: int, warmup: int, precision: str, loop: str = "scan") -> dict:
     import jax
 
     jax.config.update("jax_default_matmul_precision",
@@ -73,7 +73,15 @@ def bench_jax(cfg, data_np, steps: int, warmup: int, precision: str) -> dict:
     fwd = jax.jit(lambda p, *b: train.loss_fn(cfg, p, hp, *b)[0])
     batch = train.gather_batch(cfg, data, state.key, 0)
     flops_fwd = flops_of(fwd.lower(state.params, *batch).compile())
-    chunk = jax.jit(chunk_fn, static_argnums=3, donate_argnums=0)
+    if loop == "scan":
+        chunk = jax.jit(chunk_fn, static_argnums=3, donate_argnums=0)
+    else:  # one jitted step per call (what train.fit does on the CPU: XLA:CPU convs are slow inside scan)
+        step_jit = jax.jit(step_fn, donate_argnums=0)
+
+        def chunk(state, hp, data, n):
+            for _ in range(n):
+                state, m = step_jit(state, hp, data)
+            return state, jax.tree_util.tree_map(lambda x: x[None], m)
     t0 = time.perf_counter()
     state, m = chunk(state, hp, data, steps)  # compile + one pass (the warm-up)
     jax.block_until_ready(m)
@@ -86,7 +94,7 @@ def bench_jax(cfg, data_np, steps: int, warmup: int, precision: str) -> dict:
         times.append(time.perf_counter() - t0)
     dt = min(times)
     b = cfg.train.batch_size
-    return {"framework": "jax", "samples_per_s": b * steps / dt, "step_ms": 1e3 * dt / steps,
+    return {"framework": "jax" if loop == "scan" else "jax (step loop)", "samples_per_s": b * steps / dt, "step_ms": 1e3 * dt / steps,
             "compile_s": t_compile, "compile_step_s": t_compile_step,
             "flops_per_sample_train": flops_step / b, "flops_per_sample_forward": flops_fwd / b,
             "final_loss": float(m["loss"][-1])}
@@ -158,7 +166,8 @@ def main(argv=None) -> int:
     p.add_argument("--samples", type=int, default=1024, help="synthetic dataset size (device resident)")
     p.add_argument("--steps", type=int, default=200, help="steps per timed repetition")
     p.add_argument("--reps", type=int, default=3, help="timed repetitions (the fastest is reported)")
-    p.add_argument("--frameworks", default="jax,torch,torch_compile")
+    p.add_argument("--frameworks", default="jax,torch,torch_compile",
+                   help="any of jax (lax.scan chunks), jax_step (a jitted step per call), torch, torch_compile")
     p.add_argument("--precision", default="fp32", choices=("fp32", "tf32", "bf16"))
     p.add_argument("--peak-tflops", type=float, default=None, help="device peak for the utilisation figure")
     p.add_argument("--torch-device", default=None, help="default: cuda if available, else cpu")
@@ -197,8 +206,8 @@ def main(argv=None) -> int:
     fws = [f.strip() for f in args.frameworks.split(",") if f.strip()]
     flops = None
     for fw in fws:
-        if fw == "jax":
-            r = bench_jax(cfg, data_np, args.steps, args.reps, args.precision)
+        if fw in ("jax", "jax_step"):
+            r = bench_jax(cfg, data_np, args.steps, args.reps, args.precision, "scan" if fw == "jax" else "step")
             flops = r["flops_per_sample_train"]
         else:
             import torch
