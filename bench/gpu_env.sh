@@ -6,6 +6,7 @@ if ls .whl/*.whl >/dev/null 2>&1; then
 else
   export PYTHONPATH=$PWD
 fi
-export PYTHONUNBUFFERED=1 MUJOCO_GL=egl
+export PYTHONUNBUFFERED=1
+unset MUJOCO_GL  # no EGL libraries on the GPU image: MuJoCo imports with its default (unused) GL backend
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
-python3 -c "import jax, numpy; print('jax', jax.__version__, jax.devices()); import importlib.util as u; print({m: bool(u.find_spec(m)) for m in ('cv2','mujoco','mujoco.mjx','torch','tqdm','safetensors','tokenizers','skimage','rerun')})"
+python3 -c "import jax, numpy; print('jax', jax.__version__, jax.devices()); import importlib.util as u; print({m: bool(u.find_spec(m)) for m in ('cv2','mujoco','torch','tqdm','safetensors','tokenizers','skimage','rerun')})"
