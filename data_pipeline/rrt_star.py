@@ -504,13 +504,10 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                 lim = cr[ar, near_i[rows]]
                 cr[ar, best[rows]] = inf32  # checked above: blocked
                 li, lj = np.nonzero(cr <= lim[:, None])  # includes q_near
-                o = np.argsort(cr[li, lj], kind="stable")  # by cost; equal costs keep index order
-                o = o[np.argsort(li[o].astype(np.int16 if nr < 2**15 else np.int64), kind="stable")]  # then plan
-                li, lj = li[o], lj[o]
                 if not cfg.max_parent_checks:
                     # drop the candidates with a blocked sample at t = 1/4, 1/2 or 3/4 of their edge (sample
                     # points of the full check, so such edges are blocked), all at once; this leaves the
-                    # cheapest free candidate unchanged
+                    # cheapest free candidate unchanged (li stays sorted)
                     rl = rows[li]
                     bx, by = X[rl, lj], Y[rl, lj]
                     tq = t_rad[len(t_rad) // 4:: len(t_rad) // 4][:3, None].T
@@ -523,6 +520,9 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                     row += cbase[rl, None]
                     keep = ~blocked[row].any(1) | (lj == near_i[rl])
                     li, lj = li[keep], lj[keep]
+                o = np.argsort(cr[li, lj], kind="stable")  # by cost; equal costs keep index order
+                o = o[np.argsort(li[o].astype(np.int16 if nr < 2**15 else np.int64), kind="stable")]  # then plan
+                li, lj = li[o], lj[o]
                 rank = np.arange(len(li)) - np.searchsorted(li, ar)[li]
                 res = near_i[rows].copy()
                 done = np.zeros(nr, bool)
