@@ -330,7 +330,6 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
     Cf, Ef, Pf, Xf, Yf, Ctf, Wf = (a.reshape(-1) for a in (C, E, P, X, Y, Ct, Wn))
     frontier = np.zeros(B * M, bool)
     nch = np.zeros(B * M, np.int64)  # number of children of each node
-    margin = np.float32(1e-3)
     # preallocated work buffers of the row-blocked passes (blocks of ~_BLOCK elements stay in cache)
     wa = np.empty(max(_BLOCK, M), np.float32)
     wb = np.empty(max(_BLOCK, M), np.float32)
@@ -341,41 +340,7 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
     cmin = np.zeros(B, np.float32)
 
     def free(base, x0, y0, x1, y1, tk):
-        """True where every point sampled along (x0,y0)->(x1,y1) has C < C_obs; one edge per row.
-        Edges shorter than the clearance of their end points (every point of the segment is then farther
-        than that from any blocked pixel) are free without sampling; the others are sampled at parameters
-        tk (16 m + 1 of them), coarse subsets tk[::16] and tk[::4] first, which rejects most blocked edges
-        early and gives the same answer as checking every point."""
-        ok = np.ones(len(x0), bool)
-        ex, ey = x1 - x0, y1 - y0
-        ln = np.sqrt(ex * ex + ey * ey)
-        todo = np.flatnonzero(clear[base + _pix(x0, y0, W, H)] + clear[base + _pix(x1, y1, W, H)] <= ln + margin)
-        if todo.size == 0:
-            return ok
-        levels = (tk[::16], tk[::4], tk) if todo.size * len(tk) > 4096 else (tk,)  # small: one pass
-        for li, sub in enumerate(levels):
-            bx, by = x0[todo], y0[todo]
-            px = bx[:, None] + (x1[todo] - bx)[:, None] * sub
-            py = by[:, None] + (y1[todo] - by)[:, None] * sub
-            col = np.minimum(px.astype(np.int32), W - 1)
-            row = np.minimum(py.astype(np.int32), H - 1)
-            row *= W
-            row += col
-            row += base[todo, None]
-            hit = blocked[row].any(1)
-            ok[todo[hit]] = False
-            todo = todo[~hit]
-            if todo.size == 0 or li == len(levels) - 1:
-                break
-            # free between consecutive samples whose clearances sum to more than their spacing: such
-            # edges need no finer samples
-            cl = clear[row[~hit]]
-            gap = ln[todo] * np.float32(sub[1]) + margin
-            sure = ((cl[:, 1:] + cl[:, :-1]) > gap[:, None]).all(1)
-            todo = todo[~sure]
-            if todo.size == 0:
-                break
-        return ok
+        return _edges_free(blocked, clear, W, H, base, x0, y0, x1, y1, tk)
 
     def sq_dist(xs, ys, px, py, out, tmp):
         """out = (xs - px)^2 + (ys - py)^2 in float32, the same operations everywhere (bitwise equal)."""
@@ -658,6 +623,47 @@ def _early_stop(cfg, t, active, since, best_j, goal_idx, Cf, offs, stopped_at):
 
 
 _ROUND0, _ROUNDF = 16, 8  # lazy choose-parent: candidates per plan in the first round, growth factor
+_MARGIN = np.float32(1e-3)  # px, slack of the clearance certificate (float32 rounding of sample points)
+def _edges_free(blocked: np.ndarray, clear: np.ndarray, W: int, H: int, base: np.ndarray, x0: np.ndarray,
+                y0: np.ndarray, x1: np.ndarray, y1: np.ndarray, tk: np.ndarray) -> np.ndarray:
+    """True where every point sampled along (x0,y0)->(x1,y1) has C < C_obs; one edge per row (plan
+    offsets ``base`` into the flat ``blocked`` / ``clear`` arrays of the batch's [H, W] maps).
+    Edges shorter than the clearance of their end points (every point of the segment is then farther
+    than that from any blocked pixel) are free without sampling; the others are sampled at parameters
+    tk (16 m + 1 of them), coarse subsets tk[::16] and tk[::4] first, which rejects most blocked edges
+    early and gives the same answer as checking every point."""
+    ok = np.ones(len(x0), bool)
+    ex, ey = x1 - x0, y1 - y0
+    ln = np.sqrt(ex * ex + ey * ey)
+    todo = np.flatnonzero(clear[base + _pix(x0, y0, W, H)] + clear[base + _pix(x1, y1, W, H)] <= ln + _MARGIN)
+    if todo.size == 0:
+        return ok
+    levels = (tk[::16], tk[::4], tk) if todo.size * len(tk) > 4096 else (tk,)  # small: one pass
+    for li, sub in enumerate(levels):
+        bx, by = x0[todo], y0[todo]
+        px = bx[:, None] + (x1[todo] - bx)[:, None] * sub
+        py = by[:, None] + (y1[todo] - by)[:, None] * sub
+        col = np.minimum(px.astype(np.int32), W - 1)
+        row = np.minimum(py.astype(np.int32), H - 1)
+        row *= W
+        row += col
+        row += base[todo, None]
+        hit = blocked[row].any(1)
+        ok[todo[hit]] = False
+        todo = todo[~hit]
+        if todo.size == 0 or li == len(levels) - 1:
+            break
+        # free between consecutive samples whose clearances sum to more than their spacing: such
+        # edges need no finer samples
+        cl = clear[row[~hit]]
+        gap = ln[todo] * np.float32(sub[1]) + _MARGIN
+        sure = ((cl[:, 1:] + cl[:, :-1]) > gap[:, None]).all(1)
+        todo = todo[~sure]
+        if todo.size == 0:
+            break
+    return ok
+
+
 _BLOCK = 1 << 16  # elements per block of the row-blocked passes over the nodes (temporaries stay in L2)
 
 

@@ -240,3 +240,69 @@ def test_random_cost_maps_paths_are_valid(max_parent_checks):
             assert r.cost == pytest.approx(rs.path_cost(r.path, maps[i], eta=cfg.eta, c_max=cfg.c_max))
         else:
             assert r.status in (rs.NO_PATH, rs.NO_FREE_SPACE)
+
+
+def test_clearance_is_a_lower_bound_bruteforce():
+    """_clearance: no point of a pixel is closer than its clearance to any blocked pixel (as a square)."""
+    rng = np.random.default_rng([7, 1])
+    blk = rng.random((2, 14, 17)) < 0.12
+    blk[1] = False  # no obstacle at all
+    cl = rs._clearance(blk)
+    assert (cl[1] >= 1e8).all()
+    rows, cols = np.nonzero(blk[0])
+    pts = rng.uniform(0, [17, 14], (4000, 2))
+    # distance from each point to the nearest blocked square [c, c+1) x [r, r+1)
+    dx = np.maximum(np.maximum(cols[None] - pts[:, :1], pts[:, :1] - cols[None] - 1), 0)
+    dy = np.maximum(np.maximum(rows[None] - pts[:, 1:], pts[:, 1:] - rows[None] - 1), 0)
+    true = np.hypot(dx, dy).min(1)
+    got = cl[0][pts[:, 1].astype(int), pts[:, 0].astype(int)]
+    assert (got <= true + 1e-6).all()
+    assert (got > 0).any()
+
+
+def test_edge_check_equals_sampling_every_point():
+    """The clearance-certified, coarse-to-fine edge check gives exactly the plain sampled check."""
+    rng = np.random.default_rng([7, 2])
+    b, h, w = 3, 40, 52
+    blk = rng.random((b, h, w)) < 0.03
+    blk[1, 10:30, 20:24] = True
+    blk[2] = False
+    clear = rs._clearance(blk).reshape(-1)
+    flat = blk.reshape(-1)
+    n = 6000
+    plan = rng.integers(0, b, n)
+    x0, x1 = (rng.uniform(0, w, n).astype(np.float32) for _ in range(2))
+    y0, y1 = (rng.uniform(0, h, n).astype(np.float32) for _ in range(2))
+    short = rng.random(n) < 0.5  # many short edges, as in the planner
+    x1[short] = np.clip(x0[short] + rng.uniform(-6, 6, short.sum()), 0, w - 1e-3).astype(np.float32)
+    y1[short] = np.clip(y0[short] + rng.uniform(-6, 6, short.sum()), 0, h - 1e-3).astype(np.float32)
+    base = (plan * h * w).astype(np.int32)
+    for k in (17, 129):
+        tk = np.linspace(0.0, 1.0, k, dtype=np.float32)
+        px = x0[:, None] + (x1 - x0)[:, None] * tk
+        py = y0[:, None] + (y1 - y0)[:, None] * tk
+        idx = base[:, None] + np.minimum(py.astype(np.int32), h - 1) * w + np.minimum(px.astype(np.int32), w - 1)
+        want = ~flat[idx].any(1)
+        got = rs._edges_free(flat, clear, w, h, base, x0, y0, x1, y1, tk)
+        np.testing.assert_array_equal(got, want)
+        assert 0.05 < want.mean() < 0.95
+
+
+def test_blocking_and_rounds_do_not_change_results(monkeypatch):
+    """One plan per node block and tiny choose-parent rounds give the same plans as the defaults."""
+    maps = np.stack([_wall_map(), np.zeros((48, 48), np.float32)])
+    starts = np.array([[8.5, 46.5], [24.0, 47.5]])
+    goals = np.array([[10.5, 3.5], [3.0, 8.0]])
+    cfg = dataclasses.replace(CFG, iterations=300)
+    ref = rs.plan_batch(maps, starts, goals, seeds=[1, 2], config=cfg)
+    # the blocked-candidate filter of choose-parent is exact: an unreachable bound on the checks skips it
+    unb = rs.plan_batch(maps, starts, goals, seeds=[1, 2], config=dataclasses.replace(cfg, max_parent_checks=10**6))
+    for a, b in zip(ref, unb):
+        np.testing.assert_array_equal(a.path, b.path)
+    monkeypatch.setattr(rs, "_BLOCK", 1)
+    monkeypatch.setattr(rs, "_ROUND0", 1)
+    monkeypatch.setattr(rs, "_ROUNDF", 2)
+    got = rs.plan_batch(maps, starts, goals, seeds=[1, 2], config=cfg)
+    for a, b in zip(ref, got):
+        np.testing.assert_array_equal(a.path, b.path)
+        assert a.cost == b.cost
