@@ -179,6 +179,30 @@ def _stage2_data(cfg: ExperimentConfig, ds, split: str, t_init_all: np.ndarray):
     return train.make_train_data(a["rgb64"], t_init_all[idx], ref, a["cost_maps"].astype(np.float32), valid)
 
 
+def load_stage2_data(cfg: ExperimentConfig, data_dir_or_ds, stage1_dir=None, *, tracer_params=None, cache=None,
+                     write_cache=None):
+    """(train, val) ``TrainData`` of a labeled dataset with T_init from the configured proposer.
+
+    ``cache``: read T_init from this .npz when it exists; ``write_cache``: store the computed T_init
+    there (atomically). ``val`` is None when the split has no labeled pair."""
+    ds = _open(data_dir_or_ds) if isinstance(data_dir_or_ds, (str, Path)) else data_dir_or_ds
+    _require_labels(ds, getattr(ds, "root", data_dir_or_ds))
+    if cache is not None and Path(cache).is_file():
+        with np.load(cache, allow_pickle=False) as z:
+            t_init = z["t_init"]
+    else:
+        t_init = compute_t_init(cfg, ds, stage1_dir=stage1_dir or (cfg.proposer.path or None),
+                                tracer_params=tracer_params)
+        if write_cache is not None:
+            tmp = Path(write_cache).with_suffix(".tmp.npz")
+            np.savez(tmp, t_init=t_init)
+            tmp.replace(write_cache)
+    data = _stage2_data(cfg, ds, "train", t_init)
+    if data is None:
+        raise ValueError(f"--data {getattr(ds, 'root', '')}: the train split has no labeled (sample, embodiment) pair")
+    return data, _stage2_data(cfg, ds, "val", t_init)
+
+
 # --------------------------------------------------------------------------------------------- stage 2
 def run_stage2(cfg: ExperimentConfig, data_dir, run_dir, *, stage1_dir=None, resume: bool = True,
                progress: bool = True, tracer_params=None) -> dict:
@@ -193,19 +217,8 @@ def run_stage2(cfg: ExperimentConfig, data_dir, run_dir, *, stage1_dir=None, res
         if stage1_dir is None:
             raise ValueError("stage 2 with proposer.kind = 'vl_tracer' needs --stage1 RUN1 (or proposer.path)")
         tracer_params = load_stage1(cfg, stage1_dir)
-    tinit_path = run_dir / "t_init.npz"
-    if resume and tinit_path.is_file():
-        with np.load(tinit_path, allow_pickle=False) as z:
-            t_init = z["t_init"]
-    else:
-        t_init = compute_t_init(cfg, ds, tracer_params=tracer_params)
-        tmp = run_dir / "t_init.tmp.npz"
-        np.savez(tmp, t_init=t_init)
-        tmp.replace(tinit_path)
-    data = _stage2_data(cfg, ds, "train", t_init)
-    if data is None:
-        raise ValueError(f"--data {data_dir}: the train split has no labeled (sample, embodiment) pair")
-    val = _stage2_data(cfg, ds, "val", t_init)
+    data, val = load_stage2_data(cfg, ds, tracer_params=tracer_params,
+                                 cache=run_dir / "t_init.npz" if resume else None, write_cache=run_dir / "t_init.npz")
     hp = train.hparams_from_config(cfg)
     if cfg.use_adapter:
         state = train.fit(cfg, data, run_dir, val_data=val, resume=resume, progress=progress)
