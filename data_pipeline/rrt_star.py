@@ -468,24 +468,27 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                 _, cr = near_costs(rows, nm)
                 lim = cr[ar, near_i[rows]]
                 cr[ar, best[rows]] = inf32  # checked above: blocked
-                li, lj = np.nonzero(cr <= lim[:, None])  # includes q_near
+                fl = np.flatnonzero(cr <= lim[:, None])  # includes q_near
+                cv = cr.ravel()[fl]
+                li, lj = np.divmod(fl, nm)
                 if not cfg.max_parent_checks:
                     # drop the candidates with a blocked sample at t = 1/4, 1/2 or 3/4 of their edge (sample
                     # points of the full check, so such edges are blocked), all at once; this leaves the
                     # cheapest free candidate unchanged (li stays sorted)
                     rl = rows[li]
-                    bx, by = X[rl, lj], Y[rl, lj]
+                    gl = offs[rl] + lj
+                    bx, by = Xf.take(gl), Yf.take(gl)
                     tq = t_rad[len(t_rad) // 4:: len(t_rad) // 4][:3, None].T
-                    px = bx[:, None] + (newx[rl] - bx)[:, None] * tq
-                    py = by[:, None] + (newy[rl] - by)[:, None] * tq
+                    px = bx[:, None] + (newx.take(rl) - bx)[:, None] * tq
+                    py = by[:, None] + (newy.take(rl) - by)[:, None] * tq
                     col = np.minimum(px.astype(np.int32), W - 1)
                     row = np.minimum(py.astype(np.int32), H - 1)
                     row *= W
                     row += col
-                    row += cbase[rl, None]
-                    keep = ~blocked[row].any(1) | (lj == near_i[rl])
-                    li, lj = li[keep], lj[keep]
-                o = np.argsort(cr[li, lj], kind="stable")  # by cost; equal costs keep index order
+                    row += cbase.take(rl)[:, None]
+                    keep = ~blocked.take(row).any(1) | (lj == near_i.take(rl))
+                    li, lj, cv = li[keep], lj[keep], cv[keep]
+                o = np.argsort(cv, kind="stable")  # by cost; equal costs keep index order
                 o = o[np.argsort(li[o].astype(np.int16 if nr < 2**15 else np.int64), kind="stable")]  # then plan
                 li, lj = li[o], lj[o]
                 rank = np.arange(len(li)) - np.searchsorted(li, ar)[li]
