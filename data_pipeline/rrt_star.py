@@ -334,6 +334,7 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
     wa = np.empty(max(_BLOCK, M), np.float32)
     wb = np.empty(max(_BLOCK, M), np.float32)
     wm = np.empty(max(_BLOCK, M), bool)
+    CB = np.empty((B, M), np.float32)  # this iteration's cand = Cost(q) + d w(q_new), for the lazy choose-parent
     near_i = np.zeros(B, np.int64)
     near_d2 = np.zeros(B, np.float32)
     best = np.zeros(B, np.int64)
@@ -410,13 +411,13 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
             np.less_equal(d2, r2, out=msk)
             dn = np.divide(d2, msk, out=d2)  # d2 / 1 inside the radius, d2 / 0 = +inf outside (faster than a masked copy)
             np.sqrt(dn, out=dn)
-            cand = np.multiply(dn, w_q[a:e, None], out=wb[: k * nb].reshape(k, nb))
+            cand = np.multiply(dn, w_q[a:e, None], out=CB[a:e, :nb])
             cand += C[a:e, :nb]
             bi = cand.argmin(1)
             best[a:e] = bi
             cm = cand[ar, bi]
             cm[~(rch & active[a:e])] = inf32
-            newc = np.multiply(dn, Wn[a:e, :nb], out=cand)
+            newc = np.multiply(dn, Wn[a:e, :nb], out=wb[: k * nb].reshape(k, nb))
             newc += cm[:, None]
             np.less(newc, Ct[a:e, :nb], out=msk)
             f = np.flatnonzero(msk)
@@ -444,6 +445,7 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
         if far.size:
             nbf = int(n[far].max())
             dn, cand = near_costs(far, nbf)
+            CB[far, :nbf] = cand
             bi = cand.argmin(1)
             best[far] = bi
             cm = cand[np.arange(far.size), bi]
@@ -465,7 +467,8 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                 # rounds of _ROUND0, x _ROUNDF, ... per plan until each plan has its first free one
                 nr = len(rows)
                 ar = np.arange(nr)
-                _, cr = near_costs(rows, nm)
+                cr = CB[rows, :nm]  # valid up to each plan's tree size
+                cr[np.arange(nm) >= n[rows, None]] = inf32
                 lim = cr[ar, near_i[rows]]
                 cr[ar, best[rows]] = inf32  # checked above: blocked
                 fl = np.flatnonzero(cr <= lim[:, None])  # includes q_near
