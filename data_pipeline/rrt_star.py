@@ -25,16 +25,31 @@ Lockstep batching: B independent plans advance together; every NumPy operation o
 whole batch (nodes in a preallocated [B, iterations+1] array, unused slots parked far away so plain
 vectorised distances need no masks). A plan's result depends only on its own (cost map, start, goal,
 config, seed): its random numbers come from its own ``np.random.default_rng(seed)`` and every reduction is
-along its own row. Neighbour queries are vectorised distances over the preallocated node array; the near
-radius of the paper (60 px) covers a large part of a 64 px or 256 px image, so a bucket grid would save
-little.
+along its own row. Neighbour queries are brute-force vectorised distances: the paper's near radius (60 px)
+covers nearly the whole tree on a 64 px map and a large part of it on 256 px, so a bucket grid would save
+little there; instead the per-iteration passes over the nodes are made cheap:
 
-Choose-parent evaluates candidates lazily in increasing cost order: the cheapest one first, then the k
-cheapest remaining ones at a time (k = 16, 64, ...), so collision checks run only until the first free
-edge (q_near is always free). Edge checks go coarse to fine (every 16th, every 4th, every sample point),
-which rejects most blocked edges early and gives the same answer as checking every point. Rewiring
-checks only candidates that would improve. Simultaneous rewiring of all improving neighbours equals
-sequential rewiring in the order "descendants first".
+- one pass over the nodes per iteration where q_rand is within one step (q_new = q_rand, nearly always once
+  the tree covers the map): the distances of the Nearest query are reused for Q_near, the unconstrained
+  choose-parent argmin and a superset of the rewire candidates (Cost(q_new) >= the unconstrained minimum,
+  and float32 rounding is monotone); plans whose q_new falls short of q_rand get the same pass on their
+  rows. The pass runs over blocks of plans (~64k nodes, temporaries in preallocated buffers stay in cache),
+  each block up to its own largest tree; plans are ordered by traversable fraction so that trees of
+  similar size share blocks (results do not depend on the order).
+- collision checks: an edge shorter than the sum of its end points' clearances (a lower bound on the
+  distance to any blocked pixel, from a distance transform) is free without sampling; otherwise samples
+  go coarse to fine (every 16th, every 4th, every point) and stop early where a blocked sample is found or
+  where consecutive samples' clearances cover the gap between them. The answer is always that of checking
+  every sample point.
+- choose-parent is exact and lazy: if the cheapest candidate's edge is blocked, the candidates no dearer
+  than q_near (always free) lose those with a blocked sample at 1/4, 1/2 or 3/4 of the edge (one
+  vectorised check), the rest are sorted by cost (ties: lower index) and checked in rounds of growing size
+  until each plan has its first free one.
+- rewiring checks only candidates whose cost would improve. Simultaneous rewiring of all improving
+  neighbours equals sequential rewiring in the order "descendants first".
+
+The speed-ups change no result: the planner returns bitwise the same plans as the straightforward
+version of the same algorithm (checked against the previous implementation when they were introduced).
 
 Deviations and choices, documented in docs/benchmarks_rrt.md: ``eta`` (not given in the paper) defaults
 to 4; ``check_resolution`` (spacing of collision samples, not given) to 0.5 px; Algorithm 1 line 10 has
