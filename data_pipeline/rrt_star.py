@@ -394,211 +394,212 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
     stopped_at = np.full(B, T, np.int64)
     stopped_at[~active] = 0
     lim_rank = cfg.max_parent_checks - 1 if cfg.max_parent_checks else M  # ranks after the first check
-    err = np.seterr(divide="ignore")
-    for t in range(T):
-        if not active.any():
-            break
-        nm = int(n.max())
-        is_goal, qx, qy = IS_GOAL[t], QX[t], QY[t]
-        rb_ = max(1, min(B, _BLOCK // nm))  # plans per block
-        # Nearest, and where q_rand is within one step (q_new = q_rand, the usual case once the tree covers
-        # the map) in the same pass over the nodes: Q_near, the unconstrained argmin of Cost(q) + d w(q_new)
-        # (choose-parent) and the rewire candidates {q : d w(q) + min cand < Cost(q) (1 - 1e-6)}, a superset
-        # of the exact rewire test (Cost(q_new) >= min cand; float32 rounding is monotone). Blocks of plans,
-        # each up to its own largest tree (the slots beyond are parked far away), keep temporaries in cache.
-        w_q = np.float32(1.0) + wscale * cflat[cbase + _pix(qx, qy, W, H)]  # w(q_rand)
-        rew_b, rew_j = [], []
-        for a in range(0, B, rb_):
-            e = min(B, a + rb_)
-            k = e - a
-            nb = int(n[a:e].max())
-            ar = np.arange(k)
-            d2 = sq_dist(X[a:e, :nb], Y[a:e, :nb], qx[a:e, None], qy[a:e, None],
-                         wa[: k * nb].reshape(k, nb), wb[: k * nb].reshape(k, nb))
-            ni = d2.argmin(1)
-            near_i[a:e] = ni
-            nd = d2[ar, ni]
-            near_d2[a:e] = nd
-            rch = np.sqrt(nd) <= step  # = reach below
-            if not rch.any():
+    err = np.seterr(divide="ignore")  # d2 / 0 = +inf outside the radius, by design
+    try:
+        for t in range(T):
+            if not active.any():
+                break
+            nm = int(n.max())
+            is_goal, qx, qy = IS_GOAL[t], QX[t], QY[t]
+            rb_ = max(1, min(B, _BLOCK // nm))  # plans per block
+            # Nearest, and where q_rand is within one step (q_new = q_rand, the usual case once the tree covers
+            # the map) in the same pass over the nodes: Q_near, the unconstrained argmin of Cost(q) + d w(q_new)
+            # (choose-parent) and the rewire candidates {q : d w(q) + min cand < Cost(q) (1 - 1e-6)}, a superset
+            # of the exact rewire test (Cost(q_new) >= min cand; float32 rounding is monotone). Blocks of plans,
+            # each up to its own largest tree (the slots beyond are parked far away), keep temporaries in cache.
+            w_q = np.float32(1.0) + wscale * cflat[cbase + _pix(qx, qy, W, H)]  # w(q_rand)
+            rew_b, rew_j = [], []
+            for a in range(0, B, rb_):
+                e = min(B, a + rb_)
+                k = e - a
+                nb = int(n[a:e].max())
+                ar = np.arange(k)
+                d2 = sq_dist(X[a:e, :nb], Y[a:e, :nb], qx[a:e, None], qy[a:e, None],
+                             wa[: k * nb].reshape(k, nb), wb[: k * nb].reshape(k, nb))
+                ni = d2.argmin(1)
+                near_i[a:e] = ni
+                nd = d2[ar, ni]
+                near_d2[a:e] = nd
+                rch = np.sqrt(nd) <= step  # = reach below
+                if not rch.any():
+                    continue
+                msk = wm[: k * nb].reshape(k, nb)
+                np.less_equal(d2, r2, out=msk)
+                dn = np.divide(d2, msk, out=d2)  # d2 / 1 inside the radius, d2 / 0 = +inf outside
+                np.sqrt(dn, out=dn)
+                cand = np.multiply(dn, w_q[a:e, None], out=CB[a:e, :nb])
+                cand += C[a:e, :nb]
+                bi = cand.argmin(1)
+                best[a:e] = bi
+                cm = cand[ar, bi]
+                cm[~(rch & active[a:e])] = inf32
+                newc = np.multiply(dn, Wn[a:e, :nb], out=wb[: k * nb].reshape(k, nb))
+                newc += cm[:, None]
+                np.less(newc, Ct[a:e, :nb], out=msk)
+                f = np.flatnonzero(msk)
+                if f.size:
+                    fb, fj = np.divmod(f, nb)
+                    rew_b.append(fb + a)
+                    rew_j.append(fj)
+            dist = np.sqrt(near_d2)
+            nx, ny = X[rows_all, near_i], Y[rows_all, near_i]
+            # Steer
+            reach = dist <= step
+            sc = np.where(reach, np.float32(1.0), step / np.maximum(dist, np.float32(1e-12)))
+            newx = np.where(reach, qx, nx + (qx - nx) * sc).astype(np.float32)
+            newy = np.where(reach, qy, ny + (qy - ny) * sc).astype(np.float32)
+            # CollisionFree(q_near, q_new)
+            valid = active & (dist > 1e-6)
+            valid &= free(cbase, nx, ny, newx, newy, t_step)
+            if not valid.any():
+                if early:
+                    active, since, best_j = _early_stop(cfg, t, active, since, best_j, goal_idx, Cf, offs, stopped_at)
                 continue
-            msk = wm[: k * nb].reshape(k, nb)
-            np.less_equal(d2, r2, out=msk)
-            dn = np.divide(d2, msk, out=d2)  # d2 / 1 inside the radius, d2 / 0 = +inf outside (faster than a masked copy)
-            np.sqrt(dn, out=dn)
-            cand = np.multiply(dn, w_q[a:e, None], out=CB[a:e, :nb])
-            cand += C[a:e, :nb]
-            bi = cand.argmin(1)
-            best[a:e] = bi
-            cm = cand[ar, bi]
-            cm[~(rch & active[a:e])] = inf32
-            newc = np.multiply(dn, Wn[a:e, :nb], out=wb[: k * nb].reshape(k, nb))
-            newc += cm[:, None]
-            np.less(newc, Ct[a:e, :nb], out=msk)
-            f = np.flatnonzero(msk)
-            if f.size:
-                fb, fj = np.divmod(f, nb)
-                rew_b.append(fb + a)
-                rew_j.append(fj)
-        dist = np.sqrt(near_d2)
-        nx, ny = X[rows_all, near_i], Y[rows_all, near_i]
-        # Steer
-        reach = dist <= step
-        sc = np.where(reach, np.float32(1.0), step / np.maximum(dist, np.float32(1e-12)))
-        newx = np.where(reach, qx, nx + (qx - nx) * sc).astype(np.float32)
-        newy = np.where(reach, qy, ny + (qy - ny) * sc).astype(np.float32)
-        # CollisionFree(q_near, q_new)
-        valid = active & (dist > 1e-6)
-        valid &= free(cbase, nx, ny, newx, newy, t_step)
-        if not valid.any():
+            c_new_pix = cflat[cbase + _pix(newx, newy, W, H)]
+            w_new = np.float32(1.0) + wscale * c_new_pix  # = w_q where reached
+            far = np.flatnonzero(valid & ~reach)  # q_new short of q_rand: the same quantities for these plans
+            if far.size:
+                nbf = int(n[far].max())
+                dn, cand = near_costs(far, nbf)
+                CB[far, :nbf] = cand
+                bi = cand.argmin(1)
+                best[far] = bi
+                cm = cand[np.arange(far.size), bi]
+                f = np.flatnonzero(dn * Wn[far, :nbf] + cm[:, None] < Ct[far, :nbf])
+                if f.size:
+                    fb, fj = np.divmod(f, nbf)
+                    rew_b.append(far[fb])
+                    rew_j.append(fj)
+            # choose-parent: the cheapest candidate whose edge to q_new is free (q_near is known to be free)
+            pending = valid & (best != near_i)
+            if pending.any():
+                r = np.flatnonzero(pending)
+                ok = free(cbase[r], X[r, best[r]], Y[r, best[r]], newx[r], newy[r], t_rad)
+                rows = r[~ok]
+                if rows.size and lim_rank <= 0:
+                    best[rows] = near_i[rows]  # bounded search: fall back to q_near (free)
+                elif rows.size:
+                    # candidates no dearer than q_near, cheapest first (ties: lower index), checked lazily in
+                    # rounds of _ROUND0, x _ROUNDF, ... per plan until each plan has its first free one
+                    nr = len(rows)
+                    ar = np.arange(nr)
+                    cr = CB[rows, :nm]  # valid up to each plan's tree size
+                    cr[np.arange(nm) >= n[rows, None]] = inf32
+                    lim = cr[ar, near_i[rows]]
+                    cr[ar, best[rows]] = inf32  # checked above: blocked
+                    fl = np.flatnonzero(cr <= lim[:, None])  # includes q_near
+                    cv = cr.ravel()[fl]
+                    li, lj = np.divmod(fl, nm)
+                    if not cfg.max_parent_checks:
+                        # drop the candidates with a blocked sample at t = 1/4, 1/2 or 3/4 of their edge (sample
+                        # points of the full check, so such edges are blocked), all at once; this leaves the
+                        # cheapest free candidate unchanged (li stays sorted)
+                        rl = rows[li]
+                        gl = offs[rl] + lj
+                        bx, by = Xf.take(gl), Yf.take(gl)
+                        tq = t_rad[len(t_rad) // 4:: len(t_rad) // 4][:3, None].T
+                        px = bx[:, None] + (newx.take(rl) - bx)[:, None] * tq
+                        py = by[:, None] + (newy.take(rl) - by)[:, None] * tq
+                        col = np.minimum(px.astype(np.int32), W - 1)
+                        row = np.minimum(py.astype(np.int32), H - 1)
+                        row *= W
+                        row += col
+                        row += cbase.take(rl)[:, None]
+                        keep = ~blocked.take(row).any(1) | (lj == near_i.take(rl))
+                        li, lj, cv = li[keep], lj[keep], cv[keep]
+                    o = np.argsort(cv, kind="stable")  # by cost; equal costs keep index order
+                    o = o[np.argsort(li[o].astype(np.int16 if nr < 2**15 else np.int64), kind="stable")]  # then plan
+                    li, lj = li[o], lj[o]
+                    rank = np.arange(len(li)) - np.searchsorted(li, ar)[li]
+                    res = near_i[rows].copy()
+                    done = np.zeros(nr, bool)
+                    lo, kk = 0, _ROUND0
+                    while lo < lim_rank:
+                        hi = min(lo + kk, lim_rank)
+                        s = np.flatnonzero((rank >= lo) & (rank < hi))
+                        s = s[~done[li[s]]]
+                        if s.size == 0:
+                            break
+                        pi, pj = li[s], lj[s]
+                        rr = rows[pi]
+                        okk = pj == near_i[rr]
+                        chk = np.flatnonzero(~okk)
+                        if chk.size:
+                            rc = rr[chk]
+                            okk[chk] = free(cbase[rc], X[rc, pj[chk]], Y[rc, pj[chk]], newx[rc], newy[rc], t_rad)
+                        fs = s[okk]  # sorted by plan, then cost
+                        if fs.size:
+                            fr = li[fs]
+                            first = np.flatnonzero(np.r_[True, fr[1:] != fr[:-1]])
+                            res[fr[first]] = lj[fs[first]]
+                            done[fr[first]] = True
+                        lo, kk = hi, kk * _ROUNDF
+                    best[rows] = res
+            # add q_new
+            vr = np.flatnonzero(valid)
+            slot = n[vr]
+            gnew = offs[vr] + slot
+            bv = best[vr]
+            e_new = edge_len(vr, bv) * w_new[vr]
+            c_new = e_new + C[vr, bv]
+            Xf[gnew] = newx[vr]
+            Yf[gnew] = newy[vr]
+            Pf[gnew] = offs[vr] + bv
+            nch[offs[vr] + bv] += 1  # parents are distinct across rows
+            Ef[gnew] = e_new
+            Cf[gnew] = c_new
+            Ctf[gnew] = c_new * shrink
+            Wf[gnew] = w_new[vr]
+            n[vr] += 1
+            hit = valid & reach & is_goal & (goal_idx < 0)
+            goal_idx[hit] = n[hit] - 1
+            # Rewire: exact test Cost(q_new) + d w(q) < Cost(q) (1 - 1e-6) on the candidates, then collisions.
+            # The relative margin makes it a strict improvement; float32 sums along a path never decrease, so an
+            # ancestor of q_new can never pass it (no cycles)
+            if rew_b:
+                rb, rj = np.concatenate(rew_b), np.concatenate(rew_j)
+                cn = np.full(B, inf32, np.float32)
+                cn[vr] = c_new
+                de = edge_len(rb, rj) * Wn[rb, rj]
+                nc = de + cn[rb]
+                keep = nc < Ct[rb, rj]
+                rb, rj, de, nc = rb[keep], rj[keep], de[keep], nc[keep]
+                if rb.size:
+                    ok = free(cbase[rb], newx[rb], newy[rb], X[rb, rj], Y[rb, rj], t_rad)
+                    rb, rj, de, nc = rb[ok], rj[ok], de[ok], nc[ok]
+            else:
+                rb = rj = np.zeros(0, np.int64)
+            if rb.size:
+                g = offs[rb] + rj
+                np.subtract.at(nch, Pf[g], 1)
+                gn = offs[rb] + n[rb] - 1
+                Pf[g] = gn
+                np.add.at(nch, gn, 1)
+                Ef[g] = de
+                Cf[g] = nc
+                Ctf[g] = nc * shrink
+                # propagate the new costs down the rewired subtrees, level by level (only nodes with children)
+                nm1 = nm + 1
+                prev = g[nch[g] > 0]
+                while prev.size:
+                    frontier[prev] = True
+                    rws = np.unique(prev // M)
+                    if 3 * len(rws) < B:  # few plans involved: scan only their rows
+                        ch = frontier.take(P[rws, :nm1]).ravel()
+                        lr, lj = np.divmod(np.flatnonzero(ch), nm1)
+                        lr = rws[lr]
+                    else:
+                        ch = frontier.take(P[:, :nm1]).ravel()
+                        lr, lj = np.divmod(np.flatnonzero(ch), nm1)
+                    frontier[prev] = False
+                    gc = offs[lr] + lj
+                    Cf[gc] = Cf[Pf[gc]] + Ef[gc]
+                    Ctf[gc] = Cf[gc] * shrink
+                    prev = gc[nch[gc] > 0]
             if early:
                 active, since, best_j = _early_stop(cfg, t, active, since, best_j, goal_idx, Cf, offs, stopped_at)
-            continue
-        c_new_pix = cflat[cbase + _pix(newx, newy, W, H)]
-        w_new = np.float32(1.0) + wscale * c_new_pix  # = w_q where reached
-        far = np.flatnonzero(valid & ~reach)  # q_new short of q_rand: the same quantities for these plans
-        if far.size:
-            nbf = int(n[far].max())
-            dn, cand = near_costs(far, nbf)
-            CB[far, :nbf] = cand
-            bi = cand.argmin(1)
-            best[far] = bi
-            cm = cand[np.arange(far.size), bi]
-            f = np.flatnonzero(dn * Wn[far, :nbf] + cm[:, None] < Ct[far, :nbf])
-            if f.size:
-                fb, fj = np.divmod(f, nbf)
-                rew_b.append(far[fb])
-                rew_j.append(fj)
-        # choose-parent: the cheapest candidate whose edge to q_new is free (q_near is known to be free)
-        pending = valid & (best != near_i)
-        if pending.any():
-            r = np.flatnonzero(pending)
-            ok = free(cbase[r], X[r, best[r]], Y[r, best[r]], newx[r], newy[r], t_rad)
-            rows = r[~ok]
-            if rows.size and lim_rank <= 0:
-                best[rows] = near_i[rows]  # bounded search: fall back to q_near (free)
-            elif rows.size:
-                # candidates no dearer than q_near, cheapest first (ties: lower index), checked lazily in
-                # rounds of _ROUND0, x _ROUNDF, ... per plan until each plan has its first free one
-                nr = len(rows)
-                ar = np.arange(nr)
-                cr = CB[rows, :nm]  # valid up to each plan's tree size
-                cr[np.arange(nm) >= n[rows, None]] = inf32
-                lim = cr[ar, near_i[rows]]
-                cr[ar, best[rows]] = inf32  # checked above: blocked
-                fl = np.flatnonzero(cr <= lim[:, None])  # includes q_near
-                cv = cr.ravel()[fl]
-                li, lj = np.divmod(fl, nm)
-                if not cfg.max_parent_checks:
-                    # drop the candidates with a blocked sample at t = 1/4, 1/2 or 3/4 of their edge (sample
-                    # points of the full check, so such edges are blocked), all at once; this leaves the
-                    # cheapest free candidate unchanged (li stays sorted)
-                    rl = rows[li]
-                    gl = offs[rl] + lj
-                    bx, by = Xf.take(gl), Yf.take(gl)
-                    tq = t_rad[len(t_rad) // 4:: len(t_rad) // 4][:3, None].T
-                    px = bx[:, None] + (newx.take(rl) - bx)[:, None] * tq
-                    py = by[:, None] + (newy.take(rl) - by)[:, None] * tq
-                    col = np.minimum(px.astype(np.int32), W - 1)
-                    row = np.minimum(py.astype(np.int32), H - 1)
-                    row *= W
-                    row += col
-                    row += cbase.take(rl)[:, None]
-                    keep = ~blocked.take(row).any(1) | (lj == near_i.take(rl))
-                    li, lj, cv = li[keep], lj[keep], cv[keep]
-                o = np.argsort(cv, kind="stable")  # by cost; equal costs keep index order
-                o = o[np.argsort(li[o].astype(np.int16 if nr < 2**15 else np.int64), kind="stable")]  # then plan
-                li, lj = li[o], lj[o]
-                rank = np.arange(len(li)) - np.searchsorted(li, ar)[li]
-                res = near_i[rows].copy()
-                done = np.zeros(nr, bool)
-                lo, kk = 0, _ROUND0
-                while lo < lim_rank:
-                    hi = min(lo + kk, lim_rank)
-                    s = np.flatnonzero((rank >= lo) & (rank < hi))
-                    s = s[~done[li[s]]]
-                    if s.size == 0:
-                        break
-                    pi, pj = li[s], lj[s]
-                    rr = rows[pi]
-                    okk = pj == near_i[rr]
-                    chk = np.flatnonzero(~okk)
-                    if chk.size:
-                        rc = rr[chk]
-                        okk[chk] = free(cbase[rc], X[rc, pj[chk]], Y[rc, pj[chk]], newx[rc], newy[rc], t_rad)
-                    fs = s[okk]  # sorted by plan, then cost
-                    if fs.size:
-                        fr = li[fs]
-                        first = np.flatnonzero(np.r_[True, fr[1:] != fr[:-1]])
-                        res[fr[first]] = lj[fs[first]]
-                        done[fr[first]] = True
-                    lo, kk = hi, kk * _ROUNDF
-                best[rows] = res
-        # add q_new
-        vr = np.flatnonzero(valid)
-        slot = n[vr]
-        gnew = offs[vr] + slot
-        bv = best[vr]
-        e_new = edge_len(vr, bv) * w_new[vr]
-        c_new = e_new + C[vr, bv]
-        Xf[gnew] = newx[vr]
-        Yf[gnew] = newy[vr]
-        Pf[gnew] = offs[vr] + bv
-        nch[offs[vr] + bv] += 1  # parents are distinct across rows
-        Ef[gnew] = e_new
-        Cf[gnew] = c_new
-        Ctf[gnew] = c_new * shrink
-        Wf[gnew] = w_new[vr]
-        n[vr] += 1
-        hit = valid & reach & is_goal & (goal_idx < 0)
-        goal_idx[hit] = n[hit] - 1
-        # Rewire: exact test Cost(q_new) + d w(q) < Cost(q) (1 - 1e-6) on the candidates, then collisions.
-        # The relative margin makes it a strict improvement; float32 sums along a path never decrease, so an
-        # ancestor of q_new can never pass it (no cycles)
-        if rew_b:
-            rb, rj = np.concatenate(rew_b), np.concatenate(rew_j)
-            cn = np.full(B, inf32, np.float32)
-            cn[vr] = c_new
-            de = edge_len(rb, rj) * Wn[rb, rj]
-            nc = de + cn[rb]
-            keep = nc < Ct[rb, rj]
-            rb, rj, de, nc = rb[keep], rj[keep], de[keep], nc[keep]
-            if rb.size:
-                ok = free(cbase[rb], newx[rb], newy[rb], X[rb, rj], Y[rb, rj], t_rad)
-                rb, rj, de, nc = rb[ok], rj[ok], de[ok], nc[ok]
-        else:
-            rb = rj = np.zeros(0, np.int64)
-        if rb.size:
-            g = offs[rb] + rj
-            np.subtract.at(nch, Pf[g], 1)
-            gn = offs[rb] + n[rb] - 1
-            Pf[g] = gn
-            np.add.at(nch, gn, 1)
-            Ef[g] = de
-            Cf[g] = nc
-            Ctf[g] = nc * shrink
-            # propagate the new costs down the rewired subtrees, level by level (only nodes with children)
-            nm1 = nm + 1
-            prev = g[nch[g] > 0]
-            while prev.size:
-                frontier[prev] = True
-                rws = np.unique(prev // M)
-                if 3 * len(rws) < B:  # few plans involved: scan only their rows
-                    ch = frontier.take(P[rws, :nm1]).ravel()
-                    lr, lj = np.divmod(np.flatnonzero(ch), nm1)
-                    lr = rws[lr]
-                else:
-                    ch = frontier.take(P[:, :nm1]).ravel()
-                    lr, lj = np.divmod(np.flatnonzero(ch), nm1)
-                frontier[prev] = False
-                gc = offs[lr] + lj
-                Cf[gc] = Cf[Pf[gc]] + Ef[gc]
-                Ctf[gc] = Cf[gc] * shrink
-                prev = gc[nch[gc] > 0]
-        if early:
-            active, since, best_j = _early_stop(cfg, t, active, since, best_j, goal_idx, Cf, offs, stopped_at)
-
-    np.seterr(**err)
+    finally:
+        np.seterr(**err)
 
     # --- ExtractPath, J, ResampleAndNormalize ---
     results = []
