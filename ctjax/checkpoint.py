@@ -33,7 +33,8 @@ def _to_numpy_tree(tree):
     return jax.tree_util.tree_map(conv, tree)
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file, fsync and rename (never a partial file)."""
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
         f.write(data)
@@ -54,7 +55,7 @@ def save(directory: str | Path, step: int, tree, *, metadata: dict | None = None
         os.fsync(f.fileno())
     os.replace(tmp, st_path)
     meta = {"step": int(step), "keys": sorted(flat), "metadata": metadata or {}}
-    _atomic_write_bytes(directory / f"step_{step:08d}.json", json.dumps(meta, indent=1).encode())
+    atomic_write_bytes(directory / f"step_{step:08d}.json", json.dumps(meta, indent=1).encode())
     for old in list_steps(directory)[:-keep] if keep > 0 else []:
         for suffix in (".json", ".safetensors"):
             (directory / f"step_{old:08d}{suffix}").unlink(missing_ok=True)

@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax import adapter, nn
+from ctjax import adapter, checkpoint, nn
 from ctjax import config as config_mod
 from ctjax import embodiments as emb_table
 from ctjax.config import ExperimentConfig
@@ -75,13 +75,7 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+_atomic_bytes = checkpoint.atomic_write_bytes  # one atomic-write helper for checkpoints and exports
 
 
 def _write_safetensors(path: Path, tree) -> dict:
