@@ -24,8 +24,9 @@ import numpy as np
 
 from ctjax import checkpoint
 from ctjax.config import ExperimentConfig, load_config, replace, to_toml
+from data_pipeline import rrt_star
 
-_BAD_STATUS = (1, 5)  # data_pipeline.rrt_star NO_PATH, NO_FREE_SPACE: the sample is unlabeled
+_BAD_STATUS = (rrt_star.NO_PATH, rrt_star.NO_FREE_SPACE)  # the (sample, embodiment) is unlabeled
 
 
 # ------------------------------------------------------------------------------------------ data access
