@@ -8,8 +8,8 @@ CE-Adapter of experiments/paper.toml. Both implementations train on the same syn
 dataset (``ctjax.sweep.synthetic_data``), draw a random batch per step on the device and run one Adam step;
 timings exclude compilation (a warm-up is run first) and end with a device synchronisation.
 
-Reports samples/s, the model FLOPs per training sample from XLA's cost analysis of the jitted train step
-(``jax.jit(step).lower(...).compile().cost_analysis()``, forward + backward + Adam, divided by the batch),
+Reports samples/s, the model FLOPs per training sample from XLA's cost analysis of the lowered train step
+(``jax.jit(step).lower(...).cost_analysis()``, forward + backward + Adam, divided by the batch),
 and the fraction of the device's peak (``--peak-tflops``, default from the device name and ``--precision``).
 
 ``--precision``: ``fp32`` (full f32 matmuls: jax "highest", torch TF32 off), ``tf32`` (jax "tensorfloat32",
@@ -66,13 +66,12 @@ def bench_jax(cfg, data_np, steps: int, warmup: int, precision: str, loop: str =
     state = train.init_state(cfg, jax.random.key(0))
     hp = train.hparams_from_config(cfg)
     step_fn, chunk_fn = train.make_train(cfg)
-    t0 = time.perf_counter()
-    compiled_step = jax.jit(step_fn).lower(state, hp, data).compile()
-    t_compile_step = time.perf_counter() - t0
-    flops_step = flops_of(compiled_step)
+    # FLOPs from the lowered (pre-compilation) HLO: backend-independent and seconds to get; the compiled
+    # GPU module's cost analysis leaves out the convolutions that become cuDNN custom calls.
+    flops_step = flops_of(jax.jit(step_fn).lower(state, hp, data))
     fwd = jax.jit(lambda p, *b: train.loss_fn(cfg, p, hp, *b)[0])
     batch = train.gather_batch(cfg, data, state.key, 0)
-    flops_fwd = flops_of(fwd.lower(state.params, *batch).compile())
+    flops_fwd = flops_of(fwd.lower(state.params, *batch))
     if loop == "scan":
         chunk = jax.jit(chunk_fn, static_argnums=3, donate_argnums=0)
     else:  # one jitted step per call (what train.fit does on the CPU: XLA:CPU convs are slow inside scan)
@@ -95,7 +94,7 @@ def bench_jax(cfg, data_np, steps: int, warmup: int, precision: str, loop: str =
     dt = min(times)
     b = cfg.train.batch_size
     return {"framework": "jax" if loop == "scan" else "jax (step loop)", "samples_per_s": b * steps / dt, "step_ms": 1e3 * dt / steps,
-            "compile_s": t_compile, "compile_step_s": t_compile_step,
+            "compile_s": t_compile,
             "flops_per_sample_train": flops_step / b, "flops_per_sample_forward": flops_fwd / b,
             "final_loss": float(m["loss"][-1])}
 
@@ -195,7 +194,7 @@ def main(argv=None) -> int:
         d = train.TrainData(*(jax.device_put(x) for x in data_np))
         st = train.init_state(cfg, jax.random.key(0))
         step_fn, _ = train.make_train(cfg)
-        f = flops_of(jax.jit(step_fn).lower(st, train.hparams_from_config(cfg), d).compile())
+        f = flops_of(jax.jit(step_fn).lower(st, train.hparams_from_config(cfg), d))
         b = cfg.train.batch_size
         print(json.dumps({"device": kind, "size": args.size, "batch": b, "flops_per_step": f,
                           "flops_per_sample_train": f / b,
