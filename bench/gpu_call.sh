@@ -4,8 +4,8 @@
 #   bash bench/gpu_call.sh 'NAME SECONDS COMMAND...' ['NAME SECONDS COMMAND...' ...]
 # A step that runs past its limit is killed and the next one starts; what it printed is kept.
 LOG="$OUT/all.log"
-source bench/gpu_env.sh 2>&1 | tee -a "$LOG"
-source bench/gpu_env.sh >/dev/null 2>&1
+source bench/gpu_env.sh > /tmp/env.log 2>&1
+tee -a "$LOG" < /tmp/env.log
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
 for step in "$@"; do
   name=${step%% *}; rest=${step#* }; secs=${rest%% *}; cmd=${rest#* }
