@@ -43,7 +43,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     jax.config.update("jax_default_matmul_precision",
-                      {"fp32": "highest", "tf32": "tensorfloat32", "bf16": "bfloat16"}[args.precision])
+                      {"fp32": "highest", "tf32": "tensorfloat32", "bf16": "default"}[args.precision])
     from ctjax import sweep, train
     from ctjax.config import replace
     from torch_reference import bench_config
@@ -51,6 +51,8 @@ def main(argv=None) -> int:
     cfg = bench_config(args.size)
     if args.batch:
         cfg = replace(cfg, **{"train.batch_size": args.batch})
+    if args.precision == "bf16":  # mixed precision: bf16 activations on f32 master weights
+        cfg = replace(cfg, **{"train.compute_dtype": "bfloat16"})
     data = sweep.synthetic_data(cfg, args.samples, 0)
     ks = [int(k) for k in args.ks.split(",")]
     n = args.steps

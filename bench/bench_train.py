@@ -13,7 +13,8 @@ Reports samples/s, the model FLOPs per training sample from XLA's cost analysis 
 and the fraction of the device's peak (``--peak-tflops``, default from the device name and ``--precision``).
 
 ``--precision``: ``fp32`` (full f32 matmuls: jax "highest", torch TF32 off), ``tf32`` (jax "tensorfloat32",
-torch TF32 on), ``bf16`` (jax "bfloat16" matmul precision; torch autocast to bfloat16). The report says which.
+torch TF32 on), ``bf16`` (mixed precision on both sides: ctjax ``train.compute_dtype = "bfloat16"``, bf16
+activations and matmuls on f32 master weights; torch autocast to bfloat16). The report says which.
 """
 
 from __future__ import annotations
@@ -59,8 +60,12 @@ def bench_jax(cfg, data_np, steps: int, warmup: int, precision: str, loop: str =
     import jax
 
     jax.config.update("jax_default_matmul_precision",
-                      {"fp32": "highest", "tf32": "tensorfloat32", "bf16": "bfloat16"}[precision])
+                      {"fp32": "highest", "tf32": "tensorfloat32", "bf16": "default"}[precision])
     from ctjax import train
+    from ctjax.config import replace
+
+    if precision == "bf16":  # mixed precision, as torch.autocast: bf16 activations, f32 master weights
+        cfg = replace(cfg, **{"train.compute_dtype": "bfloat16"})
 
     data = train.TrainData(*(jax.device_put(x) for x in data_np))
     state = train.init_state(cfg, jax.random.key(0))

@@ -93,13 +93,17 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_default_matmul_precision",
-                      {"fp32": "highest", "tf32": "tensorfloat32", "bf16": "bfloat16"}[args.precision])
+                      {"fp32": "highest", "tf32": "tensorfloat32", "bf16": "default"}[args.precision])
     from ctjax import train
     from ctjax.config import load_config
     from ctjax.sweep import synthetic_data
     from torch_reference import bench_config
 
     cfg = load_config(args.config) if args.config else bench_config(args.size)
+    if args.precision == "bf16":
+        from ctjax.config import replace
+
+        cfg = replace(cfg, **{"train.compute_dtype": "bfloat16"})
     data = train.TrainData(*(jax.device_put(x) for x in synthetic_data(cfg, args.samples, 0)))
     state = train.init_state(cfg, jax.random.key(0))
     hp = train.hparams_from_config(cfg)

@@ -188,7 +188,7 @@ def robot_embedding(params: Params, cfg: ExperimentConfig, embodiment) -> jax.Ar
 
 def sensitivity(params: Params, z_D: jax.Array) -> jax.Array:
     """alpha_e = softplus(MLP_sens(z_e)) (eq. sensitivity head)."""
-    return jax.nn.softplus(nn.mlp(params["sens_head"], z_D)[0])
+    return jax.nn.softplus(nn.mlp(params["sens_head"], z_D)[0].astype(jnp.float32))
 
 
 def all_sensitivities(params: Params, cfg: ExperimentConfig) -> jax.Array:
@@ -201,8 +201,9 @@ def apply_one(params: Params, cfg: ExperimentConfig, image_HxWx3, t_init_Nx2, em
     """CE-Adapter for one (image, T_init, embodiment). No input validation (use ``apply``)."""
     a = cfg.adapter
     delta_max = a.delta_max if delta_max is None else delta_max
+    cd = params["tokens"]["pos"].dtype  # compute dtype: float32, or bfloat16 under mixed precision
     z = robot_embedding(params, cfg, embodiment)
-    feats = encode(params, cfg, image_HxWx3, z)
+    feats = encode(params, cfg, image_HxWx3.astype(cd), z)
     f_last = feats[-1]
     tokens = nn.dense(params["tokens"]["proj"], f_last.reshape(-1, f_last.shape[-1]))  # [L, D]
     robot_tok = z if a.robot_token else jnp.zeros_like(z)
@@ -212,15 +213,16 @@ def apply_one(params: Params, cfg: ExperimentConfig, image_HxWx3, t_init_Nx2, em
     x = nn.layer_norm(params["ln_vis"], x)
     vis = x[1:]  # visual tokens without the robot token, for the decoder
     tr = params["trace"]
-    q = nn.mlp(tr["mlp"], t_init_Nx2) + tr["pos"]
+    q = nn.mlp(tr["mlp"], t_init_Nx2.astype(cd)) + tr["pos"]
     for i in range(a.num_cross_layers):
         q = nn.cross_attention_block(tr[f"cross{i}"], q, x, num_heads=a.num_heads)
     q = nn.layer_norm(tr["ln"], q)
-    delta = delta_max * jnp.tanh(nn.mlp(params["res_head"], q))
+    # Output heads in float32 (a no-op at full precision): tanh, the residual sum and softplus.
+    delta = delta_max * jnp.tanh(nn.mlp(params["res_head"], q).astype(jnp.float32))
     return {
         "trace": t_init_Nx2 + delta,
         "delta": delta,
-        "cost_map": _decode(params, cfg, vis, feats),
+        "cost_map": _decode(params, cfg, vis, feats).astype(jnp.float32),
         "alpha": sensitivity(params, z),
     }
 

@@ -87,6 +87,9 @@ class TrainConfig:
     keep_checkpoints: int = 3
     chunk_steps: int = 100  # steps per jitted lax.scan chunk (host work happens between chunks)
     loop: str = "auto"  # "auto" (scan on accelerators, one unrolled step per call on CPU) | "scan" | "python"
+    # ours: "float32" or "bfloat16" mixed precision (bf16 activations and matmuls, f32 master weights, Adam,
+    # norm statistics, softmax, output heads and loss)
+    compute_dtype: str = "float32"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -267,6 +270,8 @@ def _check_semantics(cfg: ExperimentConfig, source: str) -> None:
         bad("proposer.kind", "expected 'vl_tracer', 'straight' or 'file'")
     if cfg.train.loop not in ("auto", "scan", "python"):
         bad("train.loop", "expected 'auto', 'scan' or 'python'")
+    if cfg.train.compute_dtype not in ("float32", "bfloat16"):
+        bad("train.compute_dtype", "expected 'float32' or 'bfloat16'")
     if cfg.sweep.method not in ("grid", "random"):
         bad("sweep.method", "expected 'grid' or 'random'")
     for key in ("batch_size", "steps", "chunk_steps"):

@@ -69,10 +69,17 @@ def layer_norm_init(d: int) -> Params:
     return {"scale": jnp.ones((d,), jnp.float32), "bias": jnp.zeros((d,), jnp.float32)}
 
 
+def cast_floating(tree, dtype):
+    """Every floating leaf of ``tree`` as ``dtype`` (integer / key leaves untouched); mixed precision."""
+    return jax.tree_util.tree_map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+
+
 def layer_norm(p: Params, x: Array, *, eps: float = 1e-5) -> Array:
-    mean = jnp.mean(x, axis=-1, keepdims=True)
-    var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
-    return (x - mean) * jax.lax.rsqrt(var + eps) * p["scale"] + p["bias"]
+    """LayerNorm; statistics in float32 whatever the input dtype, the result in the input dtype."""
+    x32 = x.astype(jnp.float32)
+    mean = jnp.mean(x32, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x32 - mean), axis=-1, keepdims=True)
+    return ((x32 - mean) * jax.lax.rsqrt(var + eps)).astype(x.dtype) * p["scale"] + p["bias"]
 
 
 def group_norm_init(c: int) -> Params:
@@ -84,10 +91,10 @@ def group_norm(p: Params, x_BxHxWxC: Array, *, groups: int, eps: float = 1e-5) -
     *lead, h, w, c = x_BxHxWxC.shape
     if c % groups:
         raise ValueError(f"group_norm: channels {c} not divisible by groups {groups}")
-    xg = x_BxHxWxC.reshape(*lead, h, w, groups, c // groups)
+    xg = x_BxHxWxC.reshape(*lead, h, w, groups, c // groups).astype(jnp.float32)  # f32 statistics
     mean = jnp.mean(xg, axis=(-4, -3, -1), keepdims=True)
     var = jnp.mean(jnp.square(xg - mean), axis=(-4, -3, -1), keepdims=True)
-    xg = (xg - mean) * jax.lax.rsqrt(var + eps)
+    xg = ((xg - mean) * jax.lax.rsqrt(var + eps)).astype(x_BxHxWxC.dtype)
     return xg.reshape(*lead, h, w, c) * p["scale"] + p["bias"]
 
 
@@ -125,10 +132,12 @@ def mha_init(key, d_model: int, *, d_kv: int | None = None) -> Params:
 
 
 def attention_weights(q_BxHxQxK: Array, k_BxHxLxK: Array, mask_BxL: Array | None) -> Array:
-    logits = jnp.einsum("...hqk,...hlk->...hql", q_BxHxQxK, k_BxHxLxK) / math.sqrt(q_BxHxQxK.shape[-1])
+    """Softmax attention weights, computed in float32 and returned in the inputs' dtype."""
+    logits = jnp.einsum("...hqk,...hlk->...hql", q_BxHxQxK, k_BxHxLxK, preferred_element_type=jnp.float32)
+    logits = logits / math.sqrt(q_BxHxQxK.shape[-1])
     if mask_BxL is not None:
         logits = jnp.where(mask_BxL[..., None, None, :], logits, jnp.finfo(logits.dtype).min)
-    return jax.nn.softmax(logits, axis=-1)
+    return jax.nn.softmax(logits, axis=-1).astype(q_BxHxQxK.dtype)
 
 
 def mha(

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax import adapter, checkpoint
+from ctjax import adapter, checkpoint, nn
 from ctjax.config import ExperimentConfig, to_toml
 from ctjax.losses import LossWeights, ce_adapter_loss
 from ctjax.optim import AdamState, adam, make_schedule
@@ -109,6 +109,10 @@ def gather_batch(cfg: ExperimentConfig, data: TrainData, key, step):
 
 
 def loss_fn(cfg: ExperimentConfig, params, hp: HParams, images, t_init, emb, ref, cost):
+    """L_CE of a batch. Under ``train.compute_dtype = "bfloat16"`` the model runs on a bfloat16 copy of the
+    float32 parameters (gradients flow back to the float32 masters through the cast)."""
+    if cfg.train.compute_dtype == "bfloat16":
+        params = nn.cast_floating(params, jnp.bfloat16)
     fn = lambda im, t, e: adapter.apply_one(params, cfg, im, t, e, hp.delta_max)  # noqa: E731
     out = jax.vmap(fn)(images, t_init, emb)
     alpha_mean = jnp.mean(adapter.all_sensitivities(params, cfg)) if cfg.loss.sensitivity == "normalized" else None
