@@ -350,6 +350,7 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
     wb = np.empty(max(_BLOCK, M), np.float32)
     wm = np.empty(max(_BLOCK, M), bool)
     CB = np.empty((B, M), np.float32)  # this iteration's cand = Cost(q) + d w(q_new), for the lazy choose-parent
+    outr = np.zeros(B, bool)  # the pass's unconstrained choose-parent argmin lies outside the radius
     near_i = np.zeros(B, np.int64)
     near_d2 = np.zeros(B, np.float32)
     best = np.zeros(B, np.int64)
@@ -376,14 +377,17 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
         np.sqrt(d2, out=d2)
         return d2, d2 * w_new[rows, None] + C[rows, :nm]
 
-    def edge_len(rows, j):
-        """dn of single (plan, node) pairs, bitwise equal to the blocked pass."""
+    def edge_d2(rows, j):
+        """d2 of single (plan, node) pairs to q_new, bitwise equal to the blocked pass."""
         ex = X[rows, j] - newx[rows]
         ey = Y[rows, j] - newy[rows]
         ex *= ex
         ey *= ey
         ex += ey
-        return np.sqrt(ex)
+        return ex
+
+    def edge_len(rows, j):
+        return np.sqrt(edge_d2(rows, j))
 
     # Sample(Omega, g, p_goal) for every iteration at once
     IS_GOAL = U[:, :, 0] < cfg.p_goal
@@ -423,19 +427,24 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                 rch = np.sqrt(nd) <= step  # = reach below
                 if not rch.any():
                     continue
-                msk = wm[: k * nb].reshape(k, nb)
-                np.less_equal(d2, r2, out=msk)
-                dn = np.divide(d2, msk, out=d2)  # d2 / 1 inside the radius, d2 / 0 = +inf outside
-                np.sqrt(dn, out=dn)
+                # choose-parent argmin over all nodes, without the radius: where it lies inside the radius it is
+                # also the argmin over Q_near (same minimum, same first index); plans where it lies outside
+                # (`outr`) get the lazy choose-parent search below, which applies the radius
+                dn = np.sqrt(d2, out=wb[: k * nb].reshape(k, nb))
+                cb = C[a:e, :nb]
                 cand = np.multiply(dn, w_q[a:e, None], out=CB[a:e, :nb])
-                cand += C[a:e, :nb]
+                cand += cb
                 bi = cand.argmin(1)
                 best[a:e] = bi
+                outr[a:e] = d2[ar, bi] > r2
                 cm = cand[ar, bi]
                 cm[~(rch & active[a:e])] = inf32
-                newc = np.multiply(dn, Wn[a:e, :nb], out=wb[: k * nb].reshape(k, nb))
+                # rewire superset: the exact test fl(fl(d w(q)) + Cost(q_new)) < Cost(q) (1 - 1e-6) implies
+                # fl(fl(d w(q)) + cm) < Cost(q), as Cost(q_new) >= cm and float32 rounding is monotone (nodes
+                # outside the radius may pass; the exact test drops them)
+                newc = np.multiply(dn, Wn[a:e, :nb], out=wa[: k * nb].reshape(k, nb))
                 newc += cm[:, None]
-                np.less(newc, Ct[a:e, :nb], out=msk)
+                msk = np.less(newc, cb, out=wm[: k * nb].reshape(k, nb))
                 f = np.flatnonzero(msk)
                 if f.size:
                     fb, fj = np.divmod(f, nb)
@@ -457,6 +466,11 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                 continue
             c_new_pix = cflat[cbase + _pix(newx, newy, W, H)]
             w_new = np.float32(1.0) + wscale * c_new_pix  # = w_q where reached
+            outr &= valid & reach  # the pass's argmin is outside the radius: the lazy search below finds the
+            if cfg.max_parent_checks and outr.any():  # cheapest free one inside; bounded search: redo the argmin
+                redo = np.flatnonzero(outr)
+                best[redo] = near_costs(redo, int(n[redo].max()))[1].argmin(1)
+                outr[:] = False
             far = np.flatnonzero(valid & ~reach)  # q_new short of q_rand: the same quantities for these plans
             if far.size:
                 nbf = int(n[far].max())
@@ -471,11 +485,12 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                     rew_b.append(far[fb])
                     rew_j.append(fj)
             # choose-parent: the cheapest candidate whose edge to q_new is free (q_near is known to be free)
-            pending = valid & (best != near_i)
-            if pending.any():
+            pending = valid & (best != near_i) & ~outr
+            if pending.any() or outr.any():
                 r = np.flatnonzero(pending)
                 ok = free(cbase[r], X[r, best[r]], Y[r, best[r]], newx[r], newy[r], t_rad)
-                rows = r[~ok]
+                outr[r[~ok]] = True
+                rows = np.flatnonzero(outr)
                 if rows.size and lim_rank <= 0:
                     best[rows] = near_i[rows]  # bounded search: fall back to q_near (free)
                 elif rows.size:
@@ -483,20 +498,27 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                     # rounds of _ROUND0, x _ROUNDF, ... per plan until each plan has its first free one
                     nr = len(rows)
                     ar = np.arange(nr)
-                    cr = CB[rows, :nm]  # valid up to each plan's tree size
+                    cr = CB[rows, :nm]  # valid up to each plan's tree size, not masked by the radius
                     cr[np.arange(nm) >= n[rows, None]] = inf32
                     lim = cr[ar, near_i[rows]]
-                    cr[ar, best[rows]] = inf32  # checked above: blocked
+                    cr[ar, best[rows]] = inf32  # checked above: blocked (or outside the radius)
                     fl = np.flatnonzero(cr <= lim[:, None])  # includes q_near
                     cv = cr.ravel()[fl]
                     li, lj = np.divmod(fl, nm)
+                    rl = rows[li]
+                    gl = offs[rl] + lj
+                    bx, by = Xf.take(gl), Yf.take(gl)
+                    ex = np.subtract(bx, newx.take(rl))  # Q_near: d^2 <= r^2, the same operations as the pass
+                    ex *= ex
+                    ey = np.subtract(by, newy.take(rl))
+                    ey *= ey
+                    ex += ey
+                    keep = ex <= r2
+                    li, lj, cv, rl, gl, bx, by = li[keep], lj[keep], cv[keep], rl[keep], gl[keep], bx[keep], by[keep]
                     if not cfg.max_parent_checks:
                         # drop the candidates with a blocked sample at t = 1/4, 1/2 or 3/4 of their edge (sample
                         # points of the full check, so such edges are blocked), all at once; this leaves the
                         # cheapest free candidate unchanged (li stays sorted)
-                        rl = rows[li]
-                        gl = offs[rl] + lj
-                        bx, by = Xf.take(gl), Yf.take(gl)
                         tq = t_rad[len(t_rad) // 4:: len(t_rad) // 4][:3, None].T
                         px = bx[:, None] + (newx.take(rl) - bx)[:, None] * tq
                         py = by[:, None] + (newy.take(rl) - by)[:, None] * tq
@@ -505,7 +527,8 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                         row *= W
                         row += col
                         row += cbase.take(rl)[:, None]
-                        keep = ~blocked.take(row).any(1) | (lj == near_i.take(rl))
+                        g3 = blocked.take(row)
+                        keep = ~(g3[:, 0] | g3[:, 1] | g3[:, 2]) | (lj == near_i.take(rl))
                         li, lj, cv = li[keep], lj[keep], cv[keep]
                     o = np.argsort(cv, kind="stable")  # by cost; equal costs keep index order
                     o = o[np.argsort(li[o].astype(np.int16 if nr < 2**15 else np.int64), kind="stable")]  # then plan
@@ -560,9 +583,10 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                 rb, rj = np.concatenate(rew_b), np.concatenate(rew_j)
                 cn = np.full(B, inf32, np.float32)
                 cn[vr] = c_new
-                de = edge_len(rb, rj) * Wn[rb, rj]
+                de2 = edge_d2(rb, rj)
+                de = np.sqrt(de2) * Wn[rb, rj]
                 nc = de + cn[rb]
-                keep = nc < Ct[rb, rj]
+                keep = (nc < Ct[rb, rj]) & (de2 <= r2)
                 rb, rj, de, nc = rb[keep], rj[keep], de[keep], nc[keep]
                 if rb.size:
                     ok = free(cbase[rb], newx[rb], newy[rb], X[rb, rj], Y[rb, rj], t_rad)
@@ -657,10 +681,13 @@ def _edges_free(blocked: np.ndarray, clear: np.ndarray, W: int, H: int, base: np
     ok = np.ones(len(x0), bool)
     ex, ey = x1 - x0, y1 - y0
     ln = np.sqrt(ex * ex + ey * ey)
-    todo = np.flatnonzero(clear[base + _pix(x0, y0, W, H)] + clear[base + _pix(x1, y1, W, H)] <= ln + _MARGIN)
+    c0 = clear.take(base + _pix(x0, y0, W, H))
+    todo = np.flatnonzero(c0 + clear.take(base + _pix(x1, y1, W, H)) <= ln + _MARGIN)
     if todo.size == 0:
         return ok
-    levels = (tk[::16], tk[::4], tk) if todo.size * len(tk) > 4096 else (tk,)  # small: one pass
+    # the coarse levels leave out the sample at t = 0 (x0 itself, whose clearance enters the gap test below);
+    # the last level checks every sample
+    levels = (tk[16::16], tk[4::4], tk) if todo.size * len(tk) > 4096 else (tk,)  # small: one pass
     for li, sub in enumerate(levels):
         bx, by = x0[todo], y0[todo]
         px = bx[:, None] + (x1[todo] - bx)[:, None] * sub
@@ -670,20 +697,50 @@ def _edges_free(blocked: np.ndarray, clear: np.ndarray, W: int, H: int, base: np
         row *= W
         row += col
         row += base[todo, None]
-        hit = blocked[row].any(1)
+        hit = _rows_any(blocked.take(row))
         ok[todo[hit]] = False
-        todo = todo[~hit]
+        nh = ~hit
+        todo = todo[nh]
         if todo.size == 0 or li == len(levels) - 1:
             break
-        # free between consecutive samples whose clearances sum to more than their spacing: such
+        # free between consecutive samples (x0 first) whose clearances sum to more than their spacing: such
         # edges need no finer samples
-        cl = clear[row[~hit]]
-        gap = ln[todo] * np.float32(sub[1]) + _MARGIN
-        sure = ((cl[:, 1:] + cl[:, :-1]) > gap[:, None]).all(1)
+        cl = clear.take(row[nh])
+        gap = ln[todo] * np.float32(sub[0]) + _MARGIN
+        pair = np.empty(cl.shape, np.float32)
+        np.add(c0.take(todo), cl[:, 0], out=pair[:, 0])
+        np.add(cl[:, 1:], cl[:, :-1], out=pair[:, 1:])
+        sure = _rows_all(pair > gap[:, None])
         todo = todo[~sure]
         if todo.size == 0:
             break
     return ok
+
+
+_ONES8 = np.ones(8, bool).view(np.uint64)[0]
+
+
+def _rows_any(g: np.ndarray) -> np.ndarray:
+    """g.any(1) for a C-contiguous bool [E, w]; rows of 8k bytes are read as k uint64 (any(1) on short rows is
+    slow in NumPy)."""
+    if g.shape[1] % 8:
+        return g.any(1)
+    v = g.view(np.uint64)
+    acc = v[:, 0]
+    for j in range(1, v.shape[1]):
+        acc = acc | v[:, j]
+    return acc != 0
+
+
+def _rows_all(g: np.ndarray) -> np.ndarray:
+    """g.all(1) for a C-contiguous bool [E, w] (see _rows_any)."""
+    if g.shape[1] % 8:
+        return g.all(1)
+    v = g.view(np.uint64)
+    acc = v[:, 0]
+    for j in range(1, v.shape[1]):
+        acc = acc & v[:, j]
+    return acc == _ONES8
 
 
 _BLOCK = 1 << 16  # elements per block of the row-blocked passes over the nodes (temporaries stay in L2)
