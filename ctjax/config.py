@@ -90,6 +90,12 @@ class TrainConfig:
     # ours: "float32" or "bfloat16" mixed precision (bf16 activations and matmuls, f32 master weights, Adam,
     # norm statistics, softmax, output heads and loss)
     compute_dtype: str = "float32"
+    # ours: stop once the validation metric ``val_<early_stop_metric>`` (an evaluation term: trace, trav,
+    # cost, smooth) has not improved by more than the relative ``early_stop_min_delta`` for
+    # ``early_stop_patience`` evaluations in a row (0 = off: train for ``steps``)
+    early_stop_patience: int = 0
+    early_stop_min_delta: float = 0.001
+    early_stop_metric: str = "trace"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -272,6 +278,12 @@ def _check_semantics(cfg: ExperimentConfig, source: str) -> None:
         bad("train.loop", "expected 'auto', 'scan' or 'python'")
     if cfg.train.compute_dtype not in ("float32", "bfloat16"):
         bad("train.compute_dtype", "expected 'float32' or 'bfloat16'")
+    if cfg.train.early_stop_patience < 0:
+        bad("train.early_stop_patience", "must be >= 0 (0 = off)")
+    if cfg.train.early_stop_min_delta < 0:
+        bad("train.early_stop_min_delta", "must be >= 0")
+    if cfg.train.early_stop_metric not in ("trace", "trav", "cost", "smooth"):
+        bad("train.early_stop_metric", "expected one of 'trace', 'trav', 'cost', 'smooth'")
     if cfg.sweep.method not in ("grid", "random"):
         bad("sweep.method", "expected 'grid' or 'random'")
     for key in ("batch_size", "steps", "chunk_steps"):

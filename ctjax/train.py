@@ -229,7 +229,7 @@ class RerunLog:
             return
         self.rec.set_time("step", sequence=int(step))
         for k, v in values.items():
-            if k not in ("step", "time") and math.isfinite(float(v)):
+            if k not in ("step", "time") and isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(float(v)):
                 self.rec.log(f"{prefix}/{k}", self._rr.Scalars(float(v)))
 
     def close(self) -> None:
@@ -243,6 +243,26 @@ def _record_step(line: str) -> float:
         return json.loads(line)["step"]
     except (ValueError, KeyError, TypeError):
         return math.inf
+
+
+class EarlyStopping:
+    """Patience on a validation metric (lower is better), rebuilt from ``metrics.jsonl`` on resume."""
+
+    def __init__(self, patience: int, min_delta: float, key: str):
+        self.patience, self.min_delta, self.key = patience, min_delta, key
+        self.best, self.best_step, self.bad = math.inf, None, 0
+
+    def update(self, step: int, value: float) -> bool:
+        """Record an evaluation; True once ``patience`` evaluations in a row did not improve."""
+        if value < self.best * (1.0 - self.min_delta) or self.best_step is None:
+            self.best, self.best_step, self.bad = value, step, 0
+        else:
+            self.bad += 1
+        return self.patience > 0 and self.bad >= self.patience
+
+    @property
+    def stopped(self) -> bool:
+        return self.patience > 0 and self.bad >= self.patience
 
 
 def checkpoint_metadata(cfg: ExperimentConfig, **extra) -> dict:
@@ -262,6 +282,11 @@ def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data
     A checkpoint holds the whole ``TrainState`` (params, Adam state, base RNG key, step) and, in its JSON,
     the resolved config. A NaN or Inf in any loss term raises ``NonFiniteLoss`` naming the step and the
     term; the last good checkpoint stays in place (nothing is written after the bad chunk).
+
+    With ``train.early_stop_patience > 0`` (and ``val_data``) the run ends, with a checkpoint, once
+    ``val_<train.early_stop_metric>`` has not improved by the relative ``train.early_stop_min_delta`` for
+    that many evaluations in a row; ``metrics.jsonl`` gets an ``early_stop`` record naming the best step. A
+    resumed run rebuilds that state from ``metrics.jsonl``, so a converged run stays converged.
 
     ``mesh`` (a ``jax.sharding.Mesh`` with a ``"data"`` axis, see ``ctjax.distributed``) trains data
     parallel: state replicated, each batch sharded along its batch axis, the dataset replicated or, with
@@ -322,13 +347,22 @@ def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data
         for line in metrics_path.read_text().splitlines():
             rec = json.loads(line)
             rlog.log(rec["step"], rec, "val" if any(k.startswith("val_") for k in rec) else "train")
+    stopper = EarlyStopping(cfg.train.early_stop_patience, cfg.train.early_stop_min_delta,
+                            f"val_{cfg.train.early_stop_metric}")
+    if metrics_path.exists():
+        for line in metrics_path.read_text().splitlines():
+            rec = json.loads(line)
+            if stopper.key in rec:
+                stopper.update(rec["step"], rec[stopper.key])
+    if evaluate is None:
+        stopper.patience = 0
     last_good = step
     bar = tqdm(total=total, initial=step, desc=f"train {cfg.name}", unit="step", disable=not (progress and main),
                dynamic_ncols=True)
     t0 = time.perf_counter()
     mf = open(metrics_path, "a") if main else None
     try:
-        while step < total:
+        while step < total and not stopper.stopped:
             n = min(chunk_steps, total - step)
             next_ckpt = (step // cfg.train.ckpt_every + 1) * cfg.train.ckpt_every
             n = min(n, next_ckpt - step)
@@ -351,9 +385,12 @@ def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data
                 if main:
                     mf.write(json.dumps({"step": step, **{f"val_{k}": v for k, v in ev.items()}}) + "\n")
                 rlog.log(step, ev, "val")
+                if stopper.update(step, ev[cfg.train.early_stop_metric]) and main:
+                    mf.write(json.dumps({"step": step, "early_stop": True, "metric": stopper.key,
+                                         "best": stopper.best, "best_step": stopper.best_step}) + "\n")
             if main:
                 mf.flush()
-            if step % cfg.train.ckpt_every == 0 or step == total:
+            if step % cfg.train.ckpt_every == 0 or step == total or stopper.stopped:
                 if main:
                     checkpoint.save(ckpt_dir, step, state, metadata=checkpoint_metadata(cfg),
                                     keep=cfg.train.keep_checkpoints)
