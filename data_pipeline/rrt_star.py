@@ -349,7 +349,9 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
     wa = np.empty(max(_BLOCK, M), np.float32)
     wb = np.empty(max(_BLOCK, M), np.float32)
     wm = np.empty(max(_BLOCK, M), bool)
-    CB = np.empty((B, M), np.float32)  # this iteration's cand = Cost(q) + d w(q_new), for the lazy choose-parent
+    # this iteration's cand = Cost(q) + d w(q_new), for the lazy choose-parent; slots beyond a plan's tree hold
+    # +inf or the cand of a parked node (>= ~1e6), both above any candidate bound
+    CB = np.full((B, M), np.inf, np.float32)
     outr = np.zeros(B, bool)  # the pass's unconstrained choose-parent argmin lies outside the radius
     near_i = np.zeros(B, np.int64)
     near_d2 = np.zeros(B, np.float32)
@@ -499,7 +501,6 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                     nr = len(rows)
                     ar = np.arange(nr)
                     cr = CB[rows, :nm]  # valid up to each plan's tree size, not masked by the radius
-                    cr[np.arange(nm) >= n[rows, None]] = inf32
                     lim = cr[ar, near_i[rows]]
                     cr[ar, best[rows]] = inf32  # checked above: blocked (or outside the radius)
                     fl = np.flatnonzero(cr <= lim[:, None])  # includes q_near
@@ -530,8 +531,9 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                         g3 = blocked.take(row)
                         keep = ~(g3[:, 0] | g3[:, 1] | g3[:, 2]) | (lj == near_i.take(rl))
                         li, lj, cv = li[keep], lj[keep], cv[keep]
-                    o = np.argsort(cv, kind="stable")  # by cost; equal costs keep index order
-                    o = o[np.argsort(li[o].astype(np.int16 if nr < 2**15 else np.int64), kind="stable")]  # then plan
+                    # by plan, then cost, then index: one stable sort of (plan << 32 | float32 bits of cost), costs
+                    # being finite and >= +0 (their bit patterns order as the values)
+                    o = np.argsort((li << 32) | cv.view(np.int32).astype(np.int64), kind="stable")
                     li, lj = li[o], lj[o]
                     rank = np.arange(len(li)) - np.searchsorted(li, ar)[li]
                     res = near_i[rows].copy()
@@ -583,13 +585,19 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                 rb, rj = np.concatenate(rew_b), np.concatenate(rew_j)
                 cn = np.full(B, inf32, np.float32)
                 cn[vr] = c_new
-                de2 = edge_d2(rb, rj)
-                de = np.sqrt(de2) * Wn[rb, rj]
-                nc = de + cn[rb]
-                keep = (nc < Ct[rb, rj]) & (de2 <= r2)
-                rb, rj, de, nc = rb[keep], rj[keep], de[keep], nc[keep]
+                g = offs.take(rb) + rj
+                qx_, qy_ = Xf.take(g), Yf.take(g)
+                de2 = np.subtract(qx_, newx.take(rb))  # the same operations as the pass
+                de2 *= de2
+                ey = np.subtract(qy_, newy.take(rb))
+                ey *= ey
+                de2 += ey
+                de = np.sqrt(de2) * Wf.take(g)
+                nc = de + cn.take(rb)
+                keep = np.flatnonzero((nc < Ctf.take(g)) & (de2 <= r2))
+                rb, rj, de, nc, qx_, qy_ = rb[keep], rj[keep], de[keep], nc[keep], qx_[keep], qy_[keep]
                 if rb.size:
-                    ok = free(cbase[rb], newx[rb], newy[rb], X[rb, rj], Y[rb, rj], t_rad)
+                    ok = np.flatnonzero(free(cbase.take(rb), newx.take(rb), newy.take(rb), qx_, qy_, t_rad))
                     rb, rj, de, nc = rb[ok], rj[ok], de[ok], nc[ok]
             else:
                 rb = rj = np.zeros(0, np.int64)
