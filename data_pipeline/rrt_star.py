@@ -353,6 +353,9 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
     # +inf or the cand of a parked node (>= ~1e6), both above any candidate bound
     CB = np.full((B, M), np.inf, np.float32)
     outr = np.zeros(B, bool)  # the pass's unconstrained choose-parent argmin lies outside the radius
+    # radius mask in the pass only where the radius leaves out much of the map (else the unmasked argmin
+    # nearly always lies inside it, and the mask costs more than the few plans it sends to the lazy search)
+    masked = W * W + H * H > (2.0 * cfg.radius) ** 2 if _MASK_PASS is None else _MASK_PASS
     near_i = np.zeros(B, np.int64)
     near_d2 = np.zeros(B, np.float32)
     best = np.zeros(B, np.int64)
@@ -415,6 +418,7 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
             # each up to its own largest tree (the slots beyond are parked far away), keep temporaries in cache.
             w_q = np.float32(1.0) + wscale * cflat[cbase + _pix(qx, qy, W, H)]  # w(q_rand)
             rew_b, rew_j = [], []
+            outr[:] = False
             for a in range(0, B, rb_):
                 e = min(B, a + rb_)
                 k = e - a
@@ -429,16 +433,20 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                 rch = np.sqrt(nd) <= step  # = reach below
                 if not rch.any():
                     continue
-                # choose-parent argmin over all nodes, without the radius: where it lies inside the radius it is
-                # also the argmin over Q_near (same minimum, same first index); plans where it lies outside
-                # (`outr`) get the lazy choose-parent search below, which applies the radius
+                # small maps (the radius covers most of the tree): choose-parent argmin over all nodes, without
+                # the radius; where it lies inside the radius it is also the argmin over Q_near (same minimum, same
+                # first index); plans where it lies outside (`outr`) get the lazy choose-parent search below,
+                # which applies the radius. Large maps: d = +inf outside the radius (d / 1 inside, d / 0 outside)
                 dn = np.sqrt(d2, out=wb[: k * nb].reshape(k, nb))
+                if masked:
+                    np.divide(dn, np.less_equal(d2, r2, out=wm[: k * nb].reshape(k, nb)), out=dn)
                 cb = C[a:e, :nb]
                 cand = np.multiply(dn, w_q[a:e, None], out=CB[a:e, :nb])
                 cand += cb
                 bi = cand.argmin(1)
                 best[a:e] = bi
-                outr[a:e] = d2[ar, bi] > r2
+                if not masked:
+                    outr[a:e] = d2[ar, bi] > r2
                 cm = cand[ar, bi]
                 cm[~(rch & active[a:e])] = inf32
                 # rewire superset: the exact test fl(fl(d w(q)) + Cost(q_new)) < Cost(q) (1 - 1e-6) implies
@@ -751,6 +759,7 @@ def _rows_all(g: np.ndarray) -> np.ndarray:
     return acc == _ONES8
 
 
+_MASK_PASS = None  # None: radius mask in the node pass on large maps only; True / False force it (same plans)
 _BLOCK = 1 << 16  # elements per block of the row-blocked passes over the nodes (temporaries stay in L2)
 
 

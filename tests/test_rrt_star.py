@@ -306,3 +306,20 @@ def test_blocking_and_rounds_do_not_change_results(monkeypatch):
     for a, b in zip(ref, got):
         np.testing.assert_array_equal(a.path, b.path)
         assert a.cost == b.cost
+
+
+@pytest.mark.parametrize("mask", [True, False])
+def test_radius_mask_mode_does_not_change_results(monkeypatch, mask):
+    """The node pass with the radius mask (large maps) and without it (small maps: argmin outside the radius
+    goes to the lazy search, rewire candidates outside it are dropped by the exact test) give the same plans."""
+    maps = np.stack([_wall_map(), np.zeros((48, 48), np.float32)])
+    starts = np.array([[8.5, 46.5], [24.0, 47.5]])
+    goals = np.array([[10.5, 3.5], [3.0, 8.0]])
+    cfg = dataclasses.replace(CFG, iterations=400, radius=20.0, step=8.0)  # radius well below the map size
+    ref = rs.plan_batch(maps, starts, goals, seeds=[3, 4], config=cfg)
+    monkeypatch.setattr(rs, "_MASK_PASS", mask)
+    got = rs.plan_batch(maps, starts, goals, seeds=[3, 4], config=cfg)
+    for a, b in zip(ref, got):
+        np.testing.assert_array_equal(a.path, b.path)
+        assert a.cost == b.cost
+    assert all(r.ok for r in ref)
