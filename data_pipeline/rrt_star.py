@@ -33,7 +33,10 @@ little there; instead the per-iteration passes over the nodes are made cheap:
   the tree covers the map): the distances of the Nearest query are reused for Q_near, the unconstrained
   choose-parent argmin and a superset of the rewire candidates (Cost(q_new) >= the unconstrained minimum,
   and float32 rounding is monotone); plans whose q_new falls short of q_rand get the same pass on their
-  rows. The pass runs over blocks of plans (~64k nodes, temporaries in preallocated buffers stay in cache),
+  rows. On small maps (map diagonal <= 2 r) the pass has no radius mask at all: the argmin over all nodes
+  is the argmin over Q_near wherever it lies inside the radius (same minimum, same first index), the few
+  other plans go to the lazy choose-parent search, which applies the radius, and rewire candidates
+  outside the radius fall to the exact test. The pass runs over blocks of plans (~64k nodes, temporaries in preallocated buffers stay in cache),
   each block up to its own largest tree; plans are ordered by traversable fraction so that trees of
   similar size share blocks (results do not depend on the order).
 - collision checks: an edge shorter than the sum of its end points' clearances (a lower bound on the
