@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 CLASSES = (
-    ("convolution", re.compile(r"conv|cudnn", re.I)),
+    ("convolution", re.compile(r"conv|cudnn|xmma|fprop|dgrad|wgrad|implicit_gemm", re.I)),
     ("matmul", re.compile(r"dot|gemm|cublas|matmul", re.I)),
     ("scatter/gather", re.compile(r"scatter|gather|dynamic-slice|dynamic_slice|dynamic-update", re.I)),
     ("reduce", re.compile(r"reduce", re.I)),
@@ -53,7 +53,9 @@ def summarise(xplane: str, steps: int, top: int) -> dict:
             continue
         lines = {line.name: line for line in plane.lines}
         # GPU planes have an "XLA Ops" line (HLO op names); CPU planes hold thunks in executor lines.
-        wanted = [n for n in lines if n == "XLA Ops"] or [n for n in lines if "XLA" in n and "Modules" not in n]
+        # (jax 0.11 on CUDA has only the kernel lines "Stream #N(...)"; their events are kernel names).
+        wanted = ([n for n in lines if n == "XLA Ops"] or [n for n in lines if n.startswith("Stream")]
+                  or [n for n in lines if "XLA" in n and "Modules" not in n])
         if not wanted:
             continue
         by_op = collections.Counter()
