@@ -27,7 +27,9 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 CLASSES = (
-    ("convolution", re.compile(r"conv|cudnn|xmma|fprop|dgrad|wgrad|implicit_gemm", re.I)),
+    # ("conv" alone would also match XLA's "convert" fusions)
+    ("convolution", re.compile(r"convolution|conv2d|cudnn|xmma|fprop|dgrad|wgrad|implicit_gemm|winograd|fft2d",
+                               re.I)),
     ("matmul", re.compile(r"dot|gemm|cublas|matmul", re.I)),
     ("scatter/gather", re.compile(r"scatter|gather|dynamic-slice|dynamic_slice|dynamic-update", re.I)),
     ("reduce", re.compile(r"reduce", re.I)),
@@ -76,6 +78,7 @@ def summarise(xplane: str, steps: int, top: int) -> dict:
             "classes_ms_per_step": {k: v / 1e6 / steps for k, v in by_cls.most_common()},
             "top_ops": [{"op": k, "ms_per_step": v / 1e6 / steps, "calls_per_step": count[k] / steps,
                          "class": classify(k)} for k, v in by_op.most_common(top)],
+            "all_ops_ms_per_step": {k: v / 1e6 / steps for k, v in by_op.most_common()},
         }
     return out
 
