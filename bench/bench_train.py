@@ -55,6 +55,18 @@ def flops_of(compiled) -> float:
     return float(ca.get("flops", float("nan"))) if ca else float("nan")
 
 
+def model_flops(fn, *args) -> float:
+    """XLA's FLOP count of ``jit(fn)(*args)`` from the HLO lowered for the CPU (any host has that backend;
+    the CUDA lowering's cost analysis carries no FLOP count, and the compiled CUDA module leaves out the
+    convolutions that become cuDNN calls)."""
+    import jax
+
+    f = flops_of(jax.jit(fn).lower(*args))
+    if f != f:  # NaN
+        f = flops_of(jax.jit(fn).trace(*args).lower(lowering_platforms=("cpu",)))
+    return f
+
+
 # ------------------------------------------------------------------------------------------------- jax
 def bench_jax(cfg, data_np, steps: int, warmup: int, precision: str, loop: str = "scan") -> dict:
     import jax
@@ -71,12 +83,9 @@ def bench_jax(cfg, data_np, steps: int, warmup: int, precision: str, loop: str =
     state = train.init_state(cfg, jax.random.key(0))
     hp = train.hparams_from_config(cfg)
     step_fn, chunk_fn = train.make_train(cfg)
-    # FLOPs from the lowered (pre-compilation) HLO: backend-independent and seconds to get; the compiled
-    # GPU module's cost analysis leaves out the convolutions that become cuDNN custom calls.
-    flops_step = flops_of(jax.jit(step_fn).lower(state, hp, data))
-    fwd = jax.jit(lambda p, *b: train.loss_fn(cfg, p, hp, *b)[0])
+    flops_step = model_flops(step_fn, state, hp, data)
     batch = train.gather_batch(cfg, data, state.key, 0)
-    flops_fwd = flops_of(fwd.lower(state.params, *batch))
+    flops_fwd = model_flops(lambda p, *b: train.loss_fn(cfg, p, hp, *b)[0], state.params, *batch)
     if loop == "scan":
         chunk = jax.jit(chunk_fn, static_argnums=3, donate_argnums=0)
     else:  # one jitted step per call (what train.fit does on the CPU: XLA:CPU convs are slow inside scan)
@@ -199,7 +208,7 @@ def main(argv=None) -> int:
         d = train.TrainData(*(jax.device_put(x) for x in data_np))
         st = train.init_state(cfg, jax.random.key(0))
         step_fn, _ = train.make_train(cfg)
-        f = flops_of(jax.jit(step_fn).lower(st, train.hparams_from_config(cfg), d))
+        f = model_flops(step_fn, st, train.hparams_from_config(cfg), d)
         b = cfg.train.batch_size
         print(json.dumps({"device": kind, "size": args.size, "batch": b, "flops_per_step": f,
                           "flops_per_sample_train": f / b,
