@@ -5,6 +5,7 @@
     3. viz        PNG contact sheets and a rerun recording of the data                    -> OUT/data_viz
     4. stage 1    VL-Tracer (MiniLM-L6 + LoRA) on embodiment-agnostic traces              -> OUT/runs/stage1
     5. stage 2    CE-Adapter on frozen VL-Tracer traces with CE-RRT* labels               -> OUT/runs/crosstracer
+                  and, for the "w/ goal pose" row, on VL-Tracer traces given the goal pixel  -> OUT/runs/crosstracer_goal_pose
     6. eval       NaviTrace-style table (straight line, w/o CE-Adapter, CrossTracer, w/ goal pose, planner),
                   bar charts, four-embodiment figures, closed-loop SR/SPL/STT, rerun recording -> OUT/eval
 
@@ -117,6 +118,16 @@ def run(args) -> int:
                                      progress=progress)
     timings["stage2"] = time.perf_counter() - t
 
+    # 5b. stage 2 for the "w/ goal pose" row: CE-Adapter trained on the traces VL-Tracer proposes when it is
+    # given the goal pixel too (tracer.use_goal_pose, as experiments/ablations/goal_pose.toml). The adapter
+    # trained on language-only proposals would see goal-conditioned ones only at test time.
+    _banner(5, "stage 2 (w/ goal pose): CE-Adapter on VL-Tracer traces given the instruction and the goal pixel")
+    t = time.perf_counter()
+    goal_dir = out / "runs" / "crosstracer_goal_pose"
+    s2g = train_cli.train_from_config(replace(cfg, **{"tracer.use_goal_pose": True}), data_dir, goal_dir, stage=2,
+                                      stage1_dir=out / "runs" / "stage1", progress=progress)
+    timings["stage2_goal_pose"] = time.perf_counter() - t
+
     # 6. eval
     _banner(6, "evaluation on the held-out test split")
     t = time.perf_counter()
@@ -124,15 +135,18 @@ def run(args) -> int:
 
     p = argparse.ArgumentParser()
     eval_cli.add_arguments(p)
-    eval_args = p.parse_args([str(run_dir), "--data", str(data_dir), "--out", str(out / "eval"), "--closed-loop",
+    eval_args = p.parse_args([str(run_dir), "--goal-pose-run", str(goal_dir), "--data", str(data_dir),
+                              "--out", str(out / "eval"), "--closed-loop",
                               "--closed-loop-samples", str(scale["closed_loop"]), "--trials", str(scale["trials"]),
                               "--rerun", "8", "--score-resolution", "1024"] + (["--no-progress"] if not progress else []))
     rc = eval_cli.run(eval_args)
     timings["eval"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
-    summary = {"scale": args.scale, "scenes": num, "stage1": s1, "stage2": s2, "seconds": timings,
+    summary = {"scale": args.scale, "scenes": num, "stage1": s1, "stage2": s2, "stage2_goal_pose": s2g,
+               "seconds": timings,
                "outputs": {"data": str(data_dir), "data_viz": str(viz_dir), "stage1": str(out / "runs" / "stage1"),
-                           "crosstracer": str(run_dir), "eval": str(out / "eval")}}
+                           "crosstracer": str(run_dir), "crosstracer_goal_pose": str(goal_dir),
+                           "eval": str(out / "eval")}}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     print(f"\ndemo finished in {timings['total']:.0f} s: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()
                                                                    if k != "total"))

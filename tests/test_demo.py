@@ -27,7 +27,7 @@ def test_demo_writes_every_artefact(demo_out):
                 "data_viz/rgb.png", "data_viz/labels.png", "data_viz/depth.png", "data_viz/dataset.rrd",
                 "runs/stage1/final_metrics.json", "runs/crosstracer/model/model.json",
                 "runs/crosstracer/model/adapter.safetensors", "runs/crosstracer/model/tracer.safetensors",
-                "runs/crosstracer/metrics.jsonl"):
+                "runs/crosstracer/metrics.jsonl", "runs/crosstracer_goal_pose/model/adapter.safetensors"):
         p = out / rel
         assert p.is_file() and p.stat().st_size > 0, rel
     for png in out.glob("**/*.png"):
@@ -62,3 +62,28 @@ def test_demo_model_reloads_and_predicts(demo_out):
     res = predict(model, [img], ["go to the red car"], embodiments=["human", "bicycle"])
     t = np.asarray(res["trace"])
     assert t.shape == (1, 2, 8, 2) and np.all(np.isfinite(t))
+
+
+def test_goal_pose_row_has_its_own_adapter_trained_on_goal_conditioned_proposals(demo_out):
+    """The "w/ goal pose" row's CE-Adapter saw goal-conditioned VL-Tracer traces in training (as the
+    goal_pose ablation), not only the language-only ones of the main run."""
+    from ctjax.config import load_config
+
+    out, _ = demo_out
+    main, goal = out / "runs" / "crosstracer", out / "runs" / "crosstracer_goal_pose"
+    assert load_config(goal / "config.toml").tracer.use_goal_pose
+    assert not load_config(main / "config.toml").tracer.use_goal_pose
+    t_main, t_goal = np.load(main / "t_init.npz"), np.load(goal / "t_init.npz")
+    key = sorted(t_main.files)[0]
+    assert t_main[key].shape == t_goal[key].shape
+    assert not np.allclose(t_main[key], t_goal[key])  # different proposals: with vs without the goal pixel
+
+
+def test_eval_goal_pose_run_must_be_a_run(tmp_path, demo_out, capsys):
+    from ctjax.cli import main
+
+    out, _ = demo_out
+    rc = main(["eval", str(out / "runs" / "crosstracer"), "--goal-pose-run", str(tmp_path / "missing"),
+               "--data", str(out / "data"), "--out", str(tmp_path / "ev"), "--no-progress"])
+    assert rc == 2 and "--goal-pose-run" in capsys.readouterr().err
+    assert not (tmp_path / "ev" / "table.md").exists()

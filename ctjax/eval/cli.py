@@ -528,6 +528,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--max-samples", type=int, default=None, help="evaluate at most this many samples")
     p.add_argument("--baselines-only", action="store_true", help="only the straight line and planner reference")
+    p.add_argument("--goal-pose-run", default=None, metavar="RUN2",
+                   help="take the 'CrossTracer w/ goal pose' row from this run (stage 2 trained on goal-conditioned "
+                        "T_init, tracer.use_goal_pose = true) instead of RUN's adapter given the goal")
     p.add_argument("--no-grid-gt", action="store_true", help="score against the labeler's traces only")
     p.add_argument("--score-resolution", type=int, default=None, metavar="S",
                    help="score in an S x S frame (default: the render resolution; 1024 ~ NaviTrace's image scale)")
@@ -615,6 +618,14 @@ def run(args: argparse.Namespace) -> int:
             methods.update(load_model_methods(args.run))
         except (ImportError, FileNotFoundError, ValueError) as e:
             return _err(str(e))
+        if args.goal_pose_run:
+            try:
+                goal_methods = load_model_methods(args.goal_pose_run)
+            except (ImportError, FileNotFoundError, ValueError) as e:
+                return _err(f"--goal-pose-run: {e}")
+            if CROSSTRACER_GOAL not in goal_methods:
+                return _err(f"--goal-pose-run {args.goal_pose_run}: its model gives no '{CROSSTRACER_GOAL}' row")
+            methods[CROSSTRACER_GOAL] = goal_methods[CROSSTRACER_GOAL]
     methods[PLANNER] = planner_reference
     try:
         split = open_split(args.data, args.split)
