@@ -336,7 +336,13 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
     if B * hw >= 2**31:
         raise ValueError(f"cost_maps: batch too large ({B} x {H} x {W} pixels); split it below 2**31 pixels")
     blocked = cflat >= np.float32(cfg.c_obs)  # the planner's obstacle set, flat over the batch
-    clear = _clearance(blocked.reshape(B, H, W)).reshape(-1)  # lower bound: distance to the nearest blocked pixel
+    clear = _clearance(blocked.reshape(B, H, W))  # lower bound: distance to the nearest blocked pixel
+    # padded copies for the edge checks (index floor(y) (W + 1) + floor(x) needs no clamping)
+    blockedp, clearp = _pad(blocked.reshape(B, H, W)).reshape(-1), _pad(clear).reshape(-1)
+    del clear
+    if B * (H + 1) * (W + 1) >= 2**31:
+        raise ValueError(f"cost_maps: batch too large ({B} x {H} x {W} pixels); split it below 2**31 pixels")
+    pbase = (rows_all * (H + 1) * (W + 1)).astype(np.int32)
     k_step = 16 * int(np.ceil(cfg.step / cfg.check_resolution / 16)) + 1  # spacing <= check_resolution
     k_rad = 16 * int(np.ceil(cfg.radius / cfg.check_resolution / 16)) + 1
     t_step = np.linspace(0.0, 1.0, k_step, dtype=np.float32)
@@ -364,8 +370,8 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
     best = np.zeros(B, np.int64)
     cmin = np.zeros(B, np.float32)
 
-    def free(base, x0, y0, x1, y1, tk):
-        return _edges_free(blocked, clear, W, H, base, x0, y0, x1, y1, tk)
+    def free(base, x0, y0, x1, y1, tk, cert="first"):
+        return _edges_free(blockedp, clearp, W, H, base, x0, y0, x1, y1, tk, cert)
 
     def sq_dist(xs, ys, px, py, out, tmp):
         """out = (xs - px)^2 + (ys - py)^2 in float32, the same operations everywhere (bitwise equal)."""
@@ -472,7 +478,7 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
             newy = np.where(reach, qy, ny + (qy - ny) * sc).astype(np.float32)
             # CollisionFree(q_near, q_new)
             valid = active & (dist > 1e-6)
-            valid &= free(cbase, nx, ny, newx, newy, t_step)
+            valid &= free(pbase, nx, ny, newx, newy, t_step)
             if not valid.any():
                 if early:
                     active, since, best_j = _early_stop(cfg, t, active, since, best_j, goal_idx, Cf, offs, stopped_at)
@@ -501,7 +507,7 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
             pending = valid & (best != near_i) & ~outr
             if pending.any() or outr.any():
                 r = np.flatnonzero(pending)
-                ok = free(cbase[r], X[r, best[r]], Y[r, best[r]], newx[r], newy[r], t_rad)
+                ok = free(pbase[r], X[r, best[r]], Y[r, best[r]], newx[r], newy[r], t_rad)
                 outr[r[~ok]] = True
                 rows = np.flatnonzero(outr)
                 if rows.size and lim_rank <= 0:
@@ -528,20 +534,20 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                     keep = ex <= r2
                     li, lj, cv, rl, gl, bx, by = li[keep], lj[keep], cv[keep], rl[keep], gl[keep], bx[keep], by[keep]
                     if not cfg.max_parent_checks:
-                        # drop the candidates with a blocked sample at t = 1/4, 1/2 or 3/4 of their edge (sample
+                        # drop the candidates with a blocked sample at t = 1/8, 2/8, .., 1 of their edge (sample
                         # points of the full check, so such edges are blocked), all at once; this leaves the
                         # cheapest free candidate unchanged (li stays sorted)
-                        tq = t_rad[len(t_rad) // 4:: len(t_rad) // 4][:3, None].T
-                        px = bx[:, None] + (newx.take(rl) - bx)[:, None] * tq
-                        py = by[:, None] + (newy.take(rl) - by)[:, None] * tq
-                        col = np.minimum(px.astype(np.int32), W - 1)
-                        row = np.minimum(py.astype(np.int32), H - 1)
-                        row *= W
-                        row += col
-                        row += cbase.take(rl)[:, None]
-                        g3 = blocked.take(row)
-                        keep = ~(g3[:, 0] | g3[:, 1] | g3[:, 2]) | (lj == near_i.take(rl))
+                        tq = t_rad[16::16]
+                        nx_, ny_ = newx.take(rl), newy.take(rl)
+                        px = bx[:, None] + (nx_ - bx)[:, None] * tq
+                        py = by[:, None] + (ny_ - by)[:, None] * tq
+                        row = py.astype(np.int32)
+                        row *= W + 1
+                        row += px.astype(np.int32)
+                        row += pbase.take(rl)[:, None]
+                        keep = ~_rows_any(blockedp.take(row)) | (lj == near_i.take(rl))
                         li, lj, cv = li[keep], lj[keep], cv[keep]
+                        rl, bx, by, nx_, ny_ = rl[keep], bx[keep], by[keep], nx_[keep], ny_[keep]
                     # by plan, then cost, then index: one stable sort of (plan << 32 | float32 bits of cost), costs
                     # being finite and >= +0 (their bit patterns order as the values)
                     o = np.argsort((li << 32) | cv.view(np.int32).astype(np.int64), kind="stable")
@@ -549,6 +555,20 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                     rank = np.arange(len(li)) - np.searchsorted(li, ar)[li]
                     res = near_i[rows].copy()
                     done = np.zeros(nr, bool)
+                    if not cfg.max_parent_checks:
+                        # known free: q_near and the edges the clearance certificate proves free. The answer is the
+                        # first known-free one of each plan or a cheaper one: only those cheaper need the full check
+                        rl, bx, by, nx_, ny_ = rl[o], bx[o], by[o], nx_[o], ny_[o]
+                        ex, ey = nx_ - bx, ny_ - by
+                        kf = np.ones(len(li), bool)
+                        kf[_cert(clearp, W + 1, pbase.take(rl), bx, by, nx_, ny_, np.sqrt(ex * ex + ey * ey))] = False
+                        kf |= lj == near_i.take(rl)
+                        pos = np.flatnonzero(kf)
+                        first = _first_of_runs(li[pos])
+                        fk = pos[first]  # one per plan (q_near is always there), in plan order
+                        res = lj[fk]
+                        keep = rank < rank[fk][li]
+                        li, lj, rank = li[keep], lj[keep], rank[keep]
                     lo, kk = 0, _ROUND0
                     while lo < lim_rank:
                         hi = min(lo + kk, lim_rank)
@@ -558,15 +578,18 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                             break
                         pi, pj = li[s], lj[s]
                         rr = rows[pi]
-                        okk = pj == near_i[rr]
-                        chk = np.flatnonzero(~okk)
-                        if chk.size:
-                            rc = rr[chk]
-                            okk[chk] = free(cbase[rc], X[rc, pj[chk]], Y[rc, pj[chk]], newx[rc], newy[rc], t_rad)
+                        if cfg.max_parent_checks:
+                            okk = pj == near_i[rr]
+                            chk = np.flatnonzero(~okk)
+                            if chk.size:
+                                rc = rr[chk]
+                                okk[chk] = free(pbase[rc], X[rc, pj[chk]], Y[rc, pj[chk]], newx[rc], newy[rc], t_rad)
+                        else:  # none known free (none proven free by the certificate)
+                            okk = free(pbase[rr], X[rr, pj], Y[rr, pj], newx[rr], newy[rr], t_rad, "none")
                         fs = s[okk]  # sorted by plan, then cost
                         if fs.size:
                             fr = li[fs]
-                            first = np.flatnonzero(np.r_[True, fr[1:] != fr[:-1]])
+                            first = _first_of_runs(fr)
                             res[fr[first]] = lj[fs[first]]
                             done[fr[first]] = True
                         lo, kk = hi, kk * _ROUNDF
@@ -608,7 +631,7 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                 keep = np.flatnonzero((nc < Ctf.take(g)) & (de2 <= r2))
                 rb, rj, de, nc, qx_, qy_ = rb[keep], rj[keep], de[keep], nc[keep], qx_[keep], qy_[keep]
                 if rb.size:
-                    ok = np.flatnonzero(free(cbase.take(rb), newx.take(rb), newy.take(rb), qx_, qy_, t_rad))
+                    ok = np.flatnonzero(free(pbase.take(rb), newx.take(rb), newy.take(rb), qx_, qy_, t_rad, "after"))
                     rb, rj, de, nc = rb[ok], rj[ok], de[ok], nc[ok]
             else:
                 rb = rj = np.zeros(0, np.int64)
@@ -690,36 +713,54 @@ def _early_stop(cfg, t, active, since, best_j, goal_idx, Cf, offs, stopped_at):
 _ROUND0, _ROUNDF = 16, 8  # lazy choose-parent: candidates per plan in the first round, growth factor
 _MARGIN = np.float32(1e-3)  # px, slack of the clearance certificate (float32 rounding of sample points)
 def _edges_free(blocked: np.ndarray, clear: np.ndarray, W: int, H: int, base: np.ndarray, x0: np.ndarray,
-                y0: np.ndarray, x1: np.ndarray, y1: np.ndarray, tk: np.ndarray) -> np.ndarray:
-    """True where every point sampled along (x0,y0)->(x1,y1) has C < C_obs; one edge per row (plan
-    offsets ``base`` into the flat ``blocked`` / ``clear`` arrays of the batch's [H, W] maps).
+                y0: np.ndarray, x1: np.ndarray, y1: np.ndarray, tk: np.ndarray, cert: str = "first") -> np.ndarray:
+    """True where every point sampled along (x0,y0)->(x1,y1) has C < C_obs; one edge per row. ``blocked`` /
+    ``clear`` are the batch's padded maps (``_pad``: [H + 1, W + 1] per plan, flat), ``base`` the plans'
+    offsets into them (multiples of (H + 1) (W + 1)).
     Edges shorter than the clearance of their end points (every point of the segment is then farther
     than that from any blocked pixel) are free without sampling; the others are sampled at parameters
-    tk (16 m + 1 of them), coarse subsets tk[::16] and tk[::4] first, which rejects most blocked edges
-    early and gives the same answer as checking every point."""
-    ok = np.ones(len(x0), bool)
-    ex, ey = x1 - x0, y1 - y0
-    ln = np.sqrt(ex * ex + ey * ey)
-    c0 = clear.take(base + _pix(x0, y0, W, H))
-    todo = np.flatnonzero(c0 + clear.take(base + _pix(x1, y1, W, H)) <= ln + _MARGIN)
-    if todo.size == 0:
+    tk (16 m + 1 of them), coarse subsets tk[16::16] and tk[4::4] first, which rejects most blocked edges
+    early and gives the same answer as checking every point. ``cert``: the clearance certificate "first",
+    "after" the first coarse level (edge sets that are mostly blocked, e.g. rewire candidates) or "none" (edges
+    known to fail it)."""
+    Wp = W + 1
+    n = len(x0)
+    ok = np.ones(n, bool)
+    S = np.empty((4, n), np.float32)  # x0, y0, x1 - x0, y1 - y0 (one gather per level)
+    S[0], S[1] = x0, y0
+    np.subtract(x1, x0, out=S[2])
+    np.subtract(y1, y0, out=S[3])
+    sq = np.square(S[2:])
+    ln = np.sqrt(np.add(sq[0], sq[1], out=sq[0]))
+    todo = _cert(clear, Wp, base, x0, y0, x1, y1, ln) if cert == "first" else None
+    if todo is not None and todo.size == 0:
         return ok
+    m = n if todo is None else todo.size
     # the coarse levels leave out the sample at t = 0 (x0 itself, whose clearance enters the gap test below);
     # the last level checks every sample
-    levels = (tk[16::16], tk[4::4], tk) if todo.size * len(tk) > 4096 else (tk,)  # small: one pass
+    levels = (tk[16::16], tk[4::4], tk) if m * len(tk) > _ONE_PASS else (tk,)  # small: one pass
     for li, sub in enumerate(levels):
-        bx, by = x0[todo], y0[todo]
-        px = bx[:, None] + (x1[todo] - bx)[:, None] * sub
-        py = by[:, None] + (y1[todo] - by)[:, None] * sub
-        col = np.minimum(px.astype(np.int32), W - 1)
-        row = np.minimum(py.astype(np.int32), H - 1)
-        row *= W
-        row += col
-        row += base[todo, None]
+        St, bs = (S, base) if todo is None else (S[:, todo], base[todo])
+        # floor(p) in [0, W] x [0, H] (the padding repeats the last column and row: = min(floor(p), W - 1))
+        P = np.multiply(St[2:, :, None], sub)
+        P += St[:2, :, None]
+        I = P.astype(np.int32)
+        row = I[1]
+        row *= Wp
+        row += I[0]
+        row += bs[:, None]
         hit = _rows_any(blocked.take(row))
-        ok[todo[hit]] = False
-        nh = ~hit
-        todo = todo[nh]
+        nh = np.flatnonzero(~hit)
+        if todo is None:
+            ok[hit] = False
+            todo = nh
+            if cert == "after" and li != len(levels) - 1 and todo.size:  # now the certificate, on the edges left
+                c = _cert(clear, Wp, base[todo], x0[todo], y0[todo], x1[todo], y1[todo], ln[todo])
+                todo = todo[c]
+                nh = nh[c]
+        else:
+            ok[todo[hit]] = False
+            todo = todo[nh]
         if todo.size == 0 or li == len(levels) - 1:
             break
         # free between consecutive samples (x0 first) whose clearances sum to more than their spacing: such
@@ -727,13 +768,44 @@ def _edges_free(blocked: np.ndarray, clear: np.ndarray, W: int, H: int, base: np
         cl = clear.take(row[nh])
         gap = ln[todo] * np.float32(sub[0]) + _MARGIN
         pair = np.empty(cl.shape, np.float32)
-        np.add(c0.take(todo), cl[:, 0], out=pair[:, 0])
+        np.add(clear.take(base[todo] + _pixp(x0[todo], y0[todo], Wp)), cl[:, 0], out=pair[:, 0])
         np.add(cl[:, 1:], cl[:, :-1], out=pair[:, 1:])
         sure = _rows_all(pair > gap[:, None])
         todo = todo[~sure]
         if todo.size == 0:
             break
     return ok
+
+
+_ONE_PASS = 4096  # edge checks of at most this many samples in all go in one pass over every sample
+
+
+def _first_of_runs(v: np.ndarray) -> np.ndarray:
+    """Indices of the first element of each run of equal values in v (non-empty)."""
+    f = np.empty(v.size, bool)
+    f[0] = True
+    np.not_equal(v[1:], v[:-1], out=f[1:])
+    return np.flatnonzero(f)
+
+
+def _cert(clear, Wp, base, x0, y0, x1, y1, ln):
+    """Indices of the edges that the clearance certificate does not prove free."""
+    c = clear.take(base + _pixp(x0, y0, Wp))
+    c += clear.take(base + _pixp(x1, y1, Wp))
+    return np.flatnonzero(c <= ln + _MARGIN)
+
+
+def _pixp(x, y, Wp):
+    """Flat index of the pixel containing (x, y) in a padded [H + 1, W + 1] map (x, y >= 0)."""
+    r = y.astype(np.int32)
+    r *= Wp
+    r += x.astype(np.int32)
+    return r
+
+
+def _pad(a_BxHxW: np.ndarray) -> np.ndarray:
+    """[B, H + 1, W + 1], the last column and row repeated: a[min(r, H - 1), min(c, W - 1)] at (r, c)."""
+    return np.pad(a_BxHxW, ((0, 0), (0, 1), (0, 1)), mode="edge")
 
 
 _ONES8 = np.ones(8, bool).view(np.uint64)[0]

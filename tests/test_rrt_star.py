@@ -261,13 +261,15 @@ def test_clearance_is_a_lower_bound_bruteforce():
 
 
 def test_edge_check_equals_sampling_every_point():
-    """The clearance-certified, coarse-to-fine edge check gives exactly the plain sampled check."""
+    """The clearance-certified, coarse-to-fine edge check (certificate first, after the first level or none, on padded
+    maps) gives exactly the plain sampled check on the unpadded map."""
     rng = np.random.default_rng([7, 2])
     b, h, w = 3, 40, 52
     blk = rng.random((b, h, w)) < 0.03
     blk[1, 10:30, 20:24] = True
     blk[2] = False
-    clear = rs._clearance(blk).reshape(-1)
+    clear = rs._pad(rs._clearance(blk)).reshape(-1)
+    flatp = rs._pad(blk).reshape(-1)
     flat = blk.reshape(-1)
     n = 6000
     plan = rng.integers(0, b, n)
@@ -283,8 +285,13 @@ def test_edge_check_equals_sampling_every_point():
         py = y0[:, None] + (y1 - y0)[:, None] * tk
         idx = base[:, None] + np.minimum(py.astype(np.int32), h - 1) * w + np.minimum(px.astype(np.int32), w - 1)
         want = ~flat[idx].any(1)
-        got = rs._edges_free(flat, clear, w, h, base, x0, y0, x1, y1, tk)
-        np.testing.assert_array_equal(got, want)
+        pbase = (plan * (h + 1) * (w + 1)).astype(np.int32)
+        for cert in ("first", "after", "none"):
+            got = rs._edges_free(flatp, clear, w, h, pbase, x0, y0, x1, y1, tk, cert)
+            np.testing.assert_array_equal(got, want)
+            few = rng.random(n) < 0.002  # under the one-pass size
+            got = rs._edges_free(flatp, clear, w, h, pbase[few], x0[few], y0[few], x1[few], y1[few], tk, cert)
+            np.testing.assert_array_equal(got, want[few])
         assert 0.05 < want.mean() < 0.95
 
 
