@@ -13,8 +13,10 @@ Per sample (render resolution R, start_px / goal_px in pixels [x, y]) and per em
   grid_status     i8[n, E]           its status (same codes)
   grid_cost       f32[n, E]          its J; -1 where none
 
-Plan seeds are (seed, sample index, slot) with slot = embodiment id, 4 for agnostic, so labels do not
-depend on the number of workers, the batch size or the chunking. Work is split into chunks of samples,
+Plan seeds are (seed, sample index), the same for every embodiment and the agnostic slot (common random
+numbers): two embodiments whose cost maps are equal get the same plan, so differences between a sample's
+reference traces come from its cost maps, not from planner noise, which CE-Adapter would otherwise have to
+learn as embodiment signal. Labels do not depend on the number of workers, the batch size or the chunking. Work is split into chunks of samples,
 run in worker processes (spawn), and a shard's layer is written (atomically, by the main process) once
 all its chunks are back. Shards whose labels layer is already complete are skipped (resume); ``--force``
 relabels them.
@@ -98,7 +100,7 @@ def label_samples(
         part = jobs[j0:j0 + batch]
         res = rs.plan_batch(np.stack([maps[i, k] for i, k in part]), np.stack([starts[i] for i, _ in part]),
                             np.stack([goals[i] for i, _ in part]),
-                            seeds=[[seed, int(index_n[i]), k] for i, k in part], config=rrt_config)
+                            seeds=[[seed, int(index_n[i])] for i, _ in part], config=rrt_config)
         results.update(zip(part, res))
     out = {
         "cost_maps": np.empty((n, E, TRAIN_RES, TRAIN_RES), np.float32),

@@ -76,8 +76,8 @@ def test_layer_contract_and_oracles(labeled):
             full = cm.cost_map(seg[i], e)
             # INTER_AREA at an integer factor is the 2x2 block mean
             np.testing.assert_allclose(L["cost_maps"][i, e], full.reshape(64, 2, 64, 2).mean((1, 3)), atol=1e-6)
-            # the label is exactly the single plan with seed (seed, index, e), whatever the batching
-            r = rs.plan(full, start[i], goal[i], seed=[3, int(index[i]), e], config=CFG)
+            # the label is exactly the single plan with seed (seed, index), whatever the batching
+            r = rs.plan(full, start[i], goal[i], seed=[3, int(index[i])], config=CFG)
             assert L["label_status"][i, e] == r.status
             if r.ok:
                 np.testing.assert_array_equal(L["ref_traces"][i, e], r.trace)
@@ -87,7 +87,7 @@ def test_layer_contract_and_oracles(labeled):
                 np.testing.assert_allclose(L["ref_traces"][i, e, -1], 2 * goal[i] / R - 1, atol=1e-6)
             if L["grid_status"][i, e] in (0, 2, 3, 4):
                 assert L["grid_cost"][i, e] > 0
-        agn = rs.plan(cm.cost_map(seg[i], "agnostic"), start[i], goal[i], seed=[3, int(index[i]), 4], config=CFG)
+        agn = rs.plan(cm.cost_map(seg[i], "agnostic"), start[i], goal[i], seed=[3, int(index[i])], config=CFG)
         assert L["agnostic_status"][i] == agn.status
 
 
@@ -147,3 +147,26 @@ def test_fallback_writer_without_dataset_module(tmp_path, monkeypatch):
     p = root / "shard-00000" / "labels.npz"
     assert rec["layers"] == ["labels"] and rec["sha256"]["labels.npz"] == hashlib.sha256(p.read_bytes()).hexdigest()
     assert lab.shard_done(root, rec)
+
+
+def test_equal_cost_maps_get_equal_labels_and_different_maps_can_differ():
+    """Common random numbers: the planner seed is per sample, so where two embodiments' cost maps are equal
+    their reference traces are identical, and any difference between a sample's labels comes from the maps."""
+    n = 3
+    seg = np.full((n, R, R), cm.CLASS_ID["Sidewalk"], np.uint8)
+    seg[:, 40:90, 55:75] = cm.CLASS_ID["Sand"]  # a patch the embodiments price differently
+    start = np.tile([R / 2, R - 0.5], (n, 1)).astype(np.float32)
+    goal = np.array([[64.0, 10.0], [30.0, 20.0], [100.0, 15.0]], np.float32)
+    out = lab.label_samples(seg, start, goal, np.arange(n), rrt_config=CFG, cost_config=cm.load_cost_config(), seed=5)
+    maps = np.stack([[cm.cost_map(seg[i], e) for e in range(4)] for i in range(n)])
+    equal_pairs = differing = 0
+    for i in range(n):
+        for a in range(4):
+            for b in range(a + 1, 4):
+                if np.array_equal(maps[i, a], maps[i, b]):
+                    equal_pairs += 1
+                    assert out["label_status"][i, a] == out["label_status"][i, b]
+                    np.testing.assert_array_equal(out["ref_traces"][i, a], out["ref_traces"][i, b])
+                elif not np.array_equal(out["ref_traces"][i, a], out["ref_traces"][i, b]):
+                    differing += 1
+    assert equal_pairs > 0 and differing > 0  # the scene exercises both cases
