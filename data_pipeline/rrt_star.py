@@ -411,14 +411,33 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
     del U
     stopped_at = np.full(B, T, np.int64)
     stopped_at[~active] = 0
+    # A goal sample of a plan whose goal is already a node changes nothing (q_rand = g = that node at distance 0:
+    # no node is added, nothing rewired): such samples are skipped, each plan taking its next other sample in the
+    # same lockstep step, so that lockstep steps are not spent on rows that cannot add a node (plans are unchanged;
+    # not with early stopping, whose patience counts iterations). nxt[i, b]: the first non-goal sample >= i, or T
+    skip = not early and T > 1
+    if skip:
+        nxt = np.where(IS_GOAL, T, np.arange(T)[:, None])
+        nxt = np.vstack([np.minimum.accumulate(nxt[::-1], axis=0)[::-1], np.full((1, B), T, nxt.dtype)])
+    ptr = np.zeros(B, np.int64)  # next sample of each plan
     lim_rank = cfg.max_parent_checks - 1 if cfg.max_parent_checks else M  # ranks after the first check
     err = np.seterr(divide="ignore")  # d2 / 0 = +inf outside the radius, by design
     try:
         for t in range(T):
+            if skip:
+                conn = np.flatnonzero(goal_idx >= 0)
+                ptr[conn] = nxt[ptr[conn], conn]
+                active &= ptr < T  # all its samples used (stopped_at stays T)
             if not active.any():
                 break
             nm = int(n.max())
-            is_goal, qx, qy = IS_GOAL[t], QX[t], QY[t]
+            if skip:
+                si = np.minimum(ptr, T - 1)
+                is_goal, qx, qy = IS_GOAL[si, rows_all], QX[si, rows_all], QY[si, rows_all]
+            else:
+                is_goal, qx, qy = IS_GOAL[t], QX[t], QY[t]
+            ptr += 1
+            np.minimum(ptr, T, out=ptr)
             rb_ = max(1, min(B, _BLOCK // nm))  # plans per block
             # Nearest, and where q_rand is within one step (q_new = q_rand, the usual case once the tree covers
             # the map) in the same pass over the nodes: Q_near, the unconstrained argmin of Cost(q) + d w(q_new)
@@ -428,8 +447,14 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
             w_q = np.float32(1.0) + wscale * cflat[cbase + _pix(qx, qy, W, H)]  # w(q_rand)
             rew_b, rew_j = [], []
             outr[:] = False
+            trim = not active.all()  # plans done (all samples used) or inactive: blocks leave out their end rows
             for a in range(0, B, rb_):
                 e = min(B, a + rb_)
+                if trim:
+                    act = np.flatnonzero(active[a:e])
+                    if act.size == 0:
+                        continue
+                    a, e = a + int(act[0]), a + int(act[-1]) + 1
                 k = e - a
                 nb = int(n[a:e].max())
                 ar = np.arange(k)
