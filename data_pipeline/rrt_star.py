@@ -415,7 +415,7 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
     # no node is added, nothing rewired): such samples are skipped, each plan taking its next other sample in the
     # same lockstep step, so that lockstep steps are not spent on rows that cannot add a node (plans are unchanged;
     # not with early stopping, whose patience counts iterations). nxt[i, b]: the first non-goal sample >= i, or T
-    skip = not early and T > 1
+    skip = _SKIP_CONNECTED_GOAL and not early and T > 1
     if skip:
         nxt = np.where(IS_GOAL, T, np.arange(T)[:, None])
         nxt = np.vstack([np.minimum.accumulate(nxt[::-1], axis=0)[::-1], np.full((1, B), T, nxt.dtype)])
@@ -859,6 +859,7 @@ def _rows_all(g: np.ndarray) -> np.ndarray:
     return acc == _ONES8
 
 
+_SKIP_CONNECTED_GOAL = True  # skip goal samples once the goal is a node (False: one sample per step; same plans)
 _MASK_PASS = None  # None: radius mask in the node pass on large maps only; True / False force it (same plans)
 _BLOCK = 1 << 16  # elements per block of the row-blocked passes over the nodes (temporaries stay in L2)
 
