@@ -334,14 +334,17 @@ def test_radius_mask_mode_does_not_change_results(monkeypatch, mask):
 
 def test_skipping_connected_goal_samples_does_not_change_results(monkeypatch):
     """Skipping goal samples once the goal is a node (each plan then takes its next sample in the same lockstep
-    step) gives the same plans as one sample per step, the plain Algorithm 1 schedule."""
-    maps = np.stack([_wall_map(), np.zeros((48, 48), np.float32), _wall_map()])
-    starts = np.array([[8.5, 46.5], [24.0, 47.5], [40.5, 46.5]])
-    goals = np.array([[10.5, 3.5], [3.0, 8.0], [30.5, 3.5]])
-    cfg = dataclasses.replace(CFG, iterations=500, p_goal=0.3)
-    got = rs.plan_batch(maps, starts, goals, seeds=[5, 6, 7], config=cfg)
+    step) gives the same plans as one sample per step, the plain Algorithm 1 schedule. Blocky random costs keep
+    the paths improving until the end, so a wrongly skipped sample shows."""
+    rng = np.random.default_rng([7, 3])
+    maps = np.kron(rng.uniform(0, 0.95, (4, 8, 8)), np.ones((6, 6))).astype(np.float32)
+    maps[0] = np.maximum(maps[0], _wall_map())
+    starts = np.array([[8.5, 46.5], [24.0, 47.5], [40.5, 46.5], [3.5, 3.5]])
+    goals = np.array([[10.5, 3.5], [3.0, 8.0], [30.5, 3.5], [44.5, 44.5]])
+    cfg = dataclasses.replace(CFG, iterations=1500, p_goal=0.3)
+    got = rs.plan_batch(maps, starts, goals, seeds=[5, 6, 7, 8], config=cfg)
     monkeypatch.setattr(rs, "_SKIP_CONNECTED_GOAL", False)
-    ref = rs.plan_batch(maps, starts, goals, seeds=[5, 6, 7], config=cfg)
+    ref = rs.plan_batch(maps, starts, goals, seeds=[5, 6, 7, 8], config=cfg)
     assert all(r.ok for r in ref)
     for a, b in zip(ref, got):
         np.testing.assert_array_equal(a.path, b.path)
