@@ -336,10 +336,10 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
     if B * hw >= 2**31:
         raise ValueError(f"cost_maps: batch too large ({B} x {H} x {W} pixels); split it below 2**31 pixels")
     blocked = cflat >= np.float32(cfg.c_obs)  # the planner's obstacle set, flat over the batch
-    clear = _clearance(blocked.reshape(B, H, W))  # lower bound: distance to the nearest blocked pixel
-    # padded copies for the edge checks (index floor(y) (W + 1) + floor(x) needs no clamping)
-    blockedp, clearp = _pad(blocked.reshape(B, H, W)).reshape(-1), _pad(clear).reshape(-1)
-    del clear
+    # padded (index floor(y) (W + 1) + floor(x) needs no clamping) for the edge checks: the obstacles and the
+    # clearance, a lower bound on the distance to the nearest blocked pixel
+    blockedp = _pad(blocked.reshape(B, H, W)).reshape(-1)
+    clearp = _clearance(blocked.reshape(B, H, W), pad=True).reshape(-1)
     if B * (H + 1) * (W + 1) >= 2**31:
         raise ValueError(f"cost_maps: batch too large ({B} x {H} x {W} pixels); split it below 2**31 pixels")
     pbase = (rows_all * (H + 1) * (W + 1)).astype(np.int32)
@@ -830,7 +830,12 @@ def _pixp(x, y, Wp):
 
 def _pad(a_BxHxW: np.ndarray) -> np.ndarray:
     """[B, H + 1, W + 1], the last column and row repeated: a[min(r, H - 1), min(c, W - 1)] at (r, c)."""
-    return np.pad(a_BxHxW, ((0, 0), (0, 1), (0, 1)), mode="edge")
+    B, H, W = a_BxHxW.shape
+    out = np.empty((B, H + 1, W + 1), a_BxHxW.dtype)
+    out[:, :H, :W] = a_BxHxW
+    out[:, :H, W] = a_BxHxW[:, :, W - 1]
+    out[:, H] = out[:, H - 1]
+    return out
 
 
 _ONES8 = np.ones(8, bool).view(np.uint64)[0]
@@ -864,15 +869,20 @@ _MASK_PASS = None  # None: radius mask in the node pass on large maps only; True
 _BLOCK = 1 << 16  # elements per block of the row-blocked passes over the nodes (temporaries stay in L2)
 
 
-def _clearance(blocked_BxHxW: np.ndarray) -> np.ndarray:
+def _clearance(blocked_BxHxW: np.ndarray, pad: bool = False) -> np.ndarray:
     """f32[B, H, W]: a lower bound on the distance from any point of a pixel to any blocked pixel (the
-    Euclidean distance between pixel centres minus sqrt(2)), 1e9 on maps without blocked pixels."""
+    Euclidean distance between pixel centres minus sqrt(2)), 1e9 on maps without blocked pixels; ``pad``: as
+    ``_pad`` of that, [B, H + 1, W + 1], written in place."""
     from scipy.ndimage import distance_transform_edt
 
-    out = np.full(blocked_BxHxW.shape, 1e9, np.float32)
+    B, H, W = blocked_BxHxW.shape
+    out = np.full((B, H + pad, W + pad), 1e9, np.float32)
     for b, blk in enumerate(blocked_BxHxW):
         if blk.any():
-            out[b] = np.maximum(distance_transform_edt(~blk) - np.sqrt(2.0), 0.0)
+            out[b, :H, :W] = np.maximum(distance_transform_edt(~blk) - np.sqrt(2.0), 0.0)
+    if pad:
+        out[:, :H, W] = out[:, :H, W - 1]
+        out[:, H] = out[:, H - 1]
     return out
 
 

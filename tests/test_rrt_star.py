@@ -268,7 +268,10 @@ def test_edge_check_equals_sampling_every_point():
     blk = rng.random((b, h, w)) < 0.03
     blk[1, 10:30, 20:24] = True
     blk[2] = False
-    clear = rs._pad(rs._clearance(blk)).reshape(-1)
+    clear = rs._clearance(blk, pad=True).reshape(-1)
+    np.testing.assert_array_equal(clear, rs._pad(rs._clearance(blk)).reshape(-1))
+    rr, cc = np.minimum(np.arange(h + 1), h - 1), np.minimum(np.arange(w + 1), w - 1)
+    np.testing.assert_array_equal(rs._pad(blk), blk[:, rr[:, None], cc[None, :]])  # a[min(r, H-1), min(c, W-1)]
     flatp = rs._pad(blk).reshape(-1)
     flat = blk.reshape(-1)
     n = 6000
