@@ -45,11 +45,17 @@ little there; instead the per-iteration passes over the nodes are made cheap:
   where consecutive samples' clearances cover the gap between them. The answer is always that of checking
   every sample point.
 - choose-parent is exact and lazy: if the cheapest candidate's edge is blocked, the candidates no dearer
-  than q_near (always free) lose those with a blocked sample at 1/4, 1/2 or 3/4 of the edge (one
-  vectorised check), the rest are sorted by cost (ties: lower index) and checked in rounds of growing size
-  until each plan has its first free one.
-- rewiring checks only candidates whose cost would improve. Simultaneous rewiring of all improving
+  than q_near (always free) lose those with a blocked sample at t = 1/8, 2/8, .., 1 of the edge (one
+  vectorised check), the rest are sorted by cost (ties: lower index); the first one that is q_near or that
+  the clearance certificate proves free bounds the search, and only the cheaper ones are checked, in rounds
+  of growing size, until each plan has its first free one (the bounded search, max_parent_checks > 0,
+  checks the candidates in cost order without these shortcuts).
+- rewiring checks only candidates whose cost would improve (their edges, mostly blocked, are sampled at
+  the first coarse level before the clearance certificate). Simultaneous rewiring of all improving
   neighbours equals sequential rewiring in the order "descendants first".
+- a goal sample of a plan whose goal is already a node changes nothing (q_rand is that node: no node can be
+  added); such samples are skipped and the plan takes its next sample in the same lockstep step (~15 % of
+  the node passes once plans are connected; not with early stopping, whose patience counts iterations).
 
 The speed-ups change no result: the planner returns bitwise the same plans as the straightforward
 version of the same algorithm (checked against the previous implementation when they were introduced).
