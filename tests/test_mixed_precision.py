@@ -22,9 +22,10 @@ def _setup(cfg):
 def test_bf16_loss_and_gradients_track_float32(tiny_cfg):
     c16 = replace(tiny_cfg, **{"train.compute_dtype": "bfloat16"})
     _, state, hp, batch = _setup(tiny_cfg)
-    g32 = jax.grad(lambda p: train.loss_fn(tiny_cfg, p, hp, *batch)[0])(state.params)
-    (l16, t16), g16 = jax.value_and_grad(lambda p: train.loss_fn(c16, p, hp, *batch), has_aux=True)(state.params)
-    l32, t32 = train.loss_fn(tiny_cfg, state.params, hp, *batch)
+    (l32, _), g32 = jax.jit(jax.value_and_grad(lambda p: train.loss_fn(tiny_cfg, p, hp, *batch), has_aux=True))(
+        state.params)
+    (l16, _), g16 = jax.jit(jax.value_and_grad(lambda p: train.loss_fn(c16, p, hp, *batch), has_aux=True))(
+        state.params)
     assert np.isfinite(float(l16))
     assert abs(float(l16) - float(l32)) <= 2e-2 * abs(float(l32)) + 1e-3
     # Gradients: float32 masters get float32 gradients pointing the same way as the float32 ones.
