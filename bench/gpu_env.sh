@@ -2,6 +2,7 @@
 # jax (CUDA), torch and opencv but not mujoco/mujoco-mjx 3.17 (they travel as wheels in .whl/), nor the
 # EGL/GL loader libraries (Debian packages in .gl/, unpacked into /), nor the MiniLM package (its
 # tokenizer files travel in .gpu_shim/; timing runs use bench/configs/paper_random_backbone.toml).
+# bash bench/make_gpu_carry.sh builds all three folders; name them in the call's carry.
 if ls .gl/*.deb >/dev/null 2>&1; then
   for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
   export MUJOCO_GL=egl PYOPENGL_PLATFORM=egl
