@@ -258,7 +258,7 @@ class EarlyStopping:
             self.best, self.best_step, self.bad = value, step, 0
         else:
             self.bad += 1
-        return self.patience > 0 and self.bad >= self.patience
+        return self.stopped
 
     @property
     def stopped(self) -> bool:
@@ -343,19 +343,13 @@ def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data
         metrics_path.write_text("".join(ln + "\n" for ln in keep))
     rr_path = None if not rerun else (run_dir / "run.rrd" if rerun is True else Path(rerun))
     rlog = RerunLog(rr_path if main else None, cfg.name)
-    if rlog.rec is not None and metrics_path.exists():  # a resumed run: replay the history first
-        for line in metrics_path.read_text().splitlines():
-            rec = json.loads(line)
-            rlog.log(rec["step"], rec, "val" if any(k.startswith("val_") for k in rec) else "train")
-    stopper = EarlyStopping(cfg.train.early_stop_patience, cfg.train.early_stop_min_delta,
-                            f"val_{cfg.train.early_stop_metric}")
-    if metrics_path.exists():
-        for line in metrics_path.read_text().splitlines():
-            rec = json.loads(line)
-            if stopper.key in rec:
-                stopper.update(rec["step"], rec[stopper.key])
-    if evaluate is None:
-        stopper.patience = 0
+    stopper = EarlyStopping(cfg.train.early_stop_patience if evaluate is not None else 0,
+                            cfg.train.early_stop_min_delta, f"val_{cfg.train.early_stop_metric}")
+    history = [json.loads(ln) for ln in metrics_path.read_text().splitlines()] if metrics_path.exists() else []
+    for rec in history:  # a resumed run: replay the history into the recording and the early stopping
+        rlog.log(rec["step"], rec, "val" if any(k.startswith("val_") for k in rec) else "train")
+        if stopper.key in rec:
+            stopper.update(rec["step"], rec[stopper.key])
     last_good = step
     bar = tqdm(total=total, initial=step, desc=f"train {cfg.name}", unit="step", disable=not (progress and main),
                dynamic_ncols=True)

@@ -16,9 +16,9 @@ Per sample (render resolution R, start_px / goal_px in pixels [x, y]) and per em
 Plan seeds are (seed, sample index), the same for every embodiment and the agnostic slot (common random
 numbers): two embodiments whose cost maps are equal get the same plan, so differences between a sample's
 reference traces come from its cost maps, not from planner noise, which CE-Adapter would otherwise have to
-learn as embodiment signal. Labels do not depend on the number of workers, the batch size or the chunking. Work is split into chunks of samples,
-run in worker processes (spawn), and a shard's layer is written (atomically, by the main process) once
-all its chunks are back. Shards whose labels layer is already complete are skipped (resume); ``--force``
+learn as embodiment signal. Labels do not depend on the number of workers, the batch size or the
+chunking. Work is split into chunks of samples, run in worker processes (spawn), and a shard's layer is
+written (atomically, by the main process) once all its chunks are back. Shards whose labels layer is already complete are skipped (resume); ``--force``
 relabels them.
 """
 
