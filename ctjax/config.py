@@ -96,6 +96,9 @@ class TrainConfig:
     early_stop_patience: int = 0
     early_stop_min_delta: float = 0.001
     early_stop_metric: str = "trace"
+    # ours: with early stopping, RUN/best/ keeps the params of the best evaluation and the run's model
+    # (RUN/model/, what eval / export / serve load) is written from them, not from the last step
+    early_stop_restore_best: bool = True
 
 
 @dataclasses.dataclass(frozen=True)

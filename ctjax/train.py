@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -270,6 +271,28 @@ def checkpoint_metadata(cfg: ExperimentConfig, **extra) -> dict:
     return {"config": to_toml(cfg), "name": cfg.name, **extra}
 
 
+def best_params(cfg: ExperimentConfig, run_dir: str | Path, template=None):
+    """``(params, step)`` of the best evaluation of an early-stopped run (``RUN/best/``, written by
+    ``fit`` whenever ``val_<train.early_stop_metric>`` improves), or None where the run has none."""
+    best_dir = Path(run_dir) / "best"
+    if checkpoint.latest_step(best_dir) is None:
+        return None
+    template = init_state(cfg, jax.random.key(cfg.train.seed)).params if template is None else template
+    params, meta = checkpoint.restore(best_dir, template)
+    return params, int(checkpoint.latest_step(best_dir))
+
+
+def model_params(cfg: ExperimentConfig, run_dir: str | Path, state: TrainState):
+    """``(params, best_step)``: what a finished run's model is made of. With early stopping and
+    ``train.early_stop_restore_best`` the params of the best evaluation (``RUN/best/``), otherwise the
+    last step's (``best_step`` None)."""
+    if cfg.train.early_stop_patience > 0 and cfg.train.early_stop_restore_best:
+        best = best_params(cfg, run_dir, state.params)
+        if best is not None:
+            return best
+    return state.params, None
+
+
 def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data: TrainData | None = None,
         hp: HParams | None = None, resume: bool = True, progress: bool = True, stop_after: int | None = None,
         mesh=None, shard_samples: bool = False, rerun: bool | str | Path = False):
@@ -286,7 +309,8 @@ def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data
     With ``train.early_stop_patience > 0`` (and ``val_data``) the run ends, with a checkpoint, once
     ``val_<train.early_stop_metric>`` has not improved by the relative ``train.early_stop_min_delta`` for
     that many evaluations in a row; ``metrics.jsonl`` gets an ``early_stop`` record naming the best step. A
-    resumed run rebuilds that state from ``metrics.jsonl``, so a converged run stays converged.
+    resumed run rebuilds that state from ``metrics.jsonl``, so a converged run stays converged. Each
+    improvement also saves the params to ``RUN/best/`` (``best_params`` reads them back).
 
     ``mesh`` (a ``jax.sharding.Mesh`` with a ``"data"`` axis, see ``ctjax.distributed``) trains data
     parallel: state replicated, each batch sharded along its batch axis, the dataset replicated or, with
@@ -305,6 +329,8 @@ def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data
     state = init_state(cfg, jax.random.key(cfg.train.seed))
     if resume and checkpoint.latest_step(ckpt_dir) is not None:
         state, _ = checkpoint.restore(ckpt_dir, state)
+    elif main and (run_dir / "best").exists():  # a fresh start: a former run's best params are stale
+        shutil.rmtree(run_dir / "best")
     if mesh is None:
         _, train_chunk = make_train(cfg)
         chunk = jax.jit(train_chunk, static_argnums=(3, 4), donate_argnums=0)
@@ -379,7 +405,11 @@ def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data
                 if main:
                     mf.write(json.dumps({"step": step, **{f"val_{k}": v for k, v in ev.items()}}) + "\n")
                 rlog.log(step, ev, "val")
-                if stopper.update(step, ev[cfg.train.early_stop_metric]) and main:
+                stopped = stopper.update(step, ev[cfg.train.early_stop_metric])
+                if main and stopper.patience > 0 and stopper.best_step == step:
+                    checkpoint.save(run_dir / "best", step, state.params, keep=1,
+                                    metadata=checkpoint_metadata(cfg, metric=stopper.key, best=stopper.best))
+                if stopped and main:
                     mf.write(json.dumps({"step": step, "early_stop": True, "metric": stopper.key,
                                          "best": stopper.best, "best_step": stopper.best_step}) + "\n")
             if main:

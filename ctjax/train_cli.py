@@ -221,15 +221,18 @@ def run_stage2(cfg: ExperimentConfig, data_dir, run_dir, *, stage1_dir=None, res
     data, val = load_stage2_data(cfg, ds, tracer_params=tracer_params,
                                  cache=run_dir / "t_init.npz" if resume else None, write_cache=run_dir / "t_init.npz")
     hp = train.hparams_from_config(cfg)
+    best_step = None
     if cfg.use_adapter:
         state = train.fit(cfg, data, run_dir, val_data=val, resume=resume, progress=progress)
-        params = state.params
+        params, best_step = train.model_params(cfg, run_dir, state)
     else:  # ablation "w/o CE-Adapter": the model is VL-Tracer alone (adapter weights kept for the format)
         (run_dir / "config.toml").write_text(to_toml(cfg))
         params = train.init_state(cfg, jax.random.key(cfg.train.seed)).params
     export.save_model(run_dir / "model", cfg, params,
                       tracer_params if cfg.proposer.kind == "vl_tracer" else None)
     final = {"stage": 2, "name": cfg.name}
+    if best_step is not None:
+        final["best_step"] = best_step
     if val is not None:
         if cfg.use_adapter:
             ev = train.make_eval(cfg)(params, hp, val)

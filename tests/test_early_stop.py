@@ -76,3 +76,44 @@ def test_early_stop_fields_are_validated(key, value):
     raw["train"][key] = value
     with pytest.raises(ConfigError, match=f"train.{key}"):
         from_dict(raw)
+
+
+def _leaves_equal(a, b):
+    import jax
+
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+
+
+def test_best_params_are_those_of_the_run_stopped_at_the_best_step(tmp_path):
+    # Oracle: the same run trained without early stopping for exactly best_step steps (bitwise on the CPU).
+    over = {"train.steps": 40, "train.chunk_steps": 2, "train.eval_every": 2, "train.ckpt_every": 10,
+            "train.log_every": 2, "train.early_stop_patience": 2, "train.early_stop_min_delta": 10.0}
+    cfg = make_tiny_cfg(**over)
+    data = train.make_train_data(*_toy_data())
+    val = train.make_train_data(*_toy_data(seed=1))
+    state = train.fit(cfg, data, tmp_path / "run", val_data=val, progress=False)
+    params, best_step = train.model_params(cfg, tmp_path / "run", state)
+    assert best_step == 2 and int(state.step) == 6  # min_delta 1000 %: the first evaluation stays the best
+    alone = train.fit(make_tiny_cfg(**{**over, "train.steps": 2, "train.early_stop_patience": 0}), data,
+                      tmp_path / "alone", progress=False)
+    assert _leaves_equal(params, alone.params)
+    assert not _leaves_equal(params, state.params)  # the last step's params are not the model
+    # without restore_best the model is the last step's
+    keep_last = make_tiny_cfg(**{**over, "train.early_stop_restore_best": False})
+    last, none = train.model_params(keep_last, tmp_path / "run", state)
+    assert none is None and _leaves_equal(last, state.params)
+
+
+def test_a_fresh_start_drops_a_former_runs_best_params(tmp_path):
+    over = {"train.steps": 6, "train.chunk_steps": 2, "train.eval_every": 2, "train.log_every": 2,
+            "train.early_stop_patience": 5}
+    data = train.make_train_data(*_toy_data())
+    val = train.make_train_data(*_toy_data(seed=1))
+    train.fit(make_tiny_cfg(**over), data, tmp_path / "run", val_data=val, progress=False)
+    assert checkpoint.latest_step(tmp_path / "run" / "best") is not None
+    state = train.fit(make_tiny_cfg(**{**over, "train.early_stop_patience": 0}), data, tmp_path / "run",
+                      val_data=val, resume=False, progress=False)
+    assert not (tmp_path / "run" / "best").exists()
+    assert train.best_params(make_tiny_cfg(**over), tmp_path / "run") is None
+    assert int(state.step) == 6
