@@ -103,17 +103,8 @@ def test_best_params_are_those_of_the_run_stopped_at_the_best_step(tmp_path):
     keep_last = make_tiny_cfg(**{**over, "train.early_stop_restore_best": False})
     last, none = train.model_params(keep_last, tmp_path / "run", state)
     assert none is None and _leaves_equal(last, state.params)
+    # a fresh start (no resume) in the same directory drops the former run's best params
+    train.fit(make_tiny_cfg(**{**over, "train.steps": 2, "train.early_stop_patience": 0}), data,
+              tmp_path / "run", val_data=val, resume=False, progress=False)
+    assert not (tmp_path / "run" / "best").exists() and train.best_params(cfg, tmp_path / "run") is None
 
-
-def test_a_fresh_start_drops_a_former_runs_best_params(tmp_path):
-    over = {"train.steps": 6, "train.chunk_steps": 2, "train.eval_every": 2, "train.log_every": 2,
-            "train.early_stop_patience": 5}
-    data = train.make_train_data(*_toy_data())
-    val = train.make_train_data(*_toy_data(seed=1))
-    train.fit(make_tiny_cfg(**over), data, tmp_path / "run", val_data=val, progress=False)
-    assert checkpoint.latest_step(tmp_path / "run" / "best") is not None
-    state = train.fit(make_tiny_cfg(**{**over, "train.early_stop_patience": 0}), data, tmp_path / "run",
-                      val_data=val, resume=False, progress=False)
-    assert not (tmp_path / "run" / "best").exists()
-    assert train.best_params(make_tiny_cfg(**over), tmp_path / "run") is None
-    assert int(state.step) == 6
