@@ -363,6 +363,7 @@ class _Builder:
         self.cx = self.origin[0] + (jj + 0.5) * c  # cell centre x [T,T]
         self.cy = self.origin[1] + (ii + 0.5) * c
         self.footprints: list[tuple[float, float, float]] = []  # (x, y, r) of placed things
+        self.y_near = 1.0  # nearest ground the camera sees (set by sample_scene)
 
     # ground painting ------------------------------------------------------------------------------
     def fill(self, label: str):
@@ -520,10 +521,20 @@ class _Builder:
 def _street(b: _Builder):
     rng = b.rng
     sw = rng.uniform(2.6, 4.0)
-    a = rng.uniform(0.8, sw - 0.8)
-    x_bld, x_curb = -a, sw - a  # near building face, near curb line
     bike = rng.random() < 0.6
     bw = rng.uniform(1.4, 1.9) if bike else 0.0
+    # where the camera stands across the street: anywhere on the sidewalk, at its curb edge (the road and
+    # bike lane fill half the view, so bicycles and pedestrians part at once), or, a cyclist's view, on
+    # the bike lane itself
+    stand = rng.random()
+    if bike and stand < 0.2:
+        a = sw + rng.uniform(0.45, bw - 0.45)
+    elif stand < 0.65:
+        a = sw - rng.uniform(0.35, 1.0)
+    else:
+        a = rng.uniform(0.8, sw - 0.8)
+    x_bld, x_curb = -a, sw - a  # near building face, near curb line
+    b.flags["camera_on"] = "bike_lane" if a > sw else "sidewalk"
     road_w = rng.uniform(5.6, 7.5)
     park = rng.random() < 0.5
     pw = rng.uniform(2.0, 2.5) if park else 0.0
@@ -593,10 +604,11 @@ def _street(b: _Builder):
 
 def _park(b: _Builder):
     rng = b.rng
-    winter = rng.random() < 0.25
+    winter = rng.random() < 0.35
     b.fill("Snow" if winter else "Terrain")
     b.flags["winter"] = bool(winter)
-    path_label = str(rng.choice(["Sidewalk", "Pedestrian Area"]))
+    cycle_path = rng.random() < 0.55  # a cycle path along a foot path: bicycles keep to it, walkers do not
+    path_label = "Sidewalk" if cycle_path else str(rng.choice(["Sidewalk", "Pedestrian Area"]))
     pw = rng.uniform(1.8, 3.0)
     yb = rng.uniform(4.0, 8.0)
     side = 1 if rng.random() < 0.5 else -1
@@ -609,13 +621,31 @@ def _park(b: _Builder):
         b.ellipse(side * rng.uniform(2.5, 5.0), rng.uniform(2.5, 5.0), rng.uniform(1.0, 2.0), rng.uniform(1.0, 1.8), "Sand")
     if not winter and rng.random() < 0.3:
         b.ellipse(rng.uniform(-6, 6), rng.uniform(9, 14), rng.uniform(1.5, 3), rng.uniform(1, 2), "Snow")
+    if not winter and rng.random() < 0.55:
+        # a sand area (playground, volleyball court) in the corner between the main path and the branch:
+        # walkers cut across it, wheels keep to the paved path
+        b.rect(x_main + side * rng.uniform(0.6, 1.2), side * rng.uniform(5.0, 9.0), b.y_near + rng.uniform(0.3, 1.2),
+               yb + rng.uniform(0.0, 1.5), "Sand")
+        b.flags["corner_sand"] = True
     b.path([(x_main, -2.0), (x_main, yb), end_main], pw, path_label)
     b.path([(x_main, yb), branch_end], pw * 0.9, path_label)
-    if rng.random() < 0.35:
+    if cycle_path:
         b.path([(x_main + side * (pw / 2 + 0.7), -2.0), (x_main + side * (pw / 2 + 0.7), 40.0)], 1.3, "Bike Lane")
         b.flags["bike_lane"] = True
     b.flags["path"] = path_label
     edge = pw / 2 + 0.5
+    # things along the branch path (reached along the path, or across the snow / sand in its corner)
+    bd = np.array(branch_end) - np.array([x_main, yb])
+    bd /= np.linalg.norm(bd)
+    nrm = np.array([-bd[1], bd[0]])
+    for _ in range(rng.integers(1, 3)):
+        t = rng.uniform(2.5, 7.0)
+        off = (pw * 0.45 + rng.uniform(0.3, 0.6)) * (1 if rng.random() < 0.5 else -1)
+        x, y = np.array([x_main, yb]) + t * bd + off * nrm
+        fn = [b.trash_can, b.person, lambda x_, y_: b.bench(x_, y_, math.atan2(bd[1], bd[0])),
+              lambda x_, y_: b.pole(x_, y_, light=True)][int(rng.integers(0, 4))]
+        if b.clear(x, y, 0.6):
+            fn(float(x), float(y))
     for _ in range(rng.integers(1, 3)):
         s = 1 if rng.random() < 0.5 else -1
         b.try_place(lambda x, y: b.bench(x, y, math.pi / 2), (x_main + s * edge, x_main + s * (edge + 0.3)),
@@ -706,6 +736,21 @@ def _plaza(b: _Builder):
         b.rect(-8, -4.5 + rng.uniform(-1, 1), -2, 6, "Terrain")
     _platform_scene(b, indoor=False)
     yp = b.flags.get("platform", (0, 0, 8, 0, 0))[2]
+    if rng.random() < 0.65:
+        # snow left on the square after a cleared lane was swept, or a sand area (a playground): a band across
+        # the direct line with paving on one side. Walkers cross it; wheels go round (snow stops them).
+        lab = "Snow" if rng.random() < 0.65 else "Sand"
+        side = 1 if rng.random() < 0.5 else -1
+        y0 = b.y_near + rng.uniform(0.4, 1.2)  # starts just ahead of the camera, so it fills the view
+        # the lane's edge inside the view at the band's near edge (else the image shows no way round)
+        x_lane = side * min(2.5, rng.uniform(0.3, 0.65) * y0 * b.view_tan)
+        y1 = min(y0 + rng.uniform(1.5, 4.0), yp - 0.8)
+        x_out = -side * rng.uniform(6.0, 9.0)
+        b.rect(x_lane, x_out, y0, y1, lab)
+        b.flags["patch"] = (float(min(x_lane, x_out)), float(max(x_lane, x_out)), float(y0), float(y1), lab)
+        for _ in range(rng.integers(1, 3)):  # things beyond it
+            fn = [b.trash_can, b.person, lambda x, y: b.pole(x, y, light=True)][int(rng.integers(0, 3))]
+            b.try_place(fn, (-5, 5), (y1 + 0.4, max(y1 + 0.5, yp - 0.5)), r=0.5)
     for _ in range(rng.integers(1, 3)):
         b.try_place(b.trash_can, (-5, 5), (2.5, yp - 2.0), r=0.5)
     if rng.random() < 0.5:
@@ -805,6 +850,7 @@ def sample_scene(seed: int, index: int, cfg: SceneConfig = SceneConfig(), attemp
     pitch = math.radians(rng.uniform(6.0, 24.0))
     fovy = math.radians(rng.uniform(55.0, 80.0))
     b.view_tan = math.tan(fovy / 2)
+    b.y_near = height / math.tan(pitch + fovy / 2)  # nearest ground the camera sees (bottom image row)
     {"street": _street, "park": _park, "plaza": _plaza, "indoor": _indoor}[layout](b)
     indoor = layout == "indoor"
     dusk = (not indoor) and rng.random() < 0.12
@@ -839,6 +885,9 @@ def sample_scene(seed: int, index: int, cfg: SceneConfig = SceneConfig(), attemp
         if "platform" in b.flags:
             x0, x1, y0, y1, h = b.flags["platform"]
             b.flags["platform"] = (-x1, -x0, y0, y1, h)
+        if "patch" in b.flags:
+            x0, x1, y0, y1, lab = b.flags["patch"]
+            b.flags["patch"] = (-x1, -x0, y0, y1, lab)
         if "walls" in b.flags:
             l, r, yb = b.flags["walls"]
             b.flags["walls"] = (-r, -l, yb)

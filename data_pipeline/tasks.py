@@ -24,6 +24,14 @@ CATEGORIES = ("Accessibility", "Dynamic Obstacle", "Geometric Terrain", "Semanti
 
 _STATIC_KINDS = {"bench", "trash_can", "hydrant", "mailbox", "pole", "street_light", "tree", "bush", "car", "table",
                  "plant", "pillar", "counter", "bike_rack", "sign"}
+_UNWALKABLE = (S.L["Terrain"],)
+#: Ground classes whose cost differs between embodiments in a way that changes routes (NaviTrace penalties:
+#: sand and snow cost wheels much more than feet; roads and bike lanes versus sidewalks for bicycles).
+_SPLIT_GROUND = {S.L[n] for n in ("Sand", "Snow")}
+_PAVED_FOOT = {S.L[n] for n in ("Sidewalk",)}
+_PAVED_WHEEL = {S.L[n] for n in ("Road", "Bike Lane")}
+#: Probability that a task prefers a target whose direct approach crosses such ground (the rest: any target).
+P_SPLIT_TARGET = 0.7
 _SOFT_OR_SPECIAL = {S.L[n] for n in ("Terrain", "Sand", "Snow", "Water", "Bike Lane", "Parking")}
 
 _TEMPLATES = ("Navigate to {ref}.", "Go to {ref}.", "Walk to {ref}.", "Head to {ref}.", "Move to {ref}.",
@@ -53,6 +61,16 @@ def _contact(scene, obj, seg, inst, depth, R):
     away = np.array([-ox, -oy])
     n = np.linalg.norm(away)
     away = away / n if n > 1e-6 else np.array([0.0, -1.0])
+    # first a contact on walkable ground (not grass, which no embodiment may enter), else any ground
+    for avoid in (_UNWALKABLE, ()):
+        g = _contact_pass(scene, obj, seg, inst, depth, R, away, avoid)
+        if g is not None:
+            return g
+    return None
+
+
+def _contact_pass(scene, obj, seg, inst, depth, R, away, avoid):
+    ox, oy = obj["xy"]
     for dist in (0.15, 0.3, 0.5, 0.8):
         for ang in (0.0, 0.5, -0.5, 1.0, -1.0):
             c, s = math.cos(ang), math.sin(ang)
@@ -66,6 +84,8 @@ def _contact(scene, obj, seg, inst, depth, R):
             if inst[row, col] != obj["support"] or depth[row, col] <= 0:
                 continue
             if obj["support"] == 0 and (seg[row, col] not in S.GROUND_LABELS or seg[row, col] == S.L["Water"]):
+                continue
+            if seg[row, col] in avoid:
                 continue
             if abs(depth[row, col] - z[0]) > 0.05 * z[0] + 0.05:
                 continue
@@ -231,9 +251,33 @@ def _across_fn(scene):
     if scene.layout != "street" or "curb_x" not in scene.flags:
         return None
     a, b = scene.flags["curb_x"]
-    near, far = (a, b) if abs(a) < abs(b) else (b, a)
-    sgn = 1.0 if near > 0 else -1.0
+    far = a if abs(a) > abs(b) else b  # the near curb may lie on either side (camera on the bike lane)
+    sgn = 1.0 if far > 0 else -1.0
     return lambda o: sgn * o["xy"][0] > abs(far)
+
+
+def ground_along(scene: S.Scene, xy, start=(0.0, 1.5), step: float = 0.125) -> set[int]:
+    """Ground classes (scene.ground) on the straight segment from `start` to `xy` (world metres)."""
+    p0, p1 = np.asarray(start, float), np.asarray(xy, float)
+    n = max(2, int(np.linalg.norm(p1 - p0) / step) + 1)
+    pts = p0 + np.linspace(0.0, 1.0, n)[:, None] * (p1 - p0)
+    T = scene.ground.shape[0]
+    j = np.clip(np.floor((pts[:, 0] - scene.ground_origin[0]) / scene.ground_cell), 0, T - 1).astype(int)
+    i = np.clip(np.floor((pts[:, 1] - scene.ground_origin[1]) / scene.ground_cell), 0, T - 1).astype(int)
+    return set(int(v) for v in scene.ground[i, j])
+
+
+def splits_embodiments(scene: S.Scene, obj: dict) -> bool:
+    """Whether the direct approach to `obj` crosses ground that embodiments value differently: sand or
+    snow, or both a sidewalk and a road / bike lane (street). A geometric heuristic of the generator,
+    not a planner: whether routes actually part is measured by bench/embodiment_signal.py."""
+    xy = np.asarray(obj["xy"], float)
+    d = np.linalg.norm(xy)
+    if d < 1e-6:
+        return False
+    end = xy - xy / d * (obj["radius"] + 0.2)
+    cls = ground_along(scene, end)
+    return bool(cls & _SPLIT_GROUND) or bool(cls & _PAVED_FOOT and cls & _PAVED_WHEEL)
 
 
 def _prefix(scene, target, goal_px, R, rng, across):
@@ -275,6 +319,8 @@ def make_task(scene: S.Scene, seg: np.ndarray, inst: np.ndarray, depth: np.ndarr
     for o in cands:
         info[o["inst"]] = {"cx": float(cols[inst == o["inst"]].mean())}
     order = list(rng.permutation(len(cands)))
+    if rng.random() < P_SPLIT_TARGET:  # targets reached across embodiment-specific ground first
+        order.sort(key=lambda k: not splits_embodiments(scene, cands[k]))
     for k in order:
         t = cands[k]
         goal = _contact(scene, t, seg, inst, depth, R)
