@@ -11,9 +11,11 @@ World frame (see docs/architecture.md, "Dataset on disk"): metres, z up, ground 
 stands at x = y = 0 and looks along +y (x to the right). Camera frame: OpenCV (x right, y down, z
 forward); `cam_T_world` maps camera-frame points to world points.
 
-Layouts force embodiment-specific choices (NaviTrace penalty table): a street (sidewalk, curb, curb cut,
-bike lane, road, crosswalk, parking), a park (paths through grass with water, sand or snow), a plaza
-(a raised platform reached by stairs or a ramp) and an indoor hall with furniture. Every scene is a
+Layouts force embodiment-specific choices (NaviTrace penalty table; docs/dataset.md): a street (sidewalk,
+curb, curb cut, bike lane, road, crosswalk, parking; the camera often at the curb or on the bike lane,
+snow banks along the road in winter), a park (foot paths through grass with water, sand or snow, often a
+cycle path beside them), a plaza (a raised platform reached by stairs or a ramp, usually a snow or sand
+band across the way with paving round it) and an indoor hall with furniture. Every scene is a
 pure function of (seed, index[, attempt]) through `numpy.random.default_rng([seed, index, attempt])`.
 """
 
@@ -529,7 +531,7 @@ def _street(b: _Builder):
     stand = rng.random()
     if bike and stand < 0.2:
         a = sw + rng.uniform(0.45, bw - 0.45)
-    elif stand < 0.65:
+    elif stand < 0.75:
         a = sw - rng.uniform(0.35, 1.0)
     else:
         a = rng.uniform(0.8, sw - 0.8)
@@ -557,6 +559,22 @@ def _street(b: _Builder):
         b.rect(x_far_curb - 0.01, x_far_curb + 0.6, yc, yc + wc, "Curb Cut")
         ys = [(-3.0, yc), (yc + wc, 60.0)]
         b.flags["crosswalk"] = (float(yc), float(yc + wc))
+    if b.flags["camera_on"] != "bike_lane" and rng.random() < 0.45:
+        # winter: plowed snow banked along both road edges, open at the crosswalk and at one cleared gap;
+        # walkers step over it, wheels must find the gap
+        bank = rng.uniform(0.5, 1.0)
+        yg = rng.uniform(3.0, 11.0)
+        gaps = sorted(([b.flags["crosswalk"]] if crosswalk else []) + [(yg, yg + rng.uniform(1.5, 2.5))])
+        cuts, y = [], -5.0
+        for g0, g1 in gaps:
+            if g0 > y:
+                cuts.append((y, g0))
+            y = max(y, g1)
+        cuts.append((y, 80.0))
+        for y0, y1 in cuts:
+            b.rect(x_curb, x_curb + bank, y0, y1, "Snow")
+            b.rect(x_far_curb - bank, x_far_curb, y0, y1, "Snow")
+        b.flags["snow_banks"] = True
     for y0, y1 in ys:  # near and far curbs (boxes), interrupted at the curb cuts
         for xc, sgn in ((x_curb, -1), (x_far_curb, 1)):
             b.box_stuff("curb", "Curb", xc + sgn * curb_w / 2, (y0 + y1) / 2, curb_h / 2, curb_w / 2,
@@ -604,17 +622,20 @@ def _street(b: _Builder):
 
 def _park(b: _Builder):
     rng = b.rng
-    winter = rng.random() < 0.35
+    winter = rng.random() < 0.5
     b.fill("Snow" if winter else "Terrain")
     b.flags["winter"] = bool(winter)
-    cycle_path = rng.random() < 0.55  # a cycle path along a foot path: bicycles keep to it, walkers do not
+    cycle_path = rng.random() < 0.7  # a cycle path along a foot path: bicycles keep to it, walkers do not
     path_label = "Sidewalk" if cycle_path else str(rng.choice(["Sidewalk", "Pedestrian Area"]))
     pw = rng.uniform(1.8, 3.0)
-    yb = rng.uniform(4.0, 8.0)
+    yb = rng.uniform(3.0, 6.5)
     side = 1 if rng.random() < 0.5 else -1
     x_main = rng.uniform(-0.3, 0.3)
+    if cycle_path and rng.random() < 0.5:  # a cyclist's view: the camera on the cycle path
+        x_main = -side * (pw / 2 + 0.7) + rng.uniform(-0.2, 0.2)
+        b.flags["camera_on"] = "bike_lane"
     end_main = (x_main + rng.uniform(-3, 3), 40.0)
-    branch_end = (side * 14.0, yb + rng.uniform(2, 8))
+    branch_end = (side * rng.uniform(9.0, 14.0), yb + rng.uniform(3, 9))
     if rng.random() < 0.6:  # pond on the side away from the branch
         b.ellipse(-side * rng.uniform(3.5, 6.0), rng.uniform(6, 11), rng.uniform(1.5, 3.0), rng.uniform(1.2, 2.5), "Water")
     if rng.random() < 0.5:
@@ -736,16 +757,16 @@ def _plaza(b: _Builder):
         b.rect(-8, -4.5 + rng.uniform(-1, 1), -2, 6, "Terrain")
     _platform_scene(b, indoor=False)
     yp = b.flags.get("platform", (0, 0, 8, 0, 0))[2]
-    if rng.random() < 0.65:
+    if rng.random() < 0.9:
         # snow left on the square after a cleared lane was swept, or a sand area (a playground): a band across
         # the direct line with paving on one side. Walkers cross it; wheels go round (snow stops them).
-        lab = "Snow" if rng.random() < 0.65 else "Sand"
+        lab = "Snow" if rng.random() < 0.8 else "Sand"
         side = 1 if rng.random() < 0.5 else -1
         y0 = b.y_near + rng.uniform(0.4, 1.2)  # starts just ahead of the camera, so it fills the view
         # the lane's edge inside the view at the band's near edge (else the image shows no way round)
         x_lane = side * min(2.5, rng.uniform(0.3, 0.65) * y0 * b.view_tan)
         y1 = min(y0 + rng.uniform(1.5, 4.0), yp - 0.8)
-        x_out = -side * rng.uniform(6.0, 9.0)
+        x_out = -side * rng.uniform(2.5, 7.0)  # often paving on both sides
         b.rect(x_lane, x_out, y0, y1, lab)
         b.flags["patch"] = (float(min(x_lane, x_out)), float(max(x_lane, x_out)), float(y0), float(y1), lab)
         for _ in range(rng.integers(1, 3)):  # things beyond it

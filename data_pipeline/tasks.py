@@ -25,13 +25,14 @@ CATEGORIES = ("Accessibility", "Dynamic Obstacle", "Geometric Terrain", "Semanti
 _STATIC_KINDS = {"bench", "trash_can", "hydrant", "mailbox", "pole", "street_light", "tree", "bush", "car", "table",
                  "plant", "pillar", "counter", "bike_rack", "sign"}
 _UNWALKABLE = (S.L["Terrain"],)
+_UNPAVED = tuple(S.L[n] for n in ("Terrain", "Sand", "Snow"))
 #: Ground classes whose cost differs between embodiments in a way that changes routes (NaviTrace penalties:
 #: sand and snow cost wheels much more than feet; roads and bike lanes versus sidewalks for bicycles).
 _SPLIT_GROUND = {S.L[n] for n in ("Sand", "Snow")}
 _PAVED_FOOT = {S.L[n] for n in ("Sidewalk",)}
 _PAVED_WHEEL = {S.L[n] for n in ("Road", "Bike Lane")}
 #: Probability that a task prefers a target whose direct approach crosses such ground (the rest: any target).
-P_SPLIT_TARGET = 0.7
+P_SPLIT_TARGET = 0.8
 _SOFT_OR_SPECIAL = {S.L[n] for n in ("Terrain", "Sand", "Snow", "Water", "Bike Lane", "Parking")}
 
 _TEMPLATES = ("Navigate to {ref}.", "Go to {ref}.", "Walk to {ref}.", "Head to {ref}.", "Move to {ref}.",
@@ -61,8 +62,9 @@ def _contact(scene, obj, seg, inst, depth, R):
     away = np.array([-ox, -oy])
     n = np.linalg.norm(away)
     away = away / n if n > 1e-6 else np.array([0.0, -1.0])
-    # first a contact on walkable ground (not grass, which no embodiment may enter), else any ground
-    for avoid in (_UNWALKABLE, ()):
+    # first a contact on paved ground (every embodiment can stop there), then on walkable ground (not
+    # grass, which no embodiment may enter), else anywhere on the ground
+    for avoid in (_UNPAVED, _UNWALKABLE, ()):
         g = _contact_pass(scene, obj, seg, inst, depth, R, away, avoid)
         if g is not None:
             return g
@@ -256,15 +258,22 @@ def _across_fn(scene):
     return lambda o: sgn * o["xy"][0] > abs(far)
 
 
-def ground_along(scene: S.Scene, xy, start=(0.0, 1.5), step: float = 0.125) -> set[int]:
-    """Ground classes (scene.ground) on the straight segment from `start` to `xy` (world metres)."""
-    p0, p1 = np.asarray(start, float), np.asarray(xy, float)
+def near_ground(scene: S.Scene) -> tuple[float, float]:
+    """World (x, y) of the ground under the bottom centre pixel (the start)."""
+    return 0.0, scene.cam_height / math.tan(scene.cam_pitch + scene.cam_fovy / 2)
+
+
+def ground_along(scene: S.Scene, xy, start=None, step: float = 0.125) -> list[int]:
+    """Ground classes (scene.ground) at `step` spacing along the straight segment from `start` (default:
+    the start's ground point) to `xy` (world metres)."""
+    p0 = np.asarray(near_ground(scene) if start is None else start, float)
+    p1 = np.asarray(xy, float)
     n = max(2, int(np.linalg.norm(p1 - p0) / step) + 1)
     pts = p0 + np.linspace(0.0, 1.0, n)[:, None] * (p1 - p0)
     T = scene.ground.shape[0]
     j = np.clip(np.floor((pts[:, 0] - scene.ground_origin[0]) / scene.ground_cell), 0, T - 1).astype(int)
     i = np.clip(np.floor((pts[:, 1] - scene.ground_origin[1]) / scene.ground_cell), 0, T - 1).astype(int)
-    return set(int(v) for v in scene.ground[i, j])
+    return [int(v) for v in scene.ground[i, j]]
 
 
 def splits_embodiments(scene: S.Scene, obj: dict) -> bool:
@@ -276,8 +285,11 @@ def splits_embodiments(scene: S.Scene, obj: dict) -> bool:
     if d < 1e-6:
         return False
     end = xy - xy / d * (obj["radius"] + 0.2)
-    cls = ground_along(scene, end)
-    return bool(cls & _SPLIT_GROUND) or bool(cls & _PAVED_FOOT and cls & _PAVED_WHEEL)
+    along = ground_along(scene, end)
+    cnt = {c: along.count(c) for c in set(along)}
+    n_min = 4  # at least 0.5 m of it, not a grazed corner
+    split = sum(cnt.get(c, 0) for c in _SPLIT_GROUND) >= n_min
+    return split or (sum(cnt.get(c, 0) for c in _PAVED_FOOT) >= n_min and sum(cnt.get(c, 0) for c in _PAVED_WHEEL) >= n_min)
 
 
 def _prefix(scene, target, goal_px, R, rng, across):
