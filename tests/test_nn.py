@@ -26,7 +26,7 @@ def test_conv2d_matches_torch(stride):
     x = np.random.default_rng(1).normal(size=(2, 8, 8, 3)).astype(np.float32)
     ours = np.asarray(nn.conv2d(p, jnp.asarray(x), stride=stride))
     w = torch.from_numpy(np.asarray(p["w"]).transpose(3, 2, 0, 1).copy())
-    ref = torch.nn.functional.conv2d(torch.from_numpy(x.transpose(0, 3, 1, 2)), w, torch.from_numpy(np.asarray(p["b"])),
+    ref = torch.nn.functional.conv2d(torch.from_numpy(x.transpose(0, 3, 1, 2)), w, torch.from_numpy(np.array(p["b"])),
                                      stride=stride, padding=1).numpy().transpose(0, 2, 3, 1)
     if stride == 2:  # XLA "SAME" pads (0, 1) for even inputs, torch pads (1, 1): compare the shared region
         ours = np.asarray(nn.conv2d(p, jnp.asarray(x), stride=2, padding=((1, 1), (1, 1))))
