@@ -38,12 +38,12 @@ def test_group_and_layer_norm_match_torch():
     p = nn.group_norm_init(8)
     p = {"scale": jnp.linspace(0.5, 2, 8), "bias": jnp.linspace(-1, 1, 8)}
     ours = np.asarray(nn.group_norm(p, jnp.asarray(x), groups=4))
-    ref = torch.nn.functional.group_norm(torch.from_numpy(x.transpose(0, 3, 1, 2)), 4, torch.from_numpy(np.asarray(p["scale"])),
-                                         torch.from_numpy(np.asarray(p["bias"])), eps=1e-5).numpy().transpose(0, 2, 3, 1)
+    ref = torch.nn.functional.group_norm(torch.from_numpy(x.transpose(0, 3, 1, 2)), 4, torch.from_numpy(np.array(p["scale"])),
+                                         torch.from_numpy(np.array(p["bias"])), eps=1e-5).numpy().transpose(0, 2, 3, 1)
     np.testing.assert_allclose(ours, ref, rtol=1e-4, atol=1e-4)
     lp = {"scale": jnp.linspace(0.5, 2, 8), "bias": jnp.linspace(-1, 1, 8)}
-    ref = torch.nn.functional.layer_norm(torch.from_numpy(x), (8,), torch.from_numpy(np.asarray(lp["scale"])),
-                                         torch.from_numpy(np.asarray(lp["bias"]))).numpy()
+    ref = torch.nn.functional.layer_norm(torch.from_numpy(x), (8,), torch.from_numpy(np.array(lp["scale"])),
+                                         torch.from_numpy(np.array(lp["bias"]))).numpy()
     np.testing.assert_allclose(nn.layer_norm(lp, jnp.asarray(x)), ref, rtol=1e-4, atol=1e-4)
 
 
