@@ -28,6 +28,9 @@ class DataConfig:
     num_waypoints: int = 8  # paper: N = 8
     render_resolution: int = 256  # labeling and scoring resolution
     embodiments: tuple[str, ...] = ("human", "legged", "wheeled", "bicycle")
+    # stage-2 targets T_e*: "rrt" = the CE-RRT* traces (ref_traces, label_status; the paper), "grid" = the
+    # exact 8-connected grid optimum on the same cost map (grid_traces, grid_status; ours, docs/dataset.md)
+    label_source: str = "rrt"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -251,6 +254,8 @@ def _check_semantics(cfg: ExperimentConfig, source: str) -> None:
     def bad(key, msg):
         raise ConfigError(f"{source}: key '{key}': {msg}")
 
+    if cfg.data.label_source not in ("rrt", "grid"):
+        bad("data.label_source", f"expected 'rrt' (CE-RRT* traces) or 'grid' (grid-optimal traces), got {cfg.data.label_source!r}")
     a = cfg.adapter
     if len(a.stage_channels) != len(a.blocks_per_stage):
         bad("adapter.blocks_per_stage", f"needs one entry per stage ({len(a.stage_channels)})")

@@ -166,17 +166,22 @@ def compute_t_init(cfg: ExperimentConfig, ds, *, stage1_dir=None, tracer_params=
     return tracer_train.predict_tinit(params, cfg, data, has_text=True, has_pose=cfg.tracer.use_goal_pose)
 
 
+#: data.label_source -> (trace layer, status layer) of the stage-2 targets
+STAGE2_TARGETS = {"rrt": ("ref_traces", "label_status"), "grid": ("grid_traces", "grid_status")}
+
+
 def _stage2_data(cfg: ExperimentConfig, ds, split: str, t_init_all: np.ndarray):
     from ctjax import train
 
     idx = ds.split_indices(split)
     if len(idx) == 0:
         return None
-    a = ds.arrays(["rgb64", "ref_traces", "cost_maps", "label_status"], split)
-    valid = ~np.isin(a["label_status"], _BAD_STATUS)
+    traces, status = STAGE2_TARGETS[cfg.data.label_source]
+    a = ds.arrays(["rgb64", traces, "cost_maps", status], split)
+    valid = ~np.isin(a[status], _BAD_STATUS)
     if not valid.any():
         return None
-    ref = np.where(valid[..., None, None], a["ref_traces"], 0.0).astype(np.float32)
+    ref = np.where(valid[..., None, None], a[traces], 0.0).astype(np.float32)
     return train.make_train_data(a["rgb64"], t_init_all[idx], ref, a["cost_maps"].astype(np.float32), valid)
 
 

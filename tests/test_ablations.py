@@ -29,6 +29,7 @@ EXPECTED = {
     "sensitivity_normalized": {"loss.sensitivity": "normalized"},
     "goal_pose": {"tracer.use_goal_pose": True},
     "embodiment_agnostic": {"adapter.embodiment_agnostic": True},
+    "grid_labels": {"data.label_source": "grid"},
 }
 
 
