@@ -36,7 +36,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-USABLE = (0, 2, 3, 4)
+from data_pipeline import rrt_star  # noqa: E402
+
+USABLE = (rrt_star.OK, rrt_star.START_SNAPPED, rrt_star.GOAL_SNAPPED, rrt_star.BOTH_SNAPPED)
 
 
 def _cli(*args: str) -> None:

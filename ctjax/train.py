@@ -275,11 +275,12 @@ def best_params(cfg: ExperimentConfig, run_dir: str | Path, template=None):
     """``(params, step)`` of the best evaluation of an early-stopped run (``RUN/best/``, written by
     ``fit`` whenever ``val_<train.early_stop_metric>`` improves), or None where the run has none."""
     best_dir = Path(run_dir) / "best"
-    if checkpoint.latest_step(best_dir) is None:
+    step = checkpoint.latest_step(best_dir)
+    if step is None:
         return None
     template = init_state(cfg, jax.random.key(cfg.train.seed)).params if template is None else template
-    params, meta = checkpoint.restore(best_dir, template)
-    return params, int(checkpoint.latest_step(best_dir))
+    params, _ = checkpoint.restore(best_dir, template, step)
+    return params, int(step)
 
 
 def model_params(cfg: ExperimentConfig, run_dir: str | Path, state: TrainState):

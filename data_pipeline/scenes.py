@@ -207,6 +207,11 @@ class SceneBatch:
         return int(self.geom_pos.shape[0])
 
 
+def near_ground_y(height: float, pitch: float, fovy: float) -> float:
+    """Distance ahead (world y, metres) of the nearest ground the camera sees: the bottom image row."""
+    return height / math.tan(pitch + fovy / 2)
+
+
 def camera_pose(height: float, pitch: float) -> np.ndarray:
     """Camera-to-world f32[4,4] for a camera at (0, 0, height) looking along +y, pitched down by `pitch`.
 
@@ -871,7 +876,7 @@ def sample_scene(seed: int, index: int, cfg: SceneConfig = SceneConfig(), attemp
     pitch = math.radians(rng.uniform(6.0, 24.0))
     fovy = math.radians(rng.uniform(55.0, 80.0))
     b.view_tan = math.tan(fovy / 2)
-    b.y_near = height / math.tan(pitch + fovy / 2)  # nearest ground the camera sees (bottom image row)
+    b.y_near = near_ground_y(height, pitch, fovy)
     {"street": _street, "park": _park, "plaza": _plaza, "indoor": _indoor}[layout](b)
     indoor = layout == "indoor"
     dusk = (not indoor) and rng.random() < 0.12

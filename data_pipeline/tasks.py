@@ -260,7 +260,7 @@ def _across_fn(scene):
 
 def near_ground(scene: S.Scene) -> tuple[float, float]:
     """World (x, y) of the ground under the bottom centre pixel (the start)."""
-    return 0.0, scene.cam_height / math.tan(scene.cam_pitch + scene.cam_fovy / 2)
+    return 0.0, S.near_ground_y(scene.cam_height, scene.cam_pitch, scene.cam_fovy)
 
 
 def ground_along(scene: S.Scene, xy, start=None, step: float = 0.125) -> list[int]:

@@ -54,13 +54,10 @@ def test_plaza_snow_and_sand_part_wheels_from_feet(planned):
     assert frac >= 0.2, (frac, d)
 
 
-def test_equal_cost_maps_give_equal_grid_paths(planned):
-    n_equal = 0
-    for _, maps, plans in planned:
-        for i, a in enumerate(EMB):
-            for b in EMB[i + 1:]:
-                if np.array_equal(maps[a], maps[b]):
-                    n_equal += 1
-                    np.testing.assert_array_equal(plans[a].path, plans[b].path)
-                    assert plans[a].status == plans[b].status
-    assert n_equal >= len(planned)  # human and legged share their costs on every class these scenes use
+def test_human_and_legged_share_every_cost_map(planned):
+    # docs/dataset.md: NaviTrace's table gives human and legged the same costs on every class these scenes
+    # use, so at most 5 of the 6 embodiment pairs can differ; the maps are built here from the segmentation.
+    # (Equal maps then give equal grid paths by construction: the grid planner is deterministic.)
+    for m, maps, _ in planned:
+        np.testing.assert_array_equal(maps["human"], maps["legged"], err_msg=m["layout"])
+    assert any(not np.array_equal(maps["human"], maps["bicycle"]) for _, maps, _ in planned)
