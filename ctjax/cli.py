@@ -2,13 +2,22 @@
 
 Each verb lives in its own module exposing `add_arguments(parser)` and `run(args) -> int`; the module is
 imported only when its verb runs, so `ctjax --help` stays fast and optional parts stay optional.
+
+One error boundary for every verb: a user error (`ctjax.errors.is_user_error`: a ValueError such as
+UserError, ConfigError or DatasetError, or an OSError about a named path) ends the command with exit
+status 2 and one line `ctjax VERB: error: MESSAGE` on stderr, no traceback. `--debug` (anywhere on the
+command line) or the environment variable CTJAX_DEBUG=1 lets the exception through with its traceback.
+Other exceptions are bugs and keep their traceback. Ctrl-C exits with 130.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+from ctjax import errors
 
 VERBS: dict[str, tuple[str, str]] = {
     "generate": ("data_pipeline.generate", "render a synthetic dataset (scenes, labels, tasks)"),
@@ -36,20 +45,45 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def debug_requested(argv: list[str]) -> tuple[bool, list[str]]:
+    """(debug?, argv without `--debug`): the flag is taken anywhere before a `--`; CTJAX_DEBUG=1 also."""
+    cut = argv.index("--") if "--" in argv else len(argv)
+    flag = "--debug" in argv[:cut]
+    rest = [a for a in argv[:cut] if a != "--debug"] + argv[cut:]
+    env = os.environ.get("CTJAX_DEBUG", "").strip().lower() not in ("", "0", "false", "no", "off")
+    return flag or env, rest
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    debug, argv = debug_requested(argv)
     sys_argv = sys.argv
     sys.argv = [sys_argv[0], *argv]
     try:
         parser = build_parser()
+        parser.add_argument("--debug", action="store_true",
+                            help="show the traceback of an error (also: environment variable CTJAX_DEBUG=1)")
         args = parser.parse_args(argv)
+    except SystemExit as e:  # argparse: usage errors exit 2, --help 0 (in-process callers get the code)
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
     finally:
         sys.argv = sys_argv
     if not getattr(args, "verb", None):
         parser.print_help()
         return 2
-    module = importlib.import_module(args._module)
-    return int(module.run(args) or 0)
+    try:
+        module = importlib.import_module(args._module)
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print(f"ctjax {args.verb}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001 - the one error boundary of the command line
+        if debug or not errors.is_user_error(e):
+            raise
+        print(f"ctjax {args.verb}: error: {errors.one_line(e)}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -245,7 +245,8 @@ def test_cli_generate(tmp_path):
                "--shard-size", "4", "--train-resolution", "8", "--no-progress"])
     assert rc == 0 and len(D.open(out)) == 2
     with pytest.raises(ValueError, match="--workers"):
-        main(["generate", "--num", "2", "--out", str(out), "--workers", "many", "--no-progress"])
+        main(["--debug", "generate", "--num", "2", "--out", str(out), "--workers", "many", "--no-progress"])
+    assert main(["generate", "--num", "2", "--out", str(out), "--workers", "many", "--no-progress"]) == 2
     assert G.auto_workers(G.AUTO_WORKERS_MIN_SAMPLES - 1) == 0 and G.auto_workers(10**6) >= 1
     with pytest.raises(ValueError, match="num"):
         G.generate(tmp_path / "x", 0, **KW)
