@@ -48,13 +48,14 @@ def _mjx_template(cfg: S.SceneConfig):
 def geometry_mjx(cfg: S.SceneConfig, geom_pos, geom_quat):
     """World pose of every slot of one scene from `mjx.kinematics`: (xpos f32[G,3], xmat f32[G,3,3]).
 
-    The template model is built and put on the device outside any trace (call once eagerly first, as
-    `render_batch_fn` does).
+    Every slot's pose is the scene's, the ground plane's (slot 0, in the world body) included: a raised
+    or tilted plane is rendered as given, as on the pure-JAX path. The template model is built and put
+    on the device outside any trace (call once eagerly first, as `render_batch_fn` does).
     """
     from mujoco import mjx
 
     mx, dx = _mjx_template(cfg)
-    m = mx.replace(geom_pos=geom_pos.at[0].set(mx.geom_pos[0]), geom_quat=geom_quat.at[0].set(mx.geom_quat[0]))
+    m = mx.replace(geom_pos=jnp.asarray(geom_pos, mx.geom_pos.dtype), geom_quat=jnp.asarray(geom_quat, mx.geom_quat.dtype))
     d = mjx.kinematics(m, dx)
     return d.geom_xpos, d.geom_xmat.reshape(-1, 3, 3)
 

@@ -311,7 +311,9 @@ def scene_xml(scene: Scene, cfg: SceneConfig = SceneConfig()) -> str:
     T = camera_pose(scene.cam_height, scene.cam_pitch).astype(np.float64)
     xaxis, yaxis = T[:3, 0], -T[:3, 1]  # MuJoCo camera: x right, y up, looks along -z
     parts = ["<mujoco model='ctjax_scene'>", "<visual><global offwidth='1024' offheight='1024'/></visual>",
-             "<worldbody>", "<geom name='g0' type='plane' size='0 0 1'/>",
+             "<worldbody>",
+             f"<geom name='g0' type='plane' size='0 0 1' pos='{' '.join(f'{v:.9g}' for v in scene.geom_pos[0])}' "
+             f"quat='{' '.join(f'{v:.9g}' for v in scene.geom_quat[0])}'/>",
              f"<camera name='ego' pos='0 0 {scene.cam_height:.9g}' fovy='{math.degrees(scene.cam_fovy):.9g}' "
              f"xyaxes='{' '.join(f'{v:.9g}' for v in (*xaxis, *yaxis))}'/>"]
     for i in range(1, len(types)):
