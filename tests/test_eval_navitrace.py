@@ -247,6 +247,35 @@ def test_full_scorer_matches_kdtree_reference_on_random_cases():
             assert got == pytest.approx(want, rel=1e-9, abs=1e-9), k
 
 
+def test_sparse_penalty_map_equals_the_full_map_and_scores_the_same():
+    """The benchmark's shared per-GT penalty (KD-tree, evaluated at the asked pixels) against the full map
+    (distance transform) at every pixel, and the scores computed with each against the KD-tree reference."""
+    rng = np.random.default_rng(11)
+    for k in range(10):
+        h, w = 37 + 9 * (k % 4), 61
+        mask = cv2.resize(rng.integers(0, 70, (6, 5)).astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
+        gts = [rng.uniform(-4, [w + 4, h + 4], (rng.integers(1, 6), 2)) for _ in range(1 + k % 2)]
+        emb = k % 4
+        try:
+            full = [nt.penalty_map(mask, g, emb) for g in gts]
+        except ValueError:  # a GT entirely outside the image: the sparse map must refuse it the same way
+            with pytest.raises(ValueError, match="ground_truths_px"):
+                [nt.SparsePenaltyMap(mask, g, emb) for g in gts]
+            continue
+        sparse = [nt.SparsePenaltyMap(mask, g, emb) for g in gts]
+        rr, cc = np.mgrid[0:h, 0:w]
+        for f, s in zip(full, sparse):
+            np.testing.assert_array_equal(s[rr.ravel(), cc.ravel()], f.ravel())
+        pred = rng.uniform(-5, [w + 5, h + 5], (rng.integers(2, 7), 2))
+        got = nt.raw_score(pred, gts, mask, emb, penalty_maps=sparse)
+        plain = nt.raw_score(pred, gts, mask, emb)
+        assert got == plain or (math.isnan(got) and math.isnan(plain))  # bitwise the same computation
+        want = reference_raw(pred, gts, mask, emb)
+        assert (math.isnan(got) and math.isnan(want)) or got == pytest.approx(want, rel=1e-9, abs=1e-9)
+    with pytest.raises(ValueError, match="penalty_maps"):
+        nt.raw_score([[1, 1], [5, 5]], [[[1, 1], [9, 9]]], np.full((16, 16), FREE), 0, penalty_maps=[])
+
+
 # ---------------------------------------------------------------- inputs, NaN handling, tables
 
 

@@ -166,6 +166,45 @@ def penalty_map(mask: np.ndarray, gt_px: np.ndarray, embodiment: int | str) -> n
     return np.where(far, label_penalties(mask, embodiment), 0.0)
 
 
+class SparsePenaltyMap:
+    """``penalty_map(mask, gt_px, embodiment)`` evaluated only at the pixels asked for, same values exactly.
+
+    The benchmark scores many methods against the same GT, and the full map costs a distance transform of
+    the whole image (about 70 ms at 1024 px); the semantic term reads it at a few hundred pixels. This
+    keeps the GT pixels in a KD-tree and gives ``m[rr, cc]`` = label penalty where the squared distance to
+    the nearest GT pixel (integers, so exact) exceeds 35**2, else 0. ``semantic_penalty`` accepts it in
+    place of the array.
+    """
+
+    def __init__(self, mask: np.ndarray, gt_px: np.ndarray, embodiment: int | str):
+        from scipy.spatial import cKDTree
+
+        self._mask = np.asarray(mask)
+        self.shape = self._mask.shape
+        h, w = self.shape
+        gt_pixels = rasterize_ground_truth(gt_px, h, w)
+        if not gt_pixels.any():
+            raise ValueError(
+                f"ground_truths_px: a ground-truth trace has no pixel inside the {w}x{h} image; "
+                "expected [x, y] pixel coordinates of the original image"
+            )
+        self._pts = np.argwhere(gt_pixels).astype(np.int64)  # [M, 2] (row, col)
+        self._tree = cKDTree(self._pts)
+        self._lut = penalty_lut(embodiment)
+
+    def __getitem__(self, index: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        rr, cc = (np.asarray(i, dtype=np.int64).ravel() for i in index)
+        if rr.size == 0:
+            return np.zeros(0)
+        _, k = self._tree.query(np.stack([rr, cc], axis=-1).astype(np.float64))
+        near = self._pts[k]
+        d2 = (near[:, 0] - rr) ** 2 + (near[:, 1] - cc) ** 2  # exact integer squared distance
+        labels = self._mask[rr, cc].astype(np.int64)
+        inside = (labels >= 0) & (labels < NUM_LABELS)
+        pen = np.where(inside, self._lut[np.clip(labels, 0, NUM_LABELS - 1)], 0.0)
+        return np.where(d2 > int(DISTANCE_THRESHOLD**2), pen, 0.0)
+
+
 def resample_to_match_length(trace_1: np.ndarray, trace_2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Resample only the shorter trace to the longer one's length by arc length (official quirks)."""
     if len(trace_1) == len(trace_2):
@@ -236,9 +275,10 @@ def dtw(a: np.ndarray, b: np.ndarray) -> float:
     return float(prev[m])
 
 
-def raw_to_score(raw: float) -> float:
-    """NaviTrace's normalised score (higher is better); NaN stays NaN."""
-    return (MAX_RAW - raw) / MAX_RAW * 100.0
+def raw_to_score(raw: float, normaliser: float = MAX_RAW) -> float:
+    """NaviTrace's normalised score (higher is better): ``(normaliser - raw) / normaliser * 100``; NaN stays
+    NaN. The official normaliser is 3234.75; a calibrated benchmark passes its own (``ctjax.eval.report``)."""
+    return (normaliser - raw) / normaliser * 100.0
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -309,18 +349,24 @@ def _mask(mask: Any) -> np.ndarray:
     return m
 
 
-def score_components(prediction_px: Any, ground_truths_px: Any, mask: Any, embodiment: int | str) -> list[dict]:
+def score_components(prediction_px: Any, ground_truths_px: Any, mask: Any, embodiment: int | str, *,
+                     penalty_maps: Sequence[Any] | None = None) -> list[dict]:
     """Per GT (in order): ``{"dtw", "fde", "semantic", "raw"}`` as the official scorer computes them,
-    the resampled prediction carried over from one GT to the next. Empty list for an invalid prediction."""
+    the resampled prediction carried over from one GT to the next. Empty list for an invalid prediction.
+
+    penalty_maps: optional, one per GT, ``penalty_map(mask, gt, embodiment)`` or a ``SparsePenaltyMap`` of
+    it, precomputed to score several predictions against the same GTs; the result is the same."""
     embodiment_id(embodiment)  # validates
     gts = _ground_truths(ground_truths_px)
     m = _mask(mask)
+    if penalty_maps is not None and len(penalty_maps) != len(gts):
+        raise ValueError(f"penalty_maps: {len(penalty_maps)} maps for {len(gts)} ground truths; expected one per GT")
     pred = parse_prediction(prediction_px)
     if pred is None:
         return []
     out = []
-    for gt in gts:
-        pen = penalty_map(m, gt, embodiment)
+    for k, gt in enumerate(gts):
+        pen = penalty_map(m, gt, embodiment) if penalty_maps is None else penalty_maps[k]
         if len(pred) != len(gt):
             pred, gt = resample_to_match_length(pred, gt)
         sem = semantic_penalty(pred, pen)
@@ -330,9 +376,11 @@ def score_components(prediction_px: Any, ground_truths_px: Any, mask: Any, embod
     return out
 
 
-def raw_score(prediction_px: Any, ground_truths_px: Any, mask: Any, embodiment: int | str) -> float:
-    """The official raw error (lower is better): Python ``min`` over the GTs; NaN if invalid."""
-    comps = score_components(prediction_px, ground_truths_px, mask, embodiment)
+def raw_score(prediction_px: Any, ground_truths_px: Any, mask: Any, embodiment: int | str, *,
+              penalty_maps: Sequence[Any] | None = None) -> float:
+    """The official raw error (lower is better): Python ``min`` over the GTs; NaN if invalid.
+    ``penalty_maps`` as in ``score_components``."""
+    comps = score_components(prediction_px, ground_truths_px, mask, embodiment, penalty_maps=penalty_maps)
     if not comps:
         return math.nan
     return float(min(c["raw"] for c in comps))
