@@ -10,7 +10,7 @@ with d Euclidean and C_e(q) read from the pixel containing q ([x, y] = [col, row
     q_rand = g with probability p_goal, else uniform on [0, W) x [0, H)       (Sample)
     q_near = argmin_{q in V} d(q, q_rand)                                     (Nearest)
     q_new  = q_near + min(1, step / d) (q_rand - q_near)                      (Steer, step = Delta_step)
-    if every point sampled along (q_near, q_new) has C_e < C_obs:             (CollisionFree)
+    if every pixel the segment (q_near, q_new) passes through has C_e < C_obs:  (CollisionFree)
         Q_near = {q in V : d(q, q_new) <= r}
         q_best = argmin_{q in Q_near, edge (q, q_new) free} Cost(q) + d(q, q_new) w(q_new)   (choose parent)
         add q_new with parent q_best
@@ -39,11 +39,14 @@ little there; instead the per-iteration passes over the nodes are made cheap:
   outside the radius fall to the exact test. The pass runs over blocks of plans (~64k nodes, temporaries in preallocated buffers stay in cache),
   each block up to its own largest tree; plans are ordered by traversable fraction so that trees of
   similar size share blocks (results do not depend on the order).
-- collision checks: an edge shorter than the sum of its end points' clearances (a lower bound on the
-  distance to any blocked pixel, from a distance transform) is free without sampling; otherwise samples
-  go coarse to fine (every 16th, every 4th, every point) and stop early where a blocked sample is found or
-  where consecutive samples' clearances cover the gap between them. The answer is always that of checking
-  every sample point.
+- collision checks are exact: an edge is free iff no pixel it passes through is blocked (a supercover
+  traversal of the grid lines it crosses, `_supercover_free`, on per-map tables of "either pixel beside this
+  grid line blocked"). Shortcuts decide most edges first: an edge shorter than the sum of its end points'
+  clearances (a lower bound on the distance to any blocked pixel, from a distance transform) is free;
+  otherwise coarse samples (every 16th, every 4th of points <= check_resolution apart) prove it blocked
+  where one lies in a blocked pixel, or free where consecutive samples' clearances cover the gap between
+  them; only the edges left undecided are traversed. Conservative only within float32 rounding (~1e-4 px)
+  of a blocked pixel.
 - choose-parent is exact and lazy: if the cheapest candidate's edge is blocked, the candidates no dearer
   than q_near (always free) lose those with a blocked sample at t = 1/8, 2/8, .., 1 of the edge (one
   vectorised check), the rest are sorted by cost (ties: lower index); the first one that is q_near or that
@@ -61,7 +64,8 @@ The speed-ups change no result: the planner returns bitwise the same plans as th
 version of the same algorithm (checked against the previous implementation when they were introduced).
 
 Deviations and choices, documented in docs/benchmarks_rrt.md: ``eta`` (not given in the paper) defaults
-to 4; ``check_resolution`` (spacing of collision samples, not given) to 0.5 px; Algorithm 1 line 10 has
+to 4; ``check_resolution`` (spacing of the coarse collision pre-check samples; validity itself is exact)
+to 0.5 px; Algorithm 1 line 10 has
 no collision test on (q_best, q_new), we require one (else edges could cross obstacles); optional
 bounded parent search (``max_parent_checks > 0``) and early stopping (``early_stop > 0``) are off in the
 paper preset.
@@ -95,11 +99,12 @@ class RRTConfig:
     p_goal: float = 0.15  # goal-biased sampling probability
     step: float = 25.0  # Delta_step [px]
     radius: float = 60.0  # near radius r [px]
-    c_obs: float = 1.0  # C_obs, edge valid iff every sampled point has C < C_obs (= costs.toml c_obs)
+    c_obs: float = 1.0  # C_obs, edge valid iff every pixel it passes through has C < C_obs (= costs.toml c_obs)
     c_max: float = 2.0  # C_max of eq. 14 (= costs.toml clip[1])
     eta: float = 4.0  # eta of eq. 14 (ours; not given in the paper)
     num_points: int = 8  # N waypoints of the resampled trace
-    check_resolution: float = 0.5  # spacing of collision samples along an edge [px] (ours)
+    check_resolution: float = 0.5  # spacing of the coarse pre-check samples along an edge [px] (ours; the
+    # check itself is exact, a supercover traversal)
     max_parent_checks: int = 0  # ours, 0 = exact choose-parent; else check at most this many candidates
     early_stop: int = 0  # ours, 0 = off: stop a plan once it has a path and its J has not improved by
     early_stop_tol: float = 1e-3  # more than this fraction for `early_stop` consecutive iterations
@@ -349,6 +354,7 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
     if B * (H + 1) * (W + 1) >= 2**31:
         raise ValueError(f"cost_maps: batch too large ({B} x {H} x {W} pixels); split it below 2**31 pixels")
     pbase = (rows_all * (H + 1) * (W + 1)).astype(np.int32)
+    cover = _cover_tables(blocked.reshape(B, H, W)).reshape(-1)  # the exact (supercover) edge check's tables
     k_step = 16 * int(np.ceil(cfg.step / cfg.check_resolution / 16)) + 1  # spacing <= check_resolution
     k_rad = 16 * int(np.ceil(cfg.radius / cfg.check_resolution / 16)) + 1
     t_step = np.linspace(0.0, 1.0, k_step, dtype=np.float32)
@@ -377,7 +383,7 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
     cmin = np.zeros(B, np.float32)
 
     def free(base, x0, y0, x1, y1, tk, cert="first"):
-        return _edges_free(blockedp, clearp, W, H, base, x0, y0, x1, y1, tk, cert)
+        return _edges_free(blockedp, clearp, W, H, base, x0, y0, x1, y1, tk, cert, cover)
 
     def sq_dist(xs, ys, px, py, out, tmp):
         """out = (xs - px)^2 + (ys - py)^2 in float32, the same operations everywhere (bitwise equal)."""
@@ -744,16 +750,21 @@ def _early_stop(cfg, t, active, since, best_j, goal_idx, Cf, offs, stopped_at):
 _ROUND0, _ROUNDF = 16, 8  # lazy choose-parent: candidates per plan in the first round, growth factor
 _MARGIN = np.float32(1e-3)  # px, slack of the clearance certificate (float32 rounding of sample points)
 def _edges_free(blocked: np.ndarray, clear: np.ndarray, W: int, H: int, base: np.ndarray, x0: np.ndarray,
-                y0: np.ndarray, x1: np.ndarray, y1: np.ndarray, tk: np.ndarray, cert: str = "first") -> np.ndarray:
-    """True where every point sampled along (x0,y0)->(x1,y1) has C < C_obs; one edge per row. ``blocked`` /
-    ``clear`` are the batch's padded maps (``_pad``: [H + 1, W + 1] per plan, flat), ``base`` the plans'
-    offsets into them (multiples of (H + 1) (W + 1)).
-    Edges shorter than the clearance of their end points (every point of the segment is then farther
-    than that from any blocked pixel) are free without sampling; the others are sampled at parameters
-    tk (16 m + 1 of them), coarse subsets tk[16::16] and tk[4::4] first, which rejects most blocked edges
-    early and gives the same answer as checking every point. ``cert``: the clearance certificate "first",
-    "after" the first coarse level (edge sets that are mostly blocked, e.g. rewire candidates) or "none" (edges
-    known to fail it)."""
+                y0: np.ndarray, x1: np.ndarray, y1: np.ndarray, tk: np.ndarray, cert: str = "first",
+                cover: np.ndarray | None = None) -> np.ndarray:
+    """True where the segment (x0,y0)->(x1,y1) passes through no blocked pixel (C >= C_obs); one edge per row.
+    ``blocked`` / ``clear`` are the batch's padded maps (``_pad``: [H + 1, W + 1] per plan, flat), ``base`` the
+    plans' offsets into them (multiples of (H + 1) (W + 1)); ``cover`` the batch's ``_cover_tables`` (built
+    from ``blocked`` if not given).
+    Exact (a supercover traversal, ``_supercover_free``), with shortcuts that decide most edges earlier: edges
+    shorter than the clearance of their end points (every point of the segment is then farther than that from
+    any blocked pixel) are free; the others are sampled at the coarse parameters tk[16::16] and tk[4::4] (tk:
+    16 m + 1 parameters in [0, 1]): a sample in a blocked pixel proves the edge blocked, consecutive samples
+    whose clearances sum to more than their spacing prove the piece between them free; edges left undecided
+    get the supercover traversal. ``cert``: the clearance certificate "first", "after" the first coarse level
+    (edge sets that are mostly blocked, e.g. rewire candidates) or "none" (edges known to fail it).
+    The shortcuts are conservative only within float32 rounding (~1e-4 px): a sample point computed in float32
+    can land in a blocked pixel that the exact segment misses by less than that."""
     Wp = W + 1
     n = len(x0)
     ok = np.ones(n, bool)
@@ -767,9 +778,8 @@ def _edges_free(blocked: np.ndarray, clear: np.ndarray, W: int, H: int, base: np
     if todo is not None and todo.size == 0:
         return ok
     m = n if todo is None else todo.size
-    # the coarse levels leave out the sample at t = 0 (x0 itself, whose clearance enters the gap test below);
-    # the last level checks every sample
-    levels = (tk[16::16], tk[4::4], tk) if m * len(tk) > _ONE_PASS else (tk,)  # small: one pass
+    # the coarse levels leave out the sample at t = 0 (x0 itself, whose clearance enters the gap test below)
+    levels = (tk[16::16], tk[4::4]) if m * len(tk) > _ONE_PASS else ()  # small: the traversal right away
     for li, sub in enumerate(levels):
         St, bs = (S, base) if todo is None else (S[:, todo], base[todo])
         # floor(p) in [0, W] x [0, H] (the padding repeats the last column and row: = min(floor(p), W - 1))
@@ -785,15 +795,15 @@ def _edges_free(blocked: np.ndarray, clear: np.ndarray, W: int, H: int, base: np
         if todo is None:
             ok[hit] = False
             todo = nh
-            if cert == "after" and li != len(levels) - 1 and todo.size:  # now the certificate, on the edges left
+            if cert == "after" and li == 0 and todo.size:  # now the certificate, on the edges left
                 c = _cert(clear, Wp, base[todo], x0[todo], y0[todo], x1[todo], y1[todo], ln[todo])
                 todo = todo[c]
                 nh = nh[c]
         else:
             ok[todo[hit]] = False
             todo = todo[nh]
-        if todo.size == 0 or li == len(levels) - 1:
-            break
+        if todo.size == 0:
+            return ok
         # free between consecutive samples (x0 first) whose clearances sum to more than their spacing: such
         # edges need no finer samples
         cl = clear.take(row[nh])
@@ -804,11 +814,87 @@ def _edges_free(blocked: np.ndarray, clear: np.ndarray, W: int, H: int, base: np
         sure = _rows_all(pair > gap[:, None])
         todo = todo[~sure]
         if todo.size == 0:
-            break
+            return ok
+    if cover is None:
+        cover = _cover_tables(_unpad(blocked, W, H))
+    if todo is None:
+        todo = np.arange(n)
+    plan = base[todo] // (Wp * (H + 1))
+    ok[todo] = _supercover_free(cover, W, H, plan, x0[todo], y0[todo], x1[todo], y1[todo])
     return ok
 
 
-_ONE_PASS = 4096  # edge checks of at most this many samples in all go in one pass over every sample
+_DELTA = 1e-9  # px: crossings this close to a pixel corner count every pixel at that corner (float64 rounding)
+
+
+def _cover_tables(blocked_BxHxW: np.ndarray) -> np.ndarray:
+    """bool[B, 3, H + 2, W + 2] for ``_supercover_free``, each with a border of False (index r + 1, c + 1):
+    plane 0 the blocked pixels, plane 1 at (r, X) "pixel (r, X - 1) or (r, X) blocked" (the two pixels beside
+    the vertical grid line x = X in row r), plane 2 at (Y, c) "pixel (Y - 1, c) or (Y, c) blocked" (beside the
+    horizontal line y = Y)."""
+    B, H, W = blocked_BxHxW.shape
+    t = np.zeros((B, 3, H + 2, W + 2), bool)
+    t[:, 0, 1:H + 1, 1:W + 1] = blocked_BxHxW
+    t[:, 1, 1:H + 1, 1:W + 1] = blocked_BxHxW  # line X = c: pixel c on its right
+    t[:, 1, 1:H + 1, 2:W + 2] |= blocked_BxHxW  # line X = c + 1: pixel c on its left
+    t[:, 2, 1:H + 1, 1:W + 1] = blocked_BxHxW
+    t[:, 2, 2:H + 2, 1:W + 1] |= blocked_BxHxW
+    return t
+
+
+def _unpad(blockedp: np.ndarray, W: int, H: int) -> np.ndarray:
+    return blockedp.reshape(-1, H + 1, W + 1)[:, :H, :W]
+
+
+def _supercover_free(cover: np.ndarray, W: int, H: int, plan: np.ndarray, x0: np.ndarray, y0: np.ndarray,
+                     x1: np.ndarray, y1: np.ndarray) -> np.ndarray:
+    """True where no pixel that the segment (x0,y0)->(x1,y1) passes through is blocked (a supercover
+    traversal; pixel (r, c) = [c, c+1) x [r, r+1)). Every pixel the segment enters after its first is entered
+    through a grid line: at each crossing of a vertical line x = X (X integer, strictly between the end
+    points' columns) at height y, the two pixels beside it in row floor(y) are looked up at once (cover plane
+    1), likewise the horizontal lines (plane 2); with the first pixel this is the set of pixels the segment
+    passes through, never fewer. Crossings are computed in float64 from the float32 end points (error
+    ~1e-13 px); a crossing within _DELTA of a pixel corner looks up the rows (columns) on both sides, so the
+    check is conservative only there. ``cover``: ``_cover_tables`` of the batch, flat or not; ``plan``: the
+    plan of each edge."""
+    cover = cover.reshape(-1)
+    Wq = W + 2
+    plane = (H + 2) * Wq
+    b2 = plan.astype(np.int64) * (3 * plane)
+    p0 = [np.asarray(x0, np.float64), np.asarray(y0, np.float64)]
+    p1 = [np.asarray(x1, np.float64), np.asarray(y1, np.float64)]
+    i0 = [np.floor(p0[0]).astype(np.int64), np.floor(p0[1]).astype(np.int64)]
+    hit = cover.take(b2 + (i0[1] + 1) * Wq + (i0[0] + 1))  # the first pixel
+    for ax in (0, 1):  # crossings of the lines x = X (ax 0), then y = Y
+        a0, a1, c0, c1 = p0[ax], p1[ax], p0[1 - ax], p1[1 - ax]
+        ia1 = np.floor(a1).astype(np.int64)
+        cnt = np.abs(ia1 - i0[ax])
+        K = int(cnt.max()) if cnt.size else 0
+        if K == 0:
+            continue
+        pos = ia1 > i0[ax]
+        k = np.arange(K)
+        A = (i0[ax] + pos)[:, None] + np.where(pos, 1, -1)[:, None] * k  # the lines crossed, in order
+        valid = k < cnt[:, None]
+        da = np.where(cnt > 0, a1 - a0, 1.0)
+        cx = c0[:, None] + (A - a0[:, None]) * ((c1 - c0) / da)[:, None]  # the other coordinate there
+        lo = np.floor(cx - _DELTA).astype(np.int64)
+        hi = np.floor(cx + _DELTA).astype(np.int64)
+        if ax == 0:
+            base = b2[:, None] + (plane + 1) + A
+            il, ih = base + (lo + 1) * Wq, base + (hi + 1) * Wq
+        else:
+            base = b2[:, None] + (2 * plane + 1) + (A + 1) * Wq
+            il, ih = base + lo, base + hi
+        il = np.where(valid, il, b2[:, None])  # past the last crossing: the border (False)
+        ih = np.where(valid, ih, b2[:, None])
+        g = cover.take(il)
+        g |= cover.take(ih)
+        hit |= g.any(1)
+    return ~hit
+
+
+_ONE_PASS = 4096  # edge checks of at most this many coarse samples in all go straight to the traversal
 
 
 def _first_of_runs(v: np.ndarray) -> np.ndarray:

@@ -22,8 +22,10 @@ def _wall_map(h=48, w=48, gap=(30, 36), rows=(22, 26)):
 
 
 def _assert_collision_free(path, cmap, c_obs):
-    dense = rs.densify(path, 0.05)
-    assert (rs.pixel_lookup(cmap, dense) < c_obs).all()
+    """No edge of the path meets a blocked pixel (brute force over every blocked square, continuous)."""
+    p = np.asarray(path, np.float64)
+    hit = _segment_hits_squares(cmap >= c_obs, p[:-1, 0], p[:-1, 1], p[1:, 0], p[1:, 1])
+    assert not hit.any() and (rs.pixel_lookup(cmap, p) < c_obs).all()
 
 
 def test_free_map_is_nearly_straight():
@@ -260,9 +262,95 @@ def test_clearance_is_a_lower_bound_bruteforce():
     assert (got > 0).any()
 
 
-def test_edge_check_equals_sampling_every_point():
+def _segment_hits_squares(blk, x0, y0, x1, y1, grow=0.0):
+    """Brute force, independent of the planner's traversal: for each segment, whether it meets any blocked pixel
+    square [c - grow, c + 1 + grow] x [r - grow, r + 1 + grow] over a piece of positive length (Liang-Barsky
+    clipping against every blocked square, float64), or starts in a blocked pixel. bool per segment."""
+    rows, cols = np.nonzero(blk)
+    out = blk[np.floor(y0).astype(int), np.floor(x0).astype(int)].copy()
+    if rows.size == 0:
+        return out
+    p0 = np.stack([np.asarray(x0, np.float64), np.asarray(y0, np.float64)])
+    d = np.stack([np.asarray(x1, np.float64), np.asarray(y1, np.float64)]) - p0
+    lo_b = np.stack([cols, rows]).astype(np.float64) - grow
+    for i in range(len(out)):
+        tlo, thi = np.zeros(rows.size), np.ones(rows.size)
+        for ax in (0, 1):
+            lo, hi = lo_b[ax], lo_b[ax] + 1.0 + 2 * grow
+            if d[ax, i] == 0.0:
+                inside = (p0[ax, i] >= lo) & (p0[ax, i] <= hi)
+                thi = np.where(inside, thi, -1.0)
+            else:
+                ta, tb = (lo - p0[ax, i]) / d[ax, i], (hi - p0[ax, i]) / d[ax, i]
+                tlo, thi = np.maximum(tlo, np.minimum(ta, tb)), np.minimum(thi, np.maximum(ta, tb))
+        out[i] |= bool((tlo < thi).any())
+    return out
+
+
+def _random_segments(rng, n, w, h, short_len=6.0):
+    x0, x1 = (rng.uniform(0, w, n).astype(np.float32) for _ in range(2))
+    y0, y1 = (rng.uniform(0, h, n).astype(np.float32) for _ in range(2))
+    short = rng.random(n) < 0.5  # many short edges, as in the planner
+    x1[short] = np.clip(x0[short] + rng.uniform(-short_len, short_len, short.sum()), 0, w - 1e-3).astype(np.float32)
+    y1[short] = np.clip(y0[short] + rng.uniform(-short_len, short_len, short.sum()), 0, h - 1e-3).astype(np.float32)
+    axis = rng.random(n) < 0.05  # axis-parallel edges (no crossings along one axis)
+    x1[axis] = x0[axis]
+    return x0, y0, x1, y1
+
+
+def test_supercover_equals_bruteforce_continuous_check():
+    """_supercover_free: blocked iff the exact segment meets a blocked pixel (brute force over every blocked square);
+    disagreements only where the segment passes within 1e-6 px of a blocked square (corners: conservative)."""
+    rng = np.random.default_rng([7, 5])
+    b, h, w = 3, 23, 31
+    blk = rng.random((b, h, w)) < 0.05
+    blk[1, 5:15, 10:13] = True
+    blk[2] = False
+    cover = rs._cover_tables(blk)
+    n = 1500
+    plan = rng.integers(0, b, n)
+    x0, y0, x1, y1 = _random_segments(rng, n, w, h)
+    got = rs._supercover_free(cover, w, h, plan, x0, y0, x1, y1)
+    want = np.ones(n, bool)
+    near = np.zeros(n, bool)
+    for p in range(b):
+        s = plan == p
+        want[s] = ~_segment_hits_squares(blk[p], x0[s], y0[s], x1[s], y1[s])
+        near[s] = _segment_hits_squares(blk[p], x0[s], y0[s], x1[s], y1[s], grow=1e-6)
+    assert not (got & ~want).any()  # never free when the segment meets a blocked pixel
+    assert ((~got & want) <= near).all()  # stricter only within 1e-6 px of one
+    assert (got == want).mean() > 0.999
+    assert 0.1 < want.mean() < 0.9
+
+
+def test_supercover_corner_cases():
+    """Diagonals through pixel corners and edges 1e-5 px beside them: a pixel counts iff the segment passes through it
+    (a sampled check at any spacing sees the same samples for both offsets)."""
+    h = w = 8
+    cover_of = lambda r, c: rs._cover_tables(np.pad(np.ones((1, 1), bool), ((r, h - r - 1), (c, w - c - 1)))[None])
+    up = (np.float32([2.5]), np.float32([2.50001]), np.float32([5.5]), np.float32([5.50001]))  # y > x: just below
+    dn = (np.float32([2.50001]), np.float32([2.5]), np.float32([5.50001]), np.float32([5.5]))  # the diagonal's corners
+    pl = np.zeros(1, np.int64)
+    # pixel (3, 2) = [2, 3) x [3, 4): the segment with y = x + 1e-5 passes through it near the corner (3, 3)
+    assert not rs._supercover_free(cover_of(3, 2), w, h, pl, *up)[0]
+    assert rs._supercover_free(cover_of(2, 3), w, h, pl, *up)[0]
+    assert not rs._supercover_free(cover_of(2, 3), w, h, pl, *dn)[0]
+    assert rs._supercover_free(cover_of(3, 2), w, h, pl, *dn)[0]
+    # exactly through the corners: the pixels beside them count (conservative)
+    ex = (np.float32([2.5]), np.float32([2.5]), np.float32([5.5]), np.float32([5.5]))
+    assert not rs._supercover_free(cover_of(3, 2), w, h, pl, *ex)[0]
+    assert not rs._supercover_free(cover_of(2, 3), w, h, pl, *ex)[0]
+    assert rs._supercover_free(cover_of(1, 3), w, h, pl, *ex)[0]
+    # end points and axis-parallel edges
+    assert not rs._supercover_free(cover_of(4, 4), w, h, pl, *(np.float32([v]) for v in (4.2, 1.5, 4.2, 4.0)))[0]
+    assert rs._supercover_free(cover_of(4, 4), w, h, pl, *(np.float32([v]) for v in (4.2, 1.5, 4.2, 3.999)))[0]
+    assert not rs._supercover_free(cover_of(4, 4), w, h, pl, *(np.float32([v]) for v in (4.7, 4.5, 4.2, 4.6)))[0]
+
+
+def test_edge_check_equals_supercover():
     """The clearance-certified, coarse-to-fine edge check (certificate first, after the first level or none, on padded
-    maps) gives exactly the plain sampled check on the unpadded map."""
+    maps) gives the supercover traversal's answer, except where a float32 coarse sample lands in a blocked pixel that
+    the segment misses by < 1e-4 px (then blocked)."""
     rng = np.random.default_rng([7, 2])
     b, h, w = 3, 40, 52
     blk = rng.random((b, h, w)) < 0.03
@@ -273,29 +361,27 @@ def test_edge_check_equals_sampling_every_point():
     rr, cc = np.minimum(np.arange(h + 1), h - 1), np.minimum(np.arange(w + 1), w - 1)
     np.testing.assert_array_equal(rs._pad(blk), blk[:, rr[:, None], cc[None, :]])  # a[min(r, H-1), min(c, W-1)]
     flatp = rs._pad(blk).reshape(-1)
-    flat = blk.reshape(-1)
+    cover = rs._cover_tables(blk)
     n = 6000
     plan = rng.integers(0, b, n)
-    x0, x1 = (rng.uniform(0, w, n).astype(np.float32) for _ in range(2))
-    y0, y1 = (rng.uniform(0, h, n).astype(np.float32) for _ in range(2))
-    short = rng.random(n) < 0.5  # many short edges, as in the planner
-    x1[short] = np.clip(x0[short] + rng.uniform(-6, 6, short.sum()), 0, w - 1e-3).astype(np.float32)
-    y1[short] = np.clip(y0[short] + rng.uniform(-6, 6, short.sum()), 0, h - 1e-3).astype(np.float32)
-    base = (plan * h * w).astype(np.int32)
+    x0, y0, x1, y1 = _random_segments(rng, n, w, h)
+    want = rs._supercover_free(cover, w, h, plan, x0, y0, x1, y1)
+    near = np.zeros(n, bool)
+    for p in range(b):
+        s = plan == p
+        near[s] = _segment_hits_squares(blk[p], x0[s], y0[s], x1[s], y1[s], grow=1e-4)
+    pbase = (plan * (h + 1) * (w + 1)).astype(np.int32)
     for k in (17, 129):
         tk = np.linspace(0.0, 1.0, k, dtype=np.float32)
-        px = x0[:, None] + (x1 - x0)[:, None] * tk
-        py = y0[:, None] + (y1 - y0)[:, None] * tk
-        idx = base[:, None] + np.minimum(py.astype(np.int32), h - 1) * w + np.minimum(px.astype(np.int32), w - 1)
-        want = ~flat[idx].any(1)
-        pbase = (plan * (h + 1) * (w + 1)).astype(np.int32)
         for cert in ("first", "after", "none"):
-            got = rs._edges_free(flatp, clear, w, h, pbase, x0, y0, x1, y1, tk, cert)
-            np.testing.assert_array_equal(got, want)
+            for cv in (cover, None):
+                got = rs._edges_free(flatp, clear, w, h, pbase, x0, y0, x1, y1, tk, cert, cv)
+                assert not (got & ~want).any()
+                assert ((~got & want) <= near).all() and (got == want).mean() > 0.999
             few = rng.random(n) < 0.002  # under the one-pass size
-            got = rs._edges_free(flatp, clear, w, h, pbase[few], x0[few], y0[few], x1[few], y1[few], tk, cert)
+            got = rs._edges_free(flatp, clear, w, h, pbase[few], x0[few], y0[few], x1[few], y1[few], tk, cert, cover)
             np.testing.assert_array_equal(got, want[few])
-        assert 0.05 < want.mean() < 0.95
+    assert 0.05 < want.mean() < 0.95
 
 
 def test_blocking_and_rounds_do_not_change_results(monkeypatch):
