@@ -84,13 +84,16 @@ class LossWeights(NamedTuple):
 
 
 def ce_adapter_loss(out: dict, target_trace, target_cost, weights: LossWeights, *, form: str,
-                    cost_scale: float = 1.0, alpha_mean=None) -> tuple[jax.Array, dict]:
+                    alpha_mean=None) -> tuple[jax.Array, dict]:
     """Batched L_CE; ``out`` is ``adapter.apply``'s output ([B,...]), targets [B,N,2] and [B,H,W].
 
-    Returns the scalar loss and the per-term batch means (``cost`` is the unweighted mean cost of the
-    refined waypoints; ``cost_weighted`` the term that enters the loss).
+    The cost map enters L_trav and L_cost as it is (no rescaling), so each lambda of ``weights`` is the
+    term's effective weight. Returns the scalar loss and the per-term batch means (``cost`` is the
+    unweighted mean cost of the refined waypoints; ``cost_weighted`` the alpha-weighted term that enters
+    the loss) and the weighted terms ``w_trace``, ``w_trav``, ``w_cost``, ``w_smooth`` (lambda x term),
+    whose sum is the loss.
     """
-    c = target_cost / cost_scale
+    c = target_cost
     l_trace = trace_loss(out["trace"], target_trace)
     l_trav = trav_loss(out["cost_map"], c)
     cost_value = jax.vmap(cost_term)(c, out["trace"])
@@ -104,8 +107,11 @@ def ce_adapter_loss(out: dict, target_trace, target_cost, weights: LossWeights, 
         "smooth": jnp.mean(l_smooth),
         "alpha": jnp.mean(out["alpha"]),
     }
-    total = (weights.trace * terms["trace"] + weights.trav * terms["trav"]
-             + weights.cost * terms["cost_weighted"] + weights.smooth * terms["smooth"])
+    terms["w_trace"] = weights.trace * terms["trace"]
+    terms["w_trav"] = weights.trav * terms["trav"]
+    terms["w_cost"] = weights.cost * terms["cost_weighted"]
+    terms["w_smooth"] = weights.smooth * terms["smooth"]
+    total = terms["w_trace"] + terms["w_trav"] + terms["w_cost"] + terms["w_smooth"]
     return total, terms
 
 

@@ -118,8 +118,7 @@ def loss_fn(cfg: ExperimentConfig, params, hp: HParams, images, t_init, emb, ref
     out = jax.vmap(fn)(images, t_init, emb)
     alpha_mean = jnp.mean(adapter.all_sensitivities(params, cfg)) if cfg.loss.sensitivity == "normalized" else None
     weights = LossWeights(hp.w_trace, hp.w_trav, hp.w_cost, hp.w_smooth)
-    return ce_adapter_loss(out, ref, cost, weights, form=cfg.loss.sensitivity, cost_scale=cfg.loss.cost_scale,
-                           alpha_mean=alpha_mean)
+    return ce_adapter_loss(out, ref, cost, weights, form=cfg.loss.sensitivity, alpha_mean=alpha_mean)
 
 
 def make_train(cfg: ExperimentConfig, batch_sharding=None):
@@ -165,7 +164,7 @@ def make_eval(cfg: ExperimentConfig, batch_size: int = 256):
         fn = lambda im, t, e: adapter.apply_one(params, cfg, im, t, e, hp.delta_max)  # noqa: E731
         out = jax.vmap(fn)(images, data.t_init[sample], emb)
         ref = data.ref_traces[sample, emb]
-        cost = data.cost_maps[sample, emb].astype(jnp.float32) / cfg.loss.cost_scale
+        cost = data.cost_maps[sample, emb].astype(jnp.float32)
         from ctjax import losses as L
 
         terms = {

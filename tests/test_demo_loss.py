@@ -4,15 +4,15 @@ CE-RRT* puts the last waypoint on the goal, and goals sit in cells of non-zero c
 the instruction names). ``L_cost`` pulls waypoints down the cost gradient, ``L_trace`` pulls them back to
 the label. If the cost term wins, the refined traces stop short of the goal, and in the closed loop the
 robot reaches the end of the trace away from the goal ("trace_end"): that is how the first demo config
-(``sensitivity = "uncertainty"``, whose effective weight ``alpha_e / cost_scale`` grows towards
-``1 / mean C`` during training) lowered CrossTracer's success rate below VL-Tracer's.
+(``sensitivity = "uncertainty"``, whose effective weight ``lambda_cost alpha_e`` grows towards
+``lambda_cost / mean C`` during training) lowered CrossTracer's success rate below VL-Tracer's.
 
 Oracle: on a cost map that is linear in the image row, bilinear sampling gives exactly
 ``C(x, y) = 1 - y`` (normalised coordinates, y down), so ``grad C = (0, -1)``. For a cost weight ``k``
 that does not depend on the trace, the minimiser of ``L_trace + k * L_cost`` (+ ``L_smooth``, which a
 uniform shift leaves unchanged) is the label shifted by ``k / 2`` along +y. Under the
-``"normalized"`` form ``k = lambda_cost / cost_scale``; under ``"uncertainty"`` ``alpha`` settles at
-``1 / mean C_scaled``, so ``k = 1 / mean C(w)``, and ``d = 1 / (2 (1 - mean y* - d))`` has no solution
+``"normalized"`` form ``k = lambda_cost``; under ``"uncertainty"`` with ``lambda_cost = 1`` ``alpha``
+settles at ``1 / mean C``, so ``k = 1 / mean C(w)``, and ``d = 1 / (2 (1 - mean y* - d))`` has no solution
 when ``mean y* > 1 - sqrt(2)``: the trace runs down to the bottom of the map.
 
 The trace is a free parameter here (an adapter with enough capacity; the real one is bounded by
@@ -42,8 +42,7 @@ def _optimise(cfg, steps=4000, lr=0.01):
     def loss(p):
         alpha = jnp.exp(p["log_alpha"])
         out = {"trace": p["trace"], "cost_map": jnp.zeros((E, S, S)), "alpha": alpha}
-        total, _ = losses.ce_adapter_loss(out, ref, cost, w, form=cfg.loss.sensitivity,
-                                          cost_scale=cfg.loss.cost_scale, alpha_mean=jnp.mean(alpha))
+        total, _ = losses.ce_adapter_loss(out, ref, cost, w, form=cfg.loss.sensitivity, alpha_mean=jnp.mean(alpha))
         return total
 
     p = {"trace": ref, "log_alpha": jnp.zeros(E)}
@@ -68,16 +67,16 @@ def _demo():
 
 
 def test_normalized_form_shifts_the_label_by_the_closed_form():
-    cfg = replace(_demo(), **{"loss.sensitivity": "normalized", "loss.cost_scale": 10.0})
+    cfg = replace(_demo(), **{"loss.sensitivity": "normalized", "loss.cost": 0.1})
     d = _optimise(cfg)
-    k = cfg.loss.cost / cfg.loss.cost_scale
+    k = cfg.loss.cost
     np.testing.assert_allclose(d[..., 0], 0.0, atol=1e-4)
     np.testing.assert_allclose(d[..., 1], k / 2, rtol=0.02)
 
 
 def test_uncertainty_form_has_no_fixed_point_and_pulls_the_trace_off_the_goal():
     assert float(REF[:, 1].mean()) > 1 - np.sqrt(2)  # the fixed-point equation has no real solution
-    cfg = replace(_demo(), **{"loss.sensitivity": "uncertainty", "loss.cost_scale": 100.0})
+    cfg = replace(_demo(), **{"loss.sensitivity": "uncertainty", "loss.cost": 1.0})
     d = _optimise(cfg)
     assert d[:, -1, 1].min() > 10 * PIXEL  # the goal waypoint leaves the goal by more than 10 cost-map pixels
 
@@ -85,8 +84,8 @@ def test_uncertainty_form_has_no_fixed_point_and_pulls_the_trace_off_the_goal():
 def test_demo_config_keeps_the_goal_waypoint_within_half_a_cost_map_pixel():
     d = _optimise(_demo())
     shift = np.linalg.norm(d[:, -1], axis=-1).max()
-    assert shift < 0.5 * PIXEL, (f"the demo's L_cost ({_demo().loss.sensitivity}, cost_scale "
-                                 f"{_demo().loss.cost_scale}) moves the goal waypoint by {shift / PIXEL:.2f} px")
+    assert shift < 0.5 * PIXEL, (f"the demo's L_cost ({_demo().loss.sensitivity}, lambda_cost "
+                                 f"{_demo().loss.cost}) moves the goal waypoint by {shift / PIXEL:.2f} px")
 
 
 def test_the_ramp_is_a_cost_map_the_labeler_can_produce():
