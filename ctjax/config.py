@@ -11,11 +11,14 @@ Values the paper does not state (widths, depth, delta_max) are ours and are mark
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
 from pathlib import Path
 from typing import Any
+
+from ctjax.embodiments import EMBODIMENTS
 
 
 class ConfigError(ValueError):
@@ -64,7 +67,9 @@ class LossConfig:
     cost: float = 1.0  # lambda_cost
     smooth: float = 0.05  # lambda_smooth
     sensitivity: str = "paper"  # "paper" (alpha*L), "uncertainty" (alpha*L - log alpha), "normalized"
-    cost_scale: float = 1.0  # divide cost maps by this before L_cost and L_trav (ours; 1 = literal)
+    # removed (must stay 1): it divided the cost map for L_trav and L_cost, so the stated lambdas were not the
+    # effective weights (trav / cost_scale^2 and cost / cost_scale); state the weights in trav / cost instead
+    cost_scale: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,12 +123,34 @@ class TracerConfig:
     batch_size: int = 64
     steps: int = 5000
     use_goal_pose: bool = False  # inference default: language only (goal pose is the "w/ goal pose" row)
+    # ours: visual pathway: "patch" (a patch_size x patch_size linear patch embedding, trained from scratch)
+    # or "conv" (a stem of 3x3 stride-2 convolutions with these widths + GELU; S / 2**len tokens a side, each
+    # seeing a 2**(len+1)-1 pixel receptive field, so a 30-pixel object at 256 px is a few tokens wide)
+    visual: str = "patch"
+    conv_channels: tuple[int, ...] = (32, 64, 128)
+    # ours: fraction of stage-1 draws that carry the goal pose at all, before modality dropout (1 = every
+    # sample has it and p_drop alone removes it: language-only draws are then p_drop * (1 - p_drop) = 21 %)
+    pose_rate: float = 1.0
+    # ours: stage-1 validation every eval_every steps (0 = only at the end) on the language-only val MSE;
+    # with early_stop_patience > 0 the best evaluation's params (RUN1/best/) are the proposer
+    eval_every: int = 0
+    early_stop_patience: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
 class ProposerConfig:
     kind: str = "vl_tracer"  # "vl_tracer" | "straight" | "file"
     path: str = ""  # for "file": .npz/.json with t_init per sample index, or a stage-1 run dir
+    # ours: where stage 2's training T_init comes from. "crossfit" (default): the train split is cut into
+    # `folds` parts; stage 1 also trains one proposer per part on the other parts, and each training sample's
+    # T_init comes from the proposer that never saw it (val / test T_init from the proposer trained on the
+    # whole train split, as at deployment). "split": stage 1 trains on a `split_fraction` part of the train
+    # split only and stage 2 on the rest (the paper's setting: VL-Tracer trained on other data). "none": the
+    # proposer's in-sample traces (before 2026-12-17; they are better than its test-time traces).
+    oof: str = "crossfit"
+    folds: int = 2
+    split_fraction: float = 0.5
+    fold_seed: int = 0  # the permutation of the train split into folds / parts
 
 
 @dataclasses.dataclass(frozen=True)
@@ -273,6 +300,11 @@ def _check_semantics(cfg: ExperimentConfig, source: str) -> None:
         bad("adapter.stem_kernel", "must be an odd integer >= 1")
     if cfg.loss.sensitivity not in SENSITIVITY_FORMS:
         bad("loss.sensitivity", f"expected one of {SENSITIVITY_FORMS}")
+    if cfg.loss.cost_scale != 1.0:
+        s = cfg.loss.cost_scale
+        bad("loss.cost_scale", f"no longer supported (got {s}): it divided the cost map for both L_trav and L_cost, "
+            f"so the effective weights were trav / cost_scale^2 and cost / cost_scale; remove it and set "
+            f"loss.trav = {cfg.loss.trav / s**2:g} and loss.cost = {cfg.loss.cost / s:g} for the same objective")
     down = a.stem_stride * 2 ** (len(a.stage_channels) - 1)
     if cfg.data.image_size % down:
         bad("data.image_size", f"must be divisible by stem_stride * 2**(stages-1) = {down}")
@@ -282,6 +314,23 @@ def _check_semantics(cfg: ExperimentConfig, source: str) -> None:
         bad("optim.schedule", "expected 'constant' or 'cosine'")
     if cfg.proposer.kind not in ("vl_tracer", "straight", "file"):
         bad("proposer.kind", "expected 'vl_tracer', 'straight' or 'file'")
+    if cfg.proposer.oof not in ("crossfit", "split", "none"):
+        bad("proposer.oof", f"expected 'crossfit', 'split' or 'none', got {cfg.proposer.oof!r}")
+    if cfg.proposer.folds < 2:
+        bad("proposer.folds", f"must be >= 2 (cross-fitting needs a held-out part), got {cfg.proposer.folds}")
+    if not 0.0 < cfg.proposer.split_fraction < 1.0:
+        bad("proposer.split_fraction", f"must be in (0, 1), got {cfg.proposer.split_fraction}")
+    t = cfg.tracer
+    if t.visual not in ("patch", "conv"):
+        bad("tracer.visual", f"expected 'patch' or 'conv', got {t.visual!r}")
+    if t.visual == "conv" and (not t.conv_channels or any(c <= 0 for c in t.conv_channels)
+                               or cfg.data.image_size % 2 ** len(t.conv_channels)):
+        bad("tracer.conv_channels", f"needs positive widths, and 2**len = {2 ** len(t.conv_channels)} must divide "
+            f"data.image_size = {cfg.data.image_size}")
+    if not 0.0 <= t.pose_rate <= 1.0:
+        bad("tracer.pose_rate", f"must be in [0, 1], got {t.pose_rate}")
+    if t.eval_every < 0 or t.early_stop_patience < 0:
+        bad("tracer.eval_every", "tracer.eval_every and tracer.early_stop_patience must be >= 0")
     if cfg.train.loop not in ("auto", "scan", "python"):
         bad("train.loop", "expected 'auto', 'scan' or 'python'")
     if cfg.train.compute_dtype not in ("float32", "bfloat16"):
@@ -294,9 +343,60 @@ def _check_semantics(cfg: ExperimentConfig, source: str) -> None:
         bad("train.early_stop_metric", "expected one of 'trace', 'trav', 'cost', 'smooth'")
     if cfg.sweep.method not in ("grid", "random"):
         bad("sweep.method", "expected 'grid' or 'random'")
-    for key in ("batch_size", "steps", "chunk_steps"):
+    for key in ("batch_size", "steps", "chunk_steps", "log_every", "eval_every", "ckpt_every", "keep_checkpoints"):
         if getattr(cfg.train, key) <= 0:
-            bad(f"train.{key}", "must be > 0")
+            bad(f"train.{key}", f"must be an integer > 0, got {getattr(cfg.train, key)}")
+    for key in ("batch_size", "steps"):
+        if getattr(cfg.tracer, key) <= 0:
+            bad(f"tracer.{key}", f"must be an integer > 0, got {getattr(cfg.tracer, key)}")
+    for key, v in (("optim.lr", cfg.optim.lr), ("tracer.lr", cfg.tracer.lr)):
+        if not (math.isfinite(v) and v > 0):
+            bad(key, f"must be a finite number > 0, got {v!r}")
+    if cfg.optim.warmup_steps < 0:
+        bad("optim.warmup_steps", f"must be >= 0, got {cfg.optim.warmup_steps}")
+    emb = cfg.data.embodiments
+    unknown = [e for e in emb if e not in EMBODIMENTS]
+    if unknown or not emb or len(set(emb)) != len(emb):
+        bad("data.embodiments", f"expected distinct names from {list(EMBODIMENTS)} (at least one), got {list(emb)}"
+            + (f" ({unknown} unknown)" if unknown else ""))
+    if cfg.data.image_size <= 0:
+        bad("data.image_size", f"must be an integer > 0, got {cfg.data.image_size}")
+
+
+def validate(cfg: ExperimentConfig, source: str = "<config>") -> ExperimentConfig:
+    """Check the values of a config built in code (e.g. after ``replace`` with a CLI override); returns it.
+
+    Raises ConfigError naming ``source`` and the key (the same checks as ``load_config``)."""
+    _check_semantics(cfg, source)
+    return cfg
+
+
+def check_data(cfg: ExperimentConfig, ds, *, labels: bool = True, source: str = "config") -> None:
+    """Refuse a config that does not fit a dataset (``data_pipeline.dataset.Dataset``): ``data.image_size``
+    must be the size of its training copies (``rgb64``, ``cost_maps``) and, with ``labels``, the labels
+    layer's embodiment axis must hold ``data.embodiments`` in that order. Raises ConfigError naming both."""
+    m = ds.manifest
+    root = getattr(ds, "root", "<dataset>")
+    size = m.get("train_resolution")
+    if size is not None and int(size) != cfg.data.image_size:
+        raise ConfigError(f"{source}: key 'data.image_size' = {cfg.data.image_size}, but the dataset {root} holds "
+                          f"{size}x{size} training images (set data.image_size = {size} or regenerate with "
+                          f"--train-resolution {cfg.data.image_size})")
+    if not labels or not len(ds):
+        return
+    sample = ds[0]
+    if "cost_maps" in sample:
+        cs = sample["cost_maps"].shape
+        if cs[-2:] != (cfg.data.image_size,) * 2:
+            raise ConfigError(f"{source}: key 'data.image_size' = {cfg.data.image_size}, but the dataset {root} "
+                              f"holds {cs[-2]}x{cs[-1]} cost maps")
+        names = tuple(m.get("layer_attrs", {}).get("labels", {}).get("embodiments", EMBODIMENTS[:cs[0]]))
+        if len(names) != cs[0]:
+            raise ConfigError(f"{root}: the labels layer has {cs[0]} embodiments but its manifest names {list(names)}")
+        if tuple(cfg.data.embodiments) != names:
+            raise ConfigError(f"{source}: key 'data.embodiments' = {list(cfg.data.embodiments)}, but the labels of "
+                              f"{root} are for {list(names)} (in this order); set data.embodiments to match or "
+                              f"relabel")
 
 
 def load_config(path: str | Path) -> ExperimentConfig:

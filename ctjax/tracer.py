@@ -84,6 +84,8 @@ def load_backbone(key, cfg: ExperimentConfig) -> dict:
 
 
 def num_visual_tokens(cfg: ExperimentConfig) -> int:
+    if cfg.tracer.visual == "conv":
+        return (cfg.data.image_size // 2 ** len(cfg.tracer.conv_channels)) ** 2
     return (cfg.data.image_size // cfg.tracer.patch_size) ** 2
 
 
@@ -118,7 +120,7 @@ def position_ids(cfg: ExperimentConfig) -> np.ndarray:
 def check_config(cfg: ExperimentConfig, bcfg: bert.BertConfig | None = None) -> bert.BertConfig:
     t = cfg.tracer
     bcfg = backbone_config(cfg) if bcfg is None else bcfg
-    if t.patch_size <= 0 or cfg.data.image_size % t.patch_size:
+    if t.visual == "patch" and (t.patch_size <= 0 or cfg.data.image_size % t.patch_size):
         raise ValueError(f"tracer.patch_size: {t.patch_size} must divide data.image_size={cfg.data.image_size}")
     if t.max_text_len < 2:
         raise ValueError(f"tracer.max_text_len: must be >= 2 ([CLS] and [SEP]), got {t.max_text_len}")
@@ -154,8 +156,16 @@ def train_param_spec(cfg: ExperimentConfig, bcfg: bert.BertConfig) -> dict:
         spec[f"{name}.w"] = ((d_in, d_out), scale / math.sqrt(d_in), "normal")
         spec[f"{name}.b"] = ((d_out,), 0.0, "const")
 
-    dense("visual.patch", p * p * 3, VISUAL_WIDTH, 4.0)  # pixels centred to [-0.5, 0.5] (std ~0.29)
-    dense("visual.proj", VISUAL_WIDTH, d)
+    if cfg.tracer.visual == "conv":
+        c_in = 3
+        for i, c in enumerate(cfg.tracer.conv_channels):  # He-normal 3x3 convs (GELU); pixels centred (std ~0.29)
+            spec[f"visual.conv{i}.w"] = ((3, 3, c_in, c), (4.0 if i == 0 else 1.4) / math.sqrt(9 * c_in), "normal")
+            spec[f"visual.conv{i}.b"] = ((c,), 0.0, "const")
+            c_in = c
+        dense("visual.proj", c_in, d)
+    else:
+        dense("visual.patch", p * p * 3, VISUAL_WIDTH, 4.0)  # pixels centred to [-0.5, 0.5] (std ~0.29)
+        dense("visual.proj", VISUAL_WIDTH, d)
     dense("pose.l0", 2, d)
     dense("pose.l1", d, d)
     spec["pred_tokens"] = ((n, d), bcfg.initializer_range, "normal")
@@ -239,8 +249,16 @@ def patchify(image_BxHxWx3: Array, p: int) -> Array:
 
 
 def visual_tokens(p: dict, cfg: ExperimentConfig, image_BxHxWx3: Array) -> Array:
-    """[B, S, S, 3] in [0,1] -> X_V [B, (S/p)^2, D]: a p x p stride-p patch conv (as patchify + dense,
-    the same linear map and much faster on CPU) to VISUAL_WIDTH channels, GELU, and a 1x1 conv to D."""
+    """[B, S, S, 3] in [0,1] -> X_V [B, T, D]. ``tracer.visual = "patch"``: a p x p stride-p patch conv (as
+    patchify + dense, the same linear map and much faster on CPU) to VISUAL_WIDTH channels, GELU, and a 1x1
+    conv to D, T = (S/p)^2. ``"conv"``: 3x3 stride-2 convolutions (``tracer.conv_channels``, GELU) and a 1x1
+    conv to D, T = (S / 2**len)^2."""
+    if cfg.tracer.visual == "conv":  # row-major tokens of the stem's last feature map
+        x = image_BxHxWx3 - 0.5
+        for i in range(len(cfg.tracer.conv_channels)):
+            x = jax.nn.gelu(nn.conv2d(p[f"conv{i}"], x, stride=2))
+        b, h, w, c = x.shape
+        return nn.dense(p["proj"], x.reshape(b, h * w, c))
     x = patchify(image_BxHxWx3 - 0.5, cfg.tracer.patch_size)
     return nn.dense(p["proj"], jax.nn.gelu(nn.dense(p["patch"], x)))
 

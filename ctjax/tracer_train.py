@@ -85,10 +85,14 @@ def _data_stats(data):
     }
 
 
-def prepare_data(cfg: ExperimentConfig, data: dict, *, check_values: bool = True) -> dict:
+def prepare_data(cfg: ExperimentConfig, data: dict, *, check_values: bool = True, pad_to: int | None = None) -> dict:
     """Validate stage-1 data (shapes, dtypes, and values: traces finite and in [-1, 1], goals in [-1, 1]
     where present, token ids in the vocab) and return it as device arrays with has_text/has_pose filled.
-    Value checks are reductions on the device (no host copy of the images)."""
+    Value checks are reductions on the device (no host copy of the images).
+
+    ``pad_to``: repeat the first row up to this many rows and record the real count in ``num`` (batches
+    are drawn from the first ``num`` rows only), so proposers trained on different subsets of a split
+    share one compiled program."""
     missing = [k for k in REQUIRED_KEYS if k not in data]
     if missing:
         raise ValueError(f"stage-1 data: missing {missing}; expected keys {list(REQUIRED_KEYS)} (+ optional has_text, has_pose)")
@@ -125,6 +129,12 @@ def prepare_data(cfg: ExperimentConfig, data: dict, *, check_values: bool = True
         "has_text": jnp.asarray(data.get("has_text", np.ones((m,), bool))).astype(bool),
         "has_pose": jnp.asarray(data.get("has_pose", np.ones((m,), bool))).astype(bool),
     }
+    if pad_to is not None:
+        if pad_to < m:
+            raise ValueError(f"prepare_data: pad_to = {pad_to} is smaller than the {m} samples")
+        pad = np.zeros((pad_to - m,), np.int32)
+        out = {k: jnp.concatenate([v, v[pad]]) for k, v in out.items()}
+        out["num"] = jnp.asarray(m, jnp.int32)
     if check_values:
         st = jax.device_get(_data_stats(out))
         if not st["target_finite"] or st["target_absmax"] > 1.0:
@@ -141,7 +151,7 @@ def prepare_data(cfg: ExperimentConfig, data: dict, *, check_values: bool = True
 
 def gather_batch(data: dict, idx: Array) -> dict:
     """Rows ``idx`` of the resident data; the image becomes float32 in [0, 1]."""
-    batch = {k: v[idx] for k, v in data.items()}
+    batch = {k: v[idx] for k, v in data.items() if k != "num"}
     batch["rgb64"] = batch["rgb64"].astype(jnp.float32) / 255.0
     return batch
 
@@ -151,7 +161,10 @@ def stage1_loss(train_params: dict, frozen_params: dict, cfg: ExperimentConfig, 
     """L_VL on one batch with modality dropout from ``key``; gradients stop at the frozen tree."""
     bcfg = tracer.backbone_config(cfg)
     frozen = jax.lax.stop_gradient(frozen_params)
-    has_text, has_pose = tracer.modality_dropout(key, batch["has_text"], batch["has_pose"], cfg.tracer.p_drop)
+    has_pose = batch["has_pose"]
+    if cfg.tracer.pose_rate < 1.0:  # the goal pose is present on a pose_rate fraction of draws, p_drop on top
+        has_pose = has_pose & (jax.random.uniform(jax.random.fold_in(key, 7), has_pose.shape) < cfg.tracer.pose_rate)
+    has_text, has_pose = tracer.modality_dropout(key, batch["has_text"], has_pose, cfg.tracer.p_drop)
     pred = tracer._forward(
         {"frozen": frozen, "train": train_params}, cfg, bcfg, batch["rgb64"], batch["input_ids"],
         batch["text_mask"], batch["goal_xy"], has_text, has_pose,
@@ -175,7 +188,7 @@ def make_train_stage1(cfg: ExperimentConfig):
 
     @functools.partial(jax.jit, static_argnames="num_steps")
     def raw(train_params, frozen_params, opt_state, key, data, lr, num_steps: int):
-        m = data["rgb64"].shape[0]
+        m = data["num"] if "num" in data else data["rgb64"].shape[0]
 
         def step(carry, k):
             tp, st = carry

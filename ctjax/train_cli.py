@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ctjax import checkpoint
+from ctjax import train as train_lib
 from ctjax.config import ExperimentConfig, load_config, replace, to_toml
 from data_pipeline import rrt_star
 
@@ -48,32 +49,106 @@ def _require_labels(ds, data_dir):
         raise ValueError(f"--data {data_dir}: the dataset is not labeled; run `ctjax label --data {data_dir}` first")
 
 
-def stage1_arrays(cfg: ExperimentConfig, ds, split: str) -> dict:
-    """Stage-1 data of a split: images, tokenized instructions, goal pixels and agnostic traces."""
+def stage1_arrays(cfg: ExperimentConfig, ds, split: str, keep=None) -> dict:
+    """Stage-1 data of a split: images, tokenized instructions, goal pixels and agnostic traces, and
+    ``index`` (the dataset indices of the rows). ``keep``: only these dataset indices of the split."""
     from ctjax import tracer_train
 
     a = ds.arrays(["rgb64", "agnostic_traces", "agnostic_status"], split)
+    index = np.asarray(ds.split_indices(split))
     texts = [m["instruction"] for m in ds.meta(split)]
     ids, mask = tracer_train.tokenize_instructions(cfg, texts)
     ok = ~np.isin(a["agnostic_status"], _BAD_STATUS)
+    if keep is not None:
+        ok &= np.isin(index, keep)
     data = {"rgb64": a["rgb64"], "input_ids": ids, "text_mask": mask, "goal_xy": goal_xy(ds, split),
-            "target": a["agnostic_traces"]}
+            "target": a["agnostic_traces"], "index": index}
     return {k: np.asarray(v)[ok] for k, v in data.items()}
+
+
+def proposer_parts(cfg: ExperimentConfig, train_idx) -> list[np.ndarray]:
+    """Disjoint parts of the train split (sorted dataset indices) for out-of-fold T_init.
+
+    ``proposer.oof = "crossfit"``: ``proposer.folds`` parts of a ``proposer.fold_seed`` permutation;
+    ``"split"``: [the proposer's part (``split_fraction``), the adapter's part]; ``"none"``: []."""
+    train_idx = np.sort(np.asarray(train_idx))
+    mode = cfg.proposer.oof
+    if mode == "none":
+        return []
+    perm = np.random.default_rng(cfg.proposer.fold_seed).permutation(train_idx)
+    if mode == "crossfit":
+        return [np.sort(perm[k::cfg.proposer.folds]) for k in range(cfg.proposer.folds)]
+    n_p = int(round(cfg.proposer.split_fraction * len(perm)))
+    return [np.sort(perm[:n_p]), np.sort(perm[n_p:])]
+
+
+def stage1_plan(cfg: ExperimentConfig, ds) -> dict[str, np.ndarray]:
+    """The proposers a stage-1 run trains: ``{subdir: dataset indices it trains on}``. "" is the proposer
+    used for val / test (and, with "split", for the adapter's part); "fold_k" proposers (crossfit) make the
+    T_init of train part k and never see it."""
+    train_idx = np.asarray(ds.split_indices("train"))
+    parts = proposer_parts(cfg, train_idx)
+    if cfg.proposer.oof == "split":
+        return {"": parts[0]}
+    plan = {"": np.sort(train_idx)}
+    for k, part in enumerate(parts):
+        plan[f"fold_{k}"] = np.setdiff1d(train_idx, part)
+    return plan
 
 
 # --------------------------------------------------------------------------------------------- stage 1
 def run_stage1(cfg: ExperimentConfig, data_dir, run_dir, *, resume: bool = True, progress: bool = True) -> dict:
+    """Train every proposer of ``stage1_plan`` (the deployed one in RUN1/, fold proposers in RUN1/fold_k/);
+    each records the dataset indices it was trained on in ``proposer.json``."""
+    run_dir = Path(run_dir)
+    ds = _open(data_dir) if isinstance(data_dir, (str, Path)) else data_dir
+    _require_labels(ds, data_dir)
+    val_np = stage1_arrays(cfg, ds, "val") if len(ds.split_indices("val")) else None
+    plan = stage1_plan(cfg, ds)
+    finals = {}
+    for sub, idx in plan.items():
+        finals[sub or "main"] = _run_one_proposer(cfg, ds, run_dir / sub if sub else run_dir, idx, val_np,
+                                                  resume=resume, progress=progress, label=sub or "all")
+    final = dict(finals["main"])
+    if len(plan) > 1:
+        final["folds"] = {k: v for k, v in finals.items() if k != "main"}
+    (run_dir / "final_metrics.json").write_text(json.dumps(final, indent=1))
+    return final
+
+
+_TRAINERS: dict = {}
+
+
+def _stage1_trainer(cfg: ExperimentConfig):
+    """One jitted stage-1 trainer per config, shared by the proposers (and seeds) of a process."""
+    from ctjax import tracer_train
+
+    key = replace(cfg, **{"train.seed": 0, "name": "", "description": ""})  # the seed enters as a key only
+    if key not in _TRAINERS:
+        _TRAINERS.clear()
+        _TRAINERS[key] = tracer_train.make_train_stage1(key)
+    return _TRAINERS[key]
+
+
+def _val_mse(params, cfg, val_np, has_pose: bool) -> float:
+    from ctjax import tracer_train
+
+    pred = tracer_train.predict_tinit(params, cfg, val_np, has_text=True, has_pose=has_pose)
+    return float(np.mean(np.sum((pred - val_np["target"]) ** 2, -1)))
+
+
+def _run_one_proposer(cfg: ExperimentConfig, ds, run_dir: Path, keep, val_np, *, resume: bool, progress: bool,
+                      label: str) -> dict:
     from tqdm import tqdm
 
     from ctjax import tracer, tracer_train
 
-    run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.toml").write_text(to_toml(cfg))
-    ds = _open(data_dir)
-    _require_labels(ds, data_dir)
-    train_np = stage1_arrays(cfg, ds, "train")
-    val_np = stage1_arrays(cfg, ds, "val") if len(ds.split_indices("val")) else None
+    train_np = stage1_arrays(cfg, ds, "train", keep=keep)
+    trained_on = train_np.pop("index")
+    (run_dir / "proposer.json").write_text(json.dumps({"oof": cfg.proposer.oof, "trained_on": trained_on.tolist()}))
+    val = None if val_np is None or not len(val_np["rgb64"]) else {k: v for k, v in val_np.items() if k != "index"}
     key = jax.random.key(cfg.train.seed)
     params = tracer.init(key, cfg)
     opt_state = tracer_train.init_opt_state(cfg, params["train"])
@@ -81,19 +156,32 @@ def run_stage1(cfg: ExperimentConfig, data_dir, run_dir, *, resume: bool = True,
     ckpt_dir = run_dir / "ckpt"
     if resume and checkpoint.latest_step(ckpt_dir) is not None:
         state, _ = checkpoint.restore(ckpt_dir, state)
-    trainer = tracer_train.make_train_stage1(cfg)
-    data = tracer_train.prepare_data(cfg, train_np)
+    trainer = _stage1_trainer(cfg)
+    data = tracer_train.prepare_data(cfg, train_np, pad_to=len(ds.split_indices("train")))
     lr = jnp.asarray(cfg.tracer.lr, jnp.float32)
     total = cfg.tracer.steps
     step = int(state["step"])
     metrics_path = run_dir / "metrics.jsonl"
     if step == 0 and metrics_path.exists():
         metrics_path.unlink()
-    bar = tqdm(total=total, initial=step, desc="stage 1 (VL-Tracer)", unit="step", disable=not progress)
+    if step == 0 and (run_dir / "best").exists():
+        import shutil
+
+        shutil.rmtree(run_dir / "best")
+    t = cfg.tracer
+    stopper = train_lib.EarlyStopping(t.early_stop_patience if val is not None else 0, cfg.train.early_stop_min_delta,
+                                      "val_trace_mse")
+    if metrics_path.exists():  # a resumed run: rebuild the early stopping from the history
+        for ln in metrics_path.read_text().splitlines():
+            rec = json.loads(ln)
+            if "val_trace_mse" in rec:
+                stopper.update(rec["step"], rec["val_trace_mse"])
+    bar = tqdm(total=total, initial=step, desc=f"stage 1 (VL-Tracer, {label})", unit="step", disable=not progress)
     t0 = time.perf_counter()
+    every = [cfg.train.chunk_steps, cfg.train.ckpt_every] + ([t.eval_every] if t.eval_every and val is not None else [])
     with open(metrics_path, "a") as mf:
-        while step < total:
-            n = min(cfg.train.chunk_steps, total - step, (step // cfg.train.ckpt_every + 1) * cfg.train.ckpt_every - step)
+        while step < total and not stopper.stopped:
+            n = min([total - step] + [(step // e + 1) * e - step for e in every])
             k = jax.random.fold_in(jax.random.fold_in(key, 1), step)  # chunk key from (seed, step): resumable
             tp, opt, losses = trainer.raw(state["train"], params["frozen"], state["opt"], k, data, lr, num_steps=n)
             losses = np.asarray(losses)
@@ -105,24 +193,46 @@ def run_stage1(cfg: ExperimentConfig, data_dir, run_dir, *, resume: bool = True,
             state = {"train": tp, "opt": opt, "step": jnp.asarray(step, jnp.int32)}
             mf.write(json.dumps({"step": step, "loss_vl": float(losses[-1]), "loss_vl_mean": float(losses.mean()),
                                  "time": time.perf_counter() - t0}) + "\n")
+            if val is not None and t.eval_every and (step % t.eval_every == 0 or step == total):
+                mse = _val_mse({"frozen": params["frozen"], "train": tp}, cfg, val, has_pose=False)
+                mf.write(json.dumps({"step": step, "val_trace_mse": mse}) + "\n")
+                stopper.update(step, mse)
+                if stopper.patience > 0 and stopper.best_step == step:
+                    checkpoint.save(run_dir / "best", step, {"train": tp}, keep=1,
+                                    metadata={"stage": 1, "metric": "val_trace_mse", "best": mse})
+                if stopper.stopped:
+                    mf.write(json.dumps({"step": step, "early_stop": True, "best": stopper.best,
+                                         "best_step": stopper.best_step}) + "\n")
             mf.flush()
-            if step % cfg.train.ckpt_every == 0 or step == total:
+            if step % cfg.train.ckpt_every == 0 or step == total or stopper.stopped:
                 checkpoint.save(ckpt_dir, step, state, metadata={"stage": 1, "config": to_toml(cfg)},
                                 keep=cfg.train.keep_checkpoints)
             bar.update(n)
             bar.set_postfix(loss=f"{losses[-1]:.4f}")
     bar.close()
-    final = {"stage": 1, "steps": step}
-    if val_np is not None and len(val_np["rgb64"]):
-        pred = tracer_train.predict_tinit({"frozen": params["frozen"], "train": state["train"]}, cfg, val_np,
-                                          has_text=True, has_pose=cfg.tracer.use_goal_pose)
-        final["val_trace_mse"] = float(np.mean(np.sum((pred - val_np["target"]) ** 2, -1)))
+    final = {"stage": 1, "steps": step, "trained_on": int(len(trained_on))}
+    proposer = _proposer_params(cfg, run_dir, params["frozen"], state["train"])
+    if stopper.best_step is not None and stopper.patience > 0:
+        final["best_step"] = stopper.best_step
+    if val is not None:
+        final["val_trace_mse"] = _val_mse(proposer, cfg, val, has_pose=False)
+        final["val_trace_mse_goal_pose"] = _val_mse(proposer, cfg, val, has_pose=True)
     (run_dir / "final_metrics.json").write_text(json.dumps(final, indent=1))
     return final
 
 
+def _proposer_params(cfg: ExperimentConfig, run_dir: Path, frozen: dict, last_train: dict) -> dict:
+    """The proposer of a stage-1 run dir: its best evaluation (RUN1/best/, with early stopping) or the
+    last step's params."""
+    best = Path(run_dir) / "best"
+    if cfg.tracer.early_stop_patience > 0 and checkpoint.latest_step(best) is not None:
+        restored, _ = checkpoint.restore(best, {"train": last_train})
+        return {"frozen": frozen, "train": restored["train"]}
+    return {"frozen": frozen, "train": last_train}
+
+
 def load_stage1(cfg: ExperimentConfig, stage1_dir) -> dict:
-    """The VL-Tracer params of a stage-1 run (its latest checkpoint) with the frozen backbone."""
+    """The VL-Tracer params of a stage-1 run dir (its best or latest checkpoint) with the frozen backbone."""
     from ctjax import tracer, tracer_train
 
     stage1_dir = Path(stage1_dir)
@@ -133,19 +243,36 @@ def load_stage1(cfg: ExperimentConfig, stage1_dir) -> dict:
     template = {"train": params["train"], "opt": tracer_train.init_opt_state(cfg, params["train"]),
                 "step": jnp.zeros((), jnp.int32)}
     state, _ = checkpoint.restore(ckpt_dir, template)
-    return {"frozen": params["frozen"], "train": state["train"]}
+    return _proposer_params(cfg, stage1_dir, params["frozen"], state["train"])
+
+
+def trained_on(stage1_dir) -> np.ndarray | None:
+    """The dataset indices a stage-1 run dir's proposer was trained on (None for runs before 2026-12-17)."""
+    path = Path(stage1_dir) / "proposer.json"
+    if not path.is_file():
+        return None
+    return np.asarray(json.loads(path.read_text())["trained_on"], np.int64)
 
 
 # ------------------------------------------------------------------------------------------ proposers
-def compute_t_init(cfg: ExperimentConfig, ds, *, stage1_dir=None, tracer_params=None) -> np.ndarray:
-    """T_init [M, N, 2] for every sample of the dataset, from the configured proposer."""
+#: ``source`` codes of ``compute_t_init``: which proposer made a sample's T_init (>= 0: fold proposer k)
+SOURCE_MAIN, SOURCE_FIXED = -1, -2
+
+
+def compute_t_init(cfg: ExperimentConfig, ds, *, stage1_dir=None, tracer_params=None) -> tuple[np.ndarray, np.ndarray]:
+    """(T_init [M, N, 2], source int [M]) for every sample of the dataset, from the configured proposer.
+
+    ``source`` names the proposer of each row: ``SOURCE_MAIN`` (the stage-1 run's deployed proposer),
+    ``k >= 0`` (its fold proposer ``fold_k``, for the training samples of part k under ``proposer.oof =
+    "crossfit"``) or ``SOURCE_FIXED`` (a proposer that learns nothing: "straight" or "file")."""
     from ctjax import inference
 
     n = cfg.data.num_waypoints
     gxy = goal_xy(ds, None)
     kind = cfg.proposer.kind
+    fixed = np.full((len(ds),), SOURCE_FIXED, np.int64)
     if kind == "straight":
-        return np.asarray(inference.straight_line(gxy, n, cfg.data.image_size))
+        return np.asarray(inference.straight_line(gxy, n, cfg.data.image_size)), fixed
     if kind == "file":
         path = Path(cfg.proposer.path)
         if not path.is_file():
@@ -156,21 +283,66 @@ def compute_t_init(cfg: ExperimentConfig, ds, *, stage1_dir=None, tracer_params=
             raise ValueError(f"proposer.path {path}: t_init must have shape [{len(ds)}, {n}, 2], got {t.shape}")
         if not np.all(np.isfinite(t)) or np.abs(t).max() > 1:
             raise ValueError(f"proposer.path {path}: t_init must be finite and in [-1, 1]")
-        return t
+        return t, fixed
     from ctjax import tracer_train
 
     params = tracer_params if tracer_params is not None else load_stage1(cfg, stage1_dir)
     texts = [m["instruction"] for m in ds.meta(None)]
     ids, mask = tracer_train.tokenize_instructions(cfg, texts)
     data = {"rgb64": ds.arrays(["rgb64"], None)["rgb64"], "input_ids": ids, "text_mask": mask, "goal_xy": gxy}
-    return tracer_train.predict_tinit(params, cfg, data, has_text=True, has_pose=cfg.tracer.use_goal_pose)
+    t = tracer_train.predict_tinit(params, cfg, data, has_text=True, has_pose=cfg.tracer.use_goal_pose)
+    source = np.full((len(ds),), SOURCE_MAIN, np.int64)
+    if cfg.proposer.oof == "crossfit":
+        if stage1_dir is None:
+            raise ValueError("proposer.oof = 'crossfit' needs the stage-1 run directory (its fold_k proposers), "
+                             "not only the proposer's params")
+        for k, part in enumerate(proposer_parts(cfg, ds.split_indices("train"))):
+            fold_dir = Path(stage1_dir) / f"fold_{k}"
+            if checkpoint.latest_step(fold_dir / "ckpt") is None:
+                raise FileNotFoundError(
+                    f"--stage1 {stage1_dir}: no fold proposer {fold_dir.name}/ (proposer.oof = 'crossfit', "
+                    f"folds = {cfg.proposer.folds}); train stage 1 with this config, or set proposer.oof = 'none'")
+            fold = load_stage1(cfg, fold_dir)
+            sub = {key: v[part] for key, v in data.items()}
+            t[part] = tracer_train.predict_tinit(fold, cfg, sub, has_text=True, has_pose=cfg.tracer.use_goal_pose)
+            source[part] = k
+    return t, source
+
+
+def check_out_of_fold(cfg: ExperimentConfig, ds, stage1_dir, source: np.ndarray, train_rows: np.ndarray) -> None:
+    """Refuse stage-2 training rows whose T_init comes from a proposer trained on that sample."""
+    if stage1_dir is None or cfg.proposer.oof == "none" or cfg.proposer.kind != "vl_tracer":
+        return
+    seen = {SOURCE_MAIN: trained_on(stage1_dir)}
+    for k in np.unique(source[train_rows]):
+        if k >= 0:
+            seen[int(k)] = trained_on(Path(stage1_dir) / f"fold_{int(k)}")
+    for k, idx in seen.items():
+        if idx is None:
+            raise ValueError(f"--stage1 {stage1_dir}: a proposer without proposer.json (made before out-of-fold "
+                             "T_init); retrain stage 1, or set proposer.oof = 'none'")
+        rows = train_rows[source[train_rows] == k]
+        leak = np.intersect1d(rows, idx)
+        if leak.size:
+            name = "the main proposer" if k == SOURCE_MAIN else f"fold_{k}"
+            raise ValueError(f"out-of-fold T_init: {leak.size} stage-2 training samples (e.g. {leak[:5].tolist()}) "
+                             f"have T_init from {name} of {stage1_dir}, which was trained on them; was stage 1 "
+                             "trained with another proposer.oof / folds / fold_seed?")
 
 
 #: data.label_source -> (trace layer, status layer) of the stage-2 targets
 STAGE2_TARGETS = {"rrt": ("ref_traces", "label_status"), "grid": ("grid_traces", "grid_status")}
 
 
-def _stage2_data(cfg: ExperimentConfig, ds, split: str, t_init_all: np.ndarray):
+def stage2_train_rows(cfg: ExperimentConfig, ds) -> np.ndarray:
+    """Dataset indices stage 2 trains on: the train split, less the proposer's part under "split"."""
+    idx = np.asarray(ds.split_indices("train"))
+    if cfg.proposer.oof == "split" and cfg.proposer.kind == "vl_tracer":
+        return proposer_parts(cfg, idx)[1]
+    return idx
+
+
+def _stage2_data(cfg: ExperimentConfig, ds, split: str, t_init_all: np.ndarray, keep=None):
     from ctjax import train
 
     idx = ds.split_indices(split)
@@ -179,6 +351,8 @@ def _stage2_data(cfg: ExperimentConfig, ds, split: str, t_init_all: np.ndarray):
     traces, status = STAGE2_TARGETS[cfg.data.label_source]
     a = ds.arrays(["rgb64", traces, "cost_maps", status], split)
     valid = ~np.isin(a[status], _BAD_STATUS)
+    if keep is not None:
+        valid &= np.isin(idx, keep)[:, None]
     if not valid.any():
         return None
     ref = np.where(valid[..., None, None], a[traces], 0.0).astype(np.float32)
@@ -193,17 +367,20 @@ def load_stage2_data(cfg: ExperimentConfig, data_dir_or_ds, stage1_dir=None, *, 
     there (atomically). ``val`` is None when the split has no labeled pair."""
     ds = _open(data_dir_or_ds) if isinstance(data_dir_or_ds, (str, Path)) else data_dir_or_ds
     _require_labels(ds, getattr(ds, "root", data_dir_or_ds))
+    stage1_dir = stage1_dir or (cfg.proposer.path or None)
     if cache is not None and Path(cache).is_file():
         with np.load(cache, allow_pickle=False) as z:
             t_init = z["t_init"]
+            source = z["source"] if "source" in z.files else np.full((len(ds),), SOURCE_MAIN, np.int64)
     else:
-        t_init = compute_t_init(cfg, ds, stage1_dir=stage1_dir or (cfg.proposer.path or None),
-                                tracer_params=tracer_params)
+        t_init, source = compute_t_init(cfg, ds, stage1_dir=stage1_dir, tracer_params=tracer_params)
         if write_cache is not None:
             tmp = Path(write_cache).with_suffix(".tmp.npz")
-            np.savez(tmp, t_init=t_init)
+            np.savez(tmp, t_init=t_init, source=source)
             tmp.replace(write_cache)
-    data = _stage2_data(cfg, ds, "train", t_init)
+    rows = stage2_train_rows(cfg, ds)
+    check_out_of_fold(cfg, ds, stage1_dir, source, rows)
+    data = _stage2_data(cfg, ds, "train", t_init, keep=rows)
     if data is None:
         raise ValueError(f"--data {getattr(ds, 'root', '')}: the train split has no labeled (sample, embodiment) pair")
     return data, _stage2_data(cfg, ds, "val", t_init)
@@ -223,18 +400,30 @@ def run_stage2(cfg: ExperimentConfig, data_dir, run_dir, *, stage1_dir=None, res
         if stage1_dir is None:
             raise ValueError("stage 2 with proposer.kind = 'vl_tracer' needs --stage1 RUN1 (or proposer.path)")
         tracer_params = load_stage1(cfg, stage1_dir)
-    data, val = load_stage2_data(cfg, ds, tracer_params=tracer_params,
-                                 cache=run_dir / "t_init.npz" if resume else None, write_cache=run_dir / "t_init.npz")
+    from ctjax import distributed
+
+    mesh = distributed.training_mesh()  # every device of every process (docs/scaling.md); None: one device
+    if mesh is not None and distributed.multi_process():  # each process reads only its own rows
+        data, val = distributed.load_stage2_for_hosts(cfg, ds, mesh, stage1_dir, tracer_params=tracer_params,
+                                                      cache=run_dir / "t_init.npz" if resume else None,
+                                                      write_cache=run_dir / "t_init.npz")
+    else:
+        data, val = load_stage2_data(cfg, ds, stage1_dir, tracer_params=tracer_params,
+                                     cache=run_dir / "t_init.npz" if resume else None, write_cache=run_dir / "t_init.npz")
     hp = train.hparams_from_config(cfg)
     best_step = None
     if cfg.use_adapter:
-        state = train.fit(cfg, data, run_dir, val_data=val, resume=resume, progress=progress)
+        state = train.fit(cfg, data, run_dir, val_data=val, resume=resume, progress=progress, mesh=mesh,
+                          shard_samples=mesh is not None and distributed.multi_process())
         params, best_step = train.model_params(cfg, run_dir, state)
+        if distributed.multi_process():  # process 0's model (RUN/best/ may exist on its host only)
+            params, hp = distributed.put_replicated((params, hp), mesh)
     else:  # ablation "w/o CE-Adapter": the model is VL-Tracer alone (adapter weights kept for the format)
         (run_dir / "config.toml").write_text(to_toml(cfg))
         params = train.init_state(cfg, jax.random.key(cfg.train.seed)).params
-    export.save_model(run_dir / "model", cfg, params,
-                      tracer_params if cfg.proposer.kind == "vl_tracer" else None)
+    if jax.process_index() == 0:
+        export.save_model(run_dir / "model", cfg, distributed.to_host(params),
+                          tracer_params if cfg.proposer.kind == "vl_tracer" else None)
     final = {"stage": 2, "name": cfg.name}
     if best_step is not None:
         final["best_step"] = best_step
@@ -246,7 +435,8 @@ def run_stage2(cfg: ExperimentConfig, data_dir, run_dir, *, stage1_dir=None, res
             r = np.asarray(val.ref_traces)[np.asarray(val.pairs)[:, 0], np.asarray(val.pairs)[:, 1]]
             ev = {"trace": float(np.mean(np.sum((t - r) ** 2, -1))), "init_trace": float(np.mean(np.sum((t - r) ** 2, -1)))}
         final.update({f"val_{k}": float(v) for k, v in ev.items()})
-    (run_dir / "final_metrics.json").write_text(json.dumps(final, indent=1))
+    if jax.process_index() == 0:
+        (run_dir / "final_metrics.json").write_text(json.dumps(final, indent=1))
     return final
 
 
@@ -273,6 +463,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
+    from ctjax import distributed
+
+    distributed.initialize_from_env()  # JAX_COORDINATOR_ADDRESS etc.: before any device is touched
     cfg = load_config(args.config)
     if args.steps is not None:
         cfg = replace(cfg, **{("tracer.steps" if args.stage == 1 else "train.steps"): args.steps})
