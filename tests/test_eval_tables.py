@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from ctjax.eval import cli, figures, navitrace as nt, tables
+from ctjax.eval import report as report_mod
 
 FREE, WALL = 8, 6
 R = 48  # render resolution of the fake dataset
@@ -160,23 +161,35 @@ def test_evaluate_methods_scores_against_independent_gt_pixels():
     ds = [fake_sample(i, rng) for i in range(5)]
     res = cli.evaluate_methods(ds, dict(cli.BUILTIN_METHODS), batch_size=2, grid_gt=False, progress=False)
     # embodiment 2 has label_status 1 ("no path") and no grid GT: skipped for every sample
-    assert res.skipped == 5 and len(res.rows["straight line"]) == 15
+    assert res.skipped == 5 and len(res.rows[cli.STRAIGHT]) == 15
     assert res.sample_ids == ["100", "101", "102", "103", "104"]
     # the planner reference is its own first GT: DTW = FDE = semantic = 0, score exactly 100
-    assert all(r.score == pytest.approx(100.0) for r in res.rows["planner reference"])
+    assert all(r.score == pytest.approx(100.0) for r in res.rows[cli.PLANNER])
+    # the calibration by hand: the vertical line (x = W/2, y from H down to H/2 in 8 steps) scored with the
+    # official scorer on every scored pair, averaged
+    vertical = np.stack([np.full(8, R / 2), np.linspace(R, R / 2, 8)], axis=-1)
+    v_raw = [nt.raw_score(vertical, [(s["ref_traces"][e].astype(np.float64) + 1) / 2 * R], s["seg"], e)
+             for s in ds for e in (0, 1, 3)]
+    assert res.normaliser == pytest.approx(np.mean(v_raw), rel=1e-12)
+    assert res.calibration["rows"] == 15 and res.calibration["kind"] == "calibrated"
     # the straight line scored by hand: GT pixels u = (x+1)/2*W of the normalised labels
-    for r in res.rows["straight line"]:
+    for r, off in zip(res.rows[cli.STRAIGHT], res.rows_official[cli.STRAIGHT]):
         s = ds[int(r.sample_id) - 100]
         e = nt.NAVITRACE_NAMES.index(r.embodiment)
         gt = (s["ref_traces"][e].astype(np.float64) + 1) / 2 * R
-        pred = np.linspace(s["start_px"], s["goal_px"], 8).astype(np.float64)
-        assert r.score == pytest.approx(nt.score_sample(pred, [gt], s["seg"], e))
+        start, goal = s["start_px"].astype(np.float64), s["goal_px"].astype(np.float64)
+        pred = start + np.linspace(0, 1, 8)[:, None] * (goal - start)  # in float64, as straight_line does
+        assert off.score == nt.score_sample(pred, [gt], s["seg"], e)  # the same computation: bitwise equal
+        raw = nt.raw_score(pred, [gt], s["seg"], e)
+        assert r.score == pytest.approx((res.normaliser - raw) / res.normaliser * 100, rel=1e-12, abs=1e-12)
         assert r.categories == ("Stationary Obstacle", "Visibility")
-    assert res.predictions["straight line"].shape == (5, 4, 8, 2)
+    assert res.predictions[cli.STRAIGHT].shape == (5, 4, 8, 2)
+    assert cli.VERTICAL not in res.predictions and cli.VERTICAL not in res.raw  # calibration only
     t = res.table
-    assert [row["method"] for row in t["rows"]] == ["straight line", "planner reference"]
+    assert [row["method"] for row in t["rows"]] == [cli.STRAIGHT, cli.PLANNER]
     assert t["rows"][1]["values"]["Total Score"] == pytest.approx(100.0)
     assert t["rows"][0]["values"]["Bicycle"] < 100.0  # the bent bicycle reference is not a straight line
+    assert t["columns"][:2] == ["Total Score", tables.OFFICIAL_TOTAL] and t["normaliser"]["value"] == res.normaliser
 
 
 @pytest.mark.parametrize("planner", ["labeler", "fallback"])
@@ -201,22 +214,25 @@ def test_grid_ground_truth_goes_around_a_wall(planner, monkeypatch):
     mid = np.interp(22.0, px[0, ::-1, 1], px[0, ::-1, 0])  # x where the polyline crosses the wall row
     assert mid >= 39.0
     # with the grid GT, the embodiment without a labeler path is scored too
-    res = cli.evaluate_methods([s], {"straight line": cli.straight_line}, grid_gt=True, progress=False)
-    assert res.skipped == 0 and len(res.rows["straight line"]) == 4
+    res = cli.evaluate_methods([s], {cli.STRAIGHT: cli.straight_line}, grid_gt=True, progress=False)
+    assert res.skipped == 0 and len(res.rows[cli.STRAIGHT]) == 4
 
 
 def test_score_resolution_scales_traces_and_upsamples_labels():
     rng = np.random.default_rng(6)
     s = fake_sample(0, rng, wall=True)
-    res = cli.evaluate_methods([s], {"straight line": cli.straight_line}, grid_gt=False, score_resolution=96,
+    res = cli.evaluate_methods([s], {cli.STRAIGHT: cli.straight_line}, grid_gt=False, score_resolution=96,
                                progress=False)
     mask96 = np.repeat(np.repeat(s["seg"], 2, axis=0), 2, axis=1)  # exact 2x nearest upsampling
     pred = np.linspace(s["start_px"], s["goal_px"], 8).astype(np.float64) * 2
-    for r in res.rows["straight line"]:
+    vertical = np.stack([np.full(8, 48.0), np.linspace(96, 48, 8)], axis=-1)  # calibrated at the scoring size
+    gts = {e: (s["ref_traces"][e].astype(np.float64) + 1) / 2 * 96 for e in (0, 1, 3)}
+    assert res.normaliser == pytest.approx(np.mean([nt.raw_score(vertical, [gts[e]], mask96, e) for e in gts]))
+    assert res.calibration["score_resolution"] == [96, 96]
+    for r in res.rows_official[cli.STRAIGHT]:
         e = nt.NAVITRACE_NAMES.index(r.embodiment)
-        gt = (s["ref_traces"][e].astype(np.float64) + 1) / 2 * 96
-        assert r.score == pytest.approx(nt.score_sample(pred, [gt], mask96, e))
-    np.testing.assert_allclose(res.predictions["straight line"][0, 0], pred / 2)  # kept at render pixels
+        assert r.score == pytest.approx(nt.score_sample(pred, [gts[e]], mask96, e))
+    np.testing.assert_allclose(res.predictions[cli.STRAIGHT][0, 0], pred / 2)  # kept at render pixels
 
 
 def test_grid_ground_truth_on_cost_maps_uses_the_labelers_planner():
@@ -283,15 +299,16 @@ def test_methods_from_model_maps_the_paper_rows():
 
     ds = [fake_sample(i, np.random.default_rng(7)) for i in range(3)]
     methods = cli.methods_from_model(Model(), predict_fn=fake_predict)
-    assert list(methods) == list(tables.PAPER_METHODS[1:4])
+    assert list(methods) == list(tables.MODEL_METHODS)
     batch = cli.collate(ds)
-    vl, ct, goal = (methods[m](batch) for m in tables.PAPER_METHODS[1:4])  # paper order
-    assert calls == [False, True]  # VL-Tracer and CrossTracer share one call per batch
+    vl, ct, vlg, goal = (methods[m](batch) for m in tables.MODEL_METHODS)  # paper order
+    assert calls == [False, True]  # the language-only rows share one call per batch, the goal rows another
     np.testing.assert_array_equal(ct[2, 3], np.full((8, 2), 2 + 30))  # sample 2, bicycle
     np.testing.assert_array_equal(vl[1], np.full((4, 8, 2), 1 - 1.0))  # one trace for every embodiment
     np.testing.assert_array_equal(goal[0, 1], np.full((8, 2), 110.0))
+    np.testing.assert_array_equal(vlg, vl)  # the fake's t_init ignores the goal
     Model.proposer = "straight"
-    assert list(cli.methods_from_model(Model(), predict_fn=fake_predict)) == [tables.PAPER_METHODS[3]]
+    assert list(cli.methods_from_model(Model(), predict_fn=fake_predict)) == [tables.CROSSTRACER_GOAL]
 
 
 def test_disk_split_reads_the_documented_layout(tmp_path):
@@ -329,11 +346,23 @@ def test_cli_writes_tables_figures_and_recording(tmp_path, monkeypatch, capsys):
     assert cli.run(args) == 0
     out = tmp_path / "o"
     for f in ("table.md", "table.json", "bars_embodiments.png", "bars_categories.png",
-              "four_embodiments_straight_line.png", "eval.rrd"):
+              "four_embodiments_vertical_centre_line.png", "report.json", "eval.rrd"):
         assert (out / f).stat().st_size > 0, f
-    assert "| straight line |" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    for m in (cli.VERTICAL, cli.CONSTANT, cli.STRAIGHT, cli.PLANNER):
+        assert f"| {m} |" in printed, m
     t = tables.table_from_json((out / "table.json").read_text())
+    assert [r["method"] for r in t["rows"]] == [cli.VERTICAL, cli.CONSTANT, cli.STRAIGHT, cli.PLANNER]
     assert t["rows"][-1]["values"]["Total Score"] == pytest.approx(100.0)
+    assert t["rows"][0]["values"]["Total Score"] == pytest.approx(0.0, abs=1e-9)  # the calibration line
+    rep = report_mod.load(out / "report.json")
+    assert rep.normaliser == t["normaliser"]["value"] and rep.methods == [r["method"] for r in t["rows"]]
+    np.testing.assert_allclose(rep.scores(cli.STRAIGHT)[rep.has_gt],
+                               [r.score for r in rep.rows[cli.STRAIGHT]])
+    assert "calibrated" in (out / "table.md").read_text()
+    # the constant trace may not come from the evaluated split
+    args = parser.parse_args(["--data", str(tmp_path), "--baselines-only", "--out", str(out), "--train-split", "test"])
+    assert cli.run(args) == 2
     # without --baselines-only, RUN is required
     args = parser.parse_args(["--data", str(tmp_path), "--out", str(out)])
     assert cli.run(args) == 2

@@ -36,16 +36,19 @@ from typing import Any
 import numpy as np
 
 from ctjax.embodiments import EMBODIMENTS, embodiment_id, navitrace_name
-from ctjax.eval import closed_loop, navitrace, tables
+from ctjax.eval import closed_loop, navitrace, stats, tables
+from ctjax.eval.report import BenchmarkReport, calibrated_normaliser
 
 BatchMethod = Callable[[dict], np.ndarray]
 NO_PATH, NO_FREE_SPACE = 1, 5  # label_status codes without a trace (data_pipeline.rrt_star)
 NO_TRACE_STATUS = (NO_PATH, NO_FREE_SPACE)
 N_POINTS = 8
 
-STRAIGHT = "straight line"
-PLANNER = "planner reference"
-CLOSED_LOOP_DEFAULT = ("VL-Tracer (CrossTracer w/o CE-Adapter)", "CrossTracer")
+# Row names (one home: ctjax.eval.tables)
+VERTICAL, CONSTANT, STRAIGHT, PLANNER = tables.VERTICAL, tables.CONSTANT, tables.STRAIGHT, tables.PLANNER
+VL_TRACER, CROSSTRACER = tables.VL_TRACER, tables.CROSSTRACER
+VL_TRACER_GOAL, CROSSTRACER_GOAL = tables.VL_TRACER_GOAL, tables.CROSSTRACER_GOAL
+CLOSED_LOOP_DEFAULT = (VL_TRACER, CROSSTRACER)
 
 
 # ---------------------------------------------------------------- coordinates
@@ -77,8 +80,97 @@ def resample_polyline(points: np.ndarray, n: int) -> np.ndarray:
 # ---------------------------------------------------------------- built-in methods
 
 
+def _num_embodiments(batch: Mapping) -> int:
+    return np.asarray(batch["ref_traces"]).shape[1] if batch.get("ref_traces") is not None else len(EMBODIMENTS)
+
+
+def _broadcast(line_px: np.ndarray, batch: Mapping) -> np.ndarray:
+    """One pixel trace ``[N, 2]`` or per embodiment ``[E, N, 2]`` for every sample: ``[B, E, N, 2]``."""
+    b, e = len(batch["seg"]), _num_embodiments(batch)
+    t = np.asarray(line_px, dtype=np.float64)
+    t = t[None] if t.ndim == 2 else t
+    return np.broadcast_to(t[None], (b, e if t.shape[0] == 1 else t.shape[0], *t.shape[1:])).copy()
+
+
+def vertical_line_normalised(n_points: int = N_POINTS) -> np.ndarray:
+    """The straight-ahead guess ``[N, 2]`` (normalised): evenly spaced from (x, y) = (0, +1), the bottom
+    centre where a trace starts, to (0, 0), the image centre. The calibration line of the benchmark."""
+    return np.stack([np.zeros(n_points), np.linspace(1.0, 0.0, n_points)], axis=-1)
+
+
+def vertical_line(batch: Mapping, n_points: int = N_POINTS) -> np.ndarray:
+    """The vertical centre line (``vertical_line_normalised``) in pixels, the same for every sample and
+    embodiment. It scores 0 on average by construction of the calibrated normaliser."""
+    h, w = np.asarray(batch["seg"]).shape[1:3]
+    return _broadcast(to_pixels(vertical_line_normalised(n_points), w, h), batch)
+
+
+def train_mean_traces(train_split: Sequence[Mapping], *, n_embodiments: int = len(EMBODIMENTS),
+                      name: str = "train split") -> np.ndarray:
+    """Mean labeler trace ``[E, N, 2]`` (normalised) per embodiment over a split's samples (meant: the
+    TRAINING split), over the labels that exist: ``ref_traces[e]`` finite and ``label_status[e]`` not 1
+    (no path) or 5 (no free space). An embodiment without any gets the mean over every embodiment's labels;
+    raises if there is no label at all. Reads the label arrays in bulk for a ``data_pipeline.dataset``
+    split, sample by sample otherwise."""
+    ref = status = None
+    ds = getattr(train_split, "dataset", None)
+    if isinstance(train_split, SplitView) and hasattr(ds, "arrays"):
+        idx = np.asarray(train_split.indices, dtype=np.int64)
+        try:
+            ref = ds.arrays(["ref_traces"])["ref_traces"][idx]
+        except KeyError as e:
+            raise ValueError(f"{name}: no ref_traces ({e}); the constant trace needs a labelled split "
+                             "(`ctjax label`)") from None
+        try:
+            status = ds.arrays(["label_status"])["label_status"][idx]
+        except KeyError:
+            status = None
+    else:
+        refs, stats = [], []
+        for i in range(len(train_split)):
+            smp = train_split[i]
+            if smp.get("ref_traces") is None:
+                raise ValueError(f"{name}: sample {i} has no ref_traces; the constant trace needs a labelled split")
+            refs.append(np.asarray(smp["ref_traces"], np.float64))
+            st = smp.get("label_status")
+            stats.append(np.zeros(len(refs[-1]), np.int64) if st is None else np.asarray(st, np.int64))
+        if not refs:
+            raise ValueError(f"{name}: no samples; the constant trace is the mean of the training labels")
+        ref, status = np.stack(refs), np.stack(stats)
+    ref = np.asarray(ref, dtype=np.float64)[:, :n_embodiments]
+    ok = np.isfinite(ref).all(axis=(-1, -2))
+    if status is not None:
+        ok &= ~np.isin(np.asarray(status)[:, :n_embodiments], NO_TRACE_STATUS)
+    counts = ok.sum(axis=0)
+    if counts.sum() == 0:
+        raise ValueError(f"{name}: no labelled trace at all; the constant trace is the mean of the training labels")
+    sums = np.where(ok[..., None, None], ref, 0.0).sum(axis=0)
+    mean = sums / np.maximum(counts, 1)[:, None, None]
+    # an embodiment without any label (e.g. no wheeled path in any training scene) gets the mean over all
+    # embodiments' labels: still a trace that sees neither image nor words
+    return np.where((counts == 0)[:, None, None], sums.sum(axis=0) / counts.sum(), mean)
+
+
+def constant_trace(mean_traces: np.ndarray) -> BatchMethod:
+    """A method that ignores image and words: the given normalised traces ``[E, N, 2]`` (per embodiment,
+    e.g. ``train_mean_traces(train split)``) in each batch's pixels."""
+    mean = np.asarray(mean_traces, dtype=np.float64)
+    if mean.ndim != 3 or mean.shape[-1] != 2 or not np.isfinite(mean).all():
+        raise ValueError(f"mean_traces: shape {mean.shape}; expected finite normalised traces [E, N, 2]")
+
+    def method(batch: Mapping) -> np.ndarray:
+        h, w = np.asarray(batch["seg"]).shape[1:3]
+        e = _num_embodiments(batch)
+        if e > len(mean):
+            raise ValueError(f"constant trace: {len(mean)} embodiments' mean traces for a batch of {e}")
+        return _broadcast(to_pixels(mean[:e], w, h), batch)
+
+    return method
+
+
 def straight_line(batch: Mapping, n_points: int = N_POINTS) -> np.ndarray:
-    """Straight line from the start pixel to the goal pixel, the same for every embodiment."""
+    """Straight line from the start pixel to the goal pixel (an oracle: it knows the goal), the same for
+    every embodiment."""
     start = np.asarray(batch["start_px"], dtype=np.float64)
     goal = np.asarray(batch["goal_px"], dtype=np.float64)
     t = np.linspace(0.0, 1.0, n_points)[None, :, None]
@@ -104,15 +196,24 @@ def planner_reference(batch: Mapping) -> np.ndarray:
 BUILTIN_METHODS: dict[str, BatchMethod] = {STRAIGHT: straight_line, PLANNER: planner_reference}
 
 
-VL_TRACER, CROSSTRACER, CROSSTRACER_GOAL = tables.PAPER_METHODS[1:4]
+def reference_methods(train_split: Sequence[Mapping] | None = None) -> dict[str, BatchMethod]:
+    """The reference rows that need no model: vertical centre line, constant trace (mean of
+    ``train_split``'s labels; left out without it), straight line to the goal pixel. The planner
+    reference (the labels) is added by ``evaluate`` as the last row."""
+    out: dict[str, BatchMethod] = {VERTICAL: vertical_line}
+    if train_split is not None:
+        out[CONSTANT] = constant_trace(train_mean_traces(train_split))
+    out[STRAIGHT] = straight_line
+    return out
 
 
 def methods_from_model(model, *, predict_fn: Callable | None = None) -> dict[str, BatchMethod]:
-    """The paper's three model rows from one loaded CrossTracer model (``ctjax.inference``):
+    """The paper's model rows from one loaded CrossTracer model (``ctjax.inference``):
 
     * "CrossTracer": instruction only, CE-Adapter's traces ``trace_px`` for the four embodiments;
     * "VL-Tracer (CrossTracer w/o CE-Adapter)": the same call's ``t_init_px``, one trace for all embodiments;
-    * "CrossTracer w/ goal pose": instruction and goal pixel.
+    * "VL-Tracer w/ goal pose": ``t_init_px`` of the call given instruction and goal pixel;
+    * "CrossTracer w/ goal pose": that call's ``trace_px``.
 
     ``predict_fn(model, images, instructions, goal_px=None, embodiments=None) -> {"trace_px" [B,K,N,2],
     "t_init_px" [B,N,2]}`` defaults to ``ctjax.inference.predict``. A model with the straight-line proposer
@@ -140,9 +241,13 @@ def methods_from_model(model, *, predict_fn: Callable | None = None) -> dict[str
     def with_goal(batch):
         return np.asarray(call(batch, True)["trace_px"])
 
+    def vl_tracer_goal(batch):
+        t = np.asarray(call(batch, True)["t_init_px"])
+        return np.repeat(t[:, None], len(names), axis=1)
+
     if getattr(model, "proposer", None) == "straight":
         return {CROSSTRACER_GOAL: with_goal}
-    return {VL_TRACER: vl_tracer, CROSSTRACER: crosstracer, CROSSTRACER_GOAL: with_goal}
+    return {VL_TRACER: vl_tracer, CROSSTRACER: crosstracer, VL_TRACER_GOAL: vl_tracer_goal, CROSSTRACER_GOAL: with_goal}
 
 
 def load_model_methods(run_dir: str | os.PathLike) -> dict[str, BatchMethod]:
@@ -297,14 +402,8 @@ def collate(samples: Sequence[Mapping]) -> dict:
     return batch
 
 
-@dataclasses.dataclass
-class BenchmarkResult:
-    rows: dict[str, list[navitrace.ScoredRow]]  # per method
-    table: dict  # tables.build_table(rows)
-    predictions: dict[str, np.ndarray]  # per method [S, E, N, 2] pixels at the scoring resolution
-    sample_ids: list[str]
-    skipped: int  # (sample, embodiment) pairs without any ground truth
-    cost_differs: np.ndarray | None = None  # [S, E, E] bool: cost maps of embodiments i, j differ (if known)
+#: The runner's result (kept name): per-sample raw errors, calibrated normaliser, tables (report.py).
+BenchmarkResult = BenchmarkReport
 
 
 def _sample_id(sample: Mapping, i: int) -> str:
@@ -321,20 +420,37 @@ def evaluate_methods(
     grid_gt: bool = True,
     max_samples: int | None = None,
     score_resolution: int | None = None,
+    normaliser: float | None = None,
     progress: bool = True,
-) -> BenchmarkResult:
+    meta: Mapping | None = None,
+) -> BenchmarkReport:
     """Score every method on every (sample, embodiment) of a split with the NaviTrace scorer.
 
     dataset_split: anything with ``len`` and integer indexing giving sample dicts (docs/architecture.md).
-    methods: ``{name: callable(batch) -> pixel traces [B, E, N, 2]}`` (module docstring).
+    methods: ``{name: callable(batch) -> pixel traces [B, E, N, 2]}`` (module docstring), scored as given
+    (``evaluate`` adds the reference rows).
     score_resolution: score in an S x S frame instead of the render resolution (traces scaled, labels
-    upsampled by nearest pixel centre). NaviTrace's normaliser 3234.75 and its 35 px radius are made for its
-    ~1000 px images, so at 256 px every score sits near 100; S = 1024 spreads them like the benchmark's.
-    ``predictions`` stay in render-resolution pixels.
+    upsampled by nearest pixel centre); 1024 ~ NaviTrace's image scale. ``predictions`` stay in
+    render-resolution pixels.
+    normaliser: None (default) calibrates: the mean raw score of the vertical centre line
+    (``vertical_line``, scored whether or not it is among ``methods``) over the scored pairs of this split
+    at this resolution; a number fixes it (``navitrace.MAX_RAW`` for NaviTrace's).
+
+    Returns a ``BenchmarkReport`` (``ctjax.eval.report``): ``raw[method]`` float64 ``[S, E]``, ``has_gt``,
+    ``normaliser``, ``table`` (calibrated columns plus the official total), ``rows``, ``predictions``,
+    ``sample_ids``, ``skipped``, ``cost_differs``.
     """
     from tqdm import tqdm
 
     emb = [embodiment_id(e) for e in embodiments]
+    if not emb:
+        raise ValueError("embodiments: empty; expected at least one embodiment id or name")
+    if not methods:
+        raise ValueError("methods: empty; expected {name: callable(batch) -> pixel traces [B, E, N, 2]}")
+    if normaliser is not None and not (math.isfinite(normaliser) and normaliser > 0):
+        raise ValueError(f"normaliser: {normaliser!r}; expected a positive number or None (calibrate)")
+    if score_resolution is not None and int(score_resolution) < 1:
+        raise ValueError(f"score_resolution: {score_resolution!r}; expected a positive number of pixels")
     try:
         from data_pipeline.costmap import cost_maps as _labeler_cost_maps
     except ImportError:
@@ -342,11 +458,16 @@ def evaluate_methods(
     n = len(dataset_split) if max_samples is None else min(len(dataset_split), max_samples)
     if n == 0:
         raise ValueError("dataset_split: no samples to evaluate")
-    rows: dict[str, list[navitrace.ScoredRow]] = {m: [] for m in methods}
+    run = dict(methods)
+    if normaliser is None and VERTICAL not in run:
+        run[VERTICAL] = vertical_line  # scored for the calibration only
+    raw: dict[str, list[np.ndarray]] = {m: [] for m in run}
     preds: dict[str, list[np.ndarray]] = {m: [] for m in methods}
     ids: list[str] = []
+    cats_all: list[tuple[str, ...]] = []
+    has_gt: list[np.ndarray] = []
     differs: list[np.ndarray | None] = []
-    skipped = 0
+    sw = sh = None
     bar = tqdm(total=n, desc="benchmark", unit="sample", disable=not progress)
     for lo in range(0, n, batch_size):
         samples = [dict(dataset_split[i]) for i in range(lo, min(n, lo + batch_size))]
@@ -365,38 +486,102 @@ def evaluate_methods(
         batch = collate(samples)
         h, w = np.asarray(batch["seg"]).shape[1:3]
         out = {}
-        for m, fn in methods.items():
+        for m, fn in run.items():
             tr = np.asarray(fn(batch), dtype=np.float64)
             if tr.ndim != 4 or tr.shape[0] != len(samples) or tr.shape[-1] != 2 or tr.shape[1] <= max(emb):
                 raise ValueError(f"method {m!r}: returned shape {tr.shape}; expected pixel traces "
                                  f"[B={len(samples)}, E>={max(emb) + 1}, N, 2]")
             out[m] = tr
-            preds[m].append(tr)
+            if m in preds:
+                preds[m].append(tr)
         sw, sh = (w, h) if score_resolution is None else (int(score_resolution), int(score_resolution))
         for b, s in enumerate(samples):
-            sid = _sample_id(s, lo + b)
-            ids.append(sid)
+            ids.append(_sample_id(s, lo + b))
             differs.append(_cost_differs(s.get("cost_maps")))
-            cats = tuple(navitrace.canonical_category(c) for c in (s.get("categories") or ()))
+            cats_all.append(tuple(navitrace.canonical_category(c) for c in (s.get("categories") or ())))
             mask = np.asarray(s["seg"])
             if (sw, sh) != (w, h):
                 rows_ = ((np.arange(sh) + 0.5) * h / sh).astype(np.int64)
                 cols_ = ((np.arange(sw) + 0.5) * w / sw).astype(np.int64)
                 mask = mask[rows_][:, cols_]
-            for e in emb:
+            gt_row = np.zeros(len(emb), bool)
+            raw_row = {m: np.full(len(emb), np.nan) for m in run}
+            for j, e in enumerate(emb):
                 gts = ground_truths_px(s, e, sw, sh)
                 if not gts:
-                    skipped += 1
                     continue
-                for m in methods:
+                gt_row[j] = True
+                pens = [navitrace.SparsePenaltyMap(mask, g, e) for g in gts]  # shared by every method
+                for m in run:
                     pred = out[m][b, e] * [sw / w, sh / h]
-                    sc = navitrace.score_sample(pred, gts, mask, e)
-                    rows[m].append(navitrace.ScoredRow(sid, navitrace_name(e), cats, sc))
+                    raw_row[m][j] = navitrace.raw_score(pred, gts, mask, e, penalty_maps=pens)
+            has_gt.append(gt_row)
+            for m in run:
+                raw[m].append(raw_row[m])
         bar.update(len(samples))
     bar.close()
-    table = tables.build_table(rows)
+    has = np.stack(has_gt)
+    raw_arr = {m: np.stack(v) for m, v in raw.items()}
+    if normaliser is None:
+        norm, n_rows = calibrated_normaliser(raw_arr[VERTICAL], has)
+        calibration = {"kind": "calibrated", "method": VERTICAL, "rows": n_rows, "score_resolution": [sw, sh]}
+    else:
+        norm, calibration = float(normaliser), {"kind": "fixed", "score_resolution": [sw, sh]}
     cost_differs = np.stack(differs) if differs and all(d is not None for d in differs) else None
-    return BenchmarkResult(rows, table, {m: np.concatenate(v) for m, v in preds.items()}, ids, skipped, cost_differs)
+    return BenchmarkReport(
+        methods=list(methods), sample_ids=ids, embodiments=[navitrace_name(e) for e in emb], categories=cats_all,
+        raw={m: raw_arr[m] for m in methods}, has_gt=has, normaliser=norm, calibration=calibration,
+        meta={"samples": n, **(dict(meta) if meta else {})},
+        predictions={m: np.concatenate(v) for m, v in preds.items()}, cost_differs=cost_differs)
+
+
+def _table_order(names: Iterable[str]) -> list[str]:
+    """Paper rows in the paper's order, other methods after the model rows, the planner reference last."""
+    names = list(names)
+    known = [m for m in tables.PAPER_METHODS if m in names and m != PLANNER]
+    return known + [m for m in names if m not in tables.PAPER_METHODS] + ([PLANNER] if PLANNER in names else [])
+
+
+def evaluate(
+    split: Sequence[Mapping],
+    methods: Mapping[str, BatchMethod] | None = None,
+    *,
+    train_split: Sequence[Mapping] | None = None,
+    references: bool = True,
+    planner: bool = True,
+    **kwargs,
+) -> BenchmarkReport:
+    """The benchmark: ``methods`` plus the reference rows on one split, as a ``BenchmarkReport``.
+
+    split: the evaluation split (sequence of sample dicts; ``open_split(DIR, "test")``).
+    methods: ``{name: callable(batch) -> pixel traces [B, E, N, 2]}``, e.g. ``load_model_methods(RUN)``
+    (VL-Tracer, CrossTracer, VL-Tracer w/ goal pose, CrossTracer w/ goal pose) or any other mapping.
+    train_split: the TRAINING split whose mean labels make the constant-trace row (never the evaluated
+    split); without it that row is left out (noted in ``report.meta["notes"]``).
+    references: add the vertical centre line, the constant trace and the straight line to the goal pixel;
+    planner: add the planner reference (the labels: 100 when the labeler's trace is the first GT).
+    A method of ``methods`` with a reference row's name replaces it. Rows follow ``tables.PAPER_METHODS``,
+    other methods after the model rows, the planner reference last.
+    kwargs: ``evaluate_methods``' (batch_size, embodiments, grid_gt, max_samples, score_resolution,
+    normaliser, progress, meta).
+    """
+    if train_split is not None and train_split is split:
+        raise ValueError("train_split: is the evaluated split; the constant trace must be the mean of the "
+                         "TRAINING labels")
+    all_methods: dict[str, BatchMethod] = {}
+    notes = []
+    if references:
+        all_methods.update(reference_methods(train_split))
+        if train_split is None:
+            notes.append("constant trace left out: no train_split given")
+    all_methods.update(methods or {})
+    if planner and PLANNER not in all_methods:
+        all_methods[PLANNER] = planner_reference
+    ordered = {m: all_methods[m] for m in _table_order(all_methods)}
+    meta = dict(kwargs.pop("meta", None) or {})
+    if notes:
+        meta["notes"] = meta.get("notes", []) + notes
+    return evaluate_methods(split, ordered, meta=meta, **kwargs)
 
 
 def _cost_differs(cost_maps, tol: float = 1e-6) -> np.ndarray | None:
@@ -527,7 +712,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", help="output directory (default: RUN/eval, or ./eval without RUN)")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--max-samples", type=int, default=None, help="evaluate at most this many samples")
-    p.add_argument("--baselines-only", action="store_true", help="only the straight line and planner reference")
+    p.add_argument("--baselines-only", action="store_true",
+                   help="only the reference rows (vertical line, constant trace, straight line to goal, planner)")
+    p.add_argument("--train-split", default="train", metavar="SPLIT",
+                   help="split whose mean labels make the constant-trace row (default: train; never the evaluated one)")
+    p.add_argument("--bootstrap", type=int, default=10_000, metavar="B",
+                   help="paired bootstrap replicates for the intervals (CrossTracer - VL-Tracer, w/ goal pose - "
+                        "language only); 0: none")
+    p.add_argument("--bootstrap-seed", type=int, default=0)
+    p.add_argument("--aggregate", nargs="+", metavar="REPORT", default=None,
+                   help="aggregate the report.json of several seeds' `ctjax eval` runs into OUT/seeds.md + .json "
+                        "(mean ± std, min..max, paired intervals per seed) instead of evaluating")
     p.add_argument("--goal-pose-run", default=None, metavar="RUN2",
                    help="take the 'CrossTracer w/ goal pose' row from this run (stage 2 trained on goal-conditioned "
                         "T_init, tracer.use_goal_pose = true) instead of RUN's adapter given the goal")
@@ -564,7 +759,7 @@ def _run_navitrace(args, out: Path) -> int:
         return _err(str(e))
     scored = navitrace.score_predictions(preds, samples, progress=not args.no_progress)
     name = Path(args.navitrace_predictions).stem
-    table = tables.build_table({name: scored})
+    table = tables.build_table({name: scored}, normaliser={"value": navitrace.MAX_RAW, "kind": "official NaviTrace"})
     from ctjax.eval import figures
 
     md, js = tables.write_table(table, out, stem="navitrace")  # creates out
@@ -604,13 +799,44 @@ def _rerun_samples(split, result: BenchmarkResult, k: int) -> list[dict]:
     return out
 
 
+def _run_aggregate(args, out: Path) -> int:
+    from ctjax.eval import report as report_mod
+
+    reports, labels = [], []
+    for path in args.aggregate:
+        try:
+            r = report_mod.load(path)
+        except (OSError, ValueError, KeyError) as e:
+            return _err(f"--aggregate {path}: {e}")
+        reports.append(r)
+        labels.append(r.meta.get("seed", Path(path).parent.name or path))
+    agg = stats.aggregate_seeds(reports, labels=labels)
+    intervals = {}
+    if args.bootstrap > 0:
+        for lab, r in zip(labels, reports):
+            intervals[str(lab)] = stats.compare(r, n_boot=args.bootstrap, seed=args.bootstrap_seed)
+    md, js = tables.write_seed_tables(agg, intervals, out)
+    print(tables.seeds_markdown(agg))
+    if intervals:
+        print(tables.intervals_markdown(intervals))
+    print(f"wrote {md}, {js}")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else (Path(args.run) / "eval" if args.run else Path("eval"))
+    if args.aggregate:
+        return _run_aggregate(args, out)
     if args.navitrace_predictions:
         return _run_navitrace(args, out)
     if not args.data:
         return _err("--data DIR is required (or --navitrace-predictions TSV --navitrace-data PARQUET)")
-    methods: dict[str, BatchMethod] = {STRAIGHT: straight_line}
+    if args.train_split == args.split:
+        return _err(f"--train-split {args.train_split}: is the evaluated split; the constant trace is the mean of the "
+                    "TRAINING labels")
+    if args.bootstrap < 0:
+        return _err(f"--bootstrap {args.bootstrap}: expected a number of replicates >= 0")
+    methods: dict[str, BatchMethod] = {}
     if not args.baselines_only:
         if not args.run:
             return _err("RUN is required to evaluate the trained methods (or pass --baselines-only)")
@@ -625,27 +851,53 @@ def run(args: argparse.Namespace) -> int:
                 return _err(f"--goal-pose-run: {e}")
             if CROSSTRACER_GOAL not in goal_methods:
                 return _err(f"--goal-pose-run {args.goal_pose_run}: its model gives no '{CROSSTRACER_GOAL}' row")
-            methods[CROSSTRACER_GOAL] = goal_methods[CROSSTRACER_GOAL]
-    methods[PLANNER] = planner_reference
+            for m in (VL_TRACER_GOAL, CROSSTRACER_GOAL):
+                if m in goal_methods:
+                    methods[m] = goal_methods[m]
     try:
         split = open_split(args.data, args.split)
     except (OSError, ValueError, KeyError) as e:  # DatasetError is a ValueError
         return _err(f"--data {args.data} --split {args.split}: {e}")
     if len(split) == 0:
         return _err(f"--split {args.split}: no samples in {args.data}")
-    result = evaluate_methods(split, methods, batch_size=args.batch_size, grid_gt=not args.no_grid_gt,
-                              max_samples=args.max_samples, score_resolution=args.score_resolution,
-                              progress=not args.no_progress)
+    notes = []
+    try:
+        train = open_split(args.data, args.train_split)
+        if len(train) == 0:
+            raise ValueError("no samples")
+        references = reference_methods(train)
+    except (OSError, ValueError, KeyError) as e:  # e.g. an unlabeled dataset: the other rows still make sense
+        references = reference_methods(None)
+        notes.append(f"constant trace left out: --train-split {args.train_split}: {e}")
+        print(f"ctjax eval: warning: {notes[-1]}", file=sys.stderr)
+    meta = {"data": str(args.data), "split": args.split, "train_split": args.train_split, "run": args.run,
+            "goal_pose_run": args.goal_pose_run, "grid_gt": not args.no_grid_gt, "notes": notes}
+    if args.run and (Path(args.run) / "config.toml").exists():
+        try:
+            from ctjax.config import load_config
+
+            meta["seed"] = int(load_config(Path(args.run) / "config.toml").train.seed)
+        except Exception:  # noqa: BLE001 - provenance only
+            pass
+    result = evaluate(split, {**references, **methods}, references=False, batch_size=args.batch_size,
+                      grid_gt=not args.no_grid_gt, max_samples=args.max_samples, score_resolution=args.score_resolution,
+                      progress=not args.no_progress, meta=meta)
     from ctjax.eval import figures
 
     if result.cost_differs is not None:
         result.table["embodiment_spread"] = {m: embodiment_spread(p, result.cost_differs)
                                              for m, p in result.predictions.items()}
     md, js = tables.write_table(result.table, out)
+    rep_path = result.save(out / "report.json")
+    intervals = stats.compare(result, n_boot=args.bootstrap, seed=args.bootstrap_seed) if args.bootstrap > 0 else []
+    if intervals:
+        (out / "intervals.md").write_text(tables.intervals_markdown(intervals), encoding="utf-8")
+        (out / "intervals.json").write_text(json.dumps(tables._json_safe(intervals), indent=2, allow_nan=False) + "\n",
+                                            encoding="utf-8")
     figures.bar_chart(result.table, out / "bars_embodiments.png", columns=tables.COLUMNS[:5],
-                      title="NaviTrace score: total and per embodiment")
+                      title="NaviTrace score (calibrated): total and per embodiment")
     figures.bar_chart(result.table, out / "bars_categories.png", columns=tables.COLUMNS[5:],
-                      title="NaviTrace score per category")
+                      title="NaviTrace score (calibrated) per category")
     first = split[0]
     for m, p in result.predictions.items():
         safe = "".join(ch if ch.isalnum() else "_" for ch in m)
@@ -653,6 +905,8 @@ def run(args: argparse.Namespace) -> int:
                                         title=f"{m}: {first.get('instruction', '')}"[:80])
     print(tables.to_markdown(result.table))
     print(f"{len(result.sample_ids)} samples, {result.skipped} (sample, embodiment) pairs without ground truth skipped")
+    if intervals:
+        print(tables.intervals_markdown(intervals))
     for m, sp in result.table.get("embodiment_spread", {}).items():
         print(f"{m}: traces differ by {sp['differing_cost']:.2f} px between embodiments whose cost maps differ "
               f"({sp['pairs_differing']} pairs), {sp['equal_cost']:.2f} px where they are equal ({sp['pairs_equal']})")
@@ -673,5 +927,5 @@ def run(args: argparse.Namespace) -> int:
         (out / "closed_loop.json").write_text(json.dumps(tables._json_safe(cl), indent=2) + "\n")
         (out / "closed_loop.md").write_text(tables.closed_loop_markdown(cl))
         print(tables.closed_loop_markdown(cl))
-    print(f"wrote {md}, {js} and figures into {out}")
+    print(f"wrote {md}, {js}, {rep_path.name} and figures into {out}")
     return 0
