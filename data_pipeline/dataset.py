@@ -10,6 +10,12 @@ Guarantees:
   file lock, so several labeler processes may add layers to different shards at once;
 - every file's size and SHA-256 are in the manifest; `open()` checks sizes of every shard at once and
   hashes a shard the first time it is read, raising `DatasetError` that names the shard and file;
+- `open()` is the one validated way in for every reader (train, eval, viz, label): it checks the
+  manifest's schema and fields (`validate_manifest`), that shard k is named `shard-{k:05d}` (so no name
+  reaches outside the folder), that the shards are complete and their counts add up to `num_samples`,
+  that every file of a shard has a size and a checksum, and that every split list is sorted, unique, in
+  range and disjoint from the others; on first read of a shard, that every array and meta.json have the
+  manifest's number of rows;
 - `.npz` members are memory-mapped (uncompressed archives), so random access does not load shards.
 """
 
@@ -157,15 +163,95 @@ def _locked(root: Path):
 def read_manifest(root: Path) -> dict:
     root = Path(root)
     p = root / MANIFEST
-    if not p.exists():
+    if not root.exists():
+        raise DatasetError(f"{root}: no such dataset directory (expected the --out folder of `ctjax generate`)")
+    if not root.is_dir():
+        raise DatasetError(f"{root}: not a directory (expected a dataset folder with {MANIFEST})")
+    if not p.is_file():
         raise DatasetError(f"{root}: no {MANIFEST}; not a ctjax dataset (run `ctjax generate --out {root}`)")
     try:
         m = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatasetError(f"{p}: corrupt JSON ({e})") from e
+    if not isinstance(m, dict):
+        raise DatasetError(f"{p}: expected a JSON object, got {type(m).__name__}")
     if m.get("schema") != SCHEMA:
         raise DatasetError(f"{p}: schema {m.get('schema')!r}, this code reads schema {SCHEMA}")
     return m
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def validate_manifest(root: Path, m: dict, *, complete: bool = True) -> None:
+    """Refuse a manifest that is malformed, inconsistent or points outside `root` (DatasetError naming the
+    field and what was expected). With `complete`, every shard of `num_samples` must be recorded."""
+    p = Path(root) / MANIFEST
+
+    def bad(field, msg):
+        raise DatasetError(f"{p}: {field}: {msg}")
+
+    for key in ("num_samples", "shard_size", "resolution"):
+        if not _is_int(m.get(key)) or m[key] < 1:
+            bad(key, f"expected an integer >= 1, got {m.get(key)!r}")
+    if "train_resolution" in m and (not _is_int(m["train_resolution"]) or m["train_resolution"] < 1):
+        bad("train_resolution", f"expected an integer >= 1, got {m['train_resolution']!r}")
+    shards = m.get("shards")
+    if not isinstance(shards, list):
+        bad("shards", f"expected a list of shard records, got {type(shards).__name__}")
+    num, size = m["num_samples"], m["shard_size"]
+    n_shards = -(-num // size)
+    prev = -1
+    for j, s in enumerate(shards):
+        where = f"shards[{j}]"
+        if not isinstance(s, dict):
+            bad(where, f"expected a record {{name, num, sha256, bytes, layers}}, got {s!r:.60}")
+        name = s.get("name")
+        hit = re.fullmatch(r"shard-(\d{5})", name) if isinstance(name, str) else None
+        k = int(hit.group(1)) if hit else -1
+        if not hit or k <= prev or k >= n_shards or (complete and k != j):
+            bad(f"{where}.name", f"expected {shard_name(j) if complete else 'shard-NNNNN'!r} (shard k is named "
+                                 f"shard-{{k:05d}}, k < {n_shards}, in increasing order, inside the dataset folder), "
+                                 f"got {name!r}")
+        prev = k
+        want = min(size, num - k * size)
+        if not _is_int(s.get("num")) or s["num"] != want:
+            bad(f"{where}.num", f"expected {want} (num_samples {num}, shard_size {size}), got {s.get('num')!r}")
+        layers = s.get("layers", [])
+        if not isinstance(layers, list) or any(not isinstance(x, str) or not _LAYER_RE.match(x) for x in layers):
+            bad(f"{where}.layers", f"expected a list of layer names matching [a-z][a-z0-9_]*, got {layers!r}")
+        files = {"base.npz", "meta.json"} | {f"{x}.npz" for x in layers}
+        for rec in ("sha256", "bytes"):
+            r = s.get(rec)
+            if not isinstance(r, dict) or set(r) != files:
+                got = sorted(r) if isinstance(r, dict) else r
+                bad(f"{where}.{rec}", f"expected one entry for each of {sorted(files)}, got {got!r}")
+        if any(not isinstance(h, str) or not re.fullmatch(r"[0-9a-f]{64}", h) for h in s["sha256"].values()):
+            bad(f"{where}.sha256", "expected 64-digit hex SHA-256 strings")
+        if any(not _is_int(b) or b < 0 for b in s["bytes"].values()):
+            bad(f"{where}.bytes", "expected byte counts (integers >= 0)")
+    if len(shards) > n_shards:
+        bad("shards", f"{len(shards)} records, but num_samples {num} / shard_size {size} make {n_shards}")
+    if complete and len(shards) != n_shards:
+        bad("shards", f"{len(shards)} of {n_shards} shards recorded: the dataset is incomplete (rerun `ctjax generate` "
+                      f"with the same settings to finish it)")
+    splits = m.get("splits")
+    if not isinstance(splits, dict) or not splits:
+        bad("splits", f"expected an object of index lists (e.g. {list(SPLITS)}), got {splits!r:.60}")
+    seen: dict[int, str] = {}
+    for name, idx in splits.items():
+        if not isinstance(idx, list) or any(not _is_int(i) for i in idx):
+            bad(f"splits.{name}", "expected a list of integer sample indices")
+        if any(b <= a for a, b in zip(idx, idx[1:])):
+            j = next(j for j, (a, b) in enumerate(zip(idx, idx[1:])) if b <= a)
+            bad(f"splits.{name}", f"must be sorted and without repeats; entry {j + 1} ({idx[j + 1]}) follows {idx[j]}")
+        if idx and (idx[0] < 0 or idx[-1] >= num):
+            bad(f"splits.{name}", f"indices must be in 0..{num - 1}, got {idx[0] if idx[0] < 0 else idx[-1]}")
+        for i in idx:
+            if i in seen:
+                bad(f"splits.{name}", f"sample {i} is also in split {seen[i]!r}; splits must be disjoint")
+            seen[i] = name
 
 
 def write_manifest(root: Path, manifest: dict):
@@ -217,11 +303,12 @@ def add_shard_to_manifest(root: Path, record: dict):
         write_manifest(root, m)
 
 
-def write_layer(root, shard, name: str, arrays: dict[str, np.ndarray]) -> dict:
+def write_layer(root, shard, name: str, arrays: dict[str, np.ndarray], attrs: dict | None = None) -> dict:
     """Add (or replace) layer `name` of `shard` (index or 'shard-00000') atomically; record its checksum.
 
     Every array must lead with the shard's sample count; array keys become sample-dict keys, so they
-    may not clash with base fields or other layers' keys.
+    may not clash with base fields or other layers' keys. `attrs` (JSON values) describe the layer for
+    every shard (e.g. the labeler's embodiment names): kept in the manifest's `layer_attrs[name]`.
     """
     root = Path(root)
     if not isinstance(name, str) or not _LAYER_RE.match(name) or name in ("base", "meta", "manifest"):
@@ -230,6 +317,7 @@ def write_layer(root, shard, name: str, arrays: dict[str, np.ndarray]) -> dict:
         raise TypeError("write_layer: arrays must be a non-empty dict of numpy arrays")
     sname = shard_name(shard) if isinstance(shard, (int, np.integer)) else str(shard)
     m = read_manifest(root)
+    validate_manifest(root, m, complete=False)  # shard names confined to the dataset folder
     rec = next((s for s in m["shards"] if s["name"] == sname), None)
     if rec is None:
         raise DatasetError(f"{root}: shard {sname!r} is not in the manifest (known: {len(m['shards'])} shards)")
@@ -260,6 +348,8 @@ def write_layer(root, shard, name: str, arrays: dict[str, np.ndarray]) -> dict:
         rec["bytes"][f"{name}.npz"] = size
         rec["layers"] = sorted(set(rec["layers"]) | {name})
         m.setdefault("layer_fields", {})[name] = sorted(set(m.get("layer_fields", {}).get(name, [])) | set(arrays))
+        if attrs is not None:
+            m.setdefault("layer_attrs", {})[name] = json.loads(json.dumps(attrs))
         write_manifest(root, m)
     return rec
 
@@ -277,9 +367,10 @@ class Dataset:
     and every layer's arrays (cost_maps, ref_traces, label_status, ... once labeled).
     """
 
-    def __init__(self, root, verify: bool = True):
+    def __init__(self, root, verify: bool = True, check_layers: bool = True):
         self.root = Path(root)
         self.manifest = read_manifest(self.root)
+        validate_manifest(self.root, self.manifest)
         self.verify_on_read = verify
         self._verified: set[str] = set()
         self._cache: dict[str, dict] = {}
@@ -292,6 +383,8 @@ class Dataset:
             if not d.is_dir():
                 raise DatasetError(f"{self.root}: shard {s['name']} is missing (listed in the manifest)")
             for f, size in s["bytes"].items():
+                if not check_layers and f not in ("base.npz", "meta.json"):
+                    continue  # the labeler reads no layer and redoes a damaged one
                 p = d / f
                 if not p.exists():
                     raise DatasetError(f"{self.root}: shard {s['name']}: file {f} is missing")
@@ -310,8 +403,37 @@ class Dataset:
 
     def split_indices(self, split: str) -> np.ndarray:
         if split not in self.manifest["splits"]:
-            raise ValueError(f"split: expected one of {sorted(self.manifest['splits'])}, got {split!r}")
+            raise DatasetError(f"split: expected one of {sorted(self.manifest['splits'])}, got {split!r}")
         return np.asarray(self.manifest["splits"][split], np.int64)
+
+    def shard_file(self, k: int, filename: str) -> dict[str, np.ndarray]:
+        """The arrays of one recorded `.npz` file of shard position k (e.g. "base.npz"), memory-mapped and
+        read-only, after its checksum (if this dataset verifies on read) and row counts are checked."""
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k < len(self.manifest["shards"]):
+            raise IndexError(f"shard: expected a position 0..{len(self.manifest['shards']) - 1}, got {k!r}")
+        s = self.manifest["shards"][int(k)]
+        if filename not in s["sha256"] or not filename.endswith(".npz"):
+            raise DatasetError(f"{self.root}: shard {s['name']}: no recorded file {filename!r} "
+                               f"(has {sorted(s['sha256'])})")
+        p = self.root / s["name"] / filename
+        if not p.is_file() or os.path.getsize(p) != s["bytes"][filename]:
+            got = f"{os.path.getsize(p)} bytes" if p.is_file() else "missing"
+            raise DatasetError(f"{self.root}: shard {s['name']}: file {filename} is {got}, the manifest says "
+                               f"{s['bytes'][filename]} bytes (partial or corrupt shard)")
+        if self.verify_on_read and (s["name"] not in self._verified and _sha256(p) != s["sha256"][filename]):
+            raise DatasetError(f"{self.root}: shard {s['name']}: file {filename} fails its SHA-256 check (corrupt shard)")
+        arrays = load_npz_mmap(p)
+        for key, a in arrays.items():
+            if a.shape[:1] != (s["num"],):
+                raise DatasetError(f"{self.root}: shard {s['name']}: {filename} array {key!r} has "
+                                   f"{a.shape[:1] or 'no'} rows, the manifest says {s['num']} samples")
+        return arrays
+
+    def shard_arrays(self, k: int) -> dict[str, np.ndarray]:
+        """Every array (base and layers, memory-mapped, read-only) of shard position k, checked as `ds[i]`."""
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k < len(self.manifest["shards"]):
+            raise IndexError(f"shard: expected a position 0..{len(self.manifest['shards']) - 1}, got {k!r}")
+        return self._shard(int(k))["arrays"]
 
     def verify(self):
         """Hash every file of every shard now (DatasetError on the first mismatch)."""
@@ -340,8 +462,14 @@ class Dataset:
                 meta = json.loads((d / "meta.json").read_text())
             except json.JSONDecodeError as e:
                 raise DatasetError(f"{self.root}: shard {s['name']}: meta.json is corrupt ({e})") from e
-            if len(meta) != s["num"]:
-                raise DatasetError(f"{self.root}: shard {s['name']}: meta.json has {len(meta)} entries, expected {s['num']}")
+            if not isinstance(meta, list) or len(meta) != s["num"] or not all(isinstance(x, dict) for x in meta):
+                got = f"{len(meta)} entries" if isinstance(meta, list) else type(meta).__name__
+                raise DatasetError(f"{self.root}: shard {s['name']}: meta.json has {got}, expected a list of "
+                                   f"{s['num']} sample objects")
+            for key, a in arrays.items():
+                if a.shape[:1] != (s["num"],):
+                    raise DatasetError(f"{self.root}: shard {s['name']}: array {key!r} has {a.shape[:1] or 'no'} rows, "
+                                       f"the manifest says {s['num']} samples")
             self._cache[s["name"]] = {"arrays": arrays, "meta": meta}
         return self._cache[s["name"]]
 
@@ -394,6 +522,7 @@ class Dataset:
         return out
 
 
-def open(root, verify: bool = True) -> Dataset:  # noqa: A001 - the contract's name
-    """Open a dataset directory for reading (see `Dataset`)."""
-    return Dataset(root, verify=verify)
+def open(root, verify: bool = True, check_layers: bool = True) -> Dataset:  # noqa: A001 - the contract's name
+    """Open a dataset directory for reading (see `Dataset`); `verify=False` skips the checksums (not the other
+    checks), `check_layers=False` the size checks of layer files (for a writer that replaces them)."""
+    return Dataset(root, verify=verify, check_layers=check_layers)

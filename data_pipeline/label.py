@@ -20,14 +20,18 @@ learn as embodiment signal. Labels do not depend on the number of workers, the b
 chunking. Work is split into chunks of samples, run in worker processes (spawn), and a shard's layer is
 written (atomically, by the main process) once all its chunks are back. Shards whose labels layer is already complete are skipped (resume); ``--force``
 relabels them.
+
+The dataset is read only through ``data_pipeline.dataset.open`` (manifest schema and counts, shard names
+inside the folder, file sizes; the main process checks each shard's ``base.npz`` checksum and row counts
+before its work is handed out), and the layer is written with ``dataset.write_layer``, which records the
+embodiment names of its axis (``layer_attrs.labels.embodiments``). Workers die with the main process
+(``worker_lifecycle.die_with_parent``) and never write.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
-import json
 import os
 import sys
 import time
@@ -41,7 +45,9 @@ import numpy as np
 
 from ctjax.embodiments import EMBODIMENTS
 from data_pipeline import costmap as cm
+from data_pipeline import dataset as D
 from data_pipeline import rrt_star as rs
+from data_pipeline import worker_lifecycle as WL
 from data_pipeline.grid_planner import grid_plan
 
 LAYER = "labels"
@@ -135,73 +141,47 @@ def label_samples(
 
 
 # ----------------------------------------------------------------------------------------------------
-# Dataset I/O (documented layout; data_pipeline.dataset when present)
+# Dataset I/O (through data_pipeline.dataset: one validated path)
+
+BASE_KEYS = ("seg", "start_px", "goal_px", "index")
 
 
-def _read_manifest(root: Path) -> dict:
-    p = root / "manifest.json"
-    if not p.exists():
-        raise FileNotFoundError(f"--data {root}: no manifest.json; expected a dataset written by `ctjax generate`")
-    return json.loads(p.read_text())
+def _load_base(ds: D.Dataset, k: int) -> dict[str, np.ndarray]:
+    """The arrays of shard position k that the labeler needs (memory-mapped; checked by `ds`)."""
+    arrays = ds.shard_file(k, "base.npz")
+    missing = [key for key in BASE_KEYS if key not in arrays]
+    if missing:
+        raise D.DatasetError(f"{ds.root}: shard {ds.manifest['shards'][k]['name']}: base.npz lacks {missing} "
+                             f"(expected {list(BASE_KEYS)})")
+    seg = arrays["seg"]
+    if seg.ndim != 3 or arrays["start_px"].shape[1:] != (2,) or arrays["goal_px"].shape[1:] != (2,):
+        raise D.DatasetError(f"{ds.root}: shard {ds.manifest['shards'][k]['name']}: expected seg [n, R, R], start_px "
+                             f"and goal_px [n, 2], got {seg.shape}, {arrays['start_px'].shape}, {arrays['goal_px'].shape}")
+    return {key: arrays[key] for key in BASE_KEYS}
 
 
-def _load_base(root: Path, shard: str) -> dict[str, np.ndarray]:
-    with np.load(root / shard / "base.npz", allow_pickle=False) as z:
-        missing = [k for k in ("seg", "start_px", "goal_px") if k not in z.files]
-        if missing:
-            raise KeyError(f"{root / shard / 'base.npz'}: missing arrays {missing}")
-        d = {k: z[k] for k in ("seg", "start_px", "goal_px")}
-        d["index"] = z["index"] if "index" in z.files else None
-    return d
-
-
-def shard_done(root: Path, rec: dict) -> bool:
-    """True if the shard's labels layer is recorded in the manifest and its file has every key, n rows."""
-    p = root / rec["name"] / f"{LAYER}.npz"
-    if LAYER not in rec.get("layers", []) or not p.exists():
+def shard_done(ds: D.Dataset, k: int) -> bool:
+    """True if shard position k has a recorded labels layer that passes its checksum, with every key, n rows."""
+    rec = ds.manifest["shards"][k]
+    if LAYER not in rec["layers"]:
         return False
     try:
-        with np.load(p, allow_pickle=False) as z:
-            return all(k in z.files and z[k].shape[:1] == (rec["num"],) for k in LABEL_KEYS)
-    except (OSError, ValueError, KeyError):
+        z = ds.shard_file(k, f"{LAYER}.npz")
+    except D.DatasetError as e:
+        print(f"ctjax label: relabelling {rec['name']}: {e}", file=sys.stderr)
         return False
-
-
-def _write_layer(root: Path, shard: str, arrays: dict[str, np.ndarray]) -> None:
-    try:
-        from data_pipeline.dataset import write_layer
-    except ImportError:
-        write_layer = None
-    if write_layer is not None:
-        write_layer(root, shard, LAYER, arrays)
-        return
-    # fallback for the documented layout: atomic file, atomic manifest update
-    d = root / shard
-    tmp = d / f".{LAYER}.npz.{os.getpid()}.tmp"
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    sha = hashlib.sha256(tmp.read_bytes()).hexdigest()
-    os.replace(tmp, d / f"{LAYER}.npz")
-    m = _read_manifest(root)
-    rec = next(s for s in m["shards"] if s["name"] == shard)
-    rec.setdefault("sha256", {})[f"{LAYER}.npz"] = sha
-    rec["layers"] = sorted(set(rec.get("layers", [])) | {LAYER})
-    mt = root / f".manifest.json.{os.getpid()}.tmp"
-    mt.write_text(json.dumps(m, indent=1))
-    os.replace(mt, root / "manifest.json")
+    return all(key in z for key in LABEL_KEYS)
 
 
 def _work(args: tuple) -> tuple[str, int, dict[str, np.ndarray]]:
-    root, shard, lo, hi, rrt_config, costs_path, seed, batch = args
-    base = _load_base(Path(root), shard)
-    idx = base["index"]
-    idx = np.arange(lo, hi) if idx is None else idx[lo:hi]
+    root, k, lo, hi, rrt_config, costs_path, seed, batch = args
+    ds = D.open(root, verify=False, check_layers=False)  # the main process checked base.npz's checksum
+    base = _load_base(ds, k)
     cc = cm.load_cost_config(costs_path)
-    arr = label_samples(base["seg"][lo:hi], base["start_px"][lo:hi], base["goal_px"][lo:hi], idx,
+    arr = label_samples(np.asarray(base["seg"][lo:hi]), np.asarray(base["start_px"][lo:hi]),
+                        np.asarray(base["goal_px"][lo:hi]), np.asarray(base["index"][lo:hi]),
                         rrt_config=rrt_config, cost_config=cc, seed=seed, batch=batch)
-    return shard, lo, arr
+    return ds.manifest["shards"][k]["name"], lo, arr
 
 
 def label_dataset(
@@ -228,12 +208,16 @@ def label_dataset(
     for name, v in (("workers", workers), ("batch", batch), ("chunk", chunk)):
         if not isinstance(v, int) or v < 1:
             raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
-    m = _read_manifest(root)
-    todo = [s for s in m["shards"] if force or not shard_done(root, s)]
+    ds = D.open(root, check_layers=False)  # a damaged labels layer is redone, not a reason to stop
+    m = ds.manifest
+    todo_k = [k for k in range(len(m["shards"])) if force or not shard_done(ds, k)]
+    for k in todo_k:
+        _load_base(ds, k)  # checksum and rows of base.npz, once, before any work is handed out
+    todo = [m["shards"][k] for k in todo_k]
     skipped = len(m["shards"]) - len(todo)
-    units = [(str(root), s["name"], lo, min(lo + chunk, s["num"]), rrt_config,
+    units = [(str(root), k, lo, min(lo + chunk, m["shards"][k]["num"]), rrt_config,
               None if costs_path is None else str(costs_path), seed, batch)
-             for s in todo for lo in range(0, s["num"], chunk)]
+             for k in todo_k for lo in range(0, m["shards"][k]["num"], chunk)]
     parts: dict[str, dict[int, dict]] = {s["name"]: {} for s in todo}
     nchunks = {s["name"]: -(-s["num"] // chunk) for s in todo}
     t0 = time.perf_counter()
@@ -245,14 +229,15 @@ def label_dataset(
         if len(parts[shard]) == nchunks[shard]:
             los = sorted(parts[shard])
             full = {k: np.concatenate([parts[shard][l][k] for l in los]) for k in LABEL_KEYS}
-            _write_layer(root, shard, full)
+            D.write_layer(root, shard, LAYER, full, attrs={"embodiments": list(EMBODIMENTS)})
             del parts[shard]
 
     if workers == 1 or len(units) <= 1:
         for u in units:
             collect(*_work(u))
     else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as ex:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
+                                 initializer=WL.die_with_parent, initargs=(os.getpid(),)) as ex:
             for fut in as_completed([ex.submit(_work, u) for u in units]):
                 collect(*fut.result())
     bar.close()

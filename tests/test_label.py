@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 
@@ -39,7 +40,10 @@ def _fake_dataset(root, shards=(3, 2)):
         np.savez(d / "base.npz", seg=seg, start_px=start, goal_px=goal, index=np.arange(idx, idx + n, dtype=np.int64),
                  scene_seed=np.arange(idx, idx + n, dtype=np.int64))
         (d / "meta.json").write_text(json.dumps([{"instruction": "go"} for _ in range(n)]))
-        recs.append({"name": d.name, "num": n, "sha256": {}, "bytes": {}, "layers": []})
+        files = ("base.npz", "meta.json")
+        recs.append({"name": d.name, "num": n, "layers": [],
+                     "sha256": {f: hashlib.sha256((d / f).read_bytes()).hexdigest() for f in files},
+                     "bytes": {f: (d / f).stat().st_size for f in files}})
         idx += n
     (root / "manifest.json").write_text(json.dumps({
         "schema": 1, "num_samples": idx, "shard_size": max(shards), "resolution": R, "train_resolution": 64,
@@ -126,7 +130,7 @@ def test_parallel_workers_give_identical_labels(labeled, tmp_path):
 
 
 def test_cli_errors(tmp_path):
-    with pytest.raises(FileNotFoundError, match="manifest"):
+    with pytest.raises(ValueError, match="manifest"):  # a DatasetError
         lab.label_dataset(tmp_path, rrt_config=CFG, progress=False)
     root = _fake_dataset(tmp_path / "d3", shards=(1,))
     with pytest.raises(ValueError, match="workers"):
@@ -135,18 +139,37 @@ def test_cli_errors(tmp_path):
         lab.label_dataset(root, rrt_config=dataclasses.replace(CFG, c_obs=0.5), progress=False)
 
 
-def test_fallback_writer_without_dataset_module(tmp_path, monkeypatch):
-    """Without data_pipeline.dataset the layer is still written atomically with its checksum recorded."""
-    import hashlib
-    import sys
+def test_label_reads_through_the_validated_dataset_path(tmp_path):
+    """label uses data_pipeline.dataset: an edited count, an escaping shard name or a corrupt base.npz is
+    refused before anything is written; the layer records its embodiment axis."""
+    from data_pipeline import dataset as D
+    from ctjax.embodiments import EMBODIMENTS
 
-    monkeypatch.setitem(sys.modules, "data_pipeline.dataset", None)  # import now raises ImportError
-    root = _fake_dataset(tmp_path / "d4", shards=(1,))
+    root = _fake_dataset(tmp_path / "d4", shards=(2, 2))
+    m = json.loads((root / "manifest.json").read_text())
+    for edit, match in ((lambda m: m["shards"][1].update(num=1), r"shards\[1\]\.num"),
+                        (lambda m: m["shards"][1].update(name="../outside"), r"shards\[1\]\.name"),
+                        (lambda m: m.update(num_samples=3), r"shards\[1\]\.num")):
+        bad = json.loads(json.dumps(m))
+        edit(bad)
+        (root / "manifest.json").write_text(json.dumps(bad))
+        with pytest.raises(D.DatasetError, match=match):
+            lab.label_dataset(root, rrt_config=CFG, progress=False, force=True)
+        assert not list(root.rglob("labels.npz")) and not (tmp_path / "outside").exists()
+    (root / "manifest.json").write_text(json.dumps(m))
+    p = root / "shard-00001" / "base.npz"
+    b = bytearray(p.read_bytes())
+    b[len(b) // 2] ^= 0xFF
+    p.write_bytes(bytes(b))
+    with pytest.raises(D.DatasetError, match="shard-00001: file base.npz fails its SHA-256"):
+        lab.label_dataset(root, rrt_config=CFG, progress=False)
+    assert not list(root.rglob("labels.npz"))  # shard 0 is not labelled either: all checks come first
+    b[len(b) // 2] ^= 0xFF
+    p.write_bytes(bytes(b))
     lab.label_dataset(root, rrt_config=CFG, progress=False)
-    rec = json.loads((root / "manifest.json").read_text())["shards"][0]
-    p = root / "shard-00000" / "labels.npz"
-    assert rec["layers"] == ["labels"] and rec["sha256"]["labels.npz"] == hashlib.sha256(p.read_bytes()).hexdigest()
-    assert lab.shard_done(root, rec)
+    ds = D.open(root)
+    assert ds.manifest["layer_attrs"]["labels"]["embodiments"] == list(EMBODIMENTS)
+    assert all(lab.shard_done(ds, k) for k in range(2))
 
 
 def test_equal_cost_maps_get_equal_labels_and_different_maps_can_differ():
