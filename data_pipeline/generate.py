@@ -11,6 +11,11 @@ writing and checksums: most of the time per sample) runs in that many spawned wo
 shard each at a time, while this process owns the device and only renders: workers send their scene
 batches, the renderer batches the requests of all waiting workers into one device call and writes the
 images back into each worker's shared-memory buffer. The dataset is the same as with `workers = 0`.
+
+Workers die with this process (`worker_lifecycle.die_with_parent`: a parent-death signal on Linux and a
+watchdog on the parent pid everywhere) and check that it is alive before writing a shard, so after a
+kill -9 of `ctjax generate` no worker is left and none writes; the render buffers and the queues'
+semaphores are then unlinked by multiprocessing's resource tracker.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ from data_pipeline import dataset as D
 from data_pipeline import render as RD
 from data_pipeline import scenes as S
 from data_pipeline import tasks as TK
+from data_pipeline import worker_lifecycle as WL
 
 MAX_ATTEMPTS = 12
 TRAIN_RESOLUTION = 64
@@ -175,8 +181,12 @@ def _render_bytes(cap: int, resolution: int) -> int:
 
 
 def _make_shard(root: Path, k: int, seed: int, num: int, shard_size: int, cfg: S.SceneConfig, resolution: int,
-                chunk, train_resolution: int, render_fn=None, on_piece: Callable[[int], None] | None = None):
-    """Generate shard k (all its samples), write it atomically and record it in the manifest."""
+                chunk, train_resolution: int, render_fn=None, on_piece: Callable[[int], None] | None = None,
+                before_write: Callable[[], None] | None = None):
+    """Generate shard k (all its samples), write it atomically and record it in the manifest.
+
+    `before_write()` runs just before the shard and its manifest record are written (a worker's check that
+    its parent is alive: it raises to stop)."""
     idx = list(range(k * shard_size, min(num, (k + 1) * shard_size)))
     bases, meta = [], []
     for lo in range(0, len(idx), PIECE):
@@ -186,8 +196,16 @@ def _make_shard(root: Path, k: int, seed: int, num: int, shard_size: int, cfg: S
         if on_piece is not None:
             on_piece(len(m_))
     base = {key: np.concatenate([b[key] for b in bases]) for key in bases[0]}
+    if before_write is not None:
+        before_write()
     rec = D.write_shard(root, k, base, meta)
+    if before_write is not None:
+        before_write()
     D.add_shard_to_manifest(root, rec)
+
+
+class _Orphaned(SystemExit):
+    """The parent of a worker has gone: the worker leaves at once, writing and sending nothing."""
 
 
 def _get_or_orphaned(q, parent: int):
@@ -197,7 +215,21 @@ def _get_or_orphaned(q, parent: int):
             return q.get(timeout=0.5)
         except queue.Empty:
             if os.getppid() != parent:
-                raise SystemExit("generate worker: parent process gone") from None
+                raise _Orphaned("generate worker: parent process gone") from None
+
+
+def _check_parent(parent: int):
+    if not WL.parent_alive(parent):
+        raise _Orphaned("generate worker: parent process gone")
+
+
+def _worker_entry(parent: int, target, *args):
+    """Spawned worker: die with `parent` (signal + watchdog), then run `target(*args)` (`_worker_main`)."""
+    WL.die_with_parent(parent)
+    try:
+        target(*args)
+    except _Orphaned:
+        os._exit(1)  # no queue flush into a dead parent (it would block), no cleanup that writes
 
 
 def _worker_main(wid: int, shm_name: str, job_q, req_q, resp_q, args: dict):
@@ -220,7 +252,10 @@ def _worker_main(wid: int, shm_name: str, job_q, req_q, resp_q, args: dict):
             if k is None:
                 break
             try:
-                _make_shard(render_fn=render_fn, on_piece=lambda n: req_q.put(("progress", wid, n)), k=k, **args)
+                _make_shard(render_fn=render_fn, on_piece=lambda n: req_q.put(("progress", wid, n)), k=k,
+                            before_write=lambda: _check_parent(parent), **args)
+            except _Orphaned:
+                raise
             except BaseException:  # noqa: BLE001 - reported to the parent, which stops the run
                 req_q.put(("error", wid, k, traceback.format_exc()))
                 return
@@ -271,7 +306,8 @@ def _generate_parallel(root: Path, todo: list[int], workers: int, bar, *, seed, 
     os.environ["JAX_PLATFORMS"] = "cpu"  # workers never touch the accelerator (spawned with this env)
     try:
         for w in range(workers):
-            p = ctx.Process(target=_worker_main, args=(w, shms[w].name, job_q, req_q, resp_qs[w], args),
+            p = ctx.Process(target=_worker_entry,
+                            args=(os.getpid(), _worker_main, w, shms[w].name, job_q, req_q, resp_qs[w], args),
                             daemon=True, name=f"generate-worker-{w}")
             p.start()
             procs.append(p)
