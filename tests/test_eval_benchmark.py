@@ -1,0 +1,237 @@
+"""The calibrated benchmark (issue 22): the vertical centre line scores 0 on average, a ground-truth trace
+100, the official column matches the reproduced official scorer, reference rows (the constant trace from
+the TRAINING split only), an extensible method set, and the report's JSON round trip."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from ctjax.eval import cli, navitrace as nt, tables
+from ctjax.eval import report as report_mod
+
+FREE, WALL, ROAD = 8, 6, 13
+R = 40  # render resolution of the fake split
+
+
+def fake_split(n, seed, *, offset=0):
+    """Scenes with a wall (gap at the right) or a road band, goals spread over the image, labels that bend
+    per embodiment, the wheeled robot without a path in every third scene."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        seg = np.full((R, R), FREE, np.uint8)
+        if i % 2:
+            seg[15:18, : R - 8] = WALL
+        else:
+            seg[:, int(rng.integers(5, 30)):][:, :6] = ROAD
+        start = np.array([R / 2, R - 0.5])
+        goal = np.array([rng.uniform(4, R - 4), rng.uniform(3, 12)])
+        ref = np.stack([np.linspace(start, goal, 8)] * 4)
+        ref[:, 1:-1, 0] += rng.uniform(-4, 4, (4, 1))  # each embodiment's label bends its own way
+        status = np.array([0, 0, 1 if i % 3 == 0 else 0, 0], np.int8)
+        out.append({
+            "index": np.int64(offset + i), "rgb": rng.integers(0, 255, (R, R, 3), dtype=np.uint8), "seg": seg,
+            "seg64": cv2.resize(seg, (64, 64), interpolation=cv2.INTER_NEAREST),
+            "start_px": start.astype(np.float32), "goal_px": goal.astype(np.float32), "instruction": "Go.",
+            "categories": [["Visibility"], ["social_norms", "Accessibility"]][i % 2],
+            "ref_traces": cli.to_normalised(ref, R, R).astype(np.float32), "label_status": status,
+        })
+    return out
+
+
+def gt_list(s, e, size):
+    """The sample's GTs at ``size`` px computed here (labeler trace unless "no path"), as the issue states."""
+    if int(s["label_status"][e]) == 1:
+        return []
+    return [(s["ref_traces"][e].astype(np.float64) + 1) / 2 * size]
+
+
+def upsampled(seg, size):
+    idx = ((np.arange(size) + 0.5) * seg.shape[0] / size).astype(np.int64)
+    return seg[idx][:, idx]
+
+
+# ---------------------------------------------------------------- calibration
+
+
+def test_vertical_line_scores_zero_on_average_and_a_ground_truth_trace_100():
+    split, train = fake_split(7, 0), fake_split(5, 1, offset=100)
+    S = 80  # scoring resolution != render resolution
+    rep = cli.evaluate(split, {"label": cli.planner_reference}, train_split=train, grid_gt=False,
+                       score_resolution=S, batch_size=3, progress=False)
+    values = {r["method"]: r["values"] for r in rep.table["rows"]}
+    # the normaliser recomputed here: the vertical line x = S/2, y = S .. S/2 in 8 steps, official raw
+    # score against the labels, mean over the scored pairs
+    vertical = np.stack([np.full(8, S / 2), np.linspace(S, S / 2, 8)], axis=-1)
+    raws = [nt.raw_score(vertical, gt_list(s, e, S), upsampled(s["seg"], S), e)
+            for s in split for e in range(4) if gt_list(s, e, S)]
+    assert rep.normaliser == pytest.approx(np.mean(raws), rel=1e-12)
+    assert rep.calibration == {"kind": "calibrated", "method": cli.VERTICAL, "rows": len(raws),
+                               "score_resolution": [S, S]}
+    # vertical line: 0 on average (up to float rounding of a mean of ~20 terms of size ~100)
+    assert values[cli.VERTICAL][tables.TOTAL] == pytest.approx(0.0, abs=1e-10)
+    assert np.nanmean(rep.scores(cli.VERTICAL)[rep.has_gt]) == pytest.approx(0.0, abs=1e-10)
+    assert rep.scores(cli.VERTICAL)[rep.has_gt].std() > 1.0  # per pair it is not 0: only the mean is
+    # a ground-truth trace scores exactly 100 on every pair (DTW = FDE = semantic = 0)
+    for m in ("label", cli.PLANNER):
+        np.testing.assert_array_equal(rep.scores(m)[rep.has_gt], 100.0)
+    # the official column: the reproduced official scorer's mean, row by row
+    for m in rep.methods:
+        pred = rep.predictions[m] * (S / R)
+        official = [nt.score_sample(pred[i, e], gt_list(s, e, S), upsampled(s["seg"], S), e)
+                    for i, s in enumerate(split) for e in range(4) if gt_list(s, e, S)]
+        assert values[m][tables.OFFICIAL_TOTAL] == pytest.approx(np.mean(official), rel=1e-12, abs=1e-12), m
+        # and the calibrated score is the same raw error under the other normaliser
+        calibrated = 100 - (100 - np.asarray(official)) * nt.MAX_RAW / rep.normaliser
+        np.testing.assert_allclose(rep.scores(m)[rep.has_gt], calibrated, rtol=1e-9, atol=1e-9)
+    assert values[cli.STRAIGHT][tables.TOTAL] > values[cli.VERTICAL][tables.TOTAL]  # knows the goal
+    md = tables.to_markdown(rep.table)
+    assert f"normaliser {rep.normaliser:.2f}" in md and "3234.75" in md
+
+
+def test_fixed_normaliser_gives_the_official_scores():
+    split = fake_split(3, 2)
+    rep = cli.evaluate_methods(split, {cli.STRAIGHT: cli.straight_line}, grid_gt=False, normaliser=nt.MAX_RAW,
+                               progress=False)
+    assert rep.calibration["kind"] == "fixed"
+    np.testing.assert_array_equal(rep.scores(cli.STRAIGHT), rep.scores(cli.STRAIGHT, official=True))
+    with pytest.raises(ValueError, match="normaliser"):
+        cli.evaluate_methods(split, {cli.STRAIGHT: cli.straight_line}, grid_gt=False, normaliser=-1.0,
+                             progress=False)
+
+
+# ---------------------------------------------------------------- reference rows
+
+
+def test_constant_trace_is_the_mean_of_the_training_labels_only():
+    train, test = fake_split(6, 3, offset=50), fake_split(4, 4)
+    ref = np.stack([s["ref_traces"] for s in train]).astype(np.float64)
+    ok = np.stack([s["label_status"] for s in train]) != 1
+    want = np.stack([ref[ok[:, e], e].mean(axis=0) for e in range(4)])
+    np.testing.assert_allclose(cli.train_mean_traces(train), want, rtol=1e-12)
+    method = cli.constant_trace(cli.train_mean_traces(train))
+    batch = cli.collate(test)
+    out = method(batch)
+    assert out.shape == (4, 4, 8, 2)
+    np.testing.assert_allclose(out[2], cli.to_pixels(want, R, R))  # the same for every sample
+    for s in test:  # the test split's labels do not move it
+        s["ref_traces"] = s["ref_traces"] * 0.5
+    np.testing.assert_array_equal(method(cli.collate(test)), out)
+    with pytest.raises(ValueError, match="TRAINING"):
+        cli.evaluate(test, train_split=test, progress=False)
+    # an embodiment without any training label gets the mean over every embodiment's labels
+    for s in train:
+        s["label_status"] = np.array([0, 0, 1, 0], np.int8)
+    got = cli.train_mean_traces(train)
+    np.testing.assert_allclose(got[2], ref[:, [0, 1, 3]].reshape(-1, 8, 2).mean(axis=0), rtol=1e-12)
+    for s in train:
+        s["label_status"] = np.ones(4, np.int8)
+    with pytest.raises(ValueError, match="no labelled trace"):
+        cli.train_mean_traces(train, name="--train-split train")
+
+
+def test_train_mean_reads_a_dataset_split_in_bulk_with_the_same_result():
+    samples = fake_split(5, 5)
+
+    class FakeDataset:  # the data_pipeline.dataset.Dataset surface used: arrays() and [i]
+        def __len__(self):
+            return len(samples)
+
+        def __getitem__(self, i):
+            return samples[i]
+
+        def arrays(self, names, split=None):
+            return {n: np.stack([s[n] for s in samples]) for n in names}
+
+    view = cli.SplitView(FakeDataset(), [4, 1, 3])
+    np.testing.assert_allclose(cli.train_mean_traces(view), cli.train_mean_traces([samples[i] for i in (4, 1, 3)]),
+                               rtol=1e-12)
+
+
+def test_rows_follow_the_paper_order_and_any_method_can_be_added():
+    split, train = fake_split(3, 6), fake_split(3, 7, offset=10)
+
+    def shifted(batch):  # any callable of the batch contract is a method
+        return cli.straight_line(batch) + 1.0
+
+    methods = {"my method": shifted, tables.CROSSTRACER: cli.straight_line, tables.VL_TRACER: cli.vertical_line}
+    rep = cli.evaluate(split, methods, train_split=train, grid_gt=False, progress=False)
+    assert rep.methods == [tables.VERTICAL, tables.CONSTANT, tables.STRAIGHT, tables.VL_TRACER, tables.CROSSTRACER,
+                           "my method", tables.PLANNER]
+    assert [r["method"] for r in rep.table["rows"]] == rep.methods
+    np.testing.assert_array_equal(rep.raw[tables.VL_TRACER], rep.raw[tables.VERTICAL])  # same traces, same scores
+    no_ref = cli.evaluate(split, {"my method": shifted}, references=False, planner=False, grid_gt=False,
+                          progress=False)
+    assert no_ref.methods == ["my method"] and no_ref.normaliser == rep.normaliser  # calibrated all the same
+    without_train = cli.evaluate(split, grid_gt=False, progress=False)
+    assert tables.CONSTANT not in without_train.methods and without_train.meta["notes"]
+
+
+# ---------------------------------------------------------------- report file
+
+
+def test_report_round_trips_through_json_and_refuses_other_files(tmp_path):
+    split = fake_split(4, 8)
+
+    def sometimes_invalid(batch):
+        t = cli.straight_line(batch)
+        t[0, 1] = np.nan  # sample 0, legged: an invalid prediction
+        return t
+
+    rep = cli.evaluate(split, {"flaky": sometimes_invalid}, grid_gt=False, progress=False, meta={"seed": 3})
+    assert math.isnan(rep.raw["flaky"][0, 1]) and rep.has_gt[0, 1]
+    assert math.isnan(rep.raw["flaky"][0, 2]) and not rep.has_gt[0, 2]  # no path: not scored
+    p = rep.save(tmp_path / "r" / "report.json")
+    assert not list(p.parent.glob("*.tmp"))
+    back = report_mod.load(p)
+    assert back.methods == rep.methods and back.sample_ids == rep.sample_ids and back.meta["seed"] == 3
+    assert back.normaliser == rep.normaliser and back.categories == rep.categories
+    for m in rep.methods:
+        np.testing.assert_array_equal(back.raw[m], rep.raw[m])  # NaN where NaN, bitwise elsewhere
+    assert tables.to_json(back.table) == tables.to_json(rep.table)  # NaN cells compare as null
+    flaky = next(r for r in back.table["rows"] if r["method"] == "flaky")
+    assert flaky["invalid"] == 1
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"schema": "something else"}))
+    with pytest.raises(ValueError, match="schema"):
+        report_mod.load(bad)
+    with pytest.raises(ValueError, match=r"raw\['x'\]"):
+        report_mod.BenchmarkReport(methods=["x"], sample_ids=["a"], embodiments=["Human"], categories=[()],
+                                   raw={"x": np.zeros((2, 1))}, has_gt=np.ones((1, 1), bool), normaliser=1.0)
+
+
+def test_cli_aggregates_seed_reports_into_docs_tables(tmp_path, capsys):
+    import argparse
+
+    split = fake_split(4, 9)
+    paths = []
+    for seed in (0, 1):
+        def crosstracer(batch, seed=seed):  # the straight line, nudged per seed: better than "VL-Tracer"
+            return cli.straight_line(batch) + 0.5 * seed
+
+        rep = cli.evaluate(split, {tables.VL_TRACER: cli.vertical_line, tables.CROSSTRACER: crosstracer},
+                           grid_gt=False, progress=False, meta={"seed": seed})
+        paths.append(str(rep.save(tmp_path / f"seed{seed}" / "report.json")))
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    args = parser.parse_args(["--aggregate", *paths, "--out", str(tmp_path / "agg"), "--bootstrap", "300"])
+    assert cli.run(args) == 0
+    data = json.loads((tmp_path / "agg" / "seeds.json").read_text())
+    reports = [report_mod.load(p) for p in paths]
+    row = next(r for r in data["aggregate"]["rows"] if r["method"] == tables.CROSSTRACER)
+    totals = [next(r for r in rp.table["rows"] if r["method"] == tables.CROSSTRACER)["values"][tables.TOTAL]
+              for rp in reports]
+    assert row["mean"][tables.TOTAL] == pytest.approx(np.mean(totals)) and row["n"][tables.TOTAL] == 2
+    assert row["std"][tables.TOTAL] == pytest.approx(np.std(totals, ddof=1))
+    assert set(data["intervals"]) == {"0", "1"}
+    gain = data["intervals"]["0"][0]
+    assert gain["comparison"] == f"{tables.CROSSTRACER} - {tables.VL_TRACER}" and gain["columns"][tables.TOTAL]["lo"] > 0
+    md = (tmp_path / "agg" / "seeds.md").read_text()
+    assert "± " in md and "Paired bootstrap" in md
+    args = parser.parse_args(["--aggregate", str(tmp_path / "missing.json"), "--out", str(tmp_path / "x")])
+    assert cli.run(args) == 2 and "--aggregate" in capsys.readouterr().err
