@@ -145,13 +145,14 @@ def test_aggregate_seeds_mean_std_and_range_by_hand():
 def test_interval_table_and_seed_files(tmp_path):
     iv = {"estimate": 5.6, "lo": 1.25, "hi": 9.0, "samples": 40, "pairs": 160}
     neg = {"estimate": -0.5, "lo": -2.0, "hi": 1.0, "samples": 40, "pairs": 160}
-    res = {"comparison": "CrossTracer - VL-Tracer", "level": 0.95, "n_boot": 1000, "seed": 0, "official": False,
+    res = {"comparison": "CrossTracer - VL-Tracer", "level": 0.95, "n_boot": 1000, "bootstrap_seed": 0, "official": False,
            "columns": {tables.TOTAL: iv, **{e: neg for e in EMB}}}
     md = tables.intervals_markdown({0: [res], 1: [res]}).splitlines()
     assert md[0] == "| Comparison | Seed | Total Score | Bicycle | Human | Legged Robot | Wheeled Robot | Samples |"
     assert md[2] == ("| CrossTracer - VL-Tracer | 0 | +5.60 [+1.25, +9.00] * | -0.50 [-2.00, +1.00] | "
                      "-0.50 [-2.00, +1.00] | -0.50 [-2.00, +1.00] | -0.50 [-2.00, +1.00] | 40 |")
     assert md[3].startswith("| CrossTracer - VL-Tracer | 1 |")
+    assert tables.intervals_markdown([res]).splitlines()[2].startswith("| CrossTracer - VL-Tracer | - |")
     agg = stats.aggregate_seeds([_report({"A": np.full((2, 4), 50.0)})])
     paths = tables.write_seed_tables(agg, {0: [res]}, tmp_path)
     assert [p.name for p in paths] == ["seeds.md", "seeds.json"] and "+5.60" in paths[0].read_text()

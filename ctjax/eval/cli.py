@@ -809,7 +809,8 @@ def _run_aggregate(args, out: Path) -> int:
         except (OSError, ValueError, KeyError) as e:
             return _err(f"--aggregate {path}: {e}")
         reports.append(r)
-        labels.append(r.meta.get("seed", Path(path).parent.name or path))
+        label = str(r.meta.get("seed", Path(path).parent.name or path))
+        labels.append(label if label not in labels else f"{label}#{len(labels)}")  # two runs of one seed
     agg = stats.aggregate_seeds(reports, labels=labels)
     intervals = {}
     if args.bootstrap > 0:
@@ -890,8 +891,9 @@ def run(args: argparse.Namespace) -> int:
     md, js = tables.write_table(result.table, out)
     rep_path = result.save(out / "report.json")
     intervals = stats.compare(result, n_boot=args.bootstrap, seed=args.bootstrap_seed) if args.bootstrap > 0 else []
+    seed_label = str(result.meta.get("seed", "-"))
     if intervals:
-        (out / "intervals.md").write_text(tables.intervals_markdown(intervals), encoding="utf-8")
+        (out / "intervals.md").write_text(tables.intervals_markdown({seed_label: intervals}), encoding="utf-8")
         (out / "intervals.json").write_text(json.dumps(tables._json_safe(intervals), indent=2, allow_nan=False) + "\n",
                                             encoding="utf-8")
     figures.bar_chart(result.table, out / "bars_embodiments.png", columns=tables.COLUMNS[:5],
@@ -906,7 +908,7 @@ def run(args: argparse.Namespace) -> int:
     print(tables.to_markdown(result.table))
     print(f"{len(result.sample_ids)} samples, {result.skipped} (sample, embodiment) pairs without ground truth skipped")
     if intervals:
-        print(tables.intervals_markdown(intervals))
+        print(tables.intervals_markdown({seed_label: intervals}))
     for m, sp in result.table.get("embodiment_spread", {}).items():
         print(f"{m}: traces differ by {sp['differing_cost']:.2f} px between embodiments whose cost maps differ "
               f"({sp['pairs_differing']} pairs), {sp['equal_cost']:.2f} px where they are equal ({sp['pairs_equal']})")

@@ -78,7 +78,7 @@ def bootstrap_replicates(diff_SxE, *, n_boot: int = 10_000, seed: int = 0, chunk
 
 
 def bootstrap_interval(diff_SxE, *, n_boot: int = 10_000, seed: int = 0, level: float = 0.95) -> dict:
-    """``{"estimate", "lo", "hi", "samples", "pairs", "level", "n_boot", "seed"}`` for paired differences
+    """``{"estimate", "lo", "hi", "samples", "pairs", "level", "n_boot", "bootstrap_seed"}`` for paired differences
     ``[S]`` or ``[S, E]`` (NaN: no pair): the point estimate and the percentile bootstrap interval."""
     if not 0.0 < level < 1.0:
         raise ValueError(f"level: {level!r}; expected a coverage in (0, 1), e.g. 0.95")
@@ -90,7 +90,7 @@ def bootstrap_interval(diff_SxE, *, n_boot: int = 10_000, seed: int = 0, level: 
     else:
         lo = hi = math.nan
     return {"estimate": point_estimate(d), "lo": float(lo), "hi": float(hi), "samples": int(ok.any(axis=1).sum()),
-            "pairs": int(ok.sum()), "level": float(level), "n_boot": int(n_boot), "seed": int(seed)}
+            "pairs": int(ok.sum()), "level": float(level), "n_boot": int(n_boot), "bootstrap_seed": int(seed)}
 
 
 def paired_bootstrap(report, a: str, b: str, *, n_boot: int = 10_000, seed: int = 0, level: float = 0.95,
@@ -98,7 +98,7 @@ def paired_bootstrap(report, a: str, b: str, *, n_boot: int = 10_000, seed: int 
     """Paired bootstrap interval of ``score(a) - score(b)`` over the report's samples.
 
     report: a ``ctjax.eval.report.BenchmarkReport``. Scores are calibrated unless ``official``.
-    Returns ``{"a", "b", "comparison": "a - b", "level", "n_boot", "seed", "official",
+    Returns ``{"a", "b", "comparison": "a - b", "level", "n_boot", "bootstrap_seed", "official",
     "columns": {tables.TOTAL: interval, <embodiment name>: interval, ...}}`` with intervals as
     ``bootstrap_interval``; each column uses a generator seeded with ``seed`` (the same draws of samples
     for every column whose samples are the same).
@@ -112,7 +112,7 @@ def paired_bootstrap(report, a: str, b: str, *, n_boot: int = 10_000, seed: int 
     for j, e in enumerate(report.embodiments):
         cols[e] = bootstrap_interval(diff[:, j], n_boot=n_boot, seed=seed, level=level)
     return {"a": a, "b": b, "comparison": f"{a} - {b}", "level": float(level), "n_boot": int(n_boot),
-            "seed": int(seed), "official": bool(official), "columns": cols}
+            "bootstrap_seed": int(seed), "official": bool(official), "columns": cols}
 
 
 def compare(report, pairs: Iterable[tuple[str, str]] = DEFAULT_COMPARISONS, **kwargs) -> list[dict]:

@@ -211,11 +211,12 @@ def intervals_markdown(intervals: Mapping | Sequence, *, digits: int = 2,
     (comparison, seed), cells ``+estimate [lo, hi]`` for Total Score and each embodiment; a cell whose
     interval lies above 0 is marked ``*``.
 
-    intervals: ``{seed: [result, ...]}`` or a list of results (one seed, labelled by the results' seed)."""
+    intervals: ``{seed label: [result, ...]}`` (the training seed of each report) or a list of results
+    (one report, seed column "-")."""
     if isinstance(intervals, Mapping):
         items = [(seed, res) for seed, lst in intervals.items() for res in lst]
     else:
-        items = [(res.get("seed", ""), res) for res in intervals]
+        items = [("-", res) for res in intervals]
     if not items:
         return "(no comparisons: the methods of the paired intervals are not in the report)\n"
     cols = list(columns or [TOTAL, *TABLE_EMBODIMENTS])
@@ -238,8 +239,9 @@ def intervals_markdown(intervals: Mapping | Sequence, *, digits: int = 2,
             cells.append(str(res["columns"][TOTAL]["samples"]))
             lines.append("| " + " | ".join(cells) + " |")
     first = items[0][1]
-    lines += ["", f"Paired bootstrap over test samples ({first['n_boot']} replicates, percentile "
-                  f"{100 * first['level']:g} % interval); * : interval above 0. Scores "
+    lines += ["", f"Paired bootstrap over test samples ({first['n_boot']} replicates, bootstrap seed "
+                  f"{first.get('bootstrap_seed', '?')}, percentile {100 * first['level']:g} % interval); "
+                  "* : interval above 0. Scores "
                   f"{'with the official normaliser' if first.get('official') else 'calibrated'}."]
     return "\n".join(lines) + "\n"
 
