@@ -108,10 +108,39 @@ def test_nearest_hit_implementations_and_geometry_paths_agree(rendered, impl):
     sc, out = rendered
     batch = S.stack(sc[:4])
     other = RD.render(batch, RES, CFG, chunk=4, hit_impl=impl, use_mjx=impl == "scan")
-    for k in ("seg", "instance"):
-        np.testing.assert_array_equal(other[k], out[k][:4])
-    assert np.abs(other["rgb"].astype(int) - out["rgb"][:4]).max() <= 1
-    np.testing.assert_allclose(other["depth"], out["depth"][:4], rtol=3e-5, atol=1e-4)  # float32 order
+    _assert_renders_agree(other, {k: v[:4] for k, v in out.items()})
+
+
+def _silhouette(inst):
+    """[B, H, W] -> pixels whose 3x3 neighbourhood holds another instance id (an object's outline)."""
+    p = np.pad(inst, ((0, 0), (1, 1), (1, 1)), mode="edge")
+    h, w = inst.shape[1:]
+    return np.any([p[:, 1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w] != inst
+                   for dy in (-1, 0, 1) for dx in (-1, 0, 1)], axis=0)
+
+
+def _assert_renders_agree(a, b):
+    """Two float32 code paths (hit passes, MJX vs pure-JAX geometry) that round differently.
+
+    Almost every pixel: labels equal, depth within 3e-5 relative (a few float32 ulps through the
+    ray-geometry algebra) + 1e-4 m, colour within 1 level. A few pixels see a surface tangentially or
+    edge-on, where t = -b - sqrt(b^2 - c) (spheres, cylinders, capsules) or t = h / (d . n) (planes,
+    box faces) amplifies rounding: |dt| / t <~ sqrt(eps32) ~ 2.4e-4 at a tangent and 1 / (d . n) ulps
+    edge-on. Such pixels (at most 1% of the image; they carry shading from a perturbed normal, so
+    colour is not compared there) must stay within 1e-3 relative; a label may differ only there and
+    only on an object's outline, where a grazing ray can change which object it meets first.
+    (Another CPU produced 1 of 4,096 depths 5e-4 m = 8e-5 relative off with equal labels.)"""
+    n = a["depth"].size
+    label_diff = (a["seg"] != b["seg"]) | (a["instance"] != b["instance"])
+    assert not np.any(label_diff & ~_silhouette(b["instance"])), "labels differ off an outline"
+    assert label_diff.sum() <= 0.005 * n, f"{label_diff.sum()} label differences"
+    da, db = a["depth"].astype(np.float64), b["depth"].astype(np.float64)
+    err = np.abs(da - db)
+    odd = label_diff | (err > 3e-5 * np.abs(db) + 1e-4)
+    assert odd.sum() <= 0.01 * n, f"{odd.sum()} of {n} pixels outside the float32 bound, max err {err.max()}"
+    same = ~label_diff
+    assert np.all(err[same] <= 1e-3 * np.abs(db[same]) + 1e-4), f"max depth err {err[same].max()} on equal labels"
+    assert np.abs(a["rgb"].astype(int) - b["rgb"])[~odd].max() <= 1
 
 
 def test_sphere_depth_closed_form():
@@ -141,7 +170,12 @@ def test_sphere_depth_closed_form():
     assert expect.sum() > 10
     assert np.mean(mine == expect) > 0.995
     both = mine & expect
-    np.testing.assert_allclose(out["depth"][0][both], (t * dirs[..., 1])[both], atol=1e-4)
+    # float32 rounding of disc = b^2 - (|c|^2 - r^2) is up to ~8 eps32 |c|^2; through sqrt it moves t by
+    # delta / (2 sqrt(disc)), at most sqrt(delta) on a tangent ray (silhouette pixels).
+    delta = 8 * np.finfo(np.float32).eps * (centre @ centre)
+    tol = 1e-4 + np.minimum(delta / (2 * np.sqrt(np.maximum(disc, 1e-30))), np.sqrt(delta))
+    err = np.abs(out["depth"][0] - t * dirs[..., 1])
+    assert np.all(err[both] <= tol[both]), f"max depth err {err[both].max()}"
 
 
 def test_render_rejects_bad_input():
