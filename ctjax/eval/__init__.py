@@ -5,11 +5,15 @@
   (``load_navitrace``) and the official prediction TSV (``read_predictions``, ``write_predictions``,
   ``score_predictions``).
 * ``ctjax.eval.tables``: the paper's table layout (Total, four embodiments, seven categories) as Markdown
-  and JSON; the closed-loop table.
+  and JSON; the closed-loop table; the seeds table (mean ± std, min..max) and the paired-interval table.
+* ``ctjax.eval.report``: ``BenchmarkReport``, per-sample raw errors of every method with the calibrated
+  normaliser (JSON ``report.json``, ``load``).
+* ``ctjax.eval.stats``: paired bootstrap intervals over test samples, aggregation over seeds.
 * ``ctjax.eval.closed_loop``: lifting pixel traces to the ground, a per-embodiment unicycle controller,
   the optimal-planner reference and the paper's SR, SPL and STT.
 * ``ctjax.eval.figures``: bar charts and the four-embodiment figure (OpenCV), ``write_rerun``.
-* ``ctjax.eval.cli``: ``ctjax eval`` and the benchmark seam ``evaluate_methods(split, methods)``.
+* ``ctjax.eval.cli``: ``ctjax eval``, the benchmark ``evaluate(split, methods, train_split=...)`` and its
+  runner ``evaluate_methods(split, methods)``.
 
 Submodules are imported on use, so importing ``ctjax.eval`` stays cheap.
 """

@@ -2,8 +2,17 @@
 NaviTrace prediction files.
 
     ctjax eval RUN --data DIR [--split test]            # table for every method, Markdown + JSON + PNG
-    ctjax eval --baselines-only --data DIR              # straight line and planner reference only
+    ctjax eval --baselines-only --data DIR              # the reference rows only
+    ctjax eval --aggregate S0/report.json S1/report.json S2/report.json --out DIR   # seeds table + intervals
     ctjax eval --navitrace-predictions P.tsv --navitrace-data validation.parquet
+
+Library entry point: ``evaluate(split, methods, train_split=...) -> BenchmarkReport`` (``ctjax.eval.report``):
+the given methods plus the reference rows (vertical centre line, constant trace = mean of the TRAINING
+labels, straight line to the goal pixel, planner reference), scored with NaviTrace's formula and a
+normaliser calibrated on the split (the vertical centre line's mean raw score: that line scores 0 on
+average, a perfect trace 100); the official-normaliser total is a second column. The report keeps every
+(sample, embodiment) raw error, so ``ctjax.eval.stats`` computes paired bootstrap intervals and seed
+aggregates from it; ``ctjax eval`` writes it as ``OUT/report.json``.
 
 The seam between the benchmark and the models is ``evaluate_methods(dataset_split, methods)``: a method
 maps a batch (a dict, below) to pixel traces ``[B, E, N, 2]`` at the resolution of ``batch["seg"]``
