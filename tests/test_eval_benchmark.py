@@ -200,6 +200,11 @@ def test_report_round_trips_through_json_and_refuses_other_files(tmp_path):
     bad.write_text(json.dumps({"schema": "something else"}))
     with pytest.raises(ValueError, match="schema"):
         report_mod.load(bad)
+    broken = json.loads(p.read_text())
+    broken["raw"]["flaky"] = broken["raw"]["flaky"][:2]  # a truncated method
+    bad.write_text(json.dumps(broken))
+    with pytest.raises(ValueError, match="raw / has_gt"):
+        report_mod.load(bad)
     with pytest.raises(ValueError, match=r"raw\['x'\]"):
         report_mod.BenchmarkReport(methods=["x"], sample_ids=["a"], embodiments=["Human"], categories=[()],
                                    raw={"x": np.zeros((2, 1))}, has_gt=np.ones((1, 1), bool), normaliser=1.0)

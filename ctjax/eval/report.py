@@ -81,9 +81,13 @@ class BenchmarkReport:
                 raise ValueError(f"raw[{m!r}]: shape {a.shape}; expected [S={s}, E={e}]")
             raw[m] = a
         self.raw = raw
-        if not (isinstance(self.normaliser, (int, float)) and math.isfinite(self.normaliser) and self.normaliser > 0):
+        try:
+            norm = float(self.normaliser)
+        except (TypeError, ValueError):
+            norm = math.nan
+        if not (math.isfinite(norm) and norm > 0):
             raise ValueError(f"normaliser: {self.normaliser!r}; expected a positive finite mean raw score")
-        self.normaliser = float(self.normaliser)
+        self.normaliser = norm
 
     # ------------------------------------------------------------ scores
 
@@ -170,14 +174,17 @@ class BenchmarkReport:
                    if k not in d]
         if missing:
             raise ValueError(f"{source}: missing field(s) {missing}")
-        raw = {m: np.array([[math.nan if v is None else float(v) for v in row] for row in d["raw"][m]],
-                           dtype=np.float64).reshape(len(d["sample_ids"]), len(d["embodiments"]))
-               for m in d["methods"]}
+        shape = (len(d["sample_ids"]), len(d["embodiments"]))
+        try:
+            raw = {m: np.array([[math.nan if v is None else float(v) for v in row] for row in d["raw"][m]],
+                               dtype=np.float64).reshape(shape) for m in d["methods"]}
+            has_gt = np.asarray(d["has_gt"], dtype=bool).reshape(shape)
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"{source}: raw / has_gt are not [S={shape[0]}, E={shape[1]}] arrays for every "
+                             f"method ({type(e).__name__}: {e})") from None
         return cls(methods=list(d["methods"]), sample_ids=[str(s) for s in d["sample_ids"]],
                    embodiments=list(d["embodiments"]), categories=[tuple(c) for c in d["categories"]],
-                   raw=raw, has_gt=np.asarray(d["has_gt"], dtype=bool).reshape(len(d["sample_ids"]),
-                                                                              len(d["embodiments"])),
-                   normaliser=float(d["normaliser"]), calibration=dict(d.get("calibration") or {}),
+                   raw=raw, has_gt=has_gt, normaliser=d["normaliser"], calibration=dict(d.get("calibration") or {}),
                    meta=dict(d.get("meta") or {}))
 
 
