@@ -1,27 +1,153 @@
-"""Checkpoints: safetensors + JSON, written atomically, the last k kept. Never pickle.
+"""Checkpoints: safetensors + JSON, written atomically, checksummed, the last k kept. Never pickle.
 
 A checkpoint of step s is ``DIR/step_{s:08d}.safetensors`` (every array under its flattened pytree path,
-C-contiguous) and ``DIR/step_{s:08d}.json`` (step, metadata, resolved config, and the tree structure
-names). The JSON is written last, so a checkpoint exists only when its JSON exists; both files are
-written to a temporary name and renamed into place. ``restore`` rebuilds the pytree against a template
+C-contiguous) and ``DIR/step_{s:08d}.json`` (format/version, step, metadata, resolved config, the tree's
+key names, the safetensors file's byte count and sha256, and ``manifest_sha256``: the sha256 of the JSON
+itself without that field, canonically serialised). The JSON is written last, so a checkpoint exists
+only when its JSON exists; both files are written to a temporary name and renamed into place.
+
+Integrity (issue 17). ``restore`` / ``load_flat`` read the safetensors file once, check its size and
+sha256 against the JSON (whose own checksum is checked first) and parse the very bytes they hashed; a
+missing, unreadable, truncated, damaged or edited file raises ``IntegrityError`` (a ``ValueError``)
+naming the file, what is wrong and what to do. ``restore`` then rebuilds the pytree against a template
 (an ``eval_shape`` of the state) and rejects missing, extra or misshapen keys by name.
+
+Choices:
+  * No silent fallback. A checkpoint that fails verification stops the run; the message names the newest
+    older step that does verify and the two ways to use it: move the damaged step's files aside, or set
+    ``CTJAX_CHECKPOINT_FALLBACK=1`` (or pass ``fallback=True``), which skips every failing step with a
+    warning naming its file and restores the newest one that verifies.
+  * Checkpoints written before checksums (no ``manifest_sha256``) are refused with a message; with
+    ``CTJAX_ALLOW_UNVERIFIED=1`` they load with a warning (keys and shapes are still checked, the
+    content cannot be).
+Since training resumes (and a finished run re-exports ``RUN/model``) only through ``restore``, a
+finished run is never re-exported from a checkpoint that fails verification.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
+import warnings
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from safetensors.numpy import load_file, save_file
 
 from ctjax.nn import flatten_params, path_to_key
 
+FORMAT = "ctjax-checkpoint"
+VERSION = 2
+ENV_FALLBACK = "CTJAX_CHECKPOINT_FALLBACK"
+ENV_ALLOW_UNVERIFIED = "CTJAX_ALLOW_UNVERIFIED"
 _STEP_RE = re.compile(r"step_(\d{8})\.json$")
+_HEX64 = re.compile(r"[0-9a-f]{64}")
+
+
+class IntegrityError(ValueError):
+    """A checkpoint or model file is missing, unreadable, truncated, damaged or edited (``path`` names it)."""
+
+    def __init__(self, path, problem: str, advice: str = ""):
+        self.path = Path(path)
+        self.problem = problem
+        super().__init__(f"{path}: {problem}" + (f". {advice}" if advice else ""))
+
+
+def _env_on(name: str) -> bool:
+    return os.environ.get(name, "").strip().lower() in ("1", "true", "yes", "on")
+
+
+# ------------------------------------------------------------------------------------------- checksums
+def sha256_bytes(data) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def sha256_file(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def manifest_digest(meta: dict) -> str:
+    """sha256 of a JSON manifest without its ``manifest_sha256`` field (sorted keys, no spaces): a
+    round trip through ``json.loads`` / ``json.dumps`` gives the same text, so any edit changes it."""
+    body = {k: v for k, v in meta.items() if k != "manifest_sha256"}
+    return sha256_bytes(json.dumps(body, sort_keys=True, separators=(",", ":")).encode())
+
+
+def seal(meta: dict) -> dict:
+    """``meta`` with its ``manifest_sha256`` set."""
+    out = {k: v for k, v in meta.items() if k != "manifest_sha256"}
+    out["manifest_sha256"] = manifest_digest(out)
+    return out
+
+
+def file_entry(name: str, data: bytes) -> dict:
+    return {"file": name, "bytes": len(data), "sha256": sha256_bytes(data)}
+
+
+def read_json(path: Path, what: str, advice: str = "") -> dict:
+    """A JSON object from ``path``; IntegrityError naming the file when it is unreadable or not JSON."""
+    try:
+        text = path.read_bytes()
+    except FileNotFoundError:
+        raise IntegrityError(path, f"missing ({what})", advice) from None
+    except OSError as e:
+        raise IntegrityError(path, f"cannot be read ({what}: {e.strerror or e})", advice) from None
+    try:
+        obj = json.loads(text)
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError, ValueError) as e:
+        raise IntegrityError(path, f"not valid JSON ({what}; truncated or damaged: {str(e)[:120]})", advice) from None
+    if not isinstance(obj, dict):
+        raise IntegrityError(path, f"expected a JSON object ({what}), got {type(obj).__name__}", advice)
+    return obj
+
+
+def check_sealed(path: Path, meta: dict, what: str, advice: str = "") -> bool:
+    """True when ``meta`` carries a matching ``manifest_sha256``; False for a manifest written before
+    checksums; IntegrityError naming ``path`` when it does not match (the file was edited or damaged)."""
+    if "manifest_sha256" not in meta:
+        return False
+    got = meta["manifest_sha256"]
+    if not isinstance(got, str) or got != manifest_digest(meta):
+        raise IntegrityError(path, f"manifest_sha256 does not match its content ({what} edited or damaged)", advice)
+    return True
+
+
+def read_verified(path: Path, entry, what: str, advice: str = "", *, verify: bool = True) -> bytes:
+    """The bytes of ``path``, checked against ``entry`` ({"bytes", "sha256"}) unless ``verify`` is False;
+    IntegrityError naming the file when it is missing, unreadable, of the wrong size or checksum."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise IntegrityError(path, f"missing ({what})", advice) from None
+    except OSError as e:
+        raise IntegrityError(path, f"cannot be read ({what}: {e.strerror or e})", advice) from None
+    if not verify:
+        return data
+    want_n, want_sha = entry.get("bytes"), entry.get("sha256")
+    if want_n is not None and len(data) != want_n:
+        raise IntegrityError(path, f"sha256 and size do not match the manifest: {len(data)} bytes, expected {want_n} "
+                             f"({what} truncated or extended)", advice)
+    if sha256_bytes(data) != want_sha:
+        raise IntegrityError(path, f"sha256 does not match the manifest ({what} changed or damaged)", advice)
+    return data
+
+
+def parse_safetensors(path: Path, data: bytes, what: str, advice: str = "") -> dict[str, np.ndarray]:
+    from safetensors.numpy import load
+
+    try:
+        flat = load(data)
+    except Exception as e:  # noqa: BLE001 - safetensors raises its own SafetensorError (and others)
+        raise IntegrityError(path, f"not a readable safetensors file ({what}: {type(e).__name__}: {str(e)[:120]})",
+                             advice) from None
+    return dict(flat)
 
 
 def _to_numpy_tree(tree):
@@ -43,35 +169,37 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+# ---------------------------------------------------------------------------------------- save / list
+def _names(step: int) -> tuple[str, str]:
+    return f"step_{step:08d}.safetensors", f"step_{step:08d}.json"
+
+
 def save(directory: str | Path, step: int, tree, *, metadata: dict | None = None, keep: int = 3) -> Path:
     """Save ``tree`` (a pytree of arrays; PRNG keys are stored as their key data) as step ``step``."""
+    from safetensors.numpy import save as st_save
+
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     flat = flatten_params(_to_numpy_tree(tree))
-    st_path = directory / f"step_{step:08d}.safetensors"
-    tmp = st_path.with_name(st_path.name + ".tmp")
-    save_file({k: np.ascontiguousarray(v) for k, v in flat.items()}, str(tmp))
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, st_path)
-    meta = {"step": int(step), "keys": sorted(flat), "metadata": metadata or {}}
-    atomic_write_bytes(directory / f"step_{step:08d}.json", json.dumps(meta, indent=1).encode())
+    st_name, json_name = _names(step)
+    data = st_save({k: np.ascontiguousarray(v) for k, v in flat.items()})
+    atomic_write_bytes(directory / st_name, data)
+    meta = seal({"format": FORMAT, "version": VERSION, "step": int(step), "keys": sorted(flat),
+                 "metadata": metadata or {}, "files": {"safetensors": file_entry(st_name, data)}})
+    atomic_write_bytes(directory / json_name, json.dumps(meta, indent=1).encode())
     for old in list_steps(directory)[:-keep] if keep > 0 else []:
-        for suffix in (".json", ".safetensors"):
-            (directory / f"step_{old:08d}{suffix}").unlink(missing_ok=True)
-    return st_path
+        for name in reversed(_names(old)):  # the JSON first: a step exists while its JSON does
+            (directory / name).unlink(missing_ok=True)
+    return directory / st_name
 
 
 def list_steps(directory: str | Path) -> list[int]:
+    """The steps of ``directory``: one per ``step_*.json`` (written last, so a step killed mid-write is not
+    listed; a JSON whose safetensors file has gone is listed, and fails verification on load)."""
     directory = Path(directory)
     if not directory.is_dir():
         return []
-    steps = []
-    for p in directory.iterdir():
-        m = _STEP_RE.match(p.name)
-        if m and (directory / f"step_{m.group(1)}.safetensors").exists():
-            steps.append(int(m.group(1)))
-    return sorted(steps)
+    return sorted(int(m.group(1)) for p in directory.iterdir() if (m := _STEP_RE.match(p.name)))
 
 
 def latest_step(directory: str | Path) -> int | None:
@@ -79,22 +207,113 @@ def latest_step(directory: str | Path) -> int | None:
     return steps[-1] if steps else None
 
 
-def load_flat(directory: str | Path, step: int) -> tuple[dict[str, np.ndarray], dict]:
+# ------------------------------------------------------------------------------------------- verify
+def _read_meta(directory: Path, step: int) -> tuple[dict, bool]:
+    """(manifest, sealed) of a step; IntegrityError naming the JSON file when it does not verify."""
+    st_name, json_name = _names(step)
+    path = directory / json_name
+    meta = read_json(path, "checkpoint manifest")
+    sealed = check_sealed(path, meta, "checkpoint manifest")
+    if not sealed:
+        if not _env_on(ENV_ALLOW_UNVERIFIED):
+            raise IntegrityError(path, "written without checksums (before ctjax checkpoints carried them), so its "
+                                 f"content cannot be verified. Set {ENV_ALLOW_UNVERIFIED}=1 to load it anyway "
+                                 "(with a warning), or start the run over")
+        warnings.warn(f"{path}: a checkpoint without checksums, loaded unverified ({ENV_ALLOW_UNVERIFIED}=1)",
+                      stacklevel=3)
+        return meta, False
+    if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+        raise IntegrityError(path, f"expected format {FORMAT!r} version {VERSION}, got {meta.get('format')!r} "
+                             f"version {meta.get('version')!r}")
+    if meta.get("step") != step:
+        raise IntegrityError(path, f"records step {meta.get('step')!r}, but its name says step {step}")
+    entry = (meta.get("files") or {}).get("safetensors") if isinstance(meta.get("files"), dict) else None
+    if (not isinstance(entry, dict) or entry.get("file") != st_name or not isinstance(entry.get("bytes"), int)
+            or not isinstance(entry.get("sha256"), str) or not _HEX64.fullmatch(entry["sha256"])):
+        raise IntegrityError(path, f"files.safetensors must be {{'file': {st_name!r}, 'bytes': int, 'sha256': "
+                             f"64 hex digits}}, got {entry!r}")
+    if not isinstance(meta.get("keys"), list):
+        raise IntegrityError(path, "keys: expected the list of stored tensor names")
+    return meta, True
+
+
+def _load_step(directory: Path, step: int) -> tuple[dict[str, np.ndarray], dict]:
+    st_name, _ = _names(step)
+    meta, sealed = _read_meta(directory, step)
+    path = directory / st_name
+    entry = meta["files"]["safetensors"] if sealed else {}
+    data = read_verified(path, entry, "checkpoint tensors", verify=sealed)
+    flat = parse_safetensors(path, data, "checkpoint tensors")
+    if sealed and sorted(flat) != meta["keys"]:
+        raise IntegrityError(path, "tensor names differ from the manifest's keys")
+    return flat, meta
+
+
+def _advice(directory: Path, step: int) -> str:
+    older = [s for s in list_steps(directory) if s < step]
+    for s in reversed(older):
+        try:
+            _load_step(directory, s)
+        except IntegrityError:
+            continue
+        st_name, json_name = _names(step)
+        return (f"The newest step that verifies is {s}: to resume from it, move {directory / st_name} and "
+                f"{directory / json_name} aside, or set {ENV_FALLBACK}=1 to skip failing steps with a warning")
+    return f"No other step in {directory} verifies: restore the files from a copy, or delete {directory} to start over"
+
+
+def verify(directory: str | Path, step: int) -> dict:
+    """Check one step's files (manifest checksum, size and sha256 of the tensors, their names); returns
+    its manifest or raises IntegrityError naming the file."""
     directory = Path(directory)
-    meta = json.loads((directory / f"step_{step:08d}.json").read_text())
-    return load_file(str(directory / f"step_{step:08d}.safetensors")), meta
+    try:
+        return _load_step(directory, step)[1]
+    except IntegrityError as e:
+        raise IntegrityError(e.path, e.problem, _advice(directory, step)) from None
 
 
-def restore(directory: str | Path, template, step: int | None = None):
+def load_flat(directory: str | Path, step: int) -> tuple[dict[str, np.ndarray], dict]:
+    """(flat arrays, manifest) of a verified step; IntegrityError naming the file otherwise."""
+    directory = Path(directory)
+    try:
+        return _load_step(directory, step)
+    except IntegrityError as e:
+        raise IntegrityError(e.path, e.problem, _advice(directory, step)) from None
+
+
+def restore(directory: str | Path, template, step: int | None = None, *, fallback: bool | None = None):
     """Restore the checkpoint ``step`` (default: latest) into a pytree shaped like ``template``.
 
-    Leaves of ``template`` that are typed PRNG keys are rebuilt with ``jax.random.wrap_key_data``.
-    Returns (tree, metadata).
+    Every file is verified first (see the module docstring). ``fallback`` (default: the environment
+    variable ``CTJAX_CHECKPOINT_FALLBACK``) applies when ``step`` is None: failing steps are skipped with a
+    warning naming the file, and the newest step that verifies is restored. Leaves of ``template`` that
+    are typed PRNG keys are rebuilt with ``jax.random.wrap_key_data``. Returns (tree, metadata).
     """
-    step = latest_step(directory) if step is None else step
+    directory = Path(directory)
+    fallback = _env_on(ENV_FALLBACK) if fallback is None else fallback
     if step is None:
-        raise FileNotFoundError(f"no checkpoint in {directory}")
-    flat, meta = load_flat(directory, step)
+        steps = list_steps(directory)
+        if not steps:
+            raise FileNotFoundError(f"no checkpoint in {directory}")
+        if fallback:
+            first_error = None
+            for s in reversed(steps):
+                try:
+                    flat, meta = _load_step(directory, s)
+                    step = s
+                    break
+                except IntegrityError as e:
+                    first_error = first_error or e
+                    warnings.warn(f"skipping checkpoint step {s}: {e} ({ENV_FALLBACK}=1)", stacklevel=2)
+            else:
+                raise IntegrityError(first_error.path, first_error.problem,
+                                     f"No step in {directory} verifies: restore the files from a copy, or delete "
+                                     f"{directory} to start over")
+        else:
+            step = steps[-1]
+            flat, meta = load_flat(directory, step)
+    else:
+        flat, meta = load_flat(directory, step)
     leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
     want = {}
     for path, leaf in leaves:

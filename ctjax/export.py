@@ -11,8 +11,16 @@ Model directory (written by stage-2 training through ``save_model``; ``RUN/model
                           referenced by ``proposer.backbone`` ("minilm" or a checkpoint path), not copied
     backbone.safetensors  only for a ``random:...`` test backbone, which cannot be referenced
 
-``load_model`` rebuilds every pytree against a ``jax.eval_shape`` template of its ``init`` and rejects
-missing, extra, misshapen or wrongly typed keys by name. Weights are read only from safetensors.
+``load_model`` checks ``model.json``'s own checksum (``manifest_sha256``, see ``ctjax.checkpoint``), reads
+each weight file once, checks its size and sha256 against ``model.json`` and parses the bytes it hashed;
+a missing, unreadable, truncated, damaged or edited file raises ``checkpoint.IntegrityError`` (a
+``ValueError``) naming the file and what to do. It then rebuilds every pytree against a
+``jax.eval_shape`` template of its ``init`` and rejects missing, extra, misshapen or wrongly typed keys
+by name. Weights are read only from safetensors. A model directory of format version 1 (per-file sha256,
+but no checksum of ``model.json`` itself) still loads, with a warning; write it again (``ctjax export
+RUN --format safetensors``) to add one. StableHLO and ONNX exports list their files with sizes and sha256
+in their JSON (``crosstracer.json``, ``onnx_export.json``); ``load_stablehlo`` and ``verify_export``
+check them.
 
 Exports (``ctjax export RUN --format safetensors|stablehlo|onnx --out DIR``, RUN a run or model dir):
   safetensors  a verified copy of the model directory
@@ -28,7 +36,6 @@ Exports (``ctjax export RUN --format safetensors|stablehlo|onnx --out DIR``, RUN
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import shutil
@@ -48,7 +55,9 @@ from ctjax import embodiments as emb_table
 from ctjax.config import ExperimentConfig
 
 FORMAT = "ctjax-model"
-VERSION = 1
+VERSION = 2
+OLD_VERSIONS = (1,)  # loaded with a warning: no checksum of model.json itself
+WEIGHT_FILES = ("adapter.safetensors", "tracer.safetensors", "backbone.safetensors")
 STABLEHLO_FILE = "crosstracer.stablehlo"
 PROPOSERS = ("vl_tracer", "straight")
 
@@ -67,26 +76,17 @@ class Model:
 
 
 # ------------------------------------------------------------------------------------------- helpers
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 _atomic_bytes = checkpoint.atomic_write_bytes  # one atomic-write helper for checkpoints and exports
 
 
 def _write_safetensors(path: Path, tree) -> dict:
-    from safetensors.numpy import save_file
+    from safetensors.numpy import save as st_save
 
     flat = {k: np.ascontiguousarray(np.asarray(v)) for k, v in nn.flatten_params(tree).items()}
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(flat, str(tmp), metadata={"format": FORMAT})
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
-    return {"file": path.name, "sha256": _sha256(path), "num_tensors": len(flat),
+    data = st_save(flat, metadata={"format": FORMAT})
+    _atomic_bytes(path, data)
+    os.chmod(path, 0o644)
+    return {**checkpoint.file_entry(path.name, data), "num_tensors": len(flat),
             "num_params": int(sum(v.size for v in flat.values()))}
 
 
@@ -202,6 +202,7 @@ def save_model(model_dir, cfg: ExperimentConfig, adapter_params, tracer_train_pa
         "inputs": input_conventions(cfg),
         "files": files,
     }
+    meta = checkpoint.seal(meta)
     _atomic_bytes(model_dir / "model.json", (json.dumps(meta, indent=1) + "\n").encode())
     return model_dir
 
@@ -219,35 +220,56 @@ def resolve_model_dir(path) -> Path:
     )
 
 
-def _load_tree(model_dir: Path, entry: dict, template, what: str, verify: bool):
-    from safetensors.numpy import load_file
+_REDO = ("re-export it from its run (rerun `ctjax train` on the run directory writes RUN/model again) or "
+         "restore the model directory from a copy")
 
+
+def _load_tree(model_dir: Path, entry, template, what: str, verify: bool):
+    mj = model_dir / "model.json"
+    if (not isinstance(entry, dict) or entry.get("file") not in WEIGHT_FILES
+            or not (isinstance(entry.get("sha256"), str) and len(entry["sha256"]) == 64)
+            or ("bytes" in entry and not isinstance(entry["bytes"], int))):
+        raise checkpoint.IntegrityError(mj, f"files: the {what} entry must be {{'file': one of {list(WEIGHT_FILES)}, "
+                                        f"'sha256': 64 hex digits, 'bytes': int}}, got {str(entry)[:200]}", _REDO)
     path = model_dir / entry["file"]
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: missing (listed in model.json as the {what} weights)")
-    if verify and entry.get("sha256") and _sha256(path) != entry["sha256"]:
-        raise ValueError(f"{path}: sha256 does not match model.json (file changed or truncated)")
-    return check_tree(load_file(str(path)), template, str(path))
+    data = checkpoint.read_verified(path, entry, f"the {what} weights listed in model.json", _REDO, verify=verify)
+    flat = checkpoint.parse_safetensors(path, data, f"the {what} weights", _REDO)
+    return check_tree(flat, template, str(path))
 
 
 def load_model(model_dir, *, verify: bool = True) -> Model:
-    """Load a model directory (or ``RUN/model``); weights only from safetensors, checked by name."""
+    """Load a model directory (or ``RUN/model``): every file verified (``verify=False`` skips only the
+    weight files' checksums), weights only from safetensors, checked by name."""
     model_dir = resolve_model_dir(model_dir)
+    mj = model_dir / "model.json"
+    meta = checkpoint.read_json(mj, "model description", _REDO)
+    sealed = checkpoint.check_sealed(mj, meta, "model description", _REDO)
+    version = meta.get("version")
+    if meta.get("format") != FORMAT or version not in (VERSION, *OLD_VERSIONS):
+        raise checkpoint.IntegrityError(mj, f"expected format {FORMAT!r} version {VERSION}, got {meta.get('format')!r} "
+                                        f"version {version!r}")
+    if version == VERSION and not sealed:
+        raise checkpoint.IntegrityError(mj, "manifest_sha256: missing (every version-2 model.json carries it)", _REDO)
+    if version != VERSION:
+        warnings.warn(f"{mj}: a version-{version} model directory; model.json itself carries no checksum (its weight "
+                      "files do). `ctjax export DIR --format safetensors --out NEW` writes a checksummed copy",
+                      stacklevel=2)
+    for key, kind in (("config_toml", str), ("embodiments", list), ("proposer", dict), ("files", dict)):
+        if not isinstance(meta.get(key), kind):
+            raise checkpoint.IntegrityError(mj, f"{key}: missing or not a {kind.__name__}", _REDO)
+    if not all(isinstance(e, str) for e in meta["embodiments"]):
+        raise checkpoint.IntegrityError(mj, "embodiments: expected a list of names", _REDO)
     try:
-        meta = json.loads((model_dir / "model.json").read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{model_dir / 'model.json'}: invalid JSON: {e}") from None
-    if meta.get("format") != FORMAT or meta.get("version") != VERSION:
-        raise ValueError(f"{model_dir / 'model.json'}: expected format {FORMAT!r} version {VERSION}, got "
-                         f"{meta.get('format')!r} version {meta.get('version')!r}")
-    for key in ("config_toml", "embodiments", "proposer", "files"):
-        if key not in meta:
-            raise ValueError(f"{model_dir / 'model.json'}: missing key {key!r}")
-    cfg = config_mod.from_dict(tomllib.loads(meta["config_toml"]), str(model_dir / "model.json"))
+        cfg = config_mod.from_dict(tomllib.loads(meta["config_toml"]), str(mj))
+    except (tomllib.TOMLDecodeError, ValueError, TypeError, KeyError) as e:
+        raise checkpoint.IntegrityError(mj, f"config_toml: not a valid ctjax config ({str(e)[:200]})", _REDO) from None
     proposer = meta["proposer"].get("kind")
     if proposer not in PROPOSERS:
-        raise ValueError(f"{model_dir / 'model.json'}: proposer.kind must be one of {PROPOSERS}, got {proposer!r}")
+        raise checkpoint.IntegrityError(mj, f"proposer.kind must be one of {PROPOSERS}, got {proposer!r}")
     files = meta["files"]
+    if "adapter" not in files or (proposer == "vl_tracer" and "tracer" not in files):
+        raise checkpoint.IntegrityError(mj, f"files: expected entries {['adapter', 'tracer'] if proposer == 'vl_tracer' else ['adapter']}, "
+                                        f"got {sorted(files)}", _REDO)
     adapter_params = _load_tree(model_dir, files["adapter"], adapter_template(cfg), "CE-Adapter", verify)
     tracer_params = None
     if proposer == "vl_tracer":
@@ -311,8 +333,9 @@ def export_stablehlo(model: Model, out_dir) -> dict[str, Path]:
     exp = jax.export.export(jax.jit(fn))(*inference.input_specs(model, b))
     paths = {"stablehlo": out_dir / STABLEHLO_FILE, "mlir_bc": out_dir / "crosstracer.mlir.bc",
              "json": out_dir / "crosstracer.json"}
-    _atomic_bytes(paths["stablehlo"], bytes(exp.serialize()))
-    _atomic_bytes(paths["mlir_bc"], bytes(exp.mlir_module_serialized))
+    blobs = {paths["stablehlo"].name: bytes(exp.serialize()), paths["mlir_bc"].name: bytes(exp.mlir_module_serialized)}
+    for name, data in blobs.items():
+        _atomic_bytes(out_dir / name, data)
     desc = {
         "format": "jax.export",
         "file": STABLEHLO_FILE,
@@ -336,16 +359,59 @@ def export_stablehlo(model: Model, out_dir) -> dict[str, Path]:
             "embodiments": "embodiment id per row (see embodiments)",
             "trace": "refined trace T_e [b, N, 2] in [-1, 1]", "t_init": "proposer trace [b, N, 2]",
         },
+        "files": {name: checkpoint.file_entry(name, data) for name, data in blobs.items()},
     }
-    _atomic_bytes(paths["json"], (json.dumps(desc, indent=1) + "\n").encode())
+    _atomic_bytes(paths["json"], (json.dumps(checkpoint.seal(desc), indent=1) + "\n").encode())
     return paths
 
 
-def load_stablehlo(path):
-    """The deserialised ``jax.export.Exported`` of a StableHLO export (a file or its directory)."""
+EXPORT_MANIFESTS = ("crosstracer.json", "onnx_export.json")
+_REEXPORT = "export it again (`ctjax export RUN --format stablehlo|onnx --out DIR`)"
+
+
+def verify_export(out_dir, manifest: str | None = None) -> dict[str, bytes]:
+    """Check an export directory against its JSON (``crosstracer.json`` of a StableHLO export or
+    ``onnx_export.json`` of an ONNX one): the JSON's own checksum, then the size and sha256 of every file
+    it lists. Returns {file name: bytes}; IntegrityError naming the file otherwise."""
+    out_dir = Path(out_dir)
+    if manifest is None:
+        found = [m for m in EXPORT_MANIFESTS if (out_dir / m).is_file()]
+        if not found:
+            raise checkpoint.IntegrityError(out_dir, f"no export manifest ({' or '.join(EXPORT_MANIFESTS)}); {_REEXPORT}")
+        manifest = found[0]
+    mpath = out_dir / manifest
+    desc = checkpoint.read_json(mpath, "export manifest", _REEXPORT)
+    if not checkpoint.check_sealed(mpath, desc, "export manifest", _REEXPORT):
+        raise checkpoint.IntegrityError(mpath, "written without checksums (manifest_sha256 missing)", _REEXPORT)
+    files = desc.get("files")
+    if not isinstance(files, dict) or not files:
+        raise checkpoint.IntegrityError(mpath, "files: expected {name: {'file', 'bytes', 'sha256'}}", _REEXPORT)
+    out = {}
+    for name, entry in files.items():
+        if (not isinstance(entry, dict) or entry.get("file") != name or Path(name).name != name
+                or name in ("", ".", "..")):
+            raise checkpoint.IntegrityError(mpath, f"files: bad entry {str(name)[:100]!r}: {str(entry)[:200]}", _REEXPORT)
+        out[name] = checkpoint.read_verified(out_dir / name, entry, f"listed in {manifest}", _REEXPORT)
+    return out
+
+
+def load_stablehlo(path, *, verify: bool = True):
+    """The deserialised ``jax.export.Exported`` of a StableHLO export (a file or its directory); with
+    ``verify`` (default) the files are first checked against ``crosstracer.json`` (``verify_export``)."""
     p = Path(path)
     p = p / STABLEHLO_FILE if p.is_dir() else p
-    return jax.export.deserialize(bytearray(p.read_bytes()))
+    if verify:
+        blobs = verify_export(p.parent, "crosstracer.json")
+        if p.name not in blobs:
+            raise checkpoint.IntegrityError(p, "not listed in crosstracer.json", _REEXPORT)
+        data = blobs[p.name]
+    else:
+        data = p.read_bytes()
+    try:
+        return jax.export.deserialize(bytearray(data))
+    except Exception as e:  # noqa: BLE001 - a flatbuffer that verifies but does not deserialise
+        raise checkpoint.IntegrityError(p, f"not a jax.export serialisation ({type(e).__name__}: {str(e)[:120]})",
+                                        _REEXPORT) from None
 
 
 # ---------------------------------------------------------------------------------------------- ONNX
@@ -362,6 +428,7 @@ def export_onnx(model_dir, out_dir, *, full: bool = True, timeout: float | None 
     report_path = out_dir / "onnx_export.json"
     if proc.returncode != 0 or not report_path.is_file():
         raise RuntimeError(f"ONNX export failed (exit {proc.returncode}):\n{proc.stderr[-4000:]}")
+    verify_export(out_dir, "onnx_export.json")
     return json.loads(report_path.read_text())
 
 

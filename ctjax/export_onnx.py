@@ -6,7 +6,8 @@ Writes ``DIR/ce_adapter.onnx``: the CE-Adapter inference (inputs ``images`` f32 
 ``t_init`` f32 [B, N, 2], ``embodiments`` i32 [B]; outputs ``trace`` [B, N, 2], ``cost_map`` [B, S, S],
 ``alpha`` [B]), and, unless ``--adapter-only``, ``DIR/crosstracer.onnx``: the full inference function of
 ``ctjax.inference`` (inputs as there, outputs ``trace``, ``t_init``), when jax2onnx can convert it.
-``DIR/onnx_export.json`` reports the files and, per model, any conversion error. B is dynamic.
+``DIR/onnx_export.json`` reports the files (with size and sha256 each, checked by ``ctjax.export.verify_export``)
+and, per model, any conversion error. B is dynamic.
 
 Importing this module imports nothing heavy; jax2onnx is imported inside ``main``.
 """
@@ -86,7 +87,17 @@ def main(argv=None) -> int:
             report["errors"][name] = f"{type(e).__name__}: {e}"
             traceback.print_exc()
             path.unlink(missing_ok=True)
-    (out / "onnx_export.json").write_text(json.dumps(report, indent=1) + "\n")
+    from ctjax import checkpoint
+
+    files = {}
+    for name in ("ce_adapter", "crosstracer"):
+        if report[name]:
+            for f in sorted(out.glob(f"{name}.onnx*")):  # the model and its external data, if any
+                if f.is_file() and not f.name.endswith(".tmp"):
+                    files[f.name] = checkpoint.file_entry(f.name, f.read_bytes())
+    report["files"] = files
+    checkpoint.atomic_write_bytes(out / "onnx_export.json",
+                                  (json.dumps(checkpoint.seal(report), indent=1) + "\n").encode())
     print(json.dumps(report, indent=1))
     return 0 if report["ce_adapter"] else 1
 
