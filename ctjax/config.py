@@ -382,11 +382,11 @@ def check_data(cfg: ExperimentConfig, ds, *, labels: bool = True, source: str = 
         raise ConfigError(f"{source}: key 'data.image_size' = {cfg.data.image_size}, but the dataset {root} holds "
                           f"{size}x{size} training images (set data.image_size = {size} or regenerate with "
                           f"--train-resolution {cfg.data.image_size})")
-    if not labels or not len(ds):
-        return
-    sample = ds[0]
-    if "cost_maps" in sample:
-        cs = sample["cost_maps"].shape
+    if not labels or not hasattr(ds, "shard_arrays") or not m.get("shards"):
+        return  # (an in-memory stand-in without shards: nothing on disk to compare with)
+    arrays = ds.shard_arrays(0)
+    if "cost_maps" in arrays:
+        cs = arrays["cost_maps"].shape[1:]
         if cs[-2:] != (cfg.data.image_size,) * 2:
             raise ConfigError(f"{source}: key 'data.image_size' = {cfg.data.image_size}, but the dataset {root} "
                               f"holds {cs[-2]}x{cs[-1]} cost maps")

@@ -24,7 +24,8 @@ import numpy as np
 
 from ctjax import checkpoint
 from ctjax import train as train_lib
-from ctjax.config import ExperimentConfig, load_config, replace, to_toml
+from ctjax.config import ExperimentConfig, check_data, load_config, replace, to_toml
+from ctjax.errors import positive_int
 from data_pipeline import rrt_star
 
 _BAD_STATUS = (rrt_star.NO_PATH, rrt_star.NO_FREE_SPACE)  # the (sample, embodiment) is unlabeled
@@ -103,6 +104,7 @@ def run_stage1(cfg: ExperimentConfig, data_dir, run_dir, *, resume: bool = True,
     run_dir = Path(run_dir)
     ds = _open(data_dir) if isinstance(data_dir, (str, Path)) else data_dir
     _require_labels(ds, data_dir)
+    check_data(cfg, ds, labels=False)  # data.image_size against the dataset's training images
     val_np = stage1_arrays(cfg, ds, "val") if len(ds.split_indices("val")) else None
     plan = stage1_plan(cfg, ds)
     finals = {}
@@ -367,6 +369,7 @@ def load_stage2_data(cfg: ExperimentConfig, data_dir_or_ds, stage1_dir=None, *, 
     there (atomically). ``val`` is None when the split has no labeled pair."""
     ds = _open(data_dir_or_ds) if isinstance(data_dir_or_ds, (str, Path)) else data_dir_or_ds
     _require_labels(ds, getattr(ds, "root", data_dir_or_ds))
+    check_data(cfg, ds)  # data.image_size and data.embodiments against the dataset and its labels
     stage1_dir = stage1_dir or (cfg.proposer.path or None)
     if cache is not None and Path(cache).is_file():
         with np.load(cache, allow_pickle=False) as z:
@@ -457,7 +460,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="labeled dataset directory (ctjax generate + ctjax label)")
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--stage1", default=None, help="stage-1 run directory (for stage 2 with the VL-Tracer proposer)")
-    p.add_argument("--steps", type=int, default=None, help="override train.steps (stage 2) / tracer.steps (stage 1)")
+    p.add_argument("--steps", type=positive_int, default=None, help="override train.steps (stage 2) / tracer.steps (stage 1)")
     p.add_argument("--no-resume", action="store_true", help="start from scratch even if checkpoints exist")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
