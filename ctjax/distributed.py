@@ -17,6 +17,12 @@ Multi-host: ``initialize_from_env()`` calls ``jax.distributed.initialize`` when 
 (``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES``, ``JAX_PROCESS_ID``, optional ``JAX_LOCAL_DEVICE_IDS``)
 or a cluster is detected (SLURM with more than one task, Open MPI, or ``JAX_DISTRIBUTED=auto``); otherwise
 it does nothing. Only process 0 writes checkpoints and metrics (``is_main_process``).
+
+What every process holds (docs/scaling.md; ``tests/test_multiprocess.py`` runs it with 2 processes):
+the training state is process 0's, broadcast bit for bit (``put_state``), so a resumed run needs the run
+directory only on process 0's host; the stage-2 data rows of a process are read from the dataset by
+``load_stage2_sharded`` (its ``host_sample_range`` of each split); arrays that leave the devices for the
+host (metrics, checkpoints) go through ``to_host``.
 """
 
 from __future__ import annotations
@@ -51,6 +57,8 @@ def cluster_env() -> dict:
             out["process_id"] = int(env["JAX_PROCESS_ID"])
         if "JAX_LOCAL_DEVICE_IDS" in env:
             out["local_device_ids"] = [int(x) for x in env["JAX_LOCAL_DEVICE_IDS"].split(",") if x]
+        if "JAX_HEARTBEAT_TIMEOUT_SECONDS" in env:  # how soon the others stop after one process dies
+            out["heartbeat_timeout_seconds"] = int(env["JAX_HEARTBEAT_TIMEOUT_SECONDS"])
         return out
     if env.get("JAX_DISTRIBUTED", "").lower() == "auto":
         return {"auto": True}
@@ -80,6 +88,92 @@ def initialize_from_env() -> bool:
 
 def is_main_process() -> bool:
     return jax.process_index() == 0
+
+
+def multi_process() -> bool:
+    return jax.process_count() > 1
+
+
+def training_mesh() -> Mesh | None:
+    """The mesh ``ctjax train`` trains on: every device of every process, or None for one device."""
+    return make_mesh() if jax.device_count() > 1 else None
+
+
+# ------------------------------------------------------------------------------- host <-> global arrays
+def _is_key(x) -> bool:
+    return isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def to_host(tree):
+    """Numpy copies of a pytree's leaves on every process (typed keys as their key data): a global array
+    that spans other processes is all-gathered (a collective: every process must call this)."""
+    def one(x):
+        if _is_key(x):
+            x = jax.random.key_data(x)
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            if x.is_fully_replicated:
+                return np.asarray(x.addressable_data(0))
+            from jax.experimental import multihost_utils
+
+            return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+        return np.asarray(x)
+
+    return jax.tree_util.tree_map(one, tree)
+
+
+def _bits(x: np.ndarray) -> np.ndarray:
+    """The raw bytes of an array as a flat uint32 (or uint8) vector: a broadcast by psum must not touch
+    -0.0 or NaN, and 64-bit values would be truncated to 32 bits without jax_enable_x64."""
+    raw = np.ascontiguousarray(x).reshape(-1).view(np.uint8)
+    return raw.view(np.uint32) if raw.size % 4 == 0 else raw
+
+
+def broadcast_from_main(tree):
+    """Process 0's values of a host pytree on every process, bit for bit (typed keys included).
+
+    Every process must call it with leaves of the same shapes and dtypes."""
+    if not multi_process():
+        return tree
+    from jax.experimental import multihost_utils
+
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    impls = [jax.random.key_impl(x) if _is_key(x) else None for x in leaves]
+    host = [to_host(x) for x in leaves]
+    sent = multihost_utils.broadcast_one_to_all([_bits(h) for h in host])
+    out = []
+    for h, b, impl in zip(host, sent, impls):
+        v = np.ascontiguousarray(np.asarray(b)).view(np.uint8).view(h.dtype).reshape(h.shape)
+        out.append(jax.random.wrap_key_data(v, impl=impl) if impl is not None else v)
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def broadcast_json(obj):
+    """Process 0's JSON-serialisable value on every process (e.g. a resumed run's metric history)."""
+    if not multi_process():
+        return obj
+    import json
+
+    raw = np.frombuffer(json.dumps(obj).encode(), np.uint8) if is_main_process() else np.zeros(0, np.uint8)
+    n = int(broadcast_from_main(np.asarray([raw.size], np.int64))[0])
+    buf = np.zeros(n, np.uint8)
+    buf[:raw.size] = raw[:n]
+    return json.loads(bytes(broadcast_from_main(buf)).decode())
+
+
+def put_global(tree, shardings):
+    """Place a pytree whose values are the same on every process on (multi-process) shardings: leaves
+    that are already global arrays stay, typed keys travel as key data."""
+    def one(x, sh):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            return x
+        if _is_key(x):
+            impl = jax.random.key_impl(x)
+            return jax.random.wrap_key_data(jax.device_put(np.asarray(jax.random.key_data(x)), sh), impl=impl)
+        return jax.device_put(np.asarray(x), sh)
+
+    if isinstance(shardings, jax.sharding.Sharding):
+        return jax.tree_util.tree_map(lambda x: one(x, shardings), tree)
+    return jax.tree_util.tree_map(one, tree, shardings)
 
 
 # ------------------------------------------------------------------------------------------------ mesh
@@ -130,6 +224,9 @@ def param_shardings(params, mesh: Mesh, param_rules=None, rules: dict | None = N
 
 
 def put_replicated(tree, mesh: Mesh):
+    """Replicate ``tree`` over the mesh; under several processes, process 0's values (bit for bit)."""
+    if multi_process():
+        return put_global(broadcast_from_main(tree), replicated(mesh))
     return jax.device_put(tree, replicated(mesh))
 
 
@@ -142,6 +239,8 @@ def put_state(state, mesh: Mesh, param_rules=None):
     opt = state.opt_state
     opt_sh = type(opt)(replicated(mesh), ps, ps)
     shardings = TrainState(ps, opt_sh, replicated(mesh), replicated(mesh))
+    if multi_process():  # process 0's state (its checkpoint on a resume) on every process
+        return put_global(broadcast_from_main(state), shardings), shardings
     return jax.device_put(state, shardings), shardings
 
 
@@ -169,9 +268,18 @@ def _pad_rows(x: np.ndarray, rows: int) -> np.ndarray:
 def put_data(data, mesh: Mesh, *, shard_samples: bool = False):
     """Place ``train.TrainData`` on the mesh: replicated, or sharded by sample over ``"data"`` (the sample
     axis padded with zero samples to a multiple of the mesh size; ``pairs`` never names a padded sample,
-    so training is unchanged). Single-process only; multi-host callers use ``make_global_data``."""
+    so training is unchanged). Data that is already global (``make_global_data``, ``load_stage2_sharded``)
+    is returned as it is. Under several processes host data is replicated (every process must pass the
+    same data); sample-sharded multi-process data comes from ``make_global_data``."""
     from ctjax.train import TrainData
 
+    if all(isinstance(a, jax.Array) and not a.is_fully_addressable for a in data):
+        return data
+    if multi_process():
+        if shard_samples:
+            raise ValueError("put_data: under several processes, sample-sharded data must be assembled from each "
+                             "process's rows with make_global_data / load_stage2_sharded")
+        return put_global(data, replicated(mesh))
     if not shard_samples:
         return jax.device_put(data, replicated(mesh))
     n = mesh_size(mesh)
@@ -198,4 +306,95 @@ def make_global_data(local: dict, pairs: np.ndarray, mesh: Mesh, num_samples: in
         a = _pad_rows(np.asarray(local[name]), hi - lo)
         sh = leading_sharding(mesh, a.ndim, "samples")
         out.append(jax.make_array_from_process_local_data(sh, a))
-    return TrainData(*out, jax.device_put(jnp.asarray(pairs, jnp.int32), replicated(mesh)))
+    return TrainData(*out, put_global(np.asarray(pairs, np.int32), replicated(mesh)))
+
+
+def _read_rows(ds, names, rows) -> dict[str, np.ndarray]:
+    """Arrays ``names`` of the dataset rows ``rows`` (sorted global sample indices) only: the shards that
+    hold other rows are not read (``Dataset.arrays`` on a split made of these rows)."""
+    import copy
+
+    view = copy.copy(ds)
+    view.manifest = {**ds.manifest, "splits": {"_rows": [int(i) for i in rows]}}
+    return view.arrays(names, "_rows")
+
+
+def load_stage2_for_hosts(cfg, ds, mesh: Mesh, stage1_dir=None, *, tracer_params=None, cache=None, write_cache=None):
+    """``train_cli.load_stage2_data`` under several processes: (train, val) global sample-sharded
+    ``TrainData`` of which each process has read only its own rows.
+
+    T_init (small: [M, N, 2]) is made once, by process 0 (the proposer pass, or ``cache`` when it exists,
+    written to ``write_cache``), and broadcast; the training rows and the out-of-fold check are those of
+    the one-process loader."""
+    from pathlib import Path
+
+    from ctjax import train_cli
+
+    stage1_dir = stage1_dir or (cfg.proposer.path or None)
+    m, n = len(ds), cfg.data.num_waypoints
+    t_init, source = np.zeros((m, n, 2), np.float32), np.full((m,), -1, np.int64)
+    if is_main_process():
+        if cache is not None and Path(cache).is_file():
+            with np.load(cache, allow_pickle=False) as z:
+                t_init = np.asarray(z["t_init"], np.float32)
+                if "source" in z.files:
+                    source = np.asarray(z["source"], np.int64)
+        else:
+            out = train_cli.compute_t_init(cfg, ds, stage1_dir=stage1_dir, tracer_params=tracer_params)
+            t_init, source = (out if isinstance(out, tuple) else (out, source))
+            t_init, source = np.asarray(t_init, np.float32), np.asarray(source, np.int64)
+            if write_cache is not None:
+                tmp = Path(write_cache).with_suffix(".tmp.npz")
+                np.savez(tmp, t_init=t_init, source=source)
+                tmp.replace(write_cache)
+        if t_init.shape != (m, n, 2):
+            raise ValueError(f"T_init: expected shape [{m}, {n}, 2], got {t_init.shape} (stale {cache}?)")
+    t_init, source = broadcast_from_main((t_init, source))
+    keep = None
+    if hasattr(train_cli, "stage2_train_rows"):
+        keep = train_cli.stage2_train_rows(cfg, ds)
+        train_cli.check_out_of_fold(cfg, ds, stage1_dir, source, keep)
+    data = load_stage2_sharded(cfg, ds, mesh, t_init, "train", keep=keep)
+    if data is None:
+        raise ValueError(f"--data {getattr(ds, 'root', '')}: the train split has no labeled (sample, embodiment) pair")
+    return data, load_stage2_sharded(cfg, ds, mesh, t_init, "val")
+
+
+def load_stage2_sharded(cfg, ds, mesh: Mesh, t_init_all: np.ndarray, split: str, keep=None):
+    """Global sample-sharded stage-2 ``TrainData`` of ``split`` in which this process has read only its
+    own rows (``host_sample_range`` of the split) of the images, cost maps and reference traces.
+
+    The result is the array ``train_cli._stage2_data`` builds in one process (same rows in the same order,
+    the same ``pairs``; zero padding beyond the split), so training on it is the single-process training.
+    ``t_init_all`` [M, N, 2] is the proposer's T_init of every sample (small); ``keep``: only these dataset
+    indices train. Returns None where the split has no labeled pair (as ``_stage2_data``)."""
+    from ctjax import train_cli
+
+    idx = ds.split_indices(split)
+    if len(idx) == 0:
+        return None
+    traces, status = train_cli.STAGE2_TARGETS[cfg.data.label_source]
+    st = ds.arrays([status], split)[status]  # [M_split, E] int8: every process reads all (small)
+    valid = ~np.isin(st, train_cli._BAD_STATUS)
+    if keep is not None:  # only these dataset indices train (train_cli.stage2_train_rows)
+        valid &= np.isin(idx, keep)[:, None]
+    if not valid.any():
+        return None
+    pairs = np.argwhere(valid).astype(np.int32)
+    lo, hi = host_sample_range(len(idx), multiple=len(mesh.local_devices))
+    rows = idx[lo:min(hi, len(idx))]
+    if len(rows):
+        a = _read_rows(ds, ["rgb64", traces, "cost_maps"], rows)
+    else:  # this process holds padding only
+        a = {k: v[:0] for k, v in _read_rows(ds, ["rgb64", traces, "cost_maps"], idx[:1]).items()}
+    v = valid[lo:lo + len(rows)]
+    ref = np.where(v[..., None, None], a[traces], 0.0).astype(np.float32)
+    t = np.asarray(t_init_all, np.float32)[rows]
+    for name, arr in (("t_init", t), ("ref_traces", ref[v])):  # the checks of train.make_train_data
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"training data ({split}, rows {lo}:{lo + len(rows)}): {name} contains NaN or Inf")
+        if np.any(np.abs(arr) > 1):
+            raise ValueError(f"training data ({split}, rows {lo}:{lo + len(rows)}): {name} has values outside [-1, 1]")
+    local = {"rgb": a["rgb64"].astype(np.uint8), "t_init": t, "ref_traces": ref,
+             "cost_maps": a["cost_maps"].astype(np.float32)}
+    return make_global_data(local, pairs, mesh, len(idx))
