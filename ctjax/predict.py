@@ -12,12 +12,13 @@ y = row) and the pixel trace in the original image frame; ``--json`` writes the 
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from ctjax import export, inference
+from ctjax import errors, export, inference
 
 
 def read_image(path) -> np.ndarray:
@@ -25,8 +26,10 @@ def read_image(path) -> np.ndarray:
     import cv2
 
     p = Path(path)
+    if p.is_dir():
+        raise IsADirectoryError(f"--image: {p} is a folder; expected an image file (PNG/JPEG)")
     if not p.is_file():
-        raise FileNotFoundError(f"--image: {p} does not exist")
+        raise FileNotFoundError(f"--image: {p} does not exist; expected an image file (PNG/JPEG)")
     bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
     if bgr is None:
         raise ValueError(f"--image: {p} is not a readable image (PNG/JPEG expected)")
@@ -59,14 +62,29 @@ def result_to_json(res: dict, image_paths) -> dict:
     return {"predictions": out}
 
 
+def check_json_path(path) -> Path:
+    """The --json output path: its folder must exist and it must not be a folder itself."""
+    p = Path(path)
+    if p.is_dir():
+        raise IsADirectoryError(f"--json: {p} is a folder; expected a file name (e.g. {p / 'traces.json'})")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise FileNotFoundError(f"--json: folder {parent} does not exist (create it first, or pick another path)")
+    return p
+
+
 def run(args) -> int:
     try:
+        if args.json:
+            check_json_path(args.json)  # before any work, so a typo does not cost the model load
+        if args.goal is not None and not all(np.isfinite(args.goal)):
+            raise ValueError(f"--goal: expected two finite pixel coordinates X Y, got {list(args.goal)}")
         model = export.load_model(args.run)
         images = [read_image(p) for p in args.image]
         goal = None if args.goal is None else [list(args.goal)] * len(images)
         res = inference.predict(model, images, args.instruction, goal, args.embodiment)
-    except (FileNotFoundError, ValueError) as e:
-        print(f"ctjax predict: error: {e}", file=sys.stderr)
+    except (FileNotFoundError, IsADirectoryError, ValueError) as e:
+        print(f"ctjax predict: error: {errors.one_line(e)}", file=sys.stderr)
         return 2
     doc = result_to_json(res, args.image)
     np.set_printoptions(precision=4, suppress=True)
@@ -79,6 +97,9 @@ def run(args) -> int:
             print(f"  {name:<9}  trace     {np.round(tr['trace'], 4).tolist()}")
             print(f"  {'':<9}  trace_px  {np.round(tr['trace_px'], 2).tolist()}")
     if args.json:
-        Path(args.json).write_text(json.dumps(doc, indent=1) + "\n")
+        p = check_json_path(args.json)
+        tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")  # no half-written file under the final name
+        tmp.write_text(json.dumps(doc, indent=1) + "\n")
+        os.replace(tmp, p)
         print(f"wrote {args.json}")
     return 0

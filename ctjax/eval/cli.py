@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from ctjax.embodiments import EMBODIMENTS, embodiment_id, navitrace_name
+from ctjax.errors import non_negative_int, positive_int
 from ctjax.eval import closed_loop, navitrace, stats, tables
 from ctjax.eval.report import BenchmarkReport, calibrated_normaliser
 
@@ -719,8 +720,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", help="synthetic dataset directory (from `ctjax generate` + `ctjax label`)")
     p.add_argument("--split", default="test", help="dataset split to evaluate (default: test)")
     p.add_argument("--out", help="output directory (default: RUN/eval, or ./eval without RUN)")
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--max-samples", type=int, default=None, help="evaluate at most this many samples")
+    p.add_argument("--batch-size", type=positive_int, default=16)
+    p.add_argument("--max-samples", type=positive_int, default=None, help="evaluate at most this many samples")
     p.add_argument("--baselines-only", action="store_true",
                    help="only the reference rows (vertical line, constant trace, straight line to goal, planner)")
     p.add_argument("--train-split", default="train", metavar="SPLIT",
@@ -736,16 +737,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="take the 'CrossTracer w/ goal pose' row from this run (stage 2 trained on goal-conditioned "
                         "T_init, tracer.use_goal_pose = true) instead of RUN's adapter given the goal")
     p.add_argument("--no-grid-gt", action="store_true", help="score against the labeler's traces only")
-    p.add_argument("--score-resolution", type=int, default=None, metavar="S",
+    p.add_argument("--score-resolution", type=positive_int, default=None, metavar="S",
                    help="score in an S x S frame (default: the render resolution; 1024 ~ NaviTrace's image scale)")
     p.add_argument("--closed-loop", action="store_true", help="also execute traces: SR / SPL / STT")
     p.add_argument("--closed-loop-methods", default=",".join(CLOSED_LOOP_DEFAULT),
                    help="comma-separated methods for the closed loop (default: VL-Tracer and CrossTracer)")
-    p.add_argument("--trials", type=int, default=5, help="closed-loop trials (perturbed starts) per trace")
-    p.add_argument("--closed-loop-samples", type=int, default=200, metavar="K",
+    p.add_argument("--trials", type=positive_int, default=5, help="closed-loop trials (perturbed starts) per trace")
+    p.add_argument("--closed-loop-samples", type=positive_int, default=200, metavar="K",
                    help="closed loop on the first K evaluated samples (default 200)")
     p.add_argument("--camera-convention", default="opencv", choices=("opencv", "mujoco"))
-    p.add_argument("--rerun", type=int, default=16, metavar="K",
+    p.add_argument("--rerun", type=non_negative_int, default=16, metavar="K",
                    help="record the first K samples in eval.rrd (0: none)")
     p.add_argument("--navitrace-predictions",
                    help="score a NaviTrace prediction TSV instead of the synthetic benchmark")
@@ -758,6 +759,27 @@ def _err(msg: str) -> int:
     return 2
 
 
+def _check_prediction_rows(preds, samples, path) -> str | None:
+    """Why a prediction file cannot be scored against `samples` (None if it can): a row whose sample_id is
+    not in the data, a row whose embodiment's ground truth is hidden, or the same (sample_id, embodiment)
+    twice (it would be counted twice)."""
+    seen: dict[tuple[str, str], int] = {}
+    for row, p in enumerate(preds, start=1):  # data rows of the TSV, after its header
+        if p.sample_id not in samples:
+            return (f"--navitrace-predictions {path} row {row}: sample_id {p.sample_id!r} is not in --navitrace-data "
+                    f"({len(samples)} samples); expected the ids of the parquet files given")
+        name = navitrace_name(p.embodiment)
+        if samples[p.sample_id].ground_truth.get(name) is None:
+            return (f"--navitrace-predictions {path} row {row}: sample {p.sample_id!r} has no public ground truth "
+                    f"for {name!r} (hidden test split?); only samples with ground truth can be scored locally")
+        key = (p.sample_id, name)
+        if key in seen:
+            return (f"--navitrace-predictions {path} row {row}: a second prediction for sample {p.sample_id!r}, "
+                    f"{name!r} (first in row {seen[key]}); expected one row per sample and embodiment")
+        seen[key] = row
+    return None
+
+
 def _run_navitrace(args, out: Path) -> int:
     if not args.navitrace_data:
         return _err("--navitrace-predictions needs --navitrace-data PARQUET (file or directory)")
@@ -766,6 +788,9 @@ def _run_navitrace(args, out: Path) -> int:
         samples = navitrace.load_navitrace(args.navitrace_data)
     except (OSError, ValueError) as e:
         return _err(str(e))
+    problem = _check_prediction_rows(preds, samples, args.navitrace_predictions)
+    if problem:
+        return _err(problem)
     scored = navitrace.score_predictions(preds, samples, progress=not args.no_progress)
     name = Path(args.navitrace_predictions).stem
     table = tables.build_table({name: scored}, normaliser={"value": navitrace.MAX_RAW, "kind": "official NaviTrace"})
