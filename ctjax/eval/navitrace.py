@@ -196,9 +196,13 @@ class SparsePenaltyMap:
         rr, cc = (np.asarray(i, dtype=np.int64).ravel() for i in index)
         if rr.size == 0:
             return np.zeros(0)
-        _, k = self._tree.query(np.stack([rr, cc], axis=-1).astype(np.float64))
-        near = self._pts[k]
-        d2 = (near[:, 0] - rr) ** 2 + (near[:, 1] - cc) ** 2  # exact integer squared distance
+        # pixels with no GT pixel within 35.5 (a margin over 35 that float rounding cannot cross) are far;
+        # for the others the squared distance to the nearest GT pixel is recomputed in integers (exact)
+        dist, k = self._tree.query(np.stack([rr, cc], axis=-1).astype(np.float64),
+                                   distance_upper_bound=DISTANCE_THRESHOLD + 0.5)
+        found = np.isfinite(dist)
+        near = self._pts[np.where(found, k, 0)]
+        d2 = np.where(found, (near[:, 0] - rr) ** 2 + (near[:, 1] - cc) ** 2, np.iinfo(np.int64).max)
         labels = self._mask[rr, cc].astype(np.int64)
         inside = (labels >= 0) & (labels < NUM_LABELS)
         pen = np.where(inside, self._lut[np.clip(labels, 0, NUM_LABELS - 1)], 0.0)
