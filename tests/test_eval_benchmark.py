@@ -235,7 +235,8 @@ def test_cli_aggregates_seed_reports_into_docs_tables(tmp_path, capsys):
     assert row["std"][tables.TOTAL] == pytest.approx(np.std(totals, ddof=1))
     assert set(data["intervals"]) == {"0", "1"}
     gain = data["intervals"]["0"][0]
-    assert gain["comparison"] == f"{tables.CROSSTRACER} - {tables.VL_TRACER}" and gain["columns"][tables.TOTAL]["lo"] > 0
+    assert gain["comparison"] == f"{tables.CROSSTRACER} - {tables.VL_TRACER}"
+    assert gain["columns"][tables.TOTAL]["lo"] > 0
     md = (tmp_path / "agg" / "seeds.md").read_text()
     assert "± " in md and "Paired bootstrap" in md
     args = parser.parse_args(["--aggregate", str(tmp_path / "missing.json"), "--out", str(tmp_path / "x")])

@@ -145,7 +145,8 @@ def test_aggregate_seeds_mean_std_and_range_by_hand():
 def test_interval_table_and_seed_files(tmp_path):
     iv = {"estimate": 5.6, "lo": 1.25, "hi": 9.0, "samples": 40, "pairs": 160}
     neg = {"estimate": -0.5, "lo": -2.0, "hi": 1.0, "samples": 40, "pairs": 160}
-    res = {"comparison": "CrossTracer - VL-Tracer", "level": 0.95, "n_boot": 1000, "bootstrap_seed": 0, "official": False,
+    res = {"comparison": "CrossTracer - VL-Tracer", "level": 0.95, "n_boot": 1000, "bootstrap_seed": 0,
+           "official": False,
            "columns": {tables.TOTAL: iv, **{e: neg for e in EMB}}}
     md = tables.intervals_markdown({0: [res], 1: [res]}).splitlines()
     assert md[0] == "| Comparison | Seed | Total Score | Bicycle | Human | Legged Robot | Wheeled Robot | Samples |"

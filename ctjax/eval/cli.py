@@ -33,7 +33,6 @@ embodiment) with neither is skipped and counted.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import os

@@ -169,7 +169,8 @@ class BenchmarkReport:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], *, source: str = "report") -> BenchmarkReport:
         if d.get("schema") != SCHEMA:
-            raise ValueError(f"{source}: schema {d.get('schema')!r}; expected {SCHEMA!r} (a report.json of `ctjax eval`)")
+            raise ValueError(f"{source}: schema {d.get('schema')!r}; expected {SCHEMA!r} "
+                             "(a report.json of `ctjax eval`)")
         missing = [k for k in ("methods", "sample_ids", "embodiments", "categories", "has_gt", "normaliser", "raw")
                    if k not in d]
         if missing:
