@@ -12,7 +12,12 @@ Reports (medians over plans that both planners solved):
   J_dense      J of the paths densified to 1 px steps (comparable to the grid path, whose steps are 1 px)
   plans/s/core ours (lockstep batch in one process, one thread) vs OMPL (one plan at a time, from Python),
                from process CPU time (both are single-threaded), so other load on the machine does not
-               distort it; ours' wall time is printed too
+               distort it; ours' wall time is printed too. Ours: median over --repeat runs of the batch;
+               OMPL: median over its problems
+  touch        fraction of returned paths that meet an obstacle pixel: sampled every 0.02 px along each
+               edge, and (ours) exactly (data_pipeline.rrt_star._supercover_free)
+  baseline     --baseline FILE runs another version of data_pipeline/rrt_star.py (e.g. from
+               `git show REV:data_pipeline/rrt_star.py > FILE`) on the same problems in the same run
 
 Runs on any machine with NumPy (the planner is CPU code; no accelerator is used):
   python bench/bench_rrt.py --sizes 64 256 --num 64 --ompl-num 8
@@ -140,6 +145,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="write the results here")
     ap.add_argument("--compare-fast", action="store_true", help="also run the 'fast' preset on the same problems")
+    ap.add_argument("--repeat", type=int, default=1, help="time our planner over this many runs (median)")
+    ap.add_argument("--baseline", default=None, help="another rrt_star.py to run on the same problems")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     cfg = rs.config_from_costs(base=dataclasses.replace(rs.PRESETS[args.preset], iterations=args.iterations))
@@ -161,13 +168,7 @@ def main(argv=None) -> int:
     for size in args.sizes:
         maps, starts, goals = make_problems(size, args.num, args.seed, cfg)
         seeds = [[args.seed, size, i] for i in range(len(maps))]
-        t0, w0 = time.process_time(), time.perf_counter()
-        ours = []
-        for b0 in range(0, len(maps), args.batch):
-            sl = slice(b0, b0 + args.batch)
-            ours += rs.plan_batch(maps[sl], starts[sl], goals[sl], seeds=seeds[sl], config=cfg)
-        t_ours = (time.process_time() - t0) / len(maps)
-        wall_ours = (time.perf_counter() - w0) / len(maps)
+        t_ours, wall_ours, ours = _timed(rs, maps, starts, goals, seeds, cfg, args.batch, args.repeat)
         grid = [grid_plan(maps[i], starts[i], goals[i], config=cfg) for i in range(len(maps))]
         dense = lambda p, i: rs.path_cost(rs.densify(p, 1.0), maps[i], eta=cfg.eta, c_max=cfg.c_max)  # noqa: E731
         r_grid = [ours[i].cost / grid[i].cost for i in range(len(maps)) if ours[i].ok]
@@ -175,7 +176,17 @@ def main(argv=None) -> int:
         res = {"num": len(maps), "ours_solved": sum(r.ok for r in ours), "ours_cpu_s_per_plan": t_ours,
                "ours_wall_s_per_plan": wall_ours, "ours_plans_per_cpu_s": 1 / t_ours, "J_ours_over_grid_median": float(np.median(r_grid)),
                "Jdense_ours_over_grid_median": float(np.median(r_grid_dense)),
-               "ours_iterations_median": float(np.median([r.iterations for r in ours]))}
+               "ours_iterations_median": float(np.median([r.iterations for r in ours])),
+               "ours_touch_0.02px": _touch_frac([r.path for r in ours if r.ok], maps[[r.ok for r in ours]], cfg),
+               "ours_touch_exact": _touch_frac([r.path for r in ours if r.ok], maps[[r.ok for r in ours]], cfg, True)}
+        if args.baseline:
+            base_rs = _load(args.baseline)
+            t_b, _, bres = _timed(base_rs, maps, starts, goals, seeds, cfg, args.batch, args.repeat)
+            same = sum(a.ok == b.ok and np.array_equal(a.path, b.path) for a, b in zip(ours, bres))
+            rb = [ours[i].cost / bres[i].cost for i in range(len(maps)) if ours[i].ok and bres[i].ok]
+            res.update({"baseline_cpu_s_per_plan": t_b, "speedup_vs_baseline": t_b / t_ours,
+                        "baseline_same_plans": same, "J_ours_over_baseline_median": float(np.median(rb)),
+                        "baseline_touch_0.02px": _touch_frac([r.path for r in bres if r.ok], maps[[r.ok for r in bres]], cfg)})
         if args.compare_fast:
             fast = rs.config_from_costs(base=rs.FAST)
             t0 = time.process_time()
@@ -188,13 +199,14 @@ def main(argv=None) -> int:
             res.update({"fast_cpu_s_per_plan": t_fast, "fast_speedup_vs_paper": t_ours / t_fast,
                         "J_fast_over_paper_median": float(np.median(rf)), "fast_solved": sum(r.ok for r in fr)})
         if have_ompl and args.ompl_num:
-            t_om, r_om, r_om_dense, om_grid, om_solved = [], [], [], [], 0
+            t_om, r_om, r_om_dense, om_grid, om_solved, om_paths = [], [], [], [], 0, []
             for i in range(min(args.ompl_num, len(maps))):
                 p, dt = ompl_plan(maps[i], starts[i], goals[i], cfg)
                 t_om.append(dt)
                 if p is None:
                     continue
                 om_solved += 1
+                om_paths.append((p, i))
                 j_om = rs.path_cost(p, maps[i], eta=cfg.eta, c_max=cfg.c_max)
                 om_grid.append(j_om / grid[i].cost)
                 if ours[i].ok:
@@ -205,7 +217,8 @@ def main(argv=None) -> int:
                         "ompl_plans_per_cpu_s": 1 / t_o, "speedup_plans_per_cpu_s": t_o / t_ours,
                         "J_ours_over_ompl_median": float(np.median(r_om)) if r_om else None,
                         "Jdense_ours_over_ompl_median": float(np.median(r_om_dense)) if r_om_dense else None,
-                        "J_ompl_over_grid_median": float(np.median(om_grid)) if om_grid else None})
+                        "J_ompl_over_grid_median": float(np.median(om_grid)) if om_grid else None,
+                        "ompl_touch_0.02px": _touch_frac([p for p, _ in om_paths], maps[[i for _, i in om_paths]], cfg)})
         out["sizes"][str(size)] = res
         print(f"\n## {size}x{size}  ({res['num']} problems, ours solved {res['ours_solved']})")
         for k, v in res.items():
@@ -216,6 +229,49 @@ def main(argv=None) -> int:
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(0)  # skip interpreter teardown: OMPL's nanobind bindings print leak reports at exit
+
+
+def _timed(mod, maps, starts, goals, seeds, cfg, batch, repeat):
+    """(median CPU s per plan over `repeat` runs, wall s per plan of the last, plans) for mod.plan_batch."""
+    cpu = []
+    for _ in range(max(1, repeat)):
+        t0, w0 = time.process_time(), time.perf_counter()
+        out = []
+        for b0 in range(0, len(maps), batch):
+            sl = slice(b0, b0 + batch)
+            out += mod.plan_batch(maps[sl], starts[sl], goals[sl], seeds=seeds[sl], config=cfg)
+        cpu.append((time.process_time() - t0) / len(maps))
+        wall = (time.perf_counter() - w0) / len(maps)
+    return float(np.median(cpu)), wall, out
+
+
+def _touch_frac(paths, maps, cfg, exact=False):
+    """Fraction of the paths with an edge that meets a pixel C >= C_obs: points every 0.02 px along each edge
+    (exact=False) or the exact supercover check."""
+    if not paths:
+        return None
+    bad = 0
+    for p, c in zip(paths, maps):
+        blk = c >= cfg.c_obs
+        if exact:
+            p32 = np.asarray(p, np.float32)
+            n = len(p32) - 1
+            f = rs._supercover_free(rs._cover_tables(blk[None]), c.shape[1], c.shape[0], np.zeros(n, np.int64),
+                                    p32[:-1, 0], p32[:-1, 1], p32[1:, 0], p32[1:, 1])
+            bad += not f.all()
+        else:
+            bad += bool(blk[tuple(np.floor(rs.densify(p, 0.02)[:, ::-1]).astype(int).T)].any())
+    return bad / len(paths)
+
+
+def _load(path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("rrt_star_baseline", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up there
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def _cpu_name() -> str:

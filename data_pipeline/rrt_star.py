@@ -758,9 +758,10 @@ def _edges_free(blocked: np.ndarray, clear: np.ndarray, W: int, H: int, base: np
     from ``blocked`` if not given).
     Exact (a supercover traversal, ``_supercover_free``), with shortcuts that decide most edges earlier: edges
     shorter than the clearance of their end points (every point of the segment is then farther than that from
-    any blocked pixel) are free; the others are sampled at the coarse parameters tk[16::16] and tk[4::4] (tk:
-    16 m + 1 parameters in [0, 1]): a sample in a blocked pixel proves the edge blocked, consecutive samples
-    whose clearances sum to more than their spacing prove the piece between them free; edges left undecided
+    any blocked pixel) are free; the others are sampled at the parameters tk[16::16], tk[4::4], then all of tk
+    (16 m + 1 parameters in [0, 1]; small edge sets: all at once): a sample in a blocked pixel proves the
+    edge blocked, consecutive samples whose clearances sum to more than their spacing prove the piece
+    between them free; the few edges left undecided (free at every sample, but close to a blocked pixel)
     get the supercover traversal. ``cert``: the clearance certificate "first", "after" the first coarse level
     (edge sets that are mostly blocked, e.g. rewire candidates) or "none" (edges known to fail it).
     The shortcuts are conservative only within float32 rounding (~1e-4 px): a sample point computed in float32
@@ -779,7 +780,7 @@ def _edges_free(blocked: np.ndarray, clear: np.ndarray, W: int, H: int, base: np
         return ok
     m = n if todo is None else todo.size
     # the coarse levels leave out the sample at t = 0 (x0 itself, whose clearance enters the gap test below)
-    levels = (tk[16::16], tk[4::4]) if m * len(tk) > _ONE_PASS else ()  # small: the traversal right away
+    levels = (tk[16::16], tk[4::4], tk[1:]) if m * len(tk) > _ONE_PASS else (tk[1:],)  # small: one level
     for li, sub in enumerate(levels):
         St, bs = (S, base) if todo is None else (S[:, todo], base[todo])
         # floor(p) in [0, W] x [0, H] (the padding repeats the last column and row: = min(floor(p), W - 1))
@@ -861,36 +862,43 @@ def _supercover_free(cover: np.ndarray, W: int, H: int, plan: np.ndarray, x0: np
     Wq = W + 2
     plane = (H + 2) * Wq
     b2 = plan.astype(np.int64) * (3 * plane)
-    p0 = [np.asarray(x0, np.float64), np.asarray(y0, np.float64)]
-    p1 = [np.asarray(x1, np.float64), np.asarray(y1, np.float64)]
-    i0 = [np.floor(p0[0]).astype(np.int64), np.floor(p0[1]).astype(np.int64)]
+    p0 = np.stack([x0, y0]).astype(np.float64)  # [2, E]: axis 0 = x, 1 = y
+    p1 = np.stack([x1, y1]).astype(np.float64)
+    i0 = np.floor(p0).astype(np.int64)
     hit = cover.take(b2 + (i0[1] + 1) * Wq + (i0[0] + 1))  # the first pixel
-    for ax in (0, 1):  # crossings of the lines x = X (ax 0), then y = Y
-        a0, a1, c0, c1 = p0[ax], p1[ax], p0[1 - ax], p1[1 - ax]
-        ia1 = np.floor(a1).astype(np.int64)
-        cnt = np.abs(ia1 - i0[ax])
-        K = int(cnt.max()) if cnt.size else 0
-        if K == 0:
-            continue
-        pos = ia1 > i0[ax]
-        k = np.arange(K)
-        A = (i0[ax] + pos)[:, None] + np.where(pos, 1, -1)[:, None] * k  # the lines crossed, in order
-        valid = k < cnt[:, None]
-        da = np.where(cnt > 0, a1 - a0, 1.0)
-        cx = c0[:, None] + (A - a0[:, None]) * ((c1 - c0) / da)[:, None]  # the other coordinate there
-        lo = np.floor(cx - _DELTA).astype(np.int64)
-        hi = np.floor(cx + _DELTA).astype(np.int64)
-        if ax == 0:
-            base = b2[:, None] + (plane + 1) + A
-            il, ih = base + (lo + 1) * Wq, base + (hi + 1) * Wq
-        else:
-            base = b2[:, None] + (2 * plane + 1) + (A + 1) * Wq
-            il, ih = base + lo, base + hi
-        il = np.where(valid, il, b2[:, None])  # past the last crossing: the border (False)
-        ih = np.where(valid, ih, b2[:, None])
-        g = cover.take(il)
-        g |= cover.take(ih)
-        hit |= g.any(1)
+    i1 = np.floor(p1).astype(np.int64)
+    cnt = np.abs(i1 - i0)  # lines x = X crossed (row 0), lines y = Y (row 1)
+    K = int(cnt.max()) if cnt.size else 0
+    if K == 0:
+        return ~hit
+    pos = i1 > i0
+    k = np.arange(K)
+    A = (i0 + pos)[:, :, None] + (2 * pos - 1)[:, :, None] * k  # [2, E, K] the lines crossed, in order
+    d = p1 - p0
+    slope = d[::-1] / np.where(cnt > 0, d, 1.0)  # d(other coordinate) / d(this one)
+    cx = A - p0[:, :, None]
+    cx *= slope[:, :, None]
+    cx += p0[::-1, :, None]  # the other coordinate at each crossing
+    lo = np.floor(cx - _DELTA).astype(np.int64)
+    hi = np.floor(cx + _DELTA).astype(np.int64)
+    # flat index in the cover tables (border offset 1): x = X lines in plane 1 at (row, X), y = Y in plane 2
+    # at (Y, column); crossings past an edge's last one read index 0 of its plan (the border: False)
+    mo = np.array([Wq, 1])[:, None, None]  # stride of the other coordinate, of the crossed one: the other
+    base = A + 1
+    base *= np.array([1, Wq])[:, None, None]
+    base += np.array([plane + Wq, 2 * plane + 1])[:, None, None]
+    valid = k < cnt[:, :, None]
+    il = lo * mo
+    il += base
+    il *= valid
+    il += b2[:, None]
+    ih = hi * mo
+    ih += base
+    ih *= valid
+    ih += b2[:, None]
+    g = cover.take(il)
+    g |= cover.take(ih)
+    hit |= g.any(2).any(0)
     return ~hit
 
 
