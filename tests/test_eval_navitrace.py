@@ -458,7 +458,8 @@ def test_cli_scores_a_navitrace_prediction_file(tmp_path, capsys):
                               str(tmp_path / "validation.parquet"), "--out", str(tmp_path / "o"), "--no-progress"])
     assert cli.run(args) == 0
     table = json.loads((tmp_path / "o" / "navitrace.json").read_text())
-    want = nt.raw_to_score(reference_raw(pred, gt, mask, 0))
+    want = (3234.75 - reference_raw(pred, gt, mask, 0)) / 3234.75 * 100  # real NaviTrace: the official constant
     assert table["rows"][0]["values"]["Total Score"] == pytest.approx(want)
+    assert table["normaliser"]["value"] == 3234.75
     assert table["rows"][0]["invalid"] == 1 and table["rows"][0]["values"]["Legged Robot"] is None
     assert "invalid predictions: 1" in capsys.readouterr().out
