@@ -33,7 +33,7 @@ from ctjax.eval import navitrace, tables
 SCHEMA = "ctjax.eval.report/1"
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(eq=False)  # arrays inside: identity, not element-wise ==
 class BenchmarkReport:
     """Per-sample raw errors of every method on one split, with the normaliser that scores them.
 
