@@ -1,10 +1,13 @@
 """HTTP inference server for robot-side clients (the paper's deployment: robots send camera frames over
-WiFi, a workstation GPU returns traces). Standard library only (``http.server``).
+WiFi, a workstation GPU returns traces). Standard library only: a strict HTTP/1.1 reader of its own on
+``socketserver`` threads (``http.server`` parses leniently and bounds no total request time, see below).
 
     ctjax serve RUN --host 127.0.0.1 --port 8000 [--max-batch 16] [--max-wait-ms 2] [--max-body-mb 16]
+                    [--max-connections 32] [--max-decodes 4] [--header-timeout-s 10]
+                    [--request-timeout-s 30] [--idle-timeout-s 15]
 
 Endpoints
-  GET  /healthz    {"status": "ok", "model": {...}, "stats": {...}}
+  GET  /healthz    {"status": "ok", "model": {...}, "stats": {...}}   (also HEAD, and /health)
   POST /v1/trace   one image, its goal, one or several embodiments -> traces
 
 ``POST /v1/trace`` accepts either
@@ -22,9 +25,28 @@ The answer::
                             "trace_px": [[u, v] * N]}, ...},
      "timing": {"decode_ms", "queue_ms", "infer_ms", "total_ms", "batch_rows", "bucket"}}
 
-Bad requests get a 4xx JSON ``{"error": "...", "status": code}`` (400 malformed / missing / unknown
-field or embodiment, 404, 405, 411 no Content-Length, 413 body over the limit, 415 content type,
-422 image of the wrong size); the server never goes down for a request.
+Errors. Every malformed request gets a 4xx JSON answer ``{"error": "...", "status": code}`` with
+``Connection: close``, and the connection is then closed (after a short lingering read, so the client
+gets the answer): 400 unparsable request line, header or body, duplicate or conflicting Content-Length,
+Content-Length together with Transfer-Encoding, missing or repeated Host, bare LF line ends, obsolete
+line folding, control characters, JSON nested too deeply, integers over 18 digits, NaN/Infinity/1e400,
+out-of-range or unknown values; 404 unknown path; 405 wrong or unknown method (with ``Allow``); 408 a
+request not complete in time; 411 no Content-Length / chunked body; 413 body over the limit (refused
+from Content-Length, before it is read); 414 request line over 8 KiB; 415 content type; 417 an Expect
+other than 100-continue; 422 image of the wrong size; 431 more than 64 header fields or 32 KiB of
+headers. 5xx means the server's side: 503 when ``--max-connections`` connections are open (the next
+is answered 503 and closed at once) or no decode slot frees up within the request's time, 500 only for
+a bug (answered, logged, the server stays up). HTTP/1.0 and 1.1 only; no chunked bodies.
+
+Limits (``Limits``; CLI flags above). Time: a request's headers must arrive within
+``header_timeout_s`` of its first byte and its body within ``request_timeout_s`` of it (every read waits
+only for what is left of that deadline, so a client dribbling a byte at a time is cut off on time); a
+kept-alive connection waits ``idle_timeout_s`` for its next request. Memory: at most
+``max_connections`` bodies of at most ``max_body_bytes`` are held, and at most ``max_decodes`` requests
+are parsed/decoded at once (JSON text, base64, PNG/JPEG pixels up to ``max_image_side`` a side), so the
+request memory is bounded by about ``max_connections * max_body + max_decodes * (2 * max_body + 3 *
+max_image_side**2)`` bytes: 32 * 16 MiB + 4 * (32 MiB + 48 MiB) = 832 MiB with the defaults
+(measured in docs/benchmarks_serve.md).
 
 Micro-batching: handler threads decode and tokenize, then put their rows (one per embodiment) on a
 queue; one batching thread takes the first request, then whatever else is queued or still being
@@ -40,12 +62,16 @@ from __future__ import annotations
 import base64
 import binascii
 import concurrent.futures
+import dataclasses
 import http
-import http.server
 import ipaddress
 import json
+import math
 import queue
+import re
 import signal
+import socket
+import socketserver
 import sys
 import threading
 import time
@@ -58,6 +84,8 @@ from ctjax import inference
 
 JSON_FIELDS = ("image", "instruction", "goal_px", "embodiments")
 MAX_INSTRUCTION_CHARS = 2000
+MAX_EMBODIMENTS = 64  # entries in one request's list (duplicates included)
+MAX_INT_DIGITS = 18  # JSON integers longer than this are refused (no 4,300-digit conversions)
 
 
 class RequestError(Exception):
@@ -67,6 +95,7 @@ class RequestError(Exception):
         super().__init__(message)
         self.status = status
         self.message = message
+        self.allow: tuple[str, ...] = ()
 
 
 # --------------------------------------------------------------------------------------------- images
@@ -113,7 +142,10 @@ def decode_image(data: bytes, *, max_side: int, strict_size: int | None = None) 
         raise RequestError(422, f"image: {w}x{h} exceeds the server's limit of {max_side} pixels a side")
     if strict_size is not None and (w, h) != (strict_size, strict_size):
         raise RequestError(422, f"image: expected {strict_size}x{strict_size} (server runs with --strict-size), got {w}x{h}")
-    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    try:
+        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    except cv2.error:
+        bgr = None
     if bgr is None:
         raise RequestError(400, "image: could not be decoded (corrupt PNG/JPEG data)")
     return np.ascontiguousarray(bgr[..., ::-1])
@@ -281,16 +313,39 @@ def _parse_list(value: str) -> list[str]:
     return [v for v in (s.strip() for s in value.split(",")) if v]
 
 
+def _json_int(text: str) -> int:
+    if len(text.lstrip("-")) > MAX_INT_DIGITS:
+        raise RequestError(400, f"body: integer {text[:20]}... has more than {MAX_INT_DIGITS} digits")
+    return int(text)
+
+
+def _json_float(text: str) -> float:
+    v = float(text)
+    if not math.isfinite(v):
+        raise RequestError(400, f"body: number {text[:40]} is out of range (not a finite float64)")
+    return v
+
+
+def _json_constant(text: str):
+    raise RequestError(400, f"body: {text} is not a JSON number (expected finite numbers)")
+
+
 class TraceService:
     """Request parsing and response building around a MicroBatcher (HTTP-independent; used by tests)."""
 
     def __init__(self, model, *, max_batch=16, max_wait_ms=2.0, max_image_side=4096, strict_size=False,
-                 buckets=None, request_timeout_s: float = 60.0):
+                 buckets=None, request_timeout_s: float = 60.0, max_decodes: int = 4):
+        if int(max_decodes) < 1:
+            raise ValueError(f"max_decodes: expected a positive count, got {max_decodes!r}")
         self.model = model
         self.batcher = MicroBatcher(model, max_batch=max_batch, max_wait_ms=max_wait_ms, buckets=buckets)
         self.max_image_side = int(max_image_side)
         self.strict_size = model.cfg.data.image_size if strict_size else None
         self.request_timeout_s = request_timeout_s
+        self.max_decodes = int(max_decodes)
+        self.decode_slots = threading.BoundedSemaphore(self.max_decodes)
+        self.decode_stats = {"active": 0, "max_active": 0}
+        self._decode_lock = threading.Lock()
         self.t_start = time.time()
 
     def model_info(self) -> dict:
@@ -310,9 +365,14 @@ class TraceService:
 
     def parse_json(self, body: bytes) -> dict:
         try:
-            req = json.loads(body)
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            req = json.loads(body.decode("utf-8"), parse_int=_json_int, parse_float=_json_float,
+                             parse_constant=_json_constant)
+        except UnicodeDecodeError as e:
+            raise RequestError(400, f"body: not UTF-8 ({e.reason} at byte {e.start})") from None
+        except json.JSONDecodeError as e:
             raise RequestError(400, f"body: invalid JSON ({e})") from None
+        except RecursionError:
+            raise RequestError(400, "body: JSON nested too deeply (expected a flat object)") from None
         if not isinstance(req, dict):
             raise RequestError(400, "body: expected a JSON object {\"image\": base64, \"instruction\", \"goal_px\", \"embodiments\"}")
         unknown = sorted(set(req) - set(JSON_FIELDS))
@@ -333,7 +393,10 @@ class TraceService:
                 "embodiments": req.get("embodiments")}
 
     def parse_query(self, body: bytes, query: str) -> dict:
-        q = urllib.parse.parse_qs(query, keep_blank_values=True)
+        try:
+            q = urllib.parse.parse_qs(query, keep_blank_values=True, max_num_fields=16)
+        except ValueError:
+            raise RequestError(400, "query: more than 16 parameters") from None
         unknown = sorted(set(q) - set(JSON_FIELDS[1:]))
         if unknown:
             raise RequestError(400, f"query: unknown parameter(s) {unknown}; accepted: {list(JSON_FIELDS[1:])}")
@@ -343,13 +406,46 @@ class TraceService:
             try:
                 goal = [float(v) for v in parts]
             except ValueError:
-                raise RequestError(400, f"goal_px: expected 'x,y' pixels, got {q['goal_px'][-1]!r}") from None
+                raise RequestError(400, f"goal_px: expected 'x,y' pixels, got {q['goal_px'][-1][:100]!r}") from None
         embs = None
         if "embodiments" in q:
             embs = [e for v in q["embodiments"] for e in _parse_list(v)]
         return {"image": body, "instruction": q.get("instruction", [None])[-1], "goal_px": goal, "embodiments": embs}
 
+    def handle(self, body: bytes, ctype: str, query: str, t0: float, deadline: float | None = None) -> dict:
+        """One POST /v1/trace: parse and decode (in one of ``max_decodes`` slots, waited for until
+        ``deadline``, a ``time.monotonic()`` value), infer, answer."""
+        if ctype not in ("application/json", "image/png", "image/jpeg", "image/jpg", "application/octet-stream"):
+            raise RequestError(415, f"Content-Type {ctype[:60] or 'missing'!r}: expected application/json "
+                                    "(base64 image) or image/png / image/jpeg (raw bytes)")
+        wait = None if deadline is None else max(0.0, deadline - time.monotonic())
+        if not self.decode_slots.acquire(timeout=wait):
+            raise RequestError(503, f"server busy: {self.max_decodes} requests decoding; retry later")
+        self.batcher.arriving(+1)
+        announced = True
+        try:
+            with self._decode_lock:
+                self.decode_stats["active"] += 1
+                self.decode_stats["max_active"] = max(self.decode_stats["max_active"], self.decode_stats["active"])
+            try:
+                req = self.parse_json(body) if ctype == "application/json" else self.parse_query(body, query)
+                del body
+                rows, info, t_dec = self._prepare(req)
+            finally:
+                with self._decode_lock:
+                    self.decode_stats["active"] -= 1
+                self.decode_slots.release()
+            self.batcher.arriving(-1)
+            announced = False
+            fut = self.batcher.submit(rows)
+        finally:
+            if announced:
+                self.batcher.arriving(-1)
+        return self._wait(fut, info, t0, t_dec)
+
     def trace(self, req: dict, t0: float) -> dict:
+        """A parsed request (``parse_json`` / ``parse_query``) -> the answer (no decode slot; for callers
+        that are not the HTTP server)."""
         self.batcher.arriving(+1)
         announced = True
         try:
@@ -360,6 +456,9 @@ class TraceService:
         finally:
             if announced:
                 self.batcher.arriving(-1)
+        return self._wait(fut, info, t0, t_dec)
+
+    def _wait(self, fut, info, t0, t_dec) -> dict:
         try:
             trace, t_init, timing = fut.result(timeout=self.request_timeout_s)
         except concurrent.futures.TimeoutError:
@@ -372,16 +471,32 @@ class TraceService:
             raise RequestError(400, "instruction: expected a string or null")
         if instruction is not None and len(instruction) > MAX_INSTRUCTION_CHARS:
             raise RequestError(400, f"instruction: longer than {MAX_INSTRUCTION_CHARS} characters")
+        if instruction is not None:
+            try:
+                instruction.encode("utf-8")
+            except UnicodeEncodeError:
+                raise RequestError(400, "instruction: not valid Unicode text (lone surrogate)") from None
         if goal is not None:
             if (not isinstance(goal, (list, tuple)) or len(goal) != 2
                     or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in goal)):
-                raise RequestError(400, f"goal_px: expected [x, y] pixels (x = column, y = row) or null, got {goal!r}")
+                raise RequestError(400, f"goal_px: expected [x, y] pixels (x = column, y = row) or null, got {str(goal)[:100]}")
+            try:
+                goal = [float(v) for v in goal]
+            except OverflowError:
+                goal = [math.inf]
+            if not all(math.isfinite(v) for v in goal):
+                raise RequestError(400, f"goal_px: expected finite [x, y] pixels, got {str(req['goal_px'])[:100]}")
         if embs is None:
             embs = list(self.model.embodiments)
-        if isinstance(embs, (str, int)):
+        if isinstance(embs, (str, int)) and not isinstance(embs, bool):
             embs = [embs]
-        if not isinstance(embs, list) or not embs:
-            raise RequestError(400, f"embodiments: expected a non-empty list of names or ids from {list(self.model.embodiments)}")
+        if not isinstance(embs, list) or not embs or len(embs) > MAX_EMBODIMENTS:
+            raise RequestError(400, f"embodiments: expected a non-empty list (at most {MAX_EMBODIMENTS}) of names or ids "
+                                    f"from {list(self.model.embodiments)}")
+        if not all((isinstance(e, str) and len(e) <= 64) or (isinstance(e, int) and not isinstance(e, bool))
+                   for e in embs):
+            raise RequestError(400, f"embodiments: expected names or ids from {list(self.model.embodiments)}, got "
+                                    f"{str(embs)[:100]}")
         try:
             ids = list(dict.fromkeys(inference.resolve_embodiment(self.model, e) for e in embs))
         except ValueError as e:
@@ -421,107 +536,356 @@ class TraceService:
         self.batcher.close()
 
 
-def _make_handler(service: TraceService, max_body_bytes: int, verbose: bool):
-    class Handler(http.server.BaseHTTPRequestHandler):
-        protocol_version = "HTTP/1.1"
-        server_version = "ctjax-serve/1"
-        timeout = 30  # seconds a connection may idle or dribble; frees the thread
-        disable_nagle_algorithm = True  # TCP_NODELAY: no 40 ms Nagle/delayed-ACK stall per answer
+@dataclasses.dataclass(frozen=True)
+class Limits:
+    """What one client may cost the server. Memory bound (see docs/benchmarks_serve.md): request bodies
+    held at once <= ``max_connections * max_body_bytes``; decoding (JSON, base64, PNG/JPEG, resize) runs
+    in at most ``max_decodes`` threads at once, each holding at most about ``2 * max_body_bytes`` of text
+    and bytes plus ``3 * max_image_side**2`` bytes of decoded pixels."""
 
-        def log_message(self, fmt, *args):  # quiet unless asked
-            if verbose:
-                sys.stderr.write("ctjax serve: " + (fmt % args) + "\n")
+    max_body_bytes: int = 16 << 20
+    max_request_line: int = 8192  # 414 beyond
+    max_header_bytes: int = 32 << 10  # 431 beyond (all header lines together)
+    max_headers: int = 64  # 431 beyond
+    header_timeout_s: float = 10.0  # first byte of a request -> end of its headers (408)
+    request_timeout_s: float = 30.0  # first byte of a request -> end of its body: headers + body (408)
+    idle_timeout_s: float = 15.0  # a kept-alive connection waiting for its next request (closed quietly)
+    write_timeout_s: float = 10.0  # a client that does not read its answer
+    max_connections: int = 32  # open connections; the next one gets 503 and is closed
+    max_decodes: int = 4  # concurrent request decodes; a request waits (within its deadline) for a slot
 
-        def _send(self, status: int, obj: dict, *, close: bool = False) -> None:
-            data = json.dumps(obj).encode()
-            self.send_response(status)
-            self.send_header("Content-Type", "application/json")
-            self.send_header("Content-Length", str(len(data)))
-            if close:
-                self.send_header("Connection", "close")
-                self.close_connection = True
-            if not hasattr(self, "_headers_buffer"):  # HTTP/0.9 request: no headers at all
-                self.wfile.write(data)
-                return
-            self._headers_buffer += [b"\r\n", data]  # headers and body in one write
-            self.flush_headers()
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0):
+                raise ValueError(f"{f.name}: expected a positive number, got {v!r}")
 
-        def send_error(self, code, message=None, explain=None):  # protocol-level errors, as JSON too
-            self._send(int(code), {"error": message or http.HTTPStatus(code).phrase, "status": int(code)}, close=True)
 
-        def _error(self, status: int, message: str, *, close: bool = False) -> None:
-            self._send(status, {"error": message, "status": status}, close=close)
+_TOKEN = re.compile(rb"[!#$%&'*+\-.^_`|~0-9A-Za-z]+")
+_BAD_VALUE = re.compile(rb"[\x00-\x08\x0a-\x1f\x7f]")
+_BARE_LF = re.compile(rb"(?<!\r)\n")
+_METHODS = ("GET", "HEAD", "POST")
+_ROUTES = {"/healthz": ("GET", "HEAD"), "/health": ("GET", "HEAD"), "/v1/trace": ("POST",)}
 
-        def do_GET(self):
-            path = urllib.parse.urlsplit(self.path).path
-            if path in ("/healthz", "/health"):
-                self._send(200, service.health())
-            elif path == "/v1/trace":
-                self._error(405, "use POST for /v1/trace")
-            else:
-                self._error(404, f"no such endpoint {path!r}; endpoints: GET /healthz, POST /v1/trace")
 
-        def do_POST(self):
-            t0 = time.perf_counter()
+class _Closed(Exception):
+    """The peer went away (or the connection must end without an answer)."""
+
+
+class _Connection:
+    """One client connection: strict HTTP/1.1 parsing with per-request deadlines (standard library)."""
+
+    def __init__(self, sock: socket.socket, service: TraceService, limits: Limits, verbose: bool, peer):
+        self.sock, self.service, self.limits, self.verbose, self.peer = sock, service, limits, verbose, peer
+        self.buf = bytearray()
+
+    # ------------------------------------------------------------------------------------ reading
+    def _recv(self, deadline: float, what: str) -> None:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            raise RequestError(408, f"{what}: not complete within the server's time limit")
+        self.sock.settimeout(remaining)
+        try:
+            chunk = self.sock.recv(65536)
+        except TimeoutError:
+            raise RequestError(408, f"{what}: not complete within the server's time limit") from None
+        except OSError:
+            raise _Closed from None
+        if not chunk:
+            raise _Closed
+        self.buf += chunk
+
+    def _read_head(self, first: bool) -> tuple[bytes, float]:
+        """The head of the next request (without its final CRLF CRLF) and its start time."""
+        lim = self.limits
+        start = time.monotonic()
+        idle_deadline = start + (lim.header_timeout_s if first else lim.idle_timeout_s)
+        while not self.buf:  # nothing of this request yet
             try:
-                url = urllib.parse.urlsplit(self.path)
-                if url.path != "/v1/trace":
-                    self._drain_or_close()
-                    self._error(404, f"no such endpoint {url.path!r}; endpoints: GET /healthz, POST /v1/trace",
-                                close=self.close_connection)
-                    return
-                body = self._read_body()
-                if body is None:
-                    return
-                ctype = (self.headers.get("Content-Type") or "").split(";")[0].strip().lower()
-                if ctype == "application/json":
-                    req = service.parse_json(body)
-                elif ctype in ("image/png", "image/jpeg", "image/jpg", "application/octet-stream"):
-                    req = service.parse_query(body, url.query)
-                else:
-                    raise RequestError(415, f"Content-Type {ctype or 'missing'!r}: expected application/json "
-                                            "(base64 image) or image/png / image/jpeg (raw bytes)")
-                self._send(200, service.trace(req, t0))
+                self._recv(idle_deadline, "request")
+            except RequestError:
+                if first:
+                    raise RequestError(408, "request: no request line within the server's time limit") from None
+                raise _Closed from None  # a kept-alive connection left idle: close quietly
+        start = time.monotonic()
+        deadline = start + lim.header_timeout_s
+        while True:
+            while self.buf[:2] == b"\r\n":  # empty lines before a request line are ignored (RFC 9112 2.2)
+                del self.buf[:2]
+            end = self.buf.find(b"\r\n\r\n")
+            if end >= 0:
+                head = bytes(self.buf[:end])
+                del self.buf[: end + 4]
+                return head, start
+            if _BARE_LF.search(self.buf):
+                raise RequestError(400, "request: lines must end in CRLF (bare LF found)")
+            line_end = self.buf.find(b"\r\n")
+            if (line_end < 0 and len(self.buf) > lim.max_request_line) or line_end > lim.max_request_line:
+                raise RequestError(414, f"request line: longer than {lim.max_request_line} bytes")
+            if len(self.buf) > lim.max_request_line + lim.max_header_bytes:
+                raise RequestError(431, f"headers: more than {lim.max_header_bytes} bytes")
+            try:
+                self._recv(deadline, "request headers")
+            except _Closed:
+                if self.buf.strip():
+                    raise RequestError(400, "request: connection closed before the headers ended") from None
+                raise
+
+    def _read_body(self, n: int, deadline: float) -> bytes:
+        while len(self.buf) < n:
+            try:
+                self._recv(deadline, f"body ({len(self.buf)} of {n} bytes received)")
+            except _Closed:
+                raise RequestError(400, f"body: expected {n} bytes (Content-Length), got {len(self.buf)} before the "
+                                        "connection closed") from None
+        body = bytes(self.buf[:n])
+        del self.buf[:n]
+        return body
+
+    # ------------------------------------------------------------------------------------ parsing
+    def _parse_head(self, head: bytes):
+        lim = self.limits
+        if b"\r" in head.replace(b"\r\n", b"") or b"\n" in head.replace(b"\r\n", b""):
+            raise RequestError(400, "request: lines must end in CRLF (bare CR or LF found)")
+        lines = head.split(b"\r\n")
+        rl = lines[0]
+        if len(rl) > lim.max_request_line:
+            raise RequestError(414, f"request line: longer than {lim.max_request_line} bytes")
+        parts = rl.split(b" ")
+        if len(parts) != 3 or not all(parts):
+            raise RequestError(400, f"request line: expected 'METHOD /path HTTP/1.1', got {rl[:100]!r}")
+        method_b, target_b, version_b = parts
+        if not _TOKEN.fullmatch(method_b):
+            raise RequestError(400, f"request line: method {method_b[:40]!r} is not a token")
+        if version_b not in (b"HTTP/1.1", b"HTTP/1.0"):
+            raise RequestError(400, f"request line: expected HTTP/1.1 or HTTP/1.0, got {version_b[:40]!r}")
+        if not target_b.startswith(b"/") or not all(0x21 <= c <= 0x7E for c in target_b):
+            raise RequestError(400, f"request line: expected an origin-form target ('/path?query', visible ASCII), "
+                                    f"got {target_b[:100]!r}")
+        if len(lines) - 1 > lim.max_headers:
+            raise RequestError(431, f"headers: more than {lim.max_headers} fields")
+        if sum(len(x) + 2 for x in lines[1:]) > lim.max_header_bytes:
+            raise RequestError(431, f"headers: more than {lim.max_header_bytes} bytes")
+        headers: dict[str, list[str]] = {}
+        for line in lines[1:]:
+            if line[:1] in (b" ", b"\t"):
+                raise RequestError(400, "headers: obsolete line folding (a line starting with whitespace)")
+            name, sep, value = line.partition(b":")
+            if not sep or not _TOKEN.fullmatch(name):
+                raise RequestError(400, f"headers: expected 'Name: value', got {line[:100]!r}")
+            value = value.strip(b" \t")
+            if _BAD_VALUE.search(value):
+                raise RequestError(400, f"headers: control character in the value of {name.decode()!r}")
+            headers.setdefault(name.decode("ascii").lower(), []).append(value.decode("latin-1"))
+        return method_b.decode(), target_b.decode(), version_b.decode(), headers
+
+    @staticmethod
+    def _one(headers: dict, name: str) -> str | None:
+        v = headers.get(name)
+        if v is None:
+            return None
+        if len(v) > 1:
+            raise RequestError(400, f"{name}: given {len(v)} times; expected once")
+        return v[0]
+
+    # ------------------------------------------------------------------------------------ writing
+    def _send(self, status: int, obj: dict | None, *, close: bool, head_only: bool = False, extra=()) -> None:
+        data = b"" if obj is None else json.dumps(obj).encode()
+        lines = [f"HTTP/1.1 {status} {http.HTTPStatus(status).phrase}", "Server: ctjax-serve/2",
+                 "Content-Type: application/json", f"Content-Length: {len(data)}", *extra]
+        if close:
+            lines.append("Connection: close")
+        out = ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + (b"" if head_only else data)
+        self.sock.settimeout(self.limits.write_timeout_s)
+        try:
+            self.sock.sendall(out)
+        except OSError:
+            raise _Closed from None
+
+    def _error(self, e: RequestError, head_only: bool = False) -> None:
+        extra = [f"Allow: {', '.join(e.allow)}"] if getattr(e, "allow", None) else []
+        self._send(e.status, {"error": e.message, "status": e.status}, close=True, head_only=head_only, extra=extra)
+
+    def _log(self, msg: str) -> None:
+        if self.verbose:
+            sys.stderr.write(f"ctjax serve: {self.peer[0]} {msg}\n")
+
+    # ------------------------------------------------------------------------------------ one request
+    def serve(self) -> None:
+        first = True
+        while True:
+            head_only = False
+            try:
+                head, start = self._read_head(first)
+                first = False
+                method, target, version, headers = self._parse_head(head)
+                head_only = method == "HEAD"
+                close = self._handle(method, target, version, headers, start)
             except RequestError as e:
-                self._error(e.status, e.message)
-            except Exception as e:  # noqa: BLE001 - never take the server down
-                self._error(500, f"internal error: {type(e).__name__}: {e}")
+                self._log(f"-> {e.status} {e.message}")
+                try:
+                    self._error(e, head_only)
+                except _Closed:
+                    pass
+                return  # after an error the connection is closed (the caller lingers, then closes)
+            except _Closed:
+                return
+            if close:
+                return
 
-        def _drain_or_close(self) -> None:
-            n = self.headers.get("Content-Length")
-            if n and n.isdigit() and int(n) <= max_body_bytes:
-                self.rfile.read(int(n))
-            else:
-                self.close_connection = True
+    def _handle(self, method, target, version, headers, start) -> bool:
+        """Answer one parsed request; returns True when the connection is to be closed afterwards."""
+        lim = self.limits
+        t0 = time.perf_counter()
+        if version == "HTTP/1.1" and self._one(headers, "host") is None:
+            raise RequestError(400, "Host: required in HTTP/1.1 requests")
+        self._one(headers, "host")
+        conn_tokens = {t.strip().lower() for v in headers.get("connection", []) for t in v.split(",")}
+        close = version == "HTTP/1.0" or "close" in conn_tokens
+        te = headers.get("transfer-encoding")
+        cl = headers.get("content-length")
+        if te is not None and cl is not None:
+            raise RequestError(400, "Transfer-Encoding and Content-Length: both given; send only Content-Length")
+        if te is not None:
+            raise RequestError(411, "Transfer-Encoding: not supported (no chunked bodies); send Content-Length")
+        n = None
+        if cl is not None:
+            if len(cl) > 1:
+                raise RequestError(400, f"Content-Length: given {len(cl)} times; expected once")
+            if not re.fullmatch(r"[0-9]{1,40}", cl[0]):
+                raise RequestError(400, f"Content-Length: expected a byte count (digits only), got {cl[0][:40]!r}")
+            n = int(cl[0])
+        if method not in _METHODS:
+            e = RequestError(405, f"method {method[:40]!r}: not allowed; use GET /healthz or POST /v1/trace")
+            e.allow = _METHODS
+            raise e
+        url = urllib.parse.urlsplit(target)
+        allowed = _ROUTES.get(url.path)
+        if allowed is None:
+            raise RequestError(404, f"no such endpoint {url.path[:200]!r}; endpoints: GET /healthz, POST /v1/trace")
+        if method not in allowed:
+            e = RequestError(405, f"{method} {url.path}: not allowed; use {' or '.join(allowed)}")
+            e.allow = allowed
+            raise e
+        expect = self._one(headers, "expect")
+        if expect is not None and expect.lower() != "100-continue":
+            raise RequestError(417, f"Expect: only '100-continue' is supported, got {expect[:40]!r}")
+        if method == "POST" and n is None:
+            raise RequestError(411, "Content-Length: required")
+        if n is not None and n > lim.max_body_bytes:
+            raise RequestError(413, f"body: {n} bytes exceeds the server's limit of {lim.max_body_bytes} bytes")
+        deadline = start + lim.request_timeout_s
+        if n:
+            if expect is not None:
+                self._continue()
+            body = self._read_body(n, deadline)
+        else:
+            body = b""
+        if method in ("GET", "HEAD"):
+            self._send(200, self.service.health(), close=close, head_only=method == "HEAD")
+            self._log(f"{method} {url.path} -> 200")
+            return close
+        ctype = (self._one(headers, "content-type") or "").split(";")[0].strip().lower()
+        try:
+            answer = self.service.handle(body, ctype, url.query, t0, deadline)
+        except RequestError:
+            raise
+        except Exception as e:  # noqa: BLE001 - a bug answers 500 and closes; the server stays up
+            raise RequestError(500, f"internal error: {type(e).__name__}: {str(e)[:300]}") from None
+        self._send(200, answer, close=close)
+        self._log(f"POST {url.path} -> 200")
+        return close
 
-        def _read_body(self) -> bytes | None:
-            if self.headers.get("Transfer-Encoding", "").lower() == "chunked":
-                self._error(411, "chunked bodies are not supported; send Content-Length", close=True)
-                return None
-            n = self.headers.get("Content-Length")
-            if n is None:
-                self._error(411, "Content-Length: required", close=True)
-                return None
-            if not n.strip().isdigit():
-                self._error(400, f"Content-Length: expected a byte count, got {n!r}", close=True)
-                return None
-            n = int(n)
-            if n > max_body_bytes:
-                self._error(413, f"body: {n} bytes exceeds the server's limit of {max_body_bytes} bytes", close=True)
-                return None
-            body = self.rfile.read(n)
-            if len(body) != n:
-                self._error(400, f"body: expected {n} bytes, got {len(body)}", close=True)
-                return None
-            return body
-
-    return Handler
+    def _continue(self) -> None:
+        self.sock.settimeout(self.limits.write_timeout_s)
+        try:
+            self.sock.sendall(b"HTTP/1.1 100 Continue\r\n\r\n")
+        except OSError:
+            raise _Closed from None
 
 
-class _HTTPServer(http.server.ThreadingHTTPServer):
+class _HTTPServer(socketserver.ThreadingTCPServer):
+    """Accepts connections (at most ``limits.max_connections`` open; the next gets 503 and is closed) and
+    serves each in its own daemon thread with ``_Connection``."""
+
     daemon_threads = True
     allow_reuse_address = True
+    block_on_close = False
     request_queue_size = 128
+
+    def __init__(self, address, service: TraceService, limits: Limits, verbose: bool):
+        self.service, self.limits, self.verbose = service, limits, verbose
+        self.slots = threading.BoundedSemaphore(limits.max_connections)
+        self.active: set[socket.socket] = set()
+        self.active_lock = threading.Lock()
+        self.stats = {"connections": 0, "refused_busy": 0, "errors": 0}
+        super().__init__(address, socketserver.BaseRequestHandler)
+
+    def process_request(self, request, client_address):
+        if not self.slots.acquire(blocking=False):
+            self.stats["refused_busy"] += 1
+            body = json.dumps({"error": f"server busy: {self.limits.max_connections} connections open; retry later",
+                               "status": 503}).encode()
+            try:
+                request.settimeout(1.0)
+                request.sendall(b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
+                                b"Retry-After: 1\r\nConnection: close\r\nContent-Length: "
+                                + str(len(body)).encode() + b"\r\n\r\n" + body)
+            except OSError:
+                pass
+            self.shutdown_request(request)
+            return
+        self.stats["connections"] += 1
+        try:
+            super().process_request(request, client_address)
+        except Exception:
+            self.slots.release()
+            raise
+
+    def process_request_thread(self, request, client_address):
+        with self.active_lock:
+            self.active.add(request)
+        try:
+            request.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # no Nagle/delayed-ACK stall
+            _Connection(request, self.service, self.limits, self.verbose, client_address).serve()
+        except Exception as e:  # noqa: BLE001 - one connection never takes the server down
+            self.stats["errors"] += 1
+            sys.stderr.write(f"ctjax serve: connection {client_address}: {type(e).__name__}: {e}\n")
+        finally:
+            _linger_close(request)
+            with self.active_lock:
+                self.active.discard(request)
+            self.slots.release()
+
+    def close_connections(self) -> None:
+        with self.active_lock:
+            for s in list(self.active):
+                try:
+                    s.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+
+
+def _linger_close(sock: socket.socket, seconds: float = 1.0, max_bytes: int = 1 << 20) -> None:
+    """Close after an answer without losing it: stop sending, read (and drop) what the client still
+    sends for a moment, then close (closing with unread data would reset the connection, and the client
+    could lose the answer before reading it)."""
+    try:
+        sock.shutdown(socket.SHUT_WR)
+        deadline, got = time.monotonic() + seconds, 0
+        while got < max_bytes:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            sock.settimeout(remaining)
+            chunk = sock.recv(65536)
+            if not chunk:
+                break
+            got += len(chunk)
+    except OSError:
+        pass
+    finally:
+        sock.close()
 
 
 class CrossTracerServer:
@@ -532,12 +896,16 @@ class CrossTracerServer:
 
     def __init__(self, model, host: str = "127.0.0.1", port: int = 8000, *, max_batch: int = 16,
                  max_wait_ms: float = 2.0, max_body_bytes: int = 16 << 20, max_image_side: int = 4096,
-                 strict_size: bool = False, buckets=None, warmup: bool = True, verbose: bool = False):
+                 strict_size: bool = False, buckets=None, warmup: bool = True, verbose: bool = False,
+                 limits: Limits | None = None, **limit_changes):
+        limits = dataclasses.replace(limits or Limits(), max_body_bytes=int(max_body_bytes), **limit_changes)
+        self.limits = limits
         self.service = TraceService(model, max_batch=max_batch, max_wait_ms=max_wait_ms,
-                                    max_image_side=max_image_side, strict_size=strict_size, buckets=buckets)
+                                    max_image_side=max_image_side, strict_size=strict_size, buckets=buckets,
+                                    max_decodes=limits.max_decodes)
         self.warmup_s = self.service.batcher.warmup() if warmup else 0.0
         try:
-            self.httpd = _HTTPServer((host, port), _make_handler(self.service, int(max_body_bytes), verbose))
+            self.httpd = _HTTPServer((host, port), self.service, limits, verbose)
         except OSError:
             self.service.close()
             raise
@@ -564,6 +932,7 @@ class CrossTracerServer:
             self._thread.join(timeout=5)
             self._thread = None
         self.httpd.server_close()
+        self.httpd.close_connections()
         self.service.close()
 
     def __enter__(self):
@@ -583,6 +952,16 @@ def add_arguments(p) -> None:
     p.add_argument("--max-body-mb", type=float, default=16.0, help="largest request body accepted")
     p.add_argument("--max-image-side", type=int, default=4096, help="largest image width/height accepted")
     p.add_argument("--strict-size", action="store_true", help="accept only images of exactly the model size")
+    p.add_argument("--max-connections", type=int, default=Limits.max_connections,
+                   help="open connections at most (the next gets 503)")
+    p.add_argument("--max-decodes", type=int, default=Limits.max_decodes,
+                   help="requests parsed and decoded at once (bounds memory, see docs/benchmarks_serve.md)")
+    p.add_argument("--header-timeout-s", type=float, default=Limits.header_timeout_s,
+                   help="seconds from a request's first byte to the end of its headers (408 beyond)")
+    p.add_argument("--request-timeout-s", type=float, default=Limits.request_timeout_s,
+                   help="seconds from a request's first byte to the end of its body (408 beyond)")
+    p.add_argument("--idle-timeout-s", type=float, default=Limits.idle_timeout_s,
+                   help="seconds a kept-alive connection may wait for its next request")
     p.add_argument("--no-warmup", action="store_true", help="do not compile the batch buckets at start")
     p.add_argument("--verbose", action="store_true", help="log every request to stderr")
 
@@ -590,6 +969,9 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from ctjax import export
 
+    limits = Limits(max_body_bytes=int(args.max_body_mb * (1 << 20)), max_connections=args.max_connections,
+                    max_decodes=args.max_decodes, header_timeout_s=args.header_timeout_s,
+                    request_timeout_s=args.request_timeout_s, idle_timeout_s=args.idle_timeout_s)
     model = export.load_model(args.run)
     try:
         is_loopback = ipaddress.ip_address(args.host).is_loopback
@@ -599,8 +981,9 @@ def run(args) -> int:
         print(f"ctjax serve: WARNING binding {args.host}: reachable from other machines, no authentication",
               file=sys.stderr)
     srv = CrossTracerServer(model, args.host, args.port, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms,
-                            max_body_bytes=int(args.max_body_mb * (1 << 20)), max_image_side=args.max_image_side,
-                            strict_size=args.strict_size, warmup=not args.no_warmup, verbose=args.verbose)
+                            max_body_bytes=limits.max_body_bytes, max_image_side=args.max_image_side,
+                            strict_size=args.strict_size, warmup=not args.no_warmup, verbose=args.verbose,
+                            limits=limits)
     print(f"ctjax serve: {Path(model.model_dir or args.run)} ({model.proposer} proposer), buckets "
           f"{list(srv.service.batcher.buckets)} compiled in {srv.warmup_s:.1f} s", flush=True)
     print(f"ctjax serve: listening on {srv.url}", flush=True)
@@ -615,5 +998,6 @@ def run(args) -> int:
         pass
     finally:
         srv.httpd.server_close()
+        srv.httpd.close_connections()
         srv.service.close()
     return 0

@@ -157,14 +157,14 @@ def test_bad_requests_get_4xx_json(server, body, ctype, path, status, match):
 
 
 def test_protocol_errors_and_server_survives(server):
-    # no Content-Length: 411; chunked: 411; GET on the POST endpoint: 405; all on raw sockets
+    # no Content-Length: 411; chunked: 411; GET on the POST endpoint and unknown methods: 405; raw sockets
     for raw, status in [
         (b"POST /v1/trace HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n\r\n", 411),
         (b"POST /v1/trace HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\n0\r\n\r\n", 411),
         (b"GET /v1/trace HTTP/1.1\r\nHost: x\r\n\r\n", 405),
         (b"POST /v1/trace HTTP/1.1\r\nHost: x\r\nContent-Length: -5\r\n\r\n", 400),
         (b"GET /a b HTTP/1.1\r\n\r\n", 400),
-        (b"BREW /v1/trace HTTP/1.1\r\nHost: x\r\n\r\n", 501),
+        (b"BREW /v1/trace HTTP/1.1\r\nHost: x\r\n\r\n", 405),
     ]:
         with socket.create_connection((server.host, server.port), timeout=10) as s:
             s.sendall(raw)
