@@ -23,6 +23,8 @@ import time
 from importlib import resources
 from pathlib import Path
 
+from ctjax.errors import non_negative_int, positive_int
+
 SCALES = {
     # name: scenes, render resolution, RRT* preset, config file, eval samples, closed-loop samples
     "tiny": dict(num=24, resolution=64, preset="fast", config="demo.toml", overrides={
@@ -46,9 +48,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="demo_out", help="output directory (default: ./demo_out)")
     p.add_argument("--scale", choices=sorted(SCALES), default="small",
                    help="small (default, ~minutes on 2 CPU cores), tiny (smoke test), paper (GPU machine)")
-    p.add_argument("--num", type=int, default=None, help="override the number of scenes")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=None, help="labeler processes (default: CPU count)")
+    p.add_argument("--num", type=positive_int, default=None, help="override the number of scenes")
+    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("--workers", type=positive_int, default=None, help="labeler processes (default: CPU count)")
     p.add_argument("--no-progress", action="store_true")
 
 

@@ -79,8 +79,8 @@ def run(args) -> int:
             check_json_path(args.json)  # before any work, so a typo does not cost the model load
         if args.goal is not None and not all(np.isfinite(args.goal)):
             raise ValueError(f"--goal: expected two finite pixel coordinates X Y, got {list(args.goal)}")
+        images = [read_image(p) for p in args.image]  # a wrong path is named before the model loads
         model = export.load_model(args.run)
-        images = [read_image(p) for p in args.image]
         goal = None if args.goal is None else [list(args.goal)] * len(images)
         res = inference.predict(model, images, args.instruction, goal, args.embodiment)
     except (FileNotFoundError, IsADirectoryError, ValueError) as e:

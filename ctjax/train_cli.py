@@ -398,6 +398,7 @@ def run_stage2(cfg: ExperimentConfig, data_dir, run_dir, *, stage1_dir=None, res
     run_dir.mkdir(parents=True, exist_ok=True)
     ds = _open(data_dir)
     _require_labels(ds, data_dir)
+    check_data(cfg, ds)  # before the proposer loads (load_stage2_data checks again; the multi-host path does not)
     stage1_dir = stage1_dir or (cfg.proposer.path or None)
     if cfg.proposer.kind == "vl_tracer" and tracer_params is None:
         if stage1_dir is None:

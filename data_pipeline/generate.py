@@ -38,6 +38,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from ctjax.errors import non_negative_int, positive_int
 from data_pipeline import dataset as D
 from data_pipeline import render as RD
 from data_pipeline import scenes as S
@@ -389,6 +390,13 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
             raise ValueError(f"generate: {name} must be an int >= {lo}, got {v!r}")
     if chunk is not None and (not isinstance(chunk, int) or chunk < 1):
         raise ValueError(f"generate: chunk must be an int >= 1, got {chunk!r}")
+    n_shards = (num + shard_size - 1) // shard_size
+    if shards is not None and not (len(shards) == 2 and all(isinstance(x, (int, np.integer)) for x in shards)
+                                   and 0 <= shards[0] < shards[1] <= n_shards):
+        raise ValueError(f"generate: shards must be START:STOP with 0 <= START < STOP <= {n_shards} "
+                         f"({num} samples / shard size {shard_size}), got {shards!r}")
+    if Path(out).exists() and not Path(out).is_dir():
+        raise NotADirectoryError(f"--out {out}: exists and is not a folder; expected a dataset folder (new or to resume)")
     # render calls hold at most PIECE scenes per worker: a chunk no larger keeps the padding small (the
     # renderer dispatches chunk after chunk asynchronously), and both paths run the same program
     chunk = min(RD.default_chunk(resolution), PIECE) if chunk is None else chunk
@@ -462,12 +470,12 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
 
 
 def add_arguments(parser: argparse.ArgumentParser):
-    parser.add_argument("--num", type=int, required=True, help="number of samples")
+    parser.add_argument("--num", type=positive_int, required=True, help="number of samples")
     parser.add_argument("--out", type=Path, required=True, help="dataset directory (created or resumed)")
-    parser.add_argument("--seed", type=int, default=0, help="global seed; sample i is a function of (seed, i)")
+    parser.add_argument("--seed", type=non_negative_int, default=0, help="global seed; sample i is a function of (seed, i)")
     parser.add_argument("--resolution", type=int, default=256, help="render resolution R (square), default 256")
-    parser.add_argument("--chunk", type=int, default=None, help="scenes per vmapped render chunk (default by R)")
-    parser.add_argument("--shard-size", type=int, default=256, help="samples per shard")
+    parser.add_argument("--chunk", type=positive_int, default=None, help="scenes per vmapped render chunk (default by R)")
+    parser.add_argument("--shard-size", type=positive_int, default=256, help="samples per shard")
     parser.add_argument("--train-resolution", type=int, default=TRAIN_RESOLUTION, help="size of rgb64/seg64 copies")
     parser.add_argument("--layouts", type=str, default=",".join(S.LAYOUTS),
                         help=f"comma-separated subset of {','.join(S.LAYOUTS)}")
@@ -482,6 +490,9 @@ def add_arguments(parser: argparse.ArgumentParser):
 
 def run(args) -> int:
     layouts = tuple(x.strip() for x in args.layouts.split(",") if x.strip())
+    bad = [x for x in layouts if x not in S.LAYOUTS]
+    if bad or not layouts:
+        raise ValueError(f"--layouts: expected a comma-separated subset of {','.join(S.LAYOUTS)}, got {args.layouts!r}")
     cfg = S.SceneConfig(layouts=layouts)
     shards = None
     if args.shards:
@@ -489,6 +500,8 @@ def run(args) -> int:
             a, b = (int(x) for x in args.shards.split(":"))
         except ValueError:
             raise ValueError(f"--shards: expected START:STOP (two integers), got {args.shards!r}") from None
+        if not 0 <= a < b:
+            raise ValueError(f"--shards: expected START:STOP with 0 <= START < STOP, got {args.shards!r}")
         shards = (a, b)
     if args.workers == "auto":
         workers = auto_workers(args.num)
@@ -497,6 +510,8 @@ def run(args) -> int:
             workers = int(args.workers)
         except ValueError:
             raise ValueError(f"--workers: expected a non-negative integer or auto, got {args.workers!r}") from None
+        if workers < 0:
+            raise ValueError(f"--workers: expected a non-negative integer or auto, got {args.workers!r}")
     generate(args.out, args.num, args.seed, args.resolution, args.chunk, args.shard_size, args.train_resolution,
              cfg, progress=not args.no_progress, shards=shards, workers=workers)
     return 0

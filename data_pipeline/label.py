@@ -44,6 +44,7 @@ import cv2
 import numpy as np
 
 from ctjax.embodiments import EMBODIMENTS
+from ctjax.errors import UserError, non_negative_int, positive_int
 from data_pipeline import costmap as cm
 from data_pipeline import dataset as D
 from data_pipeline import rrt_star as rs
@@ -61,13 +62,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, type=Path, help="dataset directory (with manifest.json)")
     p.add_argument("--preset", choices=sorted(rs.PRESETS), default="paper",
                    help="planner preset: 'paper' (10,000 iterations) or 'fast' (reduced, for demos)")
-    p.add_argument("--iterations", type=int, default=None, help="override the preset's RRT* iterations")
-    p.add_argument("--early-stop", type=int, default=None, help="override early stopping patience (0 = off)")
+    p.add_argument("--iterations", type=positive_int, default=None, help="override the preset's RRT* iterations")
+    p.add_argument("--early-stop", type=non_negative_int, default=None, help="override early stopping patience (0 = off)")
     p.add_argument("--costs", type=Path, default=None, help="cost config TOML (default: data_pipeline/costs.toml)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes")
-    p.add_argument("--batch", type=int, default=128, help="plans advanced in lockstep per NumPy batch")
-    p.add_argument("--chunk", type=int, default=24, help="samples per work unit (x5 plans: 4 embodiments + agnostic)")
-    p.add_argument("--seed", type=int, default=0, help="global planner seed")
+    p.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1, help="worker processes")
+    p.add_argument("--batch", type=positive_int, default=128, help="plans advanced in lockstep per NumPy batch")
+    p.add_argument("--chunk", type=positive_int, default=24, help="samples per work unit (x5 plans: 4 embodiments + agnostic)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="global planner seed")
     p.add_argument("--force", action="store_true", help="relabel shards that already have a labels layer")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -252,7 +253,13 @@ def run(args: argparse.Namespace) -> int:
         over["iterations"] = args.iterations
     if args.early_stop is not None:
         over["early_stop"] = args.early_stop
-    cc = cm.load_cost_config(args.costs)
+    if args.costs is not None and not Path(args.costs).is_file():
+        raise UserError(f"--costs: {args.costs} is not a file; expected a cost config TOML "
+                        f"(like data_pipeline/costs.toml)")
+    try:
+        cc = cm.load_cost_config(args.costs)
+    except ValueError as e:  # TOML syntax (tomllib names no file) or a bad value
+        raise UserError(f"--costs {args.costs or cm.DEFAULT_COSTS_TOML}: {e}") from e
     cfg = rs.config_from_costs(cc, base=dataclasses.replace(cfg, **over))
     s = label_dataset(args.data, rrt_config=cfg, costs_path=args.costs, workers=args.workers, batch=args.batch,
                       chunk=args.chunk, seed=args.seed, force=args.force, progress=not args.no_progress)

@@ -14,6 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ctjax.errors import positive_int
 from data_pipeline import dataset as D
 from data_pipeline import scenes as S
 
@@ -120,7 +121,7 @@ def recording(ds: D.Dataset, indices, path: Path) -> Path:
 def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--data", type=Path, required=True, help="dataset directory")
     parser.add_argument("--out", type=Path, required=True, help="output directory for PNGs and dataset.rrd")
-    parser.add_argument("--num", type=int, default=16, help="samples to show (default 16)")
+    parser.add_argument("--num", type=positive_int, default=16, help="samples to show (default 16)")
     parser.add_argument("--split", type=str, default=None, help="only this split (train/val/test)")
     parser.add_argument("--no-rrd", action="store_true", help="PNG contact sheets only")
 
@@ -128,8 +129,12 @@ def add_arguments(parser: argparse.ArgumentParser):
 def run(args) -> int:
     if args.num < 1:
         raise ValueError(f"--num: expected >= 1, got {args.num}")
+    if args.out.exists() and not args.out.is_dir():
+        raise NotADirectoryError(f"--out {args.out}: exists and is not a folder; expected an output folder")
     ds = D.open(args.data)
     idx = np.arange(len(ds)) if args.split is None else ds.split_indices(args.split)
+    if len(idx) == 0:
+        raise D.DatasetError(f"--split {args.split}: no samples in {args.data}")
     idx = idx[: args.num]
     paths = contact_sheets(ds, idx, args.out)
     if not args.no_rrd:
