@@ -5,8 +5,10 @@
     out = client.trace(frame_uint8_HxWx3_rgb, instruction="go to the red door", embodiments=("wheeled",))
     out["traces"]["wheeled"]["trace_px"]   # float32 [N, 2] pixels of the sent frame, [x, y] = [col, row]
 
-One client keeps one HTTP/1.1 connection alive (reconnecting once if the server closed it); use one
-client per thread.
+One client keeps one HTTP/1.1 connection alive (reconnecting once if the server closed it; the server
+closes it after every error answer and after ``--idle-timeout-s`` of silence); use one client per
+thread. An answer the server sends before the whole body went out (413 for a body over its limit) is
+read and raised as ``CrossTracerError``, not lost in a broken pipe.
 """
 
 from __future__ import annotations
@@ -76,8 +78,16 @@ class CrossTracerClient:
             if self._conn is None:
                 self._conn = http.client.HTTPConnection(self.host, self.port, timeout=self.timeout)
             try:
-                self._conn.request(method, path, body=body, headers=headers or {})
-                resp = self._conn.getresponse()
+                try:
+                    self._conn.request(method, path, body=body, headers=headers or {})
+                except (BrokenPipeError, ConnectionResetError):
+                    # the server may have answered early (413 from Content-Length) and closed while the
+                    # body was still being sent: read that answer if there is one
+                    resp = self._early_answer()
+                    if resp is None:
+                        raise
+                else:
+                    resp = self._conn.getresponse()
                 data = resp.read()
                 if resp.getheader("Connection", "").lower() == "close":
                     self.close()
@@ -94,6 +104,12 @@ class CrossTracerClient:
         if resp.status >= 400:
             raise CrossTracerError(resp.status, obj.get("error", str(obj)) if isinstance(obj, dict) else str(obj))
         return obj
+
+    def _early_answer(self):
+        try:
+            return self._conn.getresponse()
+        except (OSError, http.client.HTTPException):
+            return None
 
     def health(self) -> dict:
         return self._request("GET", "/healthz")

@@ -512,3 +512,14 @@ def test_concurrent_decodes_are_bounded(model, monkeypatch):
             t.join(timeout=120)
         assert not errors, errors
         assert srv.service.decode_stats["max_active"] == 2 and srv.service.decode_stats["active"] == 0
+
+
+def test_client_reports_an_early_413_instead_of_a_broken_pipe(model):
+    from ctjax.client import CrossTracerError
+
+    with serve.CrossTracerServer(model, "127.0.0.1", 0, warmup=False, max_body_bytes=64 << 10) as srv:
+        c = CrossTracerClient(srv.url, timeout=20)
+        with pytest.raises(CrossTracerError) as e:
+            c.trace(b"\x89PNG" + b"\0" * (8 << 20), None, [1.0, 1.0], ["human"], raw=True)
+        assert e.value.status == 413 and "exceeds the server's limit of 65536 bytes" in e.value.message
+        assert c.health()["status"] == "ok"  # and the client reconnects
