@@ -450,6 +450,10 @@ def run(args) -> int:
             for entry in model.meta["files"].values():
                 shutil.copyfile(src / entry["file"], out / entry["file"])
             shutil.copyfile(src / "model.json", out / "model.json")
+        if model.meta.get("version") != VERSION:  # an older format: the copy gets sizes and a sealed model.json
+            meta = dict(model.meta, version=VERSION)
+            meta["files"] = {k: {**e, "bytes": (out / e["file"]).stat().st_size} for k, e in meta["files"].items()}
+            _atomic_bytes(out / "model.json", (json.dumps(checkpoint.seal(meta), indent=1) + "\n").encode())
         load_model(out)
         print(f"safetensors model directory: {out}")
     elif args.format == "stablehlo":

@@ -245,6 +245,12 @@ def test_valid_model_loads_exactly_and_version_1_warns(model_src, tmp_path):
     _edit_json(d / MJ, lambda meta: (meta.pop("manifest_sha256"), meta.update(version=1)), reseal=False)
     with pytest.warns(UserWarning, match="version-1 model directory"):
         export.load_model(d)
+    new = tmp_path / "v2"  # the safetensors export writes a version-2 copy, which loads without a warning
+    with pytest.warns(UserWarning, match="version-1"):
+        export.run(type("A", (), {"run": str(d), "format": "safetensors", "out": str(new), "adapter_only": False})())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert export.load_model(new).meta["version"] == export.VERSION
     _flip(d / AD, -5)  # a version-1 model still has per-file checksums
     with pytest.raises(IntegrityError, match="sha256"):
         export.load_model(d)
