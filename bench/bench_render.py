@@ -2,7 +2,9 @@
 
 Ours: `render.render_batch_fn` (jit, vmap over `chunk` scenes, lax.map over chunks), a device-resident
 batch of `batch` scenes with 32 geom slots, each nearest-hit implementation (`cull`: one scene at a time with
-screen-space culling, the CPU default; `scan` and `dense`: vmapped chunks, for accelerators).
+screen-space culling, the CPU default; `scan`, `dense` and `fused`: vmapped chunks, for accelerators).
+Timed frames hold RGB, z-depth, labels and instance ids. With `--ref-dir` every implementation's frames
+are compared with those of the first one run (labels, instances, depth, RGB), across processes too.
 Baselines, measured in the same run on the same scenes (compiled per scene from `scenes.scene_xml`):
 - `mujoco.Renderer` offscreen (RGB + depth + segmentation passes), tried with MUJOCO_GL=egl, then
   osmesa, then glfw, each in a subprocess; reported as unavailable with the reason when none works;
@@ -138,7 +140,7 @@ def bench_mj_ray(res, n, repeats):
     return statistics.median(times)
 
 
-def bench_ours(res, batch, chunk, impl, repeats, distinct, use_mjx):
+def bench_ours(res, batch, chunk, impl, repeats, distinct, use_mjx, ref_dir=None):
     import jax
     import numpy as np
 
@@ -152,21 +154,46 @@ def bench_ours(res, batch, chunk, impl, repeats, distinct, use_mjx):
     dev = jax.device_put(host)
     fn = RD.render_batch_fn(cfg, res, chunk, use_mjx=use_mjx, hit_impl=impl)
     t0 = time.perf_counter()
-    jax.block_until_ready(fn(dev))
+    out = jax.block_until_ready(fn(dev))
     compile_s = time.perf_counter() - t0
+    check = compare_to_ref(res, impl, {k: np.asarray(v[:distinct]) for k, v in out.items()}, ref_dir)
+    del out
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(fn(dev))
         times.append(time.perf_counter() - t0)
     med = statistics.median(times)
-    return {"median_s": med, "fps": batch / med, "compile_s": compile_s, "batch": batch, "chunk": chunk}
+    return {"median_s": med, "fps": batch / med, "compile_s": compile_s, "batch": batch, "chunk": chunk,
+            "times_s": times, "check": check}
+
+
+def compare_to_ref(res, impl, frames, ref_dir):
+    """Agreement of `frames` with the reference frames of this resolution in `ref_dir` (written by the
+    first implementation that runs): label and instance agreement, largest depth and RGB differences."""
+    import numpy as np
+
+    if ref_dir is None:
+        return None
+    ref_dir.mkdir(parents=True, exist_ok=True)
+    f = ref_dir / f"render_ref_{res}.npz"
+    if not f.exists():
+        np.savez(f, impl=impl, **frames)
+        return {"reference": impl}
+    ref = np.load(f)
+    c = {"against": str(ref["impl"]), "seg_agree": float(np.mean(ref["seg"] == frames["seg"])),
+         "instance_agree": float(np.mean(ref["instance"] == frames["instance"])),
+         "depth_max_abs_diff": float(np.max(np.abs(ref["depth"] - frames["depth"]))),
+         "rgb_max_abs_diff": int(np.max(np.abs(ref["rgb"].astype(int) - frames["rgb"])))}
+    print(f"  check {impl} vs {c['against']}: seg agree {c['seg_agree']:.6f}, instance agree "
+          f"{c['instance_agree']:.6f}, depth max diff {c['depth_max_abs_diff']:.2e} m, rgb max diff {c['rgb_max_abs_diff']}")
+    return c
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--res", type=int, nargs="+", default=[64, 256])
-    ap.add_argument("--impl", nargs="+", default=["cull", "scan", "dense"], choices=["cull", "scan", "dense"])
+    ap.add_argument("--impl", nargs="+", default=["cull", "scan", "dense"], choices=["cull", "scan", "dense", "fused"])
     ap.add_argument("--chunk-pixels", type=int, default=None, help="pixels per vmapped chunk (default 2^18 CPU, 2^24 GPU)")
     ap.add_argument("--batch-pixels", type=int, default=None, help="pixels per timed batch (default 4 chunks)")
     ap.add_argument("--repeats", type=int, default=5)
@@ -174,6 +201,11 @@ def main(argv=None):
     ap.add_argument("--baseline-scenes", type=int, default=32)
     ap.add_argument("--no-mjx", action="store_true", help="geometry without MJX (same numbers expected)")
     ap.add_argument("--skip-gl", action="store_true")
+    ap.add_argument("--skip-baselines", action="store_true", help="no MuJoCo baselines (mj_multiRay, Renderer)")
+    ap.add_argument("--dense-chunk-div", type=int, default=8, help="on a GPU, dense runs chunk / this many scenes")
+    ap.add_argument("--ref-dir", type=Path, default=None,
+                    help="compare every implementation's first --distinct frames with the reference frames stored "
+                         "here per resolution (the first implementation run writes them)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--_gl-worker", dest="gl_worker", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -193,7 +225,10 @@ def main(argv=None):
         chunk = max(1, chunk_px // (res * res))
         batch = max(chunk, (a.batch_pixels or 4 * chunk_px) // (res * res) // chunk * chunk)
         row = {"res": res}
+        mj = None
         try:
+            if a.skip_baselines:
+                raise ImportError("--skip-baselines")
             mj = bench_mj_ray(res, a.baseline_scenes, max(1, a.repeats // 2))
             row["mj_multiRay_fps"] = 1 / mj
             print(f"[{res}x{res}] mujoco mj_multiRay (C, 1 thread, depth+geom id only): {1 / mj:10.1f} frames/s")
@@ -212,8 +247,8 @@ def main(argv=None):
         for impl in a.impl:
             if impl == "cull" and gpu:
                 continue  # per-scene lax.switch; meant for CPU
-            ch = max(1, chunk // 8) if impl == "dense" and gpu else chunk  # dense holds P x G per scene
-            r = bench_ours(res, batch, ch, impl, a.repeats, a.distinct, not a.no_mjx)
+            ch = max(1, chunk // a.dense_chunk_div) if impl == "dense" and gpu else chunk  # dense: P x g per run
+            r = bench_ours(res, batch, ch, impl, a.repeats, a.distinct, not a.no_mjx, a.ref_dir)
             row[impl] = r
             ratios = f"x{r['fps'] * mj:.1f} vs mj_multiRay" if mj else "no baseline"
             if isinstance(row.get("gl"), dict) and "rgb_depth_seg_fps" in row["gl"]:
@@ -222,8 +257,8 @@ def main(argv=None):
                   f"-> {r['fps']:10.1f} frames/s ({ratios}); compile {r['compile_s']:.1f} s; "
                   f"62k frames in {62000 / r['fps']:.1f} s")
         info["results"].append(row)
-    if a.json:
-        a.json.write_text(json.dumps(info, indent=1))
+        if a.json:  # after every resolution, so a step stopped at its limit keeps what it measured
+            a.json.write_text(json.dumps(info, indent=1))
     return 0
 
 

@@ -158,21 +158,28 @@ def _runs(types: tuple[int, ...]) -> list[tuple[int, int, int]]:
 
 
 def nearest_hit_dense(types, xpos, xmat, size, visible, origin, dirs, cam=None):
-    """Nearest-hit pass, dense form: all [P, G] ray-slot distances at once, then argmin.
+    """Nearest-hit pass, dense form: per run of equal slot types all [P, g] ray-slot distances at once,
+    reduced to the run's (min, argmin) over its slots, then the runs combined in slot order.
 
     Returns (t f32[P], gid i32[P]) for rays origin + t * dirs[P,3] (unit); missed rays get t = inf and
-    gid 0; invisible slots never hit. Memory P x G; the better choice on accelerators for small P.
+    gid 0; invisible slots never hit; ties go to the lower slot, as in `scan`. Each run's distances are
+    produced and reduced in one place, so an accelerator compiler can fuse them into the reduction
+    instead of writing P x G distances to memory.
     """
-    ts = []
+    P = dirs.shape[0]
+    tb = jnp.full((P,), jnp.inf, dirs.dtype)
+    gb = jnp.zeros((P,), jnp.int32)
     for t, a, b in _runs(tuple(types)):
         R = xmat[a:b]  # [g,3,3] local -> world
         o = jnp.einsum("gji,gj->gi", R, origin[None] - xpos[a:b])  # R^T (o - p)
-        d = jnp.einsum("gji,pj->pgi", R, dirs)
-        ts.append(_HIT[t](o, d, size[a:b]))
-    t_pg = jnp.concatenate(ts, axis=1)
-    t_pg = jnp.where(visible[None, :], t_pg, jnp.inf)
-    gid = jnp.argmin(t_pg, axis=1).astype(jnp.int32)
-    return jnp.min(t_pg, axis=1), gid
+        # R^T d as multiply-adds (an einsum would become a batched matmul that no fusion crosses)
+        d = (dirs[:, None, 0:1] * R[None, :, 0] + dirs[:, None, 1:2] * R[None, :, 1]
+             + dirs[:, None, 2:3] * R[None, :, 2])
+        t_pg = jnp.where(visible[None, a:b], _HIT[t](o, d, size[a:b]), jnp.inf)
+        tr, gr = jnp.min(t_pg, axis=1), jnp.argmin(t_pg, axis=1).astype(jnp.int32) + a
+        better = tr < tb
+        tb, gb = jnp.where(better, tr, tb), jnp.where(better, gr, gb)
+    return tb, gb
 
 
 def nearest_hit_scan(types, xpos, xmat, size, visible, origin, dirs, cam=None):
@@ -197,6 +204,29 @@ def nearest_hit_scan(types, xpos, xmat, size, visible, origin, dirs, cam=None):
         carry, _ = jax.lax.scan(step, carry, (xmat[a:b], xpos[a:b], size[a:b], visible[a:b],
                                               jnp.arange(a, b, dtype=jnp.int32)))
     return carry
+
+
+def nearest_hit_fused(types, xpos, xmat, size, visible, origin, dirs, cam=None):
+    """Nearest-hit pass, unrolled form: a Python loop over the (static) slots with a running (t, gid)
+    minimum per pixel, so the whole pass is one chain of elementwise operations that XLA fuses into a
+    single kernel under vmap: the ray directions are read once and nothing of size pixels x slots (or
+    pixels per slot, as `scan`'s loop carry) goes through memory. Same per-pixel arithmetic, distances
+    and ties as `scan` (strict `<`, so ties go to the lower slot); the program grows with the slot
+    count (32 by default), so compiles take longer than `scan`'s.
+    """
+    P = dirs.shape[0]
+    tb = jnp.full((P,), jnp.inf, dirs.dtype)
+    gb = jnp.zeros((P,), jnp.int32)
+    for t, a, b in _runs(tuple(types)):
+        hit = _HIT[t]
+        for g in range(a, b):
+            R = xmat[g]
+            o = R.T @ (origin - xpos[g])
+            d = _to_local(dirs, R)
+            tt = jnp.where(visible[g], hit(o[None], d, size[g][None]), jnp.inf)
+            better = tt < tb
+            tb, gb = jnp.where(better, tt, tb), jnp.where(better, jnp.int32(g), gb)
+    return tb, gb
 
 
 def _bound_radius(t, s):
@@ -286,7 +316,8 @@ def nearest_hit_cull(types, xpos, xmat, size, visible, origin, dirs, cam):
     return tb.reshape(P), gb.reshape(P)
 
 
-HIT_IMPLS = {"scan": nearest_hit_scan, "dense": nearest_hit_dense, "cull": nearest_hit_cull}
+HIT_IMPLS = {"scan": nearest_hit_scan, "dense": nearest_hit_dense, "cull": nearest_hit_cull,
+             "fused": nearest_hit_fused}
 nearest_hit = nearest_hit_scan
 
 

@@ -102,9 +102,10 @@ def test_mjx_kinematics_matches_mujoco_c_and_jax_fallback():
     np.testing.assert_allclose(np.asarray(xm2)[1:], d.geom_xmat[1:].reshape(-1, 3, 3), atol=1e-5)
 
 
-@pytest.mark.parametrize("impl", ["dense", "scan"])
+@pytest.mark.parametrize("impl", ["dense", "scan", pytest.param("fused", marks=pytest.mark.slow)])
 def test_nearest_hit_implementations_and_geometry_paths_agree(rendered, impl):
-    """cull (the fixture, CPU default), scan and dense passes; MJX and pure-JAX geometry: same image."""
+    """cull (the fixture, CPU default), scan, dense and fused passes; MJX and pure-JAX geometry: same image.
+    (fused compiles for about a minute on the CPU, hence slow.)"""
     sc, out = rendered
     batch = S.stack(sc[:4])
     other = RD.render(batch, RES, CFG, chunk=4, hit_impl=impl, use_mjx=impl == "scan")
