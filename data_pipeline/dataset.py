@@ -202,6 +202,11 @@ def validate_manifest(root: Path, m: dict, *, complete: bool = True) -> None:
         bad("shards", f"expected a list of shard records, got {type(shards).__name__}")
     num, size = m["num_samples"], m["shard_size"]
     n_shards = -(-num // size)
+    if len(shards) > n_shards:
+        bad("shards", f"{len(shards)} records, but num_samples {num} / shard_size {size} make {n_shards}")
+    if complete and len(shards) != n_shards:
+        bad("shards", f"{len(shards)} of {n_shards} shards recorded: the dataset is incomplete (rerun `ctjax generate` "
+                      f"with the same settings to finish it)")
     prev = -1
     for j, s in enumerate(shards):
         where = f"shards[{j}]"
@@ -231,11 +236,6 @@ def validate_manifest(root: Path, m: dict, *, complete: bool = True) -> None:
             bad(f"{where}.sha256", "expected 64-digit hex SHA-256 strings")
         if any(not _is_int(b) or b < 0 for b in s["bytes"].values()):
             bad(f"{where}.bytes", "expected byte counts (integers >= 0)")
-    if len(shards) > n_shards:
-        bad("shards", f"{len(shards)} records, but num_samples {num} / shard_size {size} make {n_shards}")
-    if complete and len(shards) != n_shards:
-        bad("shards", f"{len(shards)} of {n_shards} shards recorded: the dataset is incomplete (rerun `ctjax generate` "
-                      f"with the same settings to finish it)")
     splits = m.get("splits")
     if not isinstance(splits, dict) or not splits:
         bad("splits", f"expected an object of index lists (e.g. {list(SPLITS)}), got {splits!r:.60}")
@@ -426,7 +426,7 @@ class Dataset:
         for key, a in arrays.items():
             if a.shape[:1] != (s["num"],):
                 raise DatasetError(f"{self.root}: shard {s['name']}: {filename} array {key!r} has "
-                                   f"{a.shape[:1] or 'no'} rows, the manifest says {s['num']} samples")
+                                   f"{a.shape[0] if a.ndim else 'no'} rows, the manifest says {s['num']} samples")
         return arrays
 
     def shard_arrays(self, k: int) -> dict[str, np.ndarray]:
@@ -468,7 +468,7 @@ class Dataset:
                                    f"{s['num']} sample objects")
             for key, a in arrays.items():
                 if a.shape[:1] != (s["num"],):
-                    raise DatasetError(f"{self.root}: shard {s['name']}: array {key!r} has {a.shape[:1] or 'no'} rows, "
+                    raise DatasetError(f"{self.root}: shard {s['name']}: array {key!r} has {a.shape[0] if a.ndim else 'no'} rows, "
                                        f"the manifest says {s['num']} samples")
             self._cache[s["name"]] = {"arrays": arrays, "meta": meta}
         return self._cache[s["name"]]

@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from ctjax.config import ConfigError, ExperimentConfig, load_config, to_toml
@@ -56,3 +57,53 @@ def test_errors_name_key_and_file(tmp_path, body, needle):
 def test_config_is_hashable_and_static():
     a, b = ExperimentConfig(), ExperimentConfig()
     assert hash(a) == hash(b) and a == b
+
+
+@pytest.mark.parametrize("key, value", [
+    ("optim.lr", -1.0), ("optim.lr", 0.0), ("optim.lr", float("nan")), ("tracer.lr", float("inf")),
+    ("train.steps", 0), ("train.steps", -5), ("tracer.steps", 0), ("train.batch_size", 0),
+    ("tracer.batch_size", 0), ("train.ckpt_every", 0), ("train.log_every", 0), ("train.eval_every", 0),
+    ("train.chunk_steps", 0), ("train.keep_checkpoints", 0), ("optim.warmup_steps", -1),
+    ("data.embodiments", ("human", "tank")), ("data.embodiments", ()), ("data.embodiments", ("human", "human")),
+])
+def test_validate_refuses_bad_values_set_in_code(key, value):
+    """The same checks as load_config for a config changed in code (e.g. a CLI override through replace)."""
+    from ctjax.config import replace, validate
+
+    cfg = ExperimentConfig()
+    assert validate(cfg) is cfg
+    with pytest.raises(ConfigError, match=f"--override: key '{key}'"):
+        validate(replace(cfg, **{key: value}), "--override")
+
+
+class _DS:
+    """A stand-in for data_pipeline.dataset.Dataset: a manifest and the arrays of shard 0."""
+
+    def __init__(self, train_res=64, e=4, names=None, cost_res=64):
+        self.root = "DS"
+        self.manifest = {"train_resolution": train_res, "shards": [{"name": "shard-00000"}]}
+        if names is not None:
+            self.manifest["layer_attrs"] = {"labels": {"embodiments": names}}
+        self._a = {"cost_maps": np.zeros((2, e, cost_res, cost_res), np.float32)}
+
+    def shard_arrays(self, k):
+        return self._a
+
+
+def test_check_data_compares_image_size_and_the_labels_embodiment_axis():
+    from ctjax.config import check_data, replace
+
+    cfg = ExperimentConfig()
+    check_data(cfg, _DS())
+    check_data(cfg, _DS(names=["human", "legged", "wheeled", "bicycle"]))
+    with pytest.raises(ConfigError, match="data.image_size' = 64, but the dataset DS holds 32x32"):
+        check_data(cfg, _DS(train_res=32))
+    with pytest.raises(ConfigError, match="32x32 cost maps"):
+        check_data(cfg, _DS(cost_res=32))
+    with pytest.raises(ConfigError, match=r"data.embodiments' = \['human', 'legged'\]"):
+        check_data(replace(cfg, **{"data.embodiments": ("human", "legged")}), _DS())
+    with pytest.raises(ConfigError, match="in this order"):
+        check_data(replace(cfg, **{"data.embodiments": ("legged", "human", "wheeled", "bicycle")}), _DS())
+    two = replace(cfg, **{"data.embodiments": ("human", "wheeled")})
+    check_data(two, _DS(e=2, names=["human", "wheeled"]))  # labels made for these two, in this order
+    check_data(two, _DS(train_res=64, e=4), labels=False)  # stage 1 reads no labels of embodiments

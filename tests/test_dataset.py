@@ -268,3 +268,41 @@ def test_viz_writes_sheets_and_recording(made, tmp_path):
     assert len(set(map(tuple, pal[: 65]))) == 65  # every class has its own colour
     rrd = viz.recording(ds, range(2), tmp_path / "v" / "d.rrd")
     assert rrd.stat().st_size > 1000 and all(p.exists() for p in paths)
+
+
+def test_open_is_the_validated_way_in(made, tmp_path):
+    """Counts, names and splits are checked when the dataset opens; rows when a shard is first read."""
+    root = _copy(made, tmp_path)
+    m = D.read_manifest(root)
+    D.validate_manifest(root, m)  # the generated manifest passes
+    part = json.loads(json.dumps(m))
+    part["shards"] = part["shards"][1:]  # as while another process still makes shard 0 (--shards)
+    D.validate_manifest(root, part, complete=False)
+    with pytest.raises(D.DatasetError, match="1 of 2 shards recorded"):
+        D.validate_manifest(root, part)
+    # a shard whose arrays hold fewer rows than the manifest says (file re-recorded to pass its checksum)
+    d = root / "shard-00001"
+    arrays = {k: np.array(v[:1]) for k, v in D.load_npz_mmap(d / "base.npz").items()}
+    D._write_npz(d / "base.npz", arrays)
+    sha, size = D._file_record(d, ["base.npz"])
+    m["shards"][1]["sha256"].update(sha)
+    m["shards"][1]["bytes"].update(size)
+    D.write_manifest(root, m)
+    ds = D.open(root)
+    ds[0]
+    with pytest.raises(D.DatasetError, match="shard-00001: array '.*' has 1 rows, the manifest says 2"):
+        ds[4]
+    with pytest.raises(D.DatasetError, match="base.npz array"):
+        ds.shard_file(1, "base.npz")
+    with pytest.raises(D.DatasetError, match="no recorded file 'x.npz'"):
+        ds.shard_file(0, "x.npz")
+    with pytest.raises(D.DatasetError, match="split: expected one of"):
+        ds.split_indices("dev")
+
+
+def test_layer_attrs_are_kept_in_the_manifest(made, tmp_path):
+    root = _copy(made, tmp_path)
+    for k, n in ((0, 4), (1, 2)):
+        D.write_layer(root, k, "extra", {"x": np.zeros((n, 2), np.float32)}, attrs={"names": ["a", "b"]})
+    assert D.read_manifest(root)["layer_attrs"] == {"extra": {"names": ["a", "b"]}}
+    assert D.open(root)[5]["x"].shape == (2,)

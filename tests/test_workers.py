@@ -176,7 +176,17 @@ def test_kill_9_of_generate_leaves_no_worker_and_no_write(tmp_path):
     manifest = (out / "manifest.json").read_bytes()
     time.sleep(1.0)
     assert sorted(p.name for p in out.glob("shard-*")) == shards and (out / "manifest.json").read_bytes() == manifest
-    assert {s["name"] for s in D.read_manifest(out)["shards"]} <= set(shards)
+    recorded = D.read_manifest(out)["shards"]
+    assert {s["name"] for s in recorded} <= set(shards) and recorded
+    # what the killed run recorded is what one process makes of the same samples, byte for byte
+    from data_pipeline import generate as G
+    from data_pipeline import scenes as S
+
+    rec = recorded[-1]
+    k = int(rec["name"].split("-")[1])
+    base, meta = G.generate_samples(0, range(8 * k, 8 * k + 8), S.SceneConfig(), 32, chunk=8, train_resolution=8)
+    (tmp_path / "ref").mkdir()
+    assert D.write_shard(tmp_path / "ref", k, base, meta)["sha256"] == rec["sha256"]
 
 
 @pytest.mark.slow
