@@ -418,7 +418,12 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
              "splits": splits, "shards": [], "layer_fields": {},
              "label_names": {str(k): v for k, v in S.ID2LABEL.items()},
              "layouts": list(S.LAYOUTS), "categories": list(TK.CATEGORIES)}
-        D.write_manifest(root, m)
+        with D._locked(root):  # processes started at once on one --out (--shards): the first one writes it
+            if not mpath.exists():
+                D.write_manifest(root, m)
+        if D.read_manifest(root)["generator"] != gen:
+            raise ValueError(f"generate: {root} holds a dataset made with different settings; use another --out")
+        m = D.read_manifest(root)
     for tmp in root.glob(".tmp-shard-*"):  # leftovers of an interrupted run (not of a live process)
         if not _pid_alive(tmp.name.rsplit("-", 1)[-1]):
             shutil.rmtree(tmp, ignore_errors=True)
@@ -443,6 +448,10 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
     if not (0 <= lo_k < hi_k <= n_shards):
         raise ValueError(f"generate: shards must be START:STOP with 0 <= START < STOP <= {n_shards}, got {lo_k}:{hi_k}")
     todo = [k for k in range(lo_k, hi_k) if D.shard_name(k) not in recorded]
+    if shards is not None:  # one of several parts (data_pipeline/merge.py): refused if it overlaps another
+        from data_pipeline import merge as MG
+
+        MG.begin_part(root, "generate", lo_k, hi_k, gen)
     span = sum(min(shard_size, num - k * shard_size) for k in range(lo_k, hi_k))
     done_samples = span - sum(min(shard_size, num - k * shard_size) for k in todo)
     bar = tqdm(total=span, initial=done_samples, desc=f"generate {root.name}", unit="scene", disable=not progress)
@@ -466,6 +475,9 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
         bar.close()
     if progress and todo:
         print(f"generate: {span - done_samples} scenes in {time.time() - t0:.1f} s -> {root}")
+    if shards is not None:  # the last part to finish checks every part and merges the manifest
+        MG.end_part(root, "generate", lo_k, hi_k)
+        MG.after_part(root, "generate", progress)
     return root
 
 

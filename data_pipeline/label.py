@@ -70,6 +70,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--chunk", type=positive_int, default=24, help="samples per work unit (x5 plans: 4 embodiments + agnostic)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="global planner seed")
     p.add_argument("--force", action="store_true", help="relabel shards that already have a labels layer")
+    p.add_argument("--shards", type=str, default=None, metavar="START:STOP",
+                   help="only these shard indices (processes or hosts on disjoint ranges, docs/scaling.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -196,8 +198,11 @@ def label_dataset(
     seed: int = 0,
     force: bool = False,
     progress: bool = True,
+    shards: tuple[int, int] | None = None,
 ) -> dict[str, Any]:
-    """Label every shard that lacks a complete labels layer; returns a summary (shards, samples, seconds)."""
+    """Label every shard that lacks a complete labels layer; returns a summary (shards, samples, seconds).
+
+    ``shards = (start, stop)``: only those shard indices, one part of several (data_pipeline/merge.py)."""
     from tqdm import tqdm
 
     root = Path(root)
@@ -212,6 +217,15 @@ def label_dataset(
     ds = D.open(root, check_layers=False)  # a damaged labels layer is redone, not a reason to stop
     m = ds.manifest
     todo_k = [k for k in range(len(m["shards"])) if force or not shard_done(ds, k)]
+    if shards is not None:  # one of several parts (data_pipeline/merge.py): refused if it overlaps another
+        from data_pipeline import merge as MG
+
+        if not (0 <= shards[0] < shards[1] <= len(m["shards"])):
+            raise ValueError(f"--shards: expected START:STOP with 0 <= START < STOP <= {len(m['shards'])}, "
+                             f"got {shards[0]}:{shards[1]}")
+        todo_k = [k for k in todo_k if shards[0] <= k < shards[1]]
+        MG.begin_part(root, "label", *shards, {"rrt": dataclasses.asdict(rrt_config), "seed": seed,
+                                               "costs": dataclasses.asdict(cc)})
     for k in todo_k:
         _load_base(ds, k)  # checksum and rows of base.npz, once, before any work is handed out
     todo = [m["shards"][k] for k in todo_k]
@@ -242,8 +256,21 @@ def label_dataset(
             for fut in as_completed([ex.submit(_work, u) for u in units]):
                 collect(*fut.result())
     bar.close()
+    if shards is not None:  # the last part to finish checks every part and merges
+        MG.end_part(root, "label", *shards)
+        MG.after_part(root, "label", progress)
     return {"shards_labeled": len(todo), "shards_skipped": skipped,
             "samples": sum(s["num"] for s in todo), "seconds": time.perf_counter() - t0}
+
+
+def _parse_shards(text: str | None) -> tuple[int, int] | None:
+    if not text:
+        return None
+    try:
+        a, b = (int(x) for x in text.split(":"))
+    except ValueError:
+        raise ValueError(f"--shards: expected START:STOP (two integers), got {text!r}") from None
+    return a, b
 
 
 def run(args: argparse.Namespace) -> int:
@@ -262,7 +289,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--costs {args.costs or cm.DEFAULT_COSTS_TOML}: {e}") from e
     cfg = rs.config_from_costs(cc, base=dataclasses.replace(cfg, **over))
     s = label_dataset(args.data, rrt_config=cfg, costs_path=args.costs, workers=args.workers, batch=args.batch,
-                      chunk=args.chunk, seed=args.seed, force=args.force, progress=not args.no_progress)
+                      chunk=args.chunk, seed=args.seed, force=args.force, progress=not args.no_progress,
+                      shards=_parse_shards(args.shards))
     print(f"labeled {s['shards_labeled']} shards ({s['samples']} samples) in {s['seconds']:.1f} s; "
           f"{s['shards_skipped']} already complete", file=sys.stderr)
     return 0
