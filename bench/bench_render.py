@@ -140,7 +140,31 @@ def bench_mj_ray(res, n, repeats):
     return statistics.median(times)
 
 
-def bench_ours(res, batch, chunk, impl, repeats, distinct, use_mjx, ref_dir=None):
+def profile_call(fn, arg, top=8):
+    """Device kernels of one call of `fn(arg)` under jax.profiler (bench/profile_train.py's summary)."""
+    import glob
+    import tempfile
+
+    import jax
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from profile_train import summarise
+
+    d = tempfile.mkdtemp(prefix="render_prof_")
+    with jax.profiler.trace(d):
+        jax.block_until_ready(fn(arg))
+    files = sorted(glob.glob(f"{d}/**/*.xplane.pb", recursive=True))
+    out = summarise(files[-1], 1, top) if files else {}
+    for plane, v in out.items():
+        v.pop("all_ops_ms_per_step", None)
+        if plane.startswith("/device:"):
+            print(f"  profile {plane}: {v['total_ms_per_step']:.2f} ms of kernels in one call; top:")
+            for o in v["top_ops"]:
+                print(f"    {o['ms_per_step']:8.3f} ms  x{o['calls_per_step']:.0f}  {o['op'][:110]}")
+    return out
+
+
+def bench_ours(res, batch, chunk, impl, repeats, distinct, use_mjx, ref_dir=None, profile=False):
     import jax
     import numpy as np
 
@@ -164,8 +188,15 @@ def bench_ours(res, batch, chunk, impl, repeats, distinct, use_mjx, ref_dir=None
         jax.block_until_ready(fn(dev))
         times.append(time.perf_counter() - t0)
     med = statistics.median(times)
+    prof = None
+    if profile:
+        try:
+            prof = profile_call(fn, dev)
+        except Exception as e:  # noqa: BLE001 - a profile is extra; the timing stands without it
+            prof = {"error": f"{type(e).__name__}: {str(e)[:200]}"}
+            print(f"  profile failed: {prof['error']}")
     return {"median_s": med, "fps": batch / med, "compile_s": compile_s, "batch": batch, "chunk": chunk,
-            "times_s": times, "check": check}
+            "times_s": times, "check": check, "profile": prof}
 
 
 def compare_to_ref(res, impl, frames, ref_dir):
@@ -203,6 +234,7 @@ def main(argv=None):
     ap.add_argument("--skip-gl", action="store_true")
     ap.add_argument("--skip-baselines", action="store_true", help="no MuJoCo baselines (mj_multiRay, Renderer)")
     ap.add_argument("--dense-chunk-div", type=int, default=8, help="on a GPU, dense runs chunk / this many scenes")
+    ap.add_argument("--profile", action="store_true", help="trace one timed call per implementation and print its top kernels")
     ap.add_argument("--ref-dir", type=Path, default=None,
                     help="compare every implementation's first --distinct frames with the reference frames stored "
                          "here per resolution (the first implementation run writes them)")
@@ -234,7 +266,7 @@ def main(argv=None):
             print(f"[{res}x{res}] mujoco mj_multiRay (C, 1 thread, depth+geom id only): {1 / mj:10.1f} frames/s")
         except ImportError as e:  # a machine without mujoco: ours only (run with --no-mjx)
             mj = None
-            print(f"[{res}x{res}] mujoco unavailable ({e}); baselines skipped")
+            print(f"[{res}x{res}] MuJoCo baselines skipped ({e})")
         if not a.skip_gl and mj is not None:
             backend, gl, errs = bench_gl(res, a.baseline_scenes, max(1, a.repeats // 2))
             if gl is None:
@@ -248,7 +280,12 @@ def main(argv=None):
             if impl == "cull" and gpu:
                 continue  # per-scene lax.switch; meant for CPU
             ch = max(1, chunk // a.dense_chunk_div) if impl == "dense" and gpu else chunk  # dense: P x g per run
-            r = bench_ours(res, batch, ch, impl, a.repeats, a.distinct, not a.no_mjx, a.ref_dir)
+            try:
+                r = bench_ours(res, batch, ch, impl, a.repeats, a.distinct, not a.no_mjx, a.ref_dir, a.profile)
+            except Exception as e:  # noqa: BLE001 - e.g. out of device memory: record it, go on with the next
+                row[impl] = {"error": f"{type(e).__name__}: {str(e)[:300]}"}
+                print(f"[{res}x{res}] ours ({impl}): failed: {row[impl]['error']}", flush=True)
+                continue
             row[impl] = r
             ratios = f"x{r['fps'] * mj:.1f} vs mj_multiRay" if mj else "no baseline"
             if isinstance(row.get("gl"), dict) and "rgb_depth_seg_fps" in row["gl"]:

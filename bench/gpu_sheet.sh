@@ -23,10 +23,10 @@ else
   SV="--requests 200 --warmup-requests 10 --startup-timeout 150"
 fi
 declare -A S
-S[render]="render 120 rm -rf /tmp/gpu_sheet_render_ref; python3 bench/bench_render.py $R --impl scan dense --skip-gl --ref-dir /tmp/gpu_sheet_render_ref --json $OUT/render.json"
-S[render_fused]="render_fused 110 python3 bench/bench_render.py $R --impl fused --skip-baselines --ref-dir /tmp/gpu_sheet_render_ref --json $OUT/render_fused.json"
-S[train]="train 160 python3 bench/bench_train.py $TR --precision tf32 --frameworks jax,torch,torch_compile --json $OUT/train_tf32.json"
-S[gen]="gen 90 python3 bench/bench_generate.py $GEN --resolution 64 --json $OUT/gen.json"
+S[render]="render 100 rm -rf /tmp/gpu_sheet_render_ref; python3 bench/bench_render.py $R --impl scan dense --skip-gl --profile --ref-dir /tmp/gpu_sheet_render_ref --json $OUT/render.json"
+S[render_fused]="render_fused 100 python3 bench/bench_render.py $R --impl fused --skip-baselines --profile --ref-dir /tmp/gpu_sheet_render_ref --json $OUT/render_fused.json"
+S[train]="train 150 python3 bench/bench_train.py $TR --precision tf32 --frameworks jax,torch,torch_compile --json $OUT/train_tf32.json"
+S[gen]="gen 80 python3 bench/bench_generate.py $GEN --resolution 64 --json $OUT/gen.json"
 S[serve]="serve 70 python3 bench/bench_serve.py --config bench/configs/paper_random_backbone.toml --clients 1 $SV --max-batch 4 --json $OUT/serve.json"
 S[sweep_bf16]="sweep_bf16 150 python3 bench/bench_sweep.py $SW --precision bf16 --json $OUT/sweep_bf16.json"
 S[sweep_fp32]="sweep_fp32 150 python3 bench/bench_sweep.py $SW --precision fp32 --json $OUT/sweep_fp32.json"
