@@ -99,11 +99,16 @@ def exchange(port: int, data: bytes, timeout: float) -> tuple[str, float]:
             except (BrokenPipeError, ConnectionResetError):
                 pass
             got = b""
-            while b"\r\n" not in got:
-                chunk = s.recv(4096)
-                if not chunk:
-                    break
-                got += chunk
+            while True:
+                while b"\r\n\r\n" not in got:
+                    chunk = s.recv(4096)
+                    if not chunk:
+                        break
+                    got += chunk
+                if got.startswith(b"HTTP/1.1 100 ") and b"\r\n\r\n" in got:
+                    got = got.split(b"\r\n\r\n", 1)[1]  # an interim 100 Continue: read the final answer
+                    continue
+                break
     except TimeoutError:
         return "hang", time.monotonic() - t0
     except ConnectionResetError:
@@ -219,7 +224,13 @@ def phase_mutations(port: int, n: int, seed: int, parallel: int, request_timeout
 
     rng = random.Random(seed)
     base = seeds()
-    reqs = [mutate(rng, rng.choice(base)) for _ in range(n)]
+    seen: set[bytes] = set()
+    for _ in range(50 * n):  # n distinct mutated requests
+        seen.add(mutate(rng, rng.choice(base)))
+        if len(seen) == n:
+            break
+    reqs = sorted(seen)
+    rng.shuffle(reqs)
     timeout = 3 * request_timeout + 5
     counts, times, examples = {}, [], {}
     with ThreadPoolExecutor(parallel) as pool, tqdm(total=n, desc="mutations", unit="req") as bar:

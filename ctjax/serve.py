@@ -44,9 +44,10 @@ only for what is left of that deadline, so a client dribbling a byte at a time i
 kept-alive connection waits ``idle_timeout_s`` for its next request. Memory: at most
 ``max_connections`` bodies of at most ``max_body_bytes`` are held, and at most ``max_decodes`` requests
 are parsed/decoded at once (JSON text, base64, PNG/JPEG pixels up to ``max_image_side`` a side), so the
-request memory is bounded by about ``max_connections * max_body + max_decodes * (2 * max_body + 3 *
-max_image_side**2)`` bytes: 32 * 16 MiB + 4 * (32 MiB + 48 MiB) = 832 MiB with the defaults
-(measured in docs/benchmarks_serve.md).
+request memory is bounded by about ``max_connections * max_body + max_decodes * (3 * max_body + 6 *
+max_image_side**2)`` bytes (OpenCV's PNG decode holds about two full-size copies of the pixels):
+32 * 16 MiB + 4 * (48 MiB + 96 MiB) = 1.1 GiB with the defaults. Measured (docs/benchmarks_serve.md):
+16 concurrent 4096x4096 PNGs raise the server's peak RSS by 0.42 GB with 4 decode slots, 1.21 GB with 16.
 
 Micro-batching: handler threads decode and tokenize, then put their rows (one per embodiment) on a
 queue; one batching thread takes the first request, then whatever else is queued or still being
@@ -148,7 +149,7 @@ def decode_image(data: bytes, *, max_side: int, strict_size: int | None = None) 
         bgr = None
     if bgr is None:
         raise RequestError(400, "image: could not be decoded (corrupt PNG/JPEG data)")
-    return np.ascontiguousarray(bgr[..., ::-1])
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=bgr)  # in place: one full-size copy of the pixels, not two
 
 
 # -------------------------------------------------------------------------------------------- batcher
@@ -540,8 +541,8 @@ class TraceService:
 class Limits:
     """What one client may cost the server. Memory bound (see docs/benchmarks_serve.md): request bodies
     held at once <= ``max_connections * max_body_bytes``; decoding (JSON, base64, PNG/JPEG, resize) runs
-    in at most ``max_decodes`` threads at once, each holding at most about ``2 * max_body_bytes`` of text
-    and bytes plus ``3 * max_image_side**2`` bytes of decoded pixels."""
+    in at most ``max_decodes`` threads at once, each holding at most about ``3 * max_body_bytes`` of text
+    and bytes plus ``6 * max_image_side**2`` bytes of decoded pixels (two full-size copies, measured)."""
 
     max_body_bytes: int = 16 << 20
     max_request_line: int = 8192  # 414 beyond
