@@ -28,6 +28,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "sweep": ("ctjax.sweep", "vmapped hyperparameter sweep in one jitted program"),
     "ablate": ("ctjax.ablate", "run every ablation config of a folder and write one table"),
     "eval": ("ctjax.eval.cli", "NaviTrace-style benchmark tables and closed-loop SR/SPL/STT"),
+    "results": ("ctjax.protocol", "the ablation table: both stages out of fold at several seeds, calibrated, with intervals"),
     "export": ("ctjax.export", "export weights: safetensors, StableHLO, ONNX"),
     "serve": ("ctjax.serve", "HTTP inference server for robot-side clients"),
     "demo": ("ctjax.demo", "the whole pipeline at small scale on the CPU"),

@@ -74,9 +74,9 @@ def test_goal_pose_row_has_its_own_adapter_trained_on_goal_conditioned_proposals
     assert load_config(goal / "config.toml").tracer.use_goal_pose
     assert not load_config(main / "config.toml").tracer.use_goal_pose
     t_main, t_goal = np.load(main / "t_init.npz"), np.load(goal / "t_init.npz")
-    key = sorted(t_main.files)[0]
-    assert t_main[key].shape == t_goal[key].shape
-    assert not np.allclose(t_main[key], t_goal[key])  # different proposals: with vs without the goal pixel
+    assert t_main["t_init"].shape == t_goal["t_init"].shape
+    assert not np.allclose(t_main["t_init"], t_goal["t_init"])  # different proposals: with vs without the goal pixel
+    np.testing.assert_array_equal(t_main["source"], t_goal["source"])  # the same out-of-fold proposers made them
 
 
 def test_eval_goal_pose_run_must_be_a_run(tmp_path, demo_out, capsys):

@@ -1,0 +1,191 @@
+"""`ctjax results`: the paper's ablation table on the calibrated benchmark, out of fold, at several seeds.
+
+For each seed s (``train.seed = s``: model init, data order and modality dropout of both stages):
+
+    RESULTS/seed{s}/stage1                 VL-Tracer: the deployed proposer and its fold proposers
+                                           (``proposer.oof``), validation and early stopping on val
+    RESULTS/seed{s}/crosstracer            stage 2 on the out-of-fold language-only T_init   (CONFIG)
+    RESULTS/seed{s}/crosstracer_goal_pose  stage 2 on the out-of-fold goal-conditioned T_init (GOAL_CONFIG)
+    RESULTS/seed{s}/eval                   the benchmark on the evaluation split (read once per seed):
+                                           report.json, table.md, intervals.md, closed_loop.md
+
+and then ``RESULTS/results.md`` / ``results.json``: every row's mean +- std (and min..max) over seeds, the
+paired bootstrap 95 % intervals (CrossTracer - VL-Tracer, w/ goal pose - language only, total and per
+embodiment) per seed, and the closed-loop SR per embodiment per seed. Rows: the vertical centre line
+(calibration zero), the constant trace (mean of the training labels), the straight line to the goal
+pixel, VL-Tracer without words (the same proposer with language and pose masked: what it gets from the
+image alone), VL-Tracer, CrossTracer, both w/ goal pose, the planner reference.
+
+Every step resumes (stages from their checkpoints, an evaluation whose report exists is read back).
+Choose settings on the validation split (``final_metrics.json`` of each stage); the evaluation split is
+``--split`` (default ``test``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ctjax.config import load_config, replace
+from ctjax.eval import tables
+
+NO_WORDS = "VL-Tracer w/o words"
+#: rows whose closed loop is run
+CLOSED_LOOP_ROWS = (tables.VL_TRACER, tables.CROSSTRACER, tables.VL_TRACER_GOAL, tables.CROSSTRACER_GOAL,
+                    tables.STRAIGHT)
+
+
+def _no_words_method(run_dir):
+    """The run's VL-Tracer given the image only (language and pose masked), one trace for all embodiments."""
+    from ctjax import export, inference
+
+    model = export.load_model(Path(run_dir) / "model")
+
+    def method(batch):
+        out = inference.predict(model, [np.asarray(im) for im in batch["rgb"]], None)
+        t = np.asarray(out["t_init_px"])
+        return np.repeat(t[:, None], len(model.embodiments), axis=1)
+
+    return method
+
+
+def evaluate_seed(run_dir, goal_run_dir, data_dir, out, *, split: str = "test", score_resolution: int = 1024,
+                  bootstrap: int = 10_000, closed_loop_samples: int = 48, trials: int = 2, batch_size: int = 16,
+                  progress: bool = True, seed: int = 0) -> dict:
+    """Benchmark one seed's runs; returns ``{"report", "intervals", "closed_loop"}`` (and writes them)."""
+    from ctjax.eval import cli as ev
+    from ctjax.eval import closed_loop, report as report_mod, stats
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rep_path = out / "report.json"
+    test = ev.open_split(data_dir, split)
+    if rep_path.is_file():
+        rep = report_mod.load(rep_path)
+    else:
+        methods = dict(ev.load_model_methods(run_dir))
+        goal = ev.load_model_methods(goal_run_dir)
+        for m in (ev.VL_TRACER_GOAL, ev.CROSSTRACER_GOAL):
+            methods[m] = goal[m]
+        methods[NO_WORDS] = _no_words_method(run_dir)
+        rep = ev.evaluate(test, methods, train_split=ev.open_split(data_dir, "train"), batch_size=batch_size,
+                          score_resolution=score_resolution, progress=progress,
+                          meta={"seed": seed, "split": split, "run": str(run_dir), "goal_pose_run": str(goal_run_dir)})
+        if rep.cost_differs is not None:
+            rep.table["embodiment_spread"] = {m: ev.embodiment_spread(p, rep.cost_differs)
+                                              for m, p in rep.predictions.items()}
+        tables.write_table(rep.table, out)
+        rep.save(rep_path)
+    pairs = list(stats.DEFAULT_COMPARISONS) + [(ev.VL_TRACER, NO_WORDS)]
+    intervals = stats.compare(rep, pairs, n_boot=bootstrap, seed=seed)
+    (out / "intervals.md").write_text(tables.intervals_markdown(intervals), encoding="utf-8")
+    cl_path = out / "closed_loop.json"
+    preds = getattr(rep, "predictions", None) or {}
+    chosen = {m: np.asarray(preds[m]) for m in CLOSED_LOOP_ROWS if m in preds}
+    if closed_loop_samples > 0 and not cl_path.is_file() and not chosen:
+        print(f"closed loop of {out}: skipped (the report was read back without predictions; delete "
+              f"{rep_path.name} to re-evaluate)")
+    elif closed_loop_samples > 0 and not cl_path.is_file():
+        n = min(len(test), closed_loop_samples, *(len(p) for p in chosen.values()))
+        cl = closed_loop.evaluate_closed_loop({m: p[:n] for m, p in chosen.items()}, [test[i] for i in range(n)],
+                                              n_trials=trials, progress=progress)
+        cl_path.write_text(json.dumps(tables._json_safe(cl), indent=2) + "\n")
+        (out / "closed_loop.md").write_text(tables.closed_loop_markdown(cl))
+    cl = json.loads(cl_path.read_text()) if cl_path.is_file() else None
+    return {"report": rep, "intervals": intervals, "closed_loop": cl}
+
+
+def run_protocol(config, goal_config, data_dir, out, seeds, *, split: str = "test", score_resolution: int = 1024,
+                 bootstrap: int = 10_000, closed_loop_samples: int = 48, trials: int = 2, progress: bool = True,
+                 eval_only: bool = False) -> dict:
+    from ctjax import train_cli
+    from ctjax.eval import stats
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    base, goal_base = load_config(config), load_config(goal_config)
+    if not goal_base.tracer.use_goal_pose:
+        raise ValueError(f"--goal-pose-config {goal_config}: tracer.use_goal_pose must be true")
+    timings, per_seed = {}, {}
+    for s in seeds:
+        sd = out / f"seed{s}"
+        cfg = replace(base, **{"train.seed": int(s)})
+        gcfg = replace(goal_base, **{"train.seed": int(s)})
+        t = {}
+        if not eval_only:
+            t0 = time.perf_counter()
+            train_cli.run_stage1(cfg, data_dir, sd / "stage1", progress=progress)
+            t["stage1"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            train_cli.run_stage2(cfg, data_dir, sd / "crosstracer", stage1_dir=sd / "stage1", progress=progress)
+            t["stage2"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            train_cli.run_stage2(gcfg, data_dir, sd / "crosstracer_goal_pose", stage1_dir=sd / "stage1",
+                                 progress=progress)
+            t["stage2_goal_pose"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        per_seed[s] = evaluate_seed(sd / "crosstracer", sd / "crosstracer_goal_pose", data_dir, sd / "eval",
+                                    split=split, score_resolution=score_resolution, bootstrap=bootstrap,
+                                    closed_loop_samples=closed_loop_samples, trials=trials, progress=progress, seed=s)
+        t["eval"] = time.perf_counter() - t0
+        timings[s] = t
+        (sd / "timings.json").write_text(json.dumps(t, indent=1))
+        print(f"seed {s}: " + ", ".join(f"{k} {v:.0f} s" for k, v in t.items()), flush=True)
+    agg = stats.aggregate_seeds([per_seed[s]["report"] for s in seeds], labels=list(seeds))
+    intervals = {s: per_seed[s]["intervals"] for s in seeds}
+    md, js = tables.write_seed_tables(agg, intervals, out, stem="results")
+    closed = {s: per_seed[s]["closed_loop"] for s in seeds if per_seed[s]["closed_loop"] is not None}
+    if closed:
+        with open(md, "a", encoding="utf-8") as f:
+            for s, cl in closed.items():
+                f.write(f"\n### Closed loop, seed {s}\n\n{tables.closed_loop_markdown(cl)}\n")
+    val = {}
+    for s in seeds:
+        sd = out / f"seed{s}"
+        val[s] = {name: json.loads((sd / name / "final_metrics.json").read_text())
+                  for name in ("stage1", "crosstracer", "crosstracer_goal_pose")
+                  if (sd / name / "final_metrics.json").is_file()}
+    (out / "validation.json").write_text(json.dumps(val, indent=1))
+    (out / "timings.json").write_text(json.dumps(timings, indent=1))
+    print(md.read_text())
+    return {"aggregate": agg, "intervals": intervals, "closed_loop": closed, "validation": val, "timings": timings}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default="experiments/results/crosstracer.toml",
+                   help="stage-1 + language-only stage-2 config (default: experiments/results/crosstracer.toml)")
+    p.add_argument("--goal-pose-config", default="experiments/results/crosstracer_goal_pose.toml",
+                   help="the w/ goal pose stage-2 config (same stage 1; tracer.use_goal_pose = true)")
+    p.add_argument("--data", required=True, help="labeled dataset directory (ctjax generate + ctjax label)")
+    p.add_argument("--out", required=True, help="results directory (one seed{S}/ folder per seed)")
+    p.add_argument("--seeds", default="0,1,2", help="comma-separated training seeds (default 0,1,2)")
+    p.add_argument("--split", default="test", help="evaluation split (default test; val while choosing settings)")
+    p.add_argument("--score-resolution", type=int, default=1024, help="scoring frame in pixels (default 1024)")
+    p.add_argument("--bootstrap", type=int, default=10_000, help="paired bootstrap replicates (default 10000)")
+    p.add_argument("--closed-loop-samples", type=int, default=48, help="test scenes in the closed loop (0 = off)")
+    p.add_argument("--trials", type=int, default=2, help="closed-loop starts per scene and embodiment")
+    p.add_argument("--eval-only", action="store_true", help="skip training (the runs must exist)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args) -> int:
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        raise ValueError(f"--seeds {args.seeds!r}: expected comma-separated integers, e.g. 0,1,2") from None
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"--seeds {args.seeds!r}: expected distinct integers, e.g. 0,1,2")
+    for name in ("score_resolution", "bootstrap", "trials"):
+        if getattr(args, name) < (1 if name != "bootstrap" else 0):
+            raise ValueError(f"--{name.replace('_', '-')}: expected a positive integer, got {getattr(args, name)}")
+    if args.closed_loop_samples < 0:
+        raise ValueError(f"--closed-loop-samples: expected >= 0, got {args.closed_loop_samples}")
+    run_protocol(args.config, args.goal_pose_config, args.data, args.out, seeds, split=args.split,
+                 score_resolution=args.score_resolution, bootstrap=args.bootstrap,
+                 closed_loop_samples=args.closed_loop_samples, trials=args.trials, progress=not args.no_progress,
+                 eval_only=args.eval_only)
+    return 0
