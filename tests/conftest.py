@@ -1,7 +1,28 @@
 import os
+from pathlib import Path
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+# A persistent JAX compilation cache for the test run, shared by later runs and by the CLI
+# subprocesses the tests start (they read the same JAX_* variables). Programs that took >= 0.3 s to
+# compile are kept (most of the suite's time on a CPU is compilation). The folder is git-ignored;
+# CTJAX_TEST_JAX_CACHE moves it, an empty value turns the cache off.
+_jax_cache = os.environ.get("CTJAX_TEST_JAX_CACHE", str(Path(__file__).resolve().parent.parent / ".jax_cache"))
+if _jax_cache:
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _jax_cache)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.3")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+    import sys
+
+    if "jax" in sys.modules:  # a plugin imported jax before us: the variables were read already
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+        jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                          float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes",
+                          int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]))
 
 import pytest  # noqa: E402
 
