@@ -826,6 +826,7 @@ def _edges_free(blocked: np.ndarray, clear: np.ndarray, W: int, H: int, base: np
 
 
 _DELTA = 1e-9  # px: crossings this close to a pixel corner count every pixel at that corner (float64 rounding)
+_PM_DELTA = np.array([-_DELTA, _DELTA])[:, None, None, None]
 
 
 def _cover_tables(blocked_BxHxW: np.ndarray) -> np.ndarray:
@@ -862,15 +863,31 @@ def _supercover_free(cover: np.ndarray, W: int, H: int, plan: np.ndarray, x0: np
     Wq = W + 2
     plane = (H + 2) * Wq
     b2 = plan.astype(np.int64) * (3 * plane)
-    p0 = np.stack([x0, y0]).astype(np.float64)  # [2, E]: axis 0 = x, 1 = y
-    p1 = np.stack([x1, y1]).astype(np.float64)
-    i0 = np.floor(p0).astype(np.int64)
-    hit = cover.take(b2 + (i0[1] + 1) * Wq + (i0[0] + 1))  # the first pixel
-    i1 = np.floor(p1).astype(np.int64)
-    cnt = np.abs(i1 - i0)  # lines x = X crossed (row 0), lines y = Y (row 1)
+    P = np.array([[x0, y0], [x1, y1]], np.float64)  # [end, axis (x, y), E]
+    I = np.floor(P).astype(np.int64)
+    first = b2 + (I[0, 1] + 1) * Wq + (I[0, 0] + 1)  # the first pixel (plane 0)
+    cnt = np.abs(I[1] - I[0])  # lines x = X crossed (axis 0), lines y = Y (axis 1)
     K = int(cnt.max()) if cnt.size else 0
     if K == 0:
-        return ~hit
+        return ~cover.take(first)
+    pos = I[1] > I[0]
+    A = (2 * pos - 1)[:, :, None] * np.arange(K)
+    A += (I[0] + pos)[:, :, None]  # [2, E, K] the lines crossed, in order
+    d = P[1] - P[0]
+    slope = d[::-1] / np.where(cnt > 0, d, 1.0)  # d(other coordinate) / d(this one)
+    cx = A - P[0][:, :, None]
+    cx *= slope[:, :, None]
+    cx += P[0, ::-1, :, None]  # the other coordinate at each crossing
+    Q = np.floor(cx + _PM_DELTA).astype(np.int64)  # [2 (-delta, +delta), 2, E, K]
+    # flat index in the cover tables (border offset 1): x = X lines in plane 1 at (row, X), y = Y in plane 2
+    # at (Y, column); crossings past an edge's last one read index 0 of its plan (the border: False)
+    Q *= np.array([Wq, 1])[:, None, None]  # the other coordinate's stride
+    A *= np.array([1, Wq])[:, None, None]
+    A += np.array([plane + Wq + 1, 2 * plane + Wq + 1])[:, None, None]
+    Q += A
+    Q *= np.arange(K) < cnt[:, :, None]
+    Q += b2[:, None]
+    return ~(cover.take(Q).any((0, 1, 3)) | cover.take(first))
     pos = i1 > i0
     k = np.arange(K)
     A = (i0 + pos)[:, :, None] + (2 * pos - 1)[:, :, None] * k  # [2, E, K] the lines crossed, in order

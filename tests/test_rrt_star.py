@@ -323,6 +323,25 @@ def test_supercover_equals_bruteforce_continuous_check():
     assert 0.1 < want.mean() < 0.9
 
 
+def test_plans_do_not_slip_through_diagonal_walls():
+    """A wall of pixels touching only at their corners (the diagonal r = c) with one gap: every plan goes through
+    the gap, no edge meets a wall pixel (brute force). A checker sampling every 0.5 px lets edges cut the corners."""
+    h = w = 48
+    c = np.zeros((h, w), np.float32)
+    idx = np.arange(w)
+    c[idx, idx] = 1.5
+    c[30:35, 30:35] = 0.0  # the gap
+    k = 4
+    starts = np.tile([[6.5, 40.5]], (k, 1))  # below the diagonal (r > c)
+    goals = np.tile([[40.5, 6.5]], (k, 1))  # above it
+    cfg = dataclasses.replace(CFG, iterations=500, step=12.0, radius=24.0)
+    res = rs.plan_batch(np.repeat(c[None], k, 0), starts, goals, seeds=list(range(k)), config=cfg)
+    assert sum(r.ok for r in res) >= k - 1
+    for r in res:
+        if r.ok:
+            _assert_collision_free(r.path, c, cfg.c_obs)
+
+
 def test_supercover_corner_cases():
     """Diagonals through pixel corners and edges 1e-5 px beside them: a pixel counts iff the segment passes through it
     (a sampled check at any spacing sees the same samples for both offsets)."""
