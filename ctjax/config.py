@@ -361,6 +361,12 @@ def _check_semantics(cfg: ExperimentConfig, source: str) -> None:
             + (f" ({unknown} unknown)" if unknown else ""))
     if cfg.data.image_size <= 0:
         bad("data.image_size", f"must be an integer > 0, got {cfg.data.image_size}")
+    for key in ("lr", "optim.lr", "delta_max", "adapter.delta_max"):  # swept values obey the field's rule
+        vals = cfg.sweep.params.get(key)
+        if isinstance(vals, (list, tuple)) and any(
+                isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0)
+                for v in vals):
+            bad(f"sweep.params.{key}", f"every value must be a finite number > 0, got {list(vals)}")
 
 
 def validate(cfg: ExperimentConfig, source: str = "<config>") -> ExperimentConfig:

@@ -227,14 +227,26 @@ def load_data(cfg: ExperimentConfig, data_dir: str | None, stage1_dir: str | Non
 
 def apply_overrides(cfg: ExperimentConfig, sets: list[str] | None) -> ExperimentConfig:
     """``--set key.sub=VALUE`` overrides (VALUE parsed as TOML: 3, 1e-4, true, "x", [8, 16])."""
+    from ctjax.config import from_dict, to_dict
+    from ctjax.errors import UserError
+
     changes = {}
     for item in sets or []:
         if "=" not in item:
-            raise SystemExit(f"--set {item!r}: expected KEY=VALUE")
+            raise UserError(f"--set {item!r}: expected KEY=VALUE (VALUE as TOML, e.g. train.steps=100)")
         key, value = item.split("=", 1)
-        v = tomllib.loads(f"v = {value}")["v"]
+        try:
+            v = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError as e:
+            raise UserError(f"--set {item!r}: VALUE is not a TOML value ({e}); e.g. 3, 1e-4, true, \"x\", [8, 16]") from None
         changes[key.strip()] = tuple(v) if isinstance(v, list) else v
-    return replace(cfg, **changes) if changes else cfg
+    if not changes:
+        return cfg
+    try:
+        new = replace(cfg, **changes)
+    except (TypeError, AttributeError) as e:
+        raise UserError(f"--set: unknown key in {sorted(changes)} ({e})") from None
+    return from_dict(to_dict(new), source=f"--set {' '.join(sets)}")  # types and values, as a config file's
 
 
 # ------------------------------------------------------------------------------------------ host loop

@@ -124,6 +124,9 @@ def P(tmp_path_factory):
     (t / "loop_a.toml").write_text('base = "loop_b.toml"\n')
     (t / "loop_b.toml").write_text('base = "loop_a.toml"\n')
     (t / "missing_base.toml").write_text('base = "nowhere.toml"\n')
+    for d, body in (("abl", ""), ("abl_bad", "[train]\nckpt_every = 0\n")):
+        (t / d).mkdir()
+        (t / d / "one.toml").write_text(f'base = "{PAPER}"\n' + body)
     _write_navitrace(t)
     return p
 
@@ -339,6 +342,15 @@ CASES += [
      "--format"),
     ("serve_missing", lambda P: ["serve", str(P.t / "norun")], "not a model directory"),
     ("sweep_missing", lambda P: ["sweep", str(P.t / "none.toml")], "config file not found"),
+    ("sweep_set_steps", lambda P: ["sweep", str(PAPER), "--set", "train.steps=0"], "train.steps"),
+    ("sweep_set_float", lambda P: ["sweep", str(PAPER), "--set", "train.steps=1.5"], "train.steps"),
+    ("sweep_set_unknown", lambda P: ["sweep", str(PAPER), "--set", "train.stepz=3"], "train.stepz"),
+    ("sweep_set_no_value", lambda P: ["sweep", str(PAPER), "--set", "train.steps"], "KEY=VALUE"),
+    ("sweep_set_not_toml", lambda P: ["sweep", str(PAPER), "--set", "optim.lr=@"], "not a TOML value"),
+    ("sweep_params_lr", lambda P: ["sweep", P.cfg("c_sweep_lr", "[sweep]\nparams = {lr = [-1.0, 1e-3]}\n")],
+     "sweep.params.lr"),
+    ("ablate_set_lr", lambda P: ["ablate", str(P.t / "abl"), "--set", "optim.lr=-1"], "optim.lr"),
+    ("ablate_bad_config", lambda P: ["ablate", str(P.t / "abl_bad")], "train.ckpt_every"),
     ("ablate_missing", lambda P: ["ablate", str(P.t / "nowhere")], "nowhere"),
     ("demo_num", lambda P: ["demo", "--num", "0", "--out", str(P.t / "demo")], "--num"),
     ("demo_workers", lambda P: ["demo", "--workers", "0", "--out", str(P.t / "demo")], "--workers"),

@@ -107,3 +107,13 @@ def test_check_data_compares_image_size_and_the_labels_embodiment_axis():
     two = replace(cfg, **{"data.embodiments": ("human", "wheeled")})
     check_data(two, _DS(e=2, names=["human", "wheeled"]))  # labels made for these two, in this order
     check_data(two, _DS(train_res=64, e=4), labels=False)  # stage 1 reads no labels of embodiments
+
+
+def test_swept_learning_rates_obey_the_fields_rule():
+    from ctjax.config import replace, validate
+
+    cfg = ExperimentConfig()
+    validate(replace(cfg, **{"sweep.params": {"lr": [1e-4, 3e-4], "seed": [0, 1]}}))
+    for params in ({"lr": [-1.0, 1e-3]}, {"optim.lr": [0.0]}, {"delta_max": [float("nan")]}):
+        with pytest.raises(ConfigError, match="sweep.params"):
+            validate(replace(cfg, **{"sweep.params": params}))
