@@ -17,8 +17,10 @@ integers in [lo, hi].
 Every varied value is a traced argument (``train.HParams``; the seed gives the per-run key), so the
 sweep is ``jit(vmap(train_chunk))`` over stacked ``HParams`` and stacked ``TrainState`` (init is vmapped
 over the seeds too); the dataset is shared. With a mesh (``--shard``) the K axis is split over the
-devices of one host with ``shard_map`` when K is a multiple of the device count (multi-host sweeps are
-not supported yet: checkpoints are written from host-local arrays). Run k of the sweep draws the same batches as the same run trained alone
+devices with ``shard_map`` when K is a multiple of the device count; under several processes
+(``JAX_COORDINATOR_ADDRESS`` etc., docs/scaling.md) the mesh spans every process's devices, every process
+holds the whole dataset (runs are split, not samples), the stacked state starts from process 0's
+(its checkpoint on a resume) and only process 0 writes files. Run k of the sweep draws the same batches as the same run trained alone
 (batches are a pure function of (seed, step)), which ``tests/test_sweep.py`` checks.
 
 Outputs in ``--out``: ``sweep.json`` (the runs), ``metrics.jsonl`` (per run), ``ckpt/`` (the stacked
@@ -33,6 +35,7 @@ import functools
 import itertools
 import json
 import math
+import os
 import time
 import tomllib
 from pathlib import Path
@@ -207,22 +210,13 @@ def synthetic_data(cfg: ExperimentConfig, num_samples: int = 32, seed: int = 0) 
 
 def load_data(cfg: ExperimentConfig, data_dir: str | None, stage1_dir: str | None = None):
     """(train, val) ``TrainData``: synthetic for ``None``/``"synthetic"``, else the labeled dataset through
-    the stage-2 loader of ``ctjax.train_cli`` (``load_stage2_data(cfg, data_dir, stage1_dir)`` when it
-    exists, else its dataset helpers), with T_init from ``proposer`` (a stage-1 run for "vl_tracer")."""
+    the stage-2 loader of ``ctjax.train_cli`` (``load_stage2_data(cfg, data_dir, stage1_dir)``), with T_init
+    from ``proposer`` (a stage-1 run for "vl_tracer", out of fold per ``proposer.oof``)."""
     if data_dir in (None, "", "synthetic"):
         return synthetic_data(cfg, 64, 0), synthetic_data(cfg, 16, 1)
     from ctjax import train_cli
 
-    if hasattr(train_cli, "load_stage2_data"):
-        return train_cli.load_stage2_data(cfg, data_dir, stage1_dir)
-    ds = train_cli._open(data_dir)
-    train_cli._require_labels(ds, data_dir)
-    stage1_dir = stage1_dir or (cfg.proposer.path or None)
-    t_init = train_cli.compute_t_init(cfg, ds, stage1_dir=stage1_dir)
-    data = train_cli._stage2_data(cfg, ds, "train", t_init)
-    if data is None:
-        raise SystemExit(f"--data {data_dir}: the train split has no labeled (sample, embodiment) pair")
-    return data, train_cli._stage2_data(cfg, ds, "val", t_init)
+    return train_cli.load_stage2_data(cfg, data_dir, stage1_dir)
 
 
 def apply_overrides(cfg: ExperimentConfig, sets: list[str] | None) -> ExperimentConfig:
@@ -271,10 +265,12 @@ def run_sweep(cfg: ExperimentConfig, data: train.TrainData, out_dir: str | Path,
     from tqdm import tqdm
 
     out = Path(out_dir)
+    main = jax.process_index() == 0  # under several processes only process 0 writes files
     out.mkdir(parents=True, exist_ok=True)
     runs = expand_runs(cfg)
     k = len(runs)
-    (out / "sweep.json").write_text(json.dumps({"name": cfg.name, "runs": runs, "config": to_toml(cfg)}, indent=1))
+    if main:
+        (out / "sweep.json").write_text(json.dumps({"name": cfg.name, "runs": runs, "config": to_toml(cfg)}, indent=1))
     hps = stack_hparams(cfg, runs)
     states = init_states(cfg, run_seeds(cfg, runs))
     ckpt_dir = out / "ckpt"
@@ -283,28 +279,39 @@ def run_sweep(cfg: ExperimentConfig, data: train.TrainData, out_dir: str | Path,
     use_mesh = mesh is not None and k % mesh.devices.size == 0
     if mesh is not None and not use_mesh:
         print(f"sweep: K={k} is not a multiple of {mesh.devices.size} devices; running on one device")
+    if mesh is not None and jax.process_count() > 1 and not use_mesh:
+        raise ValueError(f"sweep: under {jax.process_count()} processes K={k} runs must be a multiple of the "
+                         f"{mesh.devices.size} devices")
+    step = int(np.asarray(states.step)[0])
+    host_data = data  # for the per-run evaluation after training (on this process's devices)
     if use_mesh:
         from ctjax import distributed
 
-        states, hps = place_runs(states, mesh), place_runs(hps, mesh)
+        if distributed.multi_process():  # process 0's state everywhere, then each process places its runs
+            states, hps = distributed.broadcast_from_main((states, hps))
+            step = int(np.asarray(states.step)[0])
+            states, hps = (distributed.put_global(t, jax.tree_util.tree_map(
+                lambda x: distributed.leading_sharding(mesh, np.ndim(x), "runs"), t)) for t in (states, hps))
+        else:
+            states, hps = place_runs(states, mesh), place_runs(hps, mesh)
         data = distributed.put_data(data, mesh)
+    to_host = (lambda t: jax.tree_util.tree_map(np.asarray, t)) if not use_mesh else distributed.to_host
     chunk = make_sweep_chunk(cfg, mesh if use_mesh else None, k, group=group)
     total = cfg.train.steps if stop_after is None else min(cfg.train.steps, stop_after)
-    step = int(np.asarray(states.step)[0])
     metrics_path = out / "metrics.jsonl"
-    if step == 0 and metrics_path.exists():
+    if main and step == 0 and metrics_path.exists():
         metrics_path.unlink()
     diverged: dict[int, str] = {}
     final_loss = np.full(k, np.nan)
     bar = tqdm(total=total, initial=step, desc=f"sweep {cfg.name} (K={k})", unit="step", disable=not progress,
                dynamic_ncols=True)
     t0 = time.perf_counter()
-    with open(metrics_path, "a") as mf:
+    with (open(metrics_path, "a") if main else open(os.devnull, "w")) as mf:
         while step < total:
             n = min(cfg.train.chunk_steps, total - step)
             n = min(n, (step // cfg.train.ckpt_every + 1) * cfg.train.ckpt_every - step)
             states, metrics = chunk(states, hps, data, n)
-            host = jax.tree_util.tree_map(np.asarray, metrics)  # each [K, n]
+            host = to_host(metrics)  # each [K, n]
             for r in range(k):
                 if r in diverged:
                     continue
@@ -324,12 +331,20 @@ def run_sweep(cfg: ExperimentConfig, data: train.TrainData, out_dir: str | Path,
             step += n
             mf.flush()
             if step % cfg.train.ckpt_every == 0 or step == total:
-                checkpoint.save(ckpt_dir, step, states, metadata={"config": to_toml(cfg), "runs": runs},
-                                keep=cfg.train.keep_checkpoints)
+                saved = to_host(states) if use_mesh and jax.process_count() > 1 else states  # (a collective there)
+                if main:
+                    checkpoint.save(ckpt_dir, step, saved, metadata={"config": to_toml(cfg), "runs": runs},
+                                    keep=cfg.train.keep_checkpoints)
             bar.update(n)
             bar.set_postfix(best_loss=f"{np.nanmin(final_loss) if np.isfinite(final_loss).any() else float('nan'):.4f}",
                             diverged=len(diverged))
     bar.close()
+    if use_mesh and jax.process_count() > 1:  # the runs back on every process, evaluated locally
+        impl = jax.random.key_impl(init_states(cfg, run_seeds(cfg, runs[:1])).key)
+        host_states = distributed.to_host(states)
+        states = host_states._replace(key=jax.random.wrap_key_data(host_states.key, impl=impl))
+        hps = distributed.to_host(hps)
+        data = host_data
 
     evaluate = train.make_eval(cfg)
     eval_data = val_data if val_data is not None else data
@@ -353,15 +368,17 @@ def run_sweep(cfg: ExperimentConfig, data: train.TrainData, out_dir: str | Path,
     best = results[0]["run"]
     best_cfg = run_config(cfg, runs[best], best)
     best_state = take_run(states, best)
-    checkpoint.save(out / "best", step, best_state,
-                    metadata=train.checkpoint_metadata(best_cfg, sweep_run=best, hparams=runs[best],
-                                                       results=results[0]), keep=1)
-    (out / "best" / "config.toml").write_text(to_toml(best_cfg))
-    (out / "results.json").write_text(json.dumps({"metric": key, "steps": step, "results": results}, indent=1))
-    swept = sorted({kk for r in runs for kk in r})
-    cols = ["run", *swept, "loss"] + [c for c in (prefix + m for m in ("trace", "trav", "cost", "smooth", "init_trace"))
-                                      if any(c in row for row in results)]
-    write_table(results, cols, out / "results.md", f"Sweep {cfg.name}: {k} runs, {step} steps, sorted by {key}")
+    if main:
+        checkpoint.save(out / "best", step, best_state,
+                        metadata=train.checkpoint_metadata(best_cfg, sweep_run=best, hparams=runs[best],
+                                                           results=results[0]), keep=1)
+        (out / "best" / "config.toml").write_text(to_toml(best_cfg))
+        (out / "results.json").write_text(json.dumps({"metric": key, "steps": step, "results": results}, indent=1))
+        swept = sorted({kk for r in runs for kk in r})
+        cols = ["run", *swept, "loss"] + [c for c in (prefix + m for m in ("trace", "trav", "cost", "smooth",
+                                                                         "init_trace"))
+                                          if any(c in row for row in results)]
+        write_table(results, cols, out / "results.md", f"Sweep {cfg.name}: {k} runs, {step} steps, sorted by {key}")
     return {"runs": runs, "results": results, "best": best, "states": states}
 
 
@@ -381,17 +398,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    mesh = None
-    if args.shard:
-        from ctjax import distributed
+    from ctjax import distributed
 
-        distributed.initialize_from_env()  # before any device is touched
+    mesh = None
+    if distributed.initialize_from_env() or args.shard:  # env first, before any device is touched
+        if not args.shard:
+            raise SystemExit("ctjax sweep: under several processes (JAX_COORDINATOR_ADDRESS ...) pass --shard: "
+                             "the K runs are split over every process's devices")
         mesh = distributed.make_mesh()
     cfg = apply_overrides(load_config(args.config), args.set)
     out = Path(args.out or Path("runs") / "sweeps" / cfg.name)
     data, val = load_data(cfg, args.data, args.stage1)
     res = run_sweep(cfg, data, out, val_data=val, metric=args.metric, mesh=mesh, resume=not args.no_resume,
                     progress=not args.no_progress, group=args.group)
-    print((out / "results.md").read_text())
-    print(f"best run {res['best']}: checkpoint in {out / 'best'}")
+    if jax.process_index() == 0:
+        print((out / "results.md").read_text())
+        print(f"best run {res['best']}: checkpoint in {out / 'best'}")
     return 0
