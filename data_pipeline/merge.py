@@ -70,6 +70,11 @@ def _write_part(root: Path, name: str, rec: dict) -> None:
     os.replace(tmp, d / f"{name}.json")
 
 
+def _plain(o):
+    """JSON for settings values: sets sorted (their repr's order is not stable), the rest as str."""
+    return sorted(o) if isinstance(o, (set, frozenset)) else str(o)
+
+
 def begin_part(root, step: str, lo: int, hi: int, settings: dict) -> str:
     """Record that this process makes shards [lo, hi) of ``step``; returns the part's name.
 
@@ -80,7 +85,7 @@ def begin_part(root, step: str, lo: int, hi: int, settings: dict) -> str:
         raise ValueError(f"step: expected one of {STEPS}, got {step!r}")
     root = Path(root)
     name = part_name(step, lo, hi)
-    settings = json.loads(json.dumps(settings, default=lambda o: sorted(o) if isinstance(o, (set, frozenset)) else str(o)))
+    settings = json.loads(json.dumps(settings, default=_plain))
     with D._locked(root):
         for other, rec in read_parts(root, step).items():
             if other == name:
@@ -201,7 +206,8 @@ def after_part(root, step: str, progress: bool = True) -> bool:
     root = Path(root)
     problems = check(root, step, verify=False)
     if problems:
-        shown = "\n  ".join(problems[:8 if progress else 3]) + ("\n  ..." if len(problems) > (8 if progress else 3) else "")
+        cap = 8 if progress else 3
+        shown = "\n  ".join(problems[:cap]) + ("\n  ..." if len(problems) > cap else "")
         print(f"{step}: this part is done; the dataset is not complete yet:\n  {shown}", file=sys.stderr)
         return False
     try:
