@@ -738,9 +738,8 @@ class _Connection:
         """Answer one parsed request; returns True when the connection is to be closed afterwards."""
         lim = self.limits
         t0 = time.perf_counter()
-        if version == "HTTP/1.1" and self._one(headers, "host") is None:
+        if self._one(headers, "host") is None and version == "HTTP/1.1":  # repeated Host: 400 in _one
             raise RequestError(400, "Host: required in HTTP/1.1 requests")
-        self._one(headers, "host")
         conn_tokens = {t.strip().lower() for v in headers.get("connection", []) for t in v.split(",")}
         close = version == "HTTP/1.0" or "close" in conn_tokens
         te = headers.get("transfer-encoding")
