@@ -55,7 +55,8 @@ def _cfg(**kw):
 
 @pytest.fixture(scope="module")
 def crossfit(tmp_path_factory):
-    cfg = _cfg(**{"proposer.oof": "crossfit", "proposer.folds": 3})
+    cfg = _cfg(**{"proposer.oof": "crossfit", "proposer.folds": 3, "tracer.eval_every": 1,
+                  "tracer.early_stop_patience": 5})
     ds = _MemoryDataset(cfg)
     s1 = tmp_path_factory.mktemp("oof") / "stage1"
     train_cli.run_stage1(cfg, ds, s1, progress=False)
@@ -110,3 +111,19 @@ def test_split_mode_trains_the_adapter_on_the_part_the_proposer_never_saw(tmp_pa
     data, _ = train_cli.load_stage2_data(cfg, ds, tmp_path / "s1")
     used = ds.split_indices("train")[np.unique(np.asarray(data.pairs)[:, 0])]  # rows of the train split
     np.testing.assert_array_equal(used, rows)
+
+
+def test_stage1_validates_and_the_proposer_is_its_best_evaluation(crossfit):
+    import json
+
+    cfg, ds, s1 = crossfit
+    recs = [json.loads(ln) for ln in (s1 / "metrics.jsonl").read_text().splitlines()]
+    vals = {r["step"]: r["val_trace_mse"] for r in recs if "val_trace_mse" in r}
+    assert sorted(vals) == [1, 2]  # tracer.eval_every = 1
+    final = json.loads((s1 / "final_metrics.json").read_text())
+    best = final["best_step"]  # the first evaluation within early_stop_min_delta (relative) of the minimum
+    assert vals[best] * (1 - cfg.train.early_stop_min_delta) <= min(vals.values())
+    assert all(vals[k] * (1 - cfg.train.early_stop_min_delta) > vals[best] for k in vals if k < best)
+    # the proposer load_stage1 returns is the best evaluation's: its val MSE is the logged minimum
+    # (same program, same inputs: equal up to float32 summation order of one mean, ~1e-7 relative)
+    np.testing.assert_allclose(final["val_trace_mse"], vals[best], rtol=1e-5)

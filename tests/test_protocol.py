@@ -12,6 +12,7 @@ import pytest
 
 from ctjax import protocol, train_cli
 from ctjax.config import load_config
+from ctjax.eval import tables
 from data_pipeline import costmap, generate, label, rrt_star
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,16 +35,18 @@ def results(tmp_path_factory):
 def test_results_table_has_every_row_for_every_seed_and_is_calibrated(results):
     d, out = results
     rows = {r["method"]: r for r in out["aggregate"]["rows"]}
-    for m in ("Vertical centre line", protocol.NO_WORDS, "CrossTracer", "CrossTracer w/ goal pose",
-              "VL-Tracer (CrossTracer w/o CE-Adapter)", "VL-Tracer w/ goal pose"):
-        assert any(k.startswith(m.split(" (")[0]) for k in rows), (m, sorted(rows))
+    for m in (tables.VERTICAL, tables.CONSTANT, tables.STRAIGHT, protocol.NO_WORDS, tables.VL_TRACER,
+              tables.CROSSTRACER, tables.VL_TRACER_GOAL, tables.CROSSTRACER_GOAL, tables.PLANNER):
+        assert m in rows and rows[m]["n"][tables.TOTAL] == 2, (m, sorted(rows))
     for s in (0, 1):
         rep = json.loads((d / "res" / f"seed{s}" / "eval" / "report.json").read_text())
         assert rep
         for iv in out["intervals"][s]:
-            assert iv["columns"]["Total Score"]["lo"] <= iv["columns"]["Total Score"]["hi"]
-    vert = [r for k, r in rows.items() if k.startswith("Vertical")][0]
-    np.testing.assert_allclose(vert["mean"]["Total Score"], 0.0, atol=1e-6)
+            col = iv["columns"][tables.TOTAL]
+            assert col["lo"] <= col["estimate"] <= col["hi"]
+    # the calibration: the vertical line's mean is 0 at every seed (float64 mean of ~100 scores: ~1e-13)
+    np.testing.assert_allclose(rows[tables.VERTICAL]["max"][tables.TOTAL], 0.0, atol=1e-9)
+    np.testing.assert_allclose(rows[tables.VERTICAL]["min"][tables.TOTAL], 0.0, atol=1e-9)
     assert (d / "res" / "results.md").is_file()
 
 
