@@ -145,7 +145,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="write the results here")
     ap.add_argument("--compare-fast", action="store_true", help="also run the 'fast' preset on the same problems")
-    ap.add_argument("--repeat", type=int, default=1, help="time our planner over this many runs (median)")
+    ap.add_argument("--repeat", type=int, default=1, help="time our planner (and the baseline, interleaved) over this many runs (median)")
     ap.add_argument("--baseline", default=None, help="another rrt_star.py to run on the same problems")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -168,7 +168,20 @@ def main(argv=None) -> int:
     for size in args.sizes:
         maps, starts, goals = make_problems(size, args.num, args.seed, cfg)
         seeds = [[args.seed, size, i] for i in range(len(maps))]
-        t_ours, wall_ours, ours = _timed(rs, maps, starts, goals, seeds, cfg, args.batch, args.repeat)
+        base_rs = _load(args.baseline) if args.baseline else None
+        t_ours, t_b, cpu_o, cpu_b = [], [], [], []
+        for r in range(max(1, args.repeat)):  # with a baseline: interleaved, alternating which goes first
+            for mod in ((rs, base_rs) if r % 2 == 0 else (base_rs, rs)):
+                if mod is None:
+                    continue
+                t, wall, res_ = _timed(mod, maps, starts, goals, seeds, cfg, args.batch, 1)
+                if mod is rs:
+                    cpu_o.append(t)
+                    wall_ours, ours = wall, res_
+                else:
+                    cpu_b.append(t)
+                    bres = res_
+        t_ours = float(np.median(cpu_o))
         grid = [grid_plan(maps[i], starts[i], goals[i], config=cfg) for i in range(len(maps))]
         dense = lambda p, i: rs.path_cost(rs.densify(p, 1.0), maps[i], eta=cfg.eta, c_max=cfg.c_max)  # noqa: E731
         r_grid = [ours[i].cost / grid[i].cost for i in range(len(maps)) if ours[i].ok]
@@ -179,9 +192,12 @@ def main(argv=None) -> int:
                "ours_iterations_median": float(np.median([r.iterations for r in ours])),
                "ours_touch_0.02px": _touch_frac([r.path for r in ours if r.ok], maps[[r.ok for r in ours]], cfg),
                "ours_touch_exact": _touch_frac([r.path for r in ours if r.ok], maps[[r.ok for r in ours]], cfg, True)}
-        if args.baseline:
-            base_rs = _load(args.baseline)
-            t_b, _, bres = _timed(base_rs, maps, starts, goals, seeds, cfg, args.batch, args.repeat)
+        if args.repeat > 1:
+            res["ours_cpu_s_per_plan_runs"] = [round(v, 4) for v in cpu_o]
+        if base_rs is not None:
+            t_b = float(np.median(cpu_b))
+            if args.repeat > 1:
+                res["baseline_cpu_s_per_plan_runs"] = [round(v, 4) for v in cpu_b]
             same = sum(a.ok == b.ok and np.array_equal(a.path, b.path) for a, b in zip(ours, bres))
             rb = [ours[i].cost / bres[i].cost for i in range(len(maps)) if ours[i].ok and bres[i].ok]
             res.update({"baseline_cpu_s_per_plan": t_b, "speedup_vs_baseline": t_b / t_ours,
