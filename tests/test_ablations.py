@@ -8,6 +8,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import pytest
 
 from conftest import make_tiny_cfg
 from ctjax import ablate, checkpoint, sweep, train
@@ -63,6 +64,7 @@ TINY_SETS = ["data.image_size=32", "adapter.stage_channels=[8, 16]", "adapter.bl
              "train.ckpt_every=10", "train.log_every=5", "train.eval_every=10"]
 
 
+@pytest.mark.slow
 def test_ablate_trains_each_config_and_writes_one_table(tmp_path):
     abl = tmp_path / "ablations"
     abl.mkdir()

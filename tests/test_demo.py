@@ -20,6 +20,7 @@ def demo_out(tmp_path_factory):
     return out, r.stdout
 
 
+@pytest.mark.slow
 def test_demo_writes_every_artefact(demo_out):
     out, stdout = demo_out
     for rel in ("summary.json", "config.toml", "eval/table.md", "eval/table.json", "eval/bars_embodiments.png",

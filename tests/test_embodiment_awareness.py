@@ -3,6 +3,7 @@ they are equal (issue 7's check that traces differ across embodiments where thei
 
 import jax
 import numpy as np
+import pytest
 from conftest import make_tiny_cfg
 
 from ctjax import adapter, train
@@ -27,6 +28,7 @@ def _task(m=32, seed=0):
     return imgs, t_init, ref, cost, np.ones((m, 4), bool), stairs
 
 
+@pytest.mark.slow
 def test_adapter_traces_differ_across_embodiments_only_where_costs_differ():
     cfg = make_tiny_cfg(**{"optim.lr": 3e-3, "loss.cost": 0.0, "loss.trav": 0.2, "train.batch_size": 16})
     imgs, t_init, ref, cost, valid, stairs = _task()

@@ -19,6 +19,7 @@ def _setup(cfg):
     return data, state, hp, batch
 
 
+@pytest.mark.slow
 def test_bf16_loss_and_gradients_track_float32(tiny_cfg):
     c16 = replace(tiny_cfg, **{"train.compute_dtype": "bfloat16"})
     _, state, hp, batch = _setup(tiny_cfg)
@@ -48,6 +49,7 @@ def test_bf16_runs_the_model_in_bfloat16(tiny_cfg):
     assert "bf16" not in hlo32
 
 
+@pytest.mark.slow
 def test_bf16_training_keeps_float32_masters_and_learns(tiny_cfg):
     c16 = replace(tiny_cfg, **{"train.compute_dtype": "bfloat16"})
     data, state, hp, _ = _setup(c16)
@@ -60,6 +62,7 @@ def test_bf16_training_keeps_float32_masters_and_learns(tiny_cfg):
     assert np.all(np.isfinite(losses)) and np.mean(losses[-5:]) < np.mean(losses[:5])
 
 
+@pytest.mark.slow
 def test_outputs_stay_float32_under_bf16_params(tiny_cfg):
     p16 = nn.cast_floating(adapter.init(jax.random.key(1), tiny_cfg), jnp.bfloat16)
     r = tiny_cfg.data.image_size

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from ctjax.optim import adam, clip_by_global_norm, global_norm, warmup_cosine_schedule
 
@@ -38,6 +39,7 @@ def test_first_adam_step_moves_every_coordinate_by_lr():
     np.testing.assert_allclose(params["w"], -0.1 * jnp.sign(g), rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_adam_minimises_a_quadratic():
     opt = adam()
     params = {"x": jnp.array([5.0, -3.0])}

@@ -61,6 +61,7 @@ def _torch_model():
     return m.eval()
 
 
+@pytest.mark.slow
 def test_loaded_encoder_matches_torch_features(tmp_path):
     from safetensors.torch import save_file
 

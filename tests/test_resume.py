@@ -53,6 +53,7 @@ def _final(run_dir: Path):
     return flat, meta
 
 
+@pytest.mark.slow
 def test_sigkill_and_resume_is_bitwise_identical(tmp_path):
     script = tmp_path / "train_small.py"
     script.write_text(SCRIPT)
@@ -107,6 +108,7 @@ def _first_draw(cfg, data, sample: int, steps: int) -> int | None:
     return None
 
 
+@pytest.mark.slow
 def test_inf_in_cost_map_stops_with_step_and_term_and_keeps_last_good_checkpoint(tmp_path):
     cfg = make_tiny_cfg(**CFG)
     data = sweep.synthetic_data(cfg, NUM_SAMPLES, 0)

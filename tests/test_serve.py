@@ -205,6 +205,7 @@ def test_strict_size_and_batcher_limits(model):
         serve.MicroBatcher(model, max_batch=4, buckets=(1, 2))
 
 
+@pytest.mark.slow
 def test_cli_serve_subprocess_binds_localhost_and_stops(tmp_path, model):
     export.save_model(tmp_path / "model", model.cfg, model.adapter_params, model.tracer_params)
     proc = subprocess.Popen([sys.executable, "-m", "ctjax.cli", "serve", str(tmp_path), "--port", "0", "--no-warmup"],

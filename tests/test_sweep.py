@@ -62,6 +62,7 @@ def test_expand_runs_grid_and_random():
     np.testing.assert_allclose(np.asarray(hps.delta_max), [0.5, 0.25])
 
 
+@pytest.mark.slow
 def test_vmapped_sweep_matches_each_run_alone(tmp_path):
     cfg = _sweep_cfg({"lr": [1e-3, 3e-3], "w_cost": [0.5], "seed": [0, 1]})
     data = sweep.synthetic_data(cfg, 16, 0)

@@ -216,6 +216,7 @@ def test_modality_dropout_frequency_matches_p_drop():
 
 
 # ------------------------------------------------------------------------------------------ training
+@pytest.mark.slow
 def test_stage1_overfits_tiny_set(trained, params, data):
     losses = trained["losses"]
     assert losses.shape == (200,) and np.all(np.isfinite(losses))

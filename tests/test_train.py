@@ -22,6 +22,7 @@ def _toy_data(m=8, seed=0):
     return imgs, t_init, ref, cost, valid
 
 
+@pytest.mark.slow
 def test_training_overfits_a_tiny_batch():
     cfg = make_tiny_cfg(**{"optim.lr": 2e-3, "loss.trav": 0.0, "loss.cost": 0.0, "loss.smooth": 0.0,
                            "train.steps": 300, "train.chunk_steps": 300, "train.batch_size": 8})
@@ -40,6 +41,7 @@ def test_invalid_pairs_are_never_sampled():
     assert len(pairs) == 8 * 4 - 1 and not any((p == [0, 2]).all() for p in pairs)
 
 
+@pytest.mark.slow
 def test_resume_is_bitwise_identical(tmp_path):
     cfg = make_tiny_cfg(**{"train.steps": 20, "train.chunk_steps": 10, "train.ckpt_every": 10})
     data = train.make_train_data(*_toy_data())
