@@ -5,6 +5,7 @@
 # A step that runs past its limit is killed and the next one starts; what it printed is kept.
 # TOTAL_S (optional): the whole call's budget in seconds from the start of this script; each step's limit
 # is cut to what is left of it, and a step with under 15 s left is skipped (said in the log).
+# LIMIT_SCALE (optional, integer, default 1; 4 under DRY=1): every step's own limit is multiplied by it.
 LOG="$OUT/all.log"
 T_START=$(date +%s)
 L=$(mktemp -d /tmp/gpu_call.XXXXXX)  # per-step logs, private to this call
@@ -17,6 +18,7 @@ tee -a "$LOG" < $L/env.log
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
 for step in "$@"; do
   name=${step%% *}; rest=${step#* }; secs=${rest%% *}; cmd=${rest#* }
+  secs=$(( secs * ${LIMIT_SCALE:-$([ "${DRY:-0}" = 1 ] && echo 4 || echo 1)} ))
   if [ -n "$TOTAL_S" ]; then
     left=$(( TOTAL_S - ($(date +%s) - T_START) ))
     if [ "$left" -lt 15 ]; then

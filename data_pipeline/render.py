@@ -163,8 +163,9 @@ def nearest_hit_dense(types, xpos, xmat, size, visible, origin, dirs, cam=None):
 
     Returns (t f32[P], gid i32[P]) for rays origin + t * dirs[P,3] (unit); missed rays get t = inf and
     gid 0; invisible slots never hit; ties go to the lower slot, as in `scan`. Each run's distances are
-    produced and reduced in one place, so an accelerator compiler can fuse them into the reduction
-    instead of writing P x G distances to memory.
+    produced and reduced in one place (no batched matmul in between), so an accelerator compiler can
+    fuse them into the reduction instead of writing P x G distances to memory (not yet measured on a
+    GPU).
     """
     P = dirs.shape[0]
     tb = jnp.full((P,), jnp.inf, dirs.dtype)
@@ -208,11 +209,12 @@ def nearest_hit_scan(types, xpos, xmat, size, visible, origin, dirs, cam=None):
 
 def nearest_hit_fused(types, xpos, xmat, size, visible, origin, dirs, cam=None):
     """Nearest-hit pass, unrolled form: a Python loop over the (static) slots with a running (t, gid)
-    minimum per pixel, so the whole pass is one chain of elementwise operations that XLA fuses into a
-    single kernel under vmap: the ray directions are read once and nothing of size pixels x slots (or
-    pixels per slot, as `scan`'s loop carry) goes through memory. Same per-pixel arithmetic, distances
-    and ties as `scan` (strict `<`, so ties go to the lower slot); the program grows with the slot
-    count (32 by default), so compiles take longer than `scan`'s.
+    minimum per pixel, so the whole pass is one chain of elementwise operations that an accelerator
+    compiler can fuse into one kernel under vmap (ray directions read once; no pixels x slots buffer and
+    no per-slot loop carry through memory, as in `scan`). Same per-pixel arithmetic, distances and ties
+    as `scan` (strict `<`: ties go to the lower slot). The program grows with the slot count (32 by
+    default): XLA:CPU compiles it in ~40-60 s into ~230 fusions and runs it slower than `scan`; whether
+    XLA:GPU fuses it as intended has not been measured yet (docs/benchmarks_render.md).
     """
     P = dirs.shape[0]
     tb = jnp.full((P,), jnp.inf, dirs.dtype)
