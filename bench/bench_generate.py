@@ -26,6 +26,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
+_ENV = dict(os.environ)  # the runs' environment, as given (before this process changes its own below)
+
+
 def one_run(num: int, resolution: int, workers: int, seed: int, shard_size: int) -> tuple[float, list]:
     out = Path(tempfile.mkdtemp(prefix="bench_gen_"))
     try:
@@ -33,7 +36,7 @@ def one_run(num: int, resolution: int, workers: int, seed: int, shard_size: int)
                "--seed", str(seed), "--resolution", str(resolution), "--shard-size", str(shard_size),
                "--workers", str(workers), "--no-progress"]
         t0 = time.perf_counter()
-        subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL, env=_ENV)
         wall = time.perf_counter() - t0
         m = json.loads((out / "d" / "manifest.json").read_text())
         return wall, [s["sha256"] for s in m["shards"]]
@@ -52,6 +55,9 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
     counts = [int(x) for x in a.workers.split(",")]
+    # this process only names the device: it must not take the GPU's memory (XLA preallocates 75% by
+    # default) from the `generate` runs it starts, which get the environment as it was given
+    os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
     import jax
 
     dev = f"{jax.default_backend()} ({jax.devices()[0].device_kind}), {os.cpu_count()} CPU cores"

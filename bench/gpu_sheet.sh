@@ -6,6 +6,8 @@
 #   DRY=1 bash bench/gpu_sheet.sh            # on the CPU here, tiny sizes: checks that no step fails
 # Steps: render render_fused train gen serve sweep_bf16 sweep_fp32 (the default order), and for a short
 # call render_all (scan, fused and dense in one process) and train_short (50 steps a repetition)
+# serve: bench_serve.py builds the random model with JAX in its own process before it starts the server,
+# so neither preallocates 75% of the GPU (the server grows its pool as it warms up, before timing).
 set -u
 cd "$(dirname "$0")/.."
 export TOTAL_S=${TOTAL_S:-570}
@@ -30,7 +32,7 @@ S[render_all]="render_all 140 rm -rf /tmp/gpu_sheet_render_ref; python3 bench/be
 S[train_short]="train_short 125 python3 bench/bench_train.py $TR_SHORT --precision tf32 --frameworks jax,torch,torch_compile --json $OUT/train_tf32.json"
 S[train]="train 150 python3 bench/bench_train.py $TR --precision tf32 --frameworks jax,torch,torch_compile --json $OUT/train_tf32.json"
 S[gen]="gen 80 python3 bench/bench_generate.py $GEN --resolution 64 --json $OUT/gen.json"
-S[serve]="serve 70 python3 bench/bench_serve.py --config bench/configs/paper_random_backbone.toml --clients 1 $SV --max-batch 4 --json $OUT/serve.json"
+S[serve]="serve 70 XLA_PYTHON_CLIENT_PREALLOCATE=false python3 bench/bench_serve.py --config bench/configs/paper_random_backbone.toml --clients 1 $SV --max-batch 4 --json $OUT/serve.json"
 S[sweep_bf16]="sweep_bf16 150 python3 bench/bench_sweep.py $SW --precision bf16 --json $OUT/sweep_bf16.json"
 S[sweep_fp32]="sweep_fp32 150 python3 bench/bench_sweep.py $SW --precision fp32 --json $OUT/sweep_fp32.json"
 steps=("$@")
