@@ -56,11 +56,12 @@ def _ground_label(sc, x, y):
     return sc.ground[i, j]
 
 
-@pytest.mark.parametrize("use_mjx,impl", [(True, "scan"), (False, "scan"), (True, "cull")])
-def test_raised_tilted_plane_matches_ray_plane_intersection(use_mjx, impl):
+# (chunk sizes as in test_render.py, so a joint run compiles each render function once)
+@pytest.mark.parametrize("use_mjx,impl,chunk", [(True, "scan", 4), (False, "dense", 4), (True, "cull", 8)])
+def test_raised_tilted_plane_matches_ray_plane_intersection(use_mjx, impl, chunk):
     sc = _scene()
     hit, t, z, dirs, o, nd, z_level = _oracle(sc, RES)
-    out = RD.render(S.stack([sc]), RES, CFG, chunk=1, use_mjx=use_mjx, hit_impl=impl)
+    out = RD.render(S.stack([sc]), RES, CFG, chunk=chunk, use_mjx=use_mjx, hit_impl=impl)
     depth, seg, inst = out["depth"][0].ravel(), out["seg"][0].ravel(), out["instance"][0].ravel()
     # the template's level plane would be hit at the centre too, but at a clearly different depth
     centre = (RES // 2) * RES + RES // 2
