@@ -41,6 +41,7 @@ def test_film_is_near_identity_at_init_for_every_embodiment(setup):
     assert float(jnp.max(jnp.abs(a - 2.0 * b))) < 0.05 * float(jnp.max(jnp.abs(b)))
 
 
+@pytest.mark.slow
 def test_vmap_over_embodiments_equals_python_loop(setup):
     cfg, params, images, t_init = setup
     allout = adapter.apply_all_embodiments(params, cfg, images, t_init)
@@ -97,6 +98,7 @@ def test_bad_inputs_raise_clear_errors(setup, change, field):
         adapter.apply(params, cfg, i, t, e)
 
 
+@pytest.mark.slow
 def test_embodiment_agnostic_and_no_robot_token_variants():
     cfg = make_tiny_cfg(**{"adapter.embodiment_agnostic": True})
     p = adapter.init(jax.random.key(1), cfg)

@@ -37,6 +37,7 @@ def test_demo_writes_every_artefact(demo_out):
     assert list((out / "eval").glob("four_embodiments_*.png"))
 
 
+@pytest.mark.slow
 def test_demo_table_has_the_papers_rows_and_columns(demo_out):
     out, stdout = demo_out
     table = json.loads((out / "eval" / "table.json").read_text())
@@ -53,6 +54,7 @@ def test_demo_table_has_the_papers_rows_and_columns(demo_out):
             assert 0.0 <= m["SR"] <= 1.0 and 0.0 <= m["SPL"] <= m["SR"] + 1e-9
 
 
+@pytest.mark.slow
 def test_demo_model_reloads_and_predicts(demo_out):
     from ctjax import export
     from ctjax.inference import predict
@@ -65,6 +67,7 @@ def test_demo_model_reloads_and_predicts(demo_out):
     assert t.shape == (1, 2, 8, 2) and np.all(np.isfinite(t))
 
 
+@pytest.mark.slow
 def test_goal_pose_row_has_its_own_adapter_trained_on_goal_conditioned_proposals(demo_out):
     """The "w/ goal pose" row's CE-Adapter saw goal-conditioned VL-Tracer traces in training (as the
     goal_pose ablation), not only the language-only ones of the main run."""
@@ -80,6 +83,7 @@ def test_goal_pose_row_has_its_own_adapter_trained_on_goal_conditioned_proposals
     np.testing.assert_array_equal(t_main["source"], t_goal["source"])  # the same out-of-fold proposers made them
 
 
+@pytest.mark.slow
 def test_eval_goal_pose_run_must_be_a_run(tmp_path, demo_out, capsys):
     from ctjax.cli import main
 

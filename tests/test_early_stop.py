@@ -85,6 +85,7 @@ def _leaves_equal(a, b):
     return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
 
 
+@pytest.mark.slow
 def test_best_params_are_those_of_the_run_stopped_at_the_best_step(tmp_path):
     # Oracle: the same run trained without early stopping for exactly best_step steps (bitwise on the CPU).
     over = {"train.steps": 40, "train.chunk_steps": 2, "train.eval_every": 2, "train.ckpt_every": 10,

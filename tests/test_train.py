@@ -55,6 +55,7 @@ def test_resume_is_bitwise_identical(tmp_path):
     assert [r["step"] for r in rows if "loss" in r] == [5, 10, 15, 20]
 
 
+@pytest.mark.slow
 def test_nonfinite_loss_names_step_and_term_and_keeps_last_good_checkpoint(tmp_path):
     cfg = make_tiny_cfg(**{"train.steps": 30, "train.chunk_steps": 10, "train.ckpt_every": 10})
     imgs, t_init, ref, cost, valid = _toy_data()
