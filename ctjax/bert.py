@@ -373,7 +373,8 @@ def default_backbone_path(pin: PinnedWeights | None = None) -> Path:
 
 
 def resolve_path(path: str | Path) -> Path:
-    """``"minilm"`` -> the shipped MiniLM dir; otherwise a checkpoint directory, checked for its files."""
+    """``"minilm"`` -> the pinned MiniLM-L6 dir (``default_backbone_path``: found, or fetched once);
+    otherwise a checkpoint directory, checked for its files."""
     p = default_backbone_path() if str(path) == "minilm" else Path(path).expanduser()
     if not p.is_dir():
         raise FileNotFoundError(f"BERT checkpoint: {p} is not a directory (expected config.json + model.safetensors)")
