@@ -62,6 +62,8 @@ little there; instead the per-iteration passes over the nodes are made cheap:
 
 The speed-ups change no result: the planner returns bitwise the same plans as the straightforward
 version of the same algorithm (checked against the previous implementation when they were introduced).
+The exact edge check (issue 19) did change plans, where the earlier check (samples every 0.5 px) had
+accepted edges through blocked pixels.
 
 Deviations and choices, documented in docs/benchmarks_rrt.md: ``eta`` (not given in the paper) defaults
 to 4; ``check_resolution`` (spacing of the coarse collision pre-check samples; validity itself is exact)
