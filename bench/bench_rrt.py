@@ -2,8 +2,9 @@
 
 Same cost maps (synthetic blob segmentations through data_pipeline.costmap, random embodiment), start
 (bottom centre), goal (random traversable pixel in the upper half), steering range, goal bias and
-iteration count for both planners; OMPL gets a state validity checker "C < C_obs" at the same 0.5 px
-collision resolution and an optimization objective with the same J (motion cost d(a, b) * w(b), eq. 13-14).
+iteration count for both planners; OMPL gets a state validity checker "C < C_obs", its motions checked
+at points check_resolution (0.5 px) apart (ours are checked exactly, every pixel an edge passes
+through), and an optimization objective with the same J (motion cost d(a, b) * w(b), eq. 13-14).
 OMPL's RRTstar has no fixed-radius mode (its r-disc radius is capped at the range), so it runs with its
 default k-nearest rewiring; ours uses the paper's fixed r = 60 px.
 

@@ -43,7 +43,7 @@ little there; instead the per-iteration passes over the nodes are made cheap:
   traversal of the grid lines it crosses, `_supercover_free`, on per-map tables of "either pixel beside this
   grid line blocked"). Shortcuts decide most edges first: an edge shorter than the sum of its end points'
   clearances (a lower bound on the distance to any blocked pixel, from a distance transform) is free;
-  otherwise coarse samples (every 16th, every 4th of points <= check_resolution apart) prove it blocked
+  otherwise samples (every 16th, every 4th, then all of points <= check_resolution apart) prove it blocked
   where one lies in a blocked pixel, or free where consecutive samples' clearances cover the gap between
   them; only the edges left undecided are traversed. Conservative only within float32 rounding (~1e-4 px)
   of a blocked pixel.
