@@ -201,6 +201,28 @@ def make_train_stage1(cfg: ExperimentConfig):
         (tp, st), losses = jax.lax.scan(step, (train_params, opt_state), jax.random.split(key, num_steps))
         return tp, st, losses
 
+    @jax.jit
+    def one(train_params, frozen_params, opt_state, step_key, data, lr):
+        """One step of ``raw``'s scan body with that step's key (``split(key, num_steps)[i]``)."""
+        m = data["num"] if "num" in data else data["rgb64"].shape[0]
+        k_idx, k_drop = jax.random.split(step_key)
+        batch = gather_batch(data, jax.random.randint(k_idx, (bsz,), 0, m))
+        loss, grads = jax.value_and_grad(stage1_loss)(train_params, frozen_params, cfg, batch, k_drop)
+        tp, st = opt.update(grads, opt_state, train_params, lr)
+        return tp, st, loss
+
+    def chunk(train_params, frozen_params, opt_state, key, data, lr, num_steps: int, loop: str = "auto"):
+        """``raw``, or on the CPU the same steps as separate jitted calls: XLA:CPU runs convolutions ~20x
+        slower inside a while loop (docs/benchmarks.md), and ``tracer.visual = "conv"`` has them."""
+        cpu = jax.default_backend() == "cpu" if loop == "auto" else loop == "python"
+        if not cpu:
+            return raw(train_params, frozen_params, opt_state, key, data, lr, num_steps=num_steps)
+        losses = []
+        for k in jax.random.split(key, num_steps):
+            train_params, opt_state, loss = one(train_params, frozen_params, opt_state, k, data, lr)
+            losses.append(loss)
+        return train_params, opt_state, jnp.stack(losses)
+
     def train(train_params, frozen_params, opt_state, key, data, num_steps: int, lr=None):
         if int(num_steps) <= 0:
             raise ValueError(f"train: num_steps must be > 0, got {num_steps}")
@@ -209,6 +231,7 @@ def make_train_stage1(cfg: ExperimentConfig):
         return raw(train_params, frozen_params, opt_state, key, data, lr, num_steps=int(num_steps))
 
     train.raw = raw
+    train.chunk = chunk
     return train
 
 

@@ -185,7 +185,8 @@ def _run_one_proposer(cfg: ExperimentConfig, ds, run_dir: Path, keep, val_np, *,
         while step < total and not stopper.stopped:
             n = min([total - step] + [(step // e + 1) * e - step for e in every])
             k = jax.random.fold_in(jax.random.fold_in(key, 1), step)  # chunk key from (seed, step): resumable
-            tp, opt, losses = trainer.raw(state["train"], params["frozen"], state["opt"], k, data, lr, num_steps=n)
+            tp, opt, losses = trainer.chunk(state["train"], params["frozen"], state["opt"], k, data, lr, n,
+                                            cfg.train.loop)
             losses = np.asarray(losses)
             if not np.all(np.isfinite(losses)):
                 bad = int(np.argmin(np.isfinite(losses)))
