@@ -86,6 +86,21 @@ def initialize_from_env() -> bool:
     return True
 
 
+_barriers = 0
+
+
+def barrier(name: str, timeout_s: float = 1800.0) -> None:
+    """Wait until every process got here (through the coordination service, not a device collective,
+    so a process that is minutes late is waited for). A no-op in one process."""
+    global _barriers
+    if not multi_process():
+        return
+    from jax._src import distributed as jdist
+
+    _barriers += 1
+    jdist.global_state.client.wait_at_barrier(f"ctjax-{name}-{_barriers}", int(timeout_s * 1000))
+
+
 def is_main_process() -> bool:
     return jax.process_index() == 0
 
@@ -134,17 +149,33 @@ def broadcast_from_main(tree):
     Every process must call it with leaves of the same shapes and dtypes."""
     if not multi_process():
         return tree
-    from jax.experimental import multihost_utils
-
     leaves, treedef = jax.tree_util.tree_flatten(tree)
     impls = [jax.random.key_impl(x) if _is_key(x) else None for x in leaves]
     host = [to_host(x) for x in leaves]
-    sent = multihost_utils.broadcast_one_to_all([_bits(h) for h in host])
+    sent = _broadcast_bits([_bits(h) for h in host])
     out = []
     for h, b, impl in zip(host, sent, impls):
         v = np.ascontiguousarray(np.asarray(b)).view(np.uint8).view(h.dtype).reshape(h.shape)
         out.append(jax.random.wrap_key_data(v, impl=impl) if impl is not None else v)
     return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def _broadcast_bits(arrays: list[np.ndarray]) -> list[np.ndarray]:
+    """``multihost_utils.broadcast_one_to_all`` of unsigned-integer arrays (a sum with zeros, exact), but
+    compiled before a coordination-service barrier and run right after it: gloo gives up when a peer
+    reaches a new communicator more than 30 s late ("Gloo context initialization failed ... 30 s"), and
+    processes drift apart most before their first collective (loading, compiling on a busy host)."""
+    from jax.experimental import multihost_utils
+
+    devices = np.asarray(jax.devices()).reshape(jax.process_count(), jax.local_device_count())
+    mesh = Mesh(devices, ("processes", "local_devices"))
+    src = is_main_process()
+    glob = [multihost_utils.host_local_array_to_global_array(np.expand_dims(a if src else np.zeros_like(a), 0),
+                                                             mesh, P("processes")) for a in arrays]
+    fn = jax.jit(lambda xs: [jnp.sum(x, axis=0, dtype=x.dtype) for x in xs], out_shardings=NamedSharding(mesh, P()))
+    compiled = fn.lower(glob).compile()
+    barrier("broadcast")
+    return [np.asarray(o.addressable_data(0)) for o in compiled(glob)]
 
 
 def broadcast_json(obj):

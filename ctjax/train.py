@@ -371,7 +371,9 @@ def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data
     rlog = RerunLog(rr_path if main else None, cfg.name)
     stopper = EarlyStopping(cfg.train.early_stop_patience if evaluate is not None else 0,
                             cfg.train.early_stop_min_delta, f"val_{cfg.train.early_stop_metric}")
-    history = [json.loads(ln) for ln in metrics_path.read_text().splitlines()] if metrics_path.exists() else []
+    history = [json.loads(ln) for ln in metrics_path.read_text().splitlines()] if main and metrics_path.exists() else []
+    if mesh is not None and jax.process_count() > 1:  # process 0's history everywhere: early stops agree
+        history = distributed.broadcast_json(history)
     for rec in history:  # a resumed run: replay the history into the recording and the early stopping
         rlog.log(rec["step"], rec, "val" if any(k.startswith("val_") for k in rec) else "train")
         if stopper.key in rec:

@@ -22,7 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: the per-process driver: the ctjax CLI, with ``Dataset.arrays`` wrapped to log (names, split, rows)
 DRIVER = textwrap.dedent(r'''
-    import json, sys
+    import faulthandler, json, signal, sys
+    faulthandler.register(signal.SIGUSR1)  # `kill -USR1 PID` prints where a process waits
     import data_pipeline.dataset as D
     log = []
     _orig = D.Dataset.arrays
@@ -79,7 +80,7 @@ def start(workdir: Path, args: list[str], *, procs: int, devices: int, tag: str,
     for pid in range(procs):
         env = proc_env(devices, *( (pid, procs, port) if procs > 1 else (None, None, None)), extra=extra_env)
         log = workdir / f"{tag}-p{pid}.log"
-        p = subprocess.Popen([sys.executable, str(driver), str(workdir / f"{tag}-reads-p{pid}.json"), *args],
+        p = subprocess.Popen([sys.executable, "-u", str(driver), str(workdir / f"{tag}-reads-p{pid}.json"), *args],
                              env=env, cwd=ROOT, stdout=open(log, "w"), stderr=subprocess.STDOUT)
         out.append(p)
     return out
