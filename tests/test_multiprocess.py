@@ -6,7 +6,9 @@ devices and jax's CPU collectives (gloo), and runs the plain CLI (``ctjax train 
 
 - training: the single-process, single-device ``ctjax train`` run of the same config and data. The
   gradient all-reduce sums the batch in another order, so float32 results differ by rounding: per-step
-  losses and validation terms agree to rtol 1e-5 (~170 ULP; observed <= 4e-7), and the parameters follow
+  losses and validation terms agree to rtol 1e-5 (~170 ULP; observed <= 3e-7 for the loss and its trace,
+  traversability and cost terms, 3.4e-6 for the smoothness term, a sum of squared second differences of
+  O(1) waypoints that cancels ~3 digits), and the parameters follow
   the same trajectory: ||theta_mp - theta_1|| <= 1e-2 ||theta_1 - theta_0|| (observed ~2e-3; a wrong data
   shard or a missing all-reduce moves them by O(1) of the distance travelled) with no coordinate further
   than the Adam bound 2 lr steps (coordinates whose true gradient is 0, e.g. attention key biases, get
