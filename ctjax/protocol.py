@@ -101,7 +101,9 @@ def evaluate_seed(run_dir, goal_run_dir, data_dir, out, *, split: str = "test", 
 
 def run_protocol(config, goal_config, data_dir, out, seeds, *, split: str = "test", score_resolution: int = 1024,
                  bootstrap: int = 10_000, closed_loop_samples: int = 48, trials: int = 2, progress: bool = True,
-                 eval_only: bool = False) -> dict:
+                 eval_only: bool = False, stage1_seed: int | None = None) -> dict:
+    """The protocol of the module docstring. ``stage1_seed``: every seed's stage 2 uses that seed's stage 1
+    (one VL-Tracer and fold proposers for all; the seed spread is then CE-Adapter's alone)."""
     from ctjax import train_cli
     from ctjax.eval import stats
 
@@ -115,17 +117,18 @@ def run_protocol(config, goal_config, data_dir, out, seeds, *, split: str = "tes
         sd = out / f"seed{s}"
         cfg = replace(base, **{"train.seed": int(s)})
         gcfg = replace(goal_base, **{"train.seed": int(s)})
+        s1 = sd / "stage1" if stage1_seed is None else out / f"seed{stage1_seed}" / "stage1"
+        s1_cfg = cfg if stage1_seed is None else replace(base, **{"train.seed": int(stage1_seed)})
         t = {}
         if not eval_only:
             t0 = time.perf_counter()
-            train_cli.run_stage1(cfg, data_dir, sd / "stage1", progress=progress)
+            train_cli.run_stage1(s1_cfg, data_dir, s1, progress=progress)
             t["stage1"] = time.perf_counter() - t0
             t0 = time.perf_counter()
-            train_cli.run_stage2(cfg, data_dir, sd / "crosstracer", stage1_dir=sd / "stage1", progress=progress)
+            train_cli.run_stage2(cfg, data_dir, sd / "crosstracer", stage1_dir=s1, progress=progress)
             t["stage2"] = time.perf_counter() - t0
             t0 = time.perf_counter()
-            train_cli.run_stage2(gcfg, data_dir, sd / "crosstracer_goal_pose", stage1_dir=sd / "stage1",
-                                 progress=progress)
+            train_cli.run_stage2(gcfg, data_dir, sd / "crosstracer_goal_pose", stage1_dir=s1, progress=progress)
             t["stage2_goal_pose"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         per_seed[s] = evaluate_seed(sd / "crosstracer", sd / "crosstracer_goal_pose", data_dir, sd / "eval",
@@ -149,6 +152,8 @@ def run_protocol(config, goal_config, data_dir, out, seeds, *, split: str = "tes
         val[s] = {name: json.loads((sd / name / "final_metrics.json").read_text())
                   for name in ("stage1", "crosstracer", "crosstracer_goal_pose")
                   if (sd / name / "final_metrics.json").is_file()}
+        if stage1_seed is not None:
+            val[s]["stage1_shared_from_seed"] = int(stage1_seed)
     (out / "validation.json").write_text(json.dumps(val, indent=1))
     (out / "timings.json").write_text(json.dumps(timings, indent=1))
     print(md.read_text())
@@ -169,6 +174,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--closed-loop-samples", type=int, default=48, help="test scenes in the closed loop (0 = off)")
     p.add_argument("--trials", type=int, default=2, help="closed-loop starts per scene and embodiment")
     p.add_argument("--eval-only", action="store_true", help="skip training (the runs must exist)")
+    p.add_argument("--stage1-seed", type=int, default=None,
+                   help="share this seed's stage 1 with every seed's stage 2 (default: one stage 1 per seed)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -187,5 +194,5 @@ def run(args) -> int:
     run_protocol(args.config, args.goal_pose_config, args.data, args.out, seeds, split=args.split,
                  score_resolution=args.score_resolution, bootstrap=args.bootstrap,
                  closed_loop_samples=args.closed_loop_samples, trials=args.trials, progress=not args.no_progress,
-                 eval_only=args.eval_only)
+                 eval_only=args.eval_only, stage1_seed=args.stage1_seed)
     return 0

@@ -166,6 +166,9 @@ def _run_one_proposer(cfg: ExperimentConfig, ds, run_dir: Path, keep, val_np, *,
     metrics_path = run_dir / "metrics.jsonl"
     if step == 0 and metrics_path.exists():
         metrics_path.unlink()
+    elif metrics_path.exists():  # a run killed after its last checkpoint logged steps that will be redone
+        keep = [ln for ln in metrics_path.read_text().splitlines() if train_lib._record_step(ln) <= step]
+        metrics_path.write_text("".join(ln + "\n" for ln in keep))
     if step == 0 and (run_dir / "best").exists():
         import shutil
 
