@@ -6,9 +6,9 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 # A persistent JAX compilation cache for the test run, shared by later runs and by the CLI
 # subprocesses the tests start (they read the same JAX_* variables). Programs that took >= 0.3 s to
-# compile are kept (most of the suite's time on a CPU is compilation). The folder is git-ignored;
-# CTJAX_TEST_JAX_CACHE moves it, an empty value turns the cache off.
-_jax_cache = os.environ.get("CTJAX_TEST_JAX_CACHE", str(Path(__file__).resolve().parent.parent / ".jax_cache"))
+# compile are kept. The folder (default: .jax_cache/ in the repo, git-ignored) is $CTJAX_JAX_CACHE,
+# the variable test modules that set the cache themselves already read; an empty value turns it off.
+_jax_cache = os.environ.setdefault("CTJAX_JAX_CACHE", str(Path(__file__).resolve().parent.parent / ".jax_cache"))
 if _jax_cache:
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _jax_cache)
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.3")
