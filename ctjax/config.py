@@ -111,7 +111,7 @@ class TrainConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TracerConfig:
-    backbone: str = "minilm"  # "minilm" (the shipped MiniLM-L6) or a path to a BERT-family checkpoint dir
+    backbone: str = "minilm"  # "minilm" (pretrained MiniLM-L6, see ctjax.bert) or a path to a BERT-family checkpoint dir
     lora_rank: int = 8
     lora_alpha: float = 16.0
     lora_targets: tuple[str, ...] = ("query", "value")

@@ -15,7 +15,7 @@ even NaN, is replaced by 0 before the MLP). The layout is fixed (language always
 different masks, exactly as in training, where ``modality_dropout`` drops language and pose
 independently with probability ``tracer.p_drop`` per sample.
 
-Backbone (``tracer.backbone``): "minilm" (the shipped MiniLM-L6, D = 384), a path to any BERT-family
+Backbone (``tracer.backbone``): "minilm" (the pretrained MiniLM-L6, D = 384, fetched once into ~/.cache/ctjax: ctjax.bert), a path to any BERT-family
 checkpoint directory, or ``"random:hidden=32,layers=2,heads=2,..."`` (fields of ``bert.BertConfig``;
 weights from the init key) for tests and smoke runs; random backbones use the MiniLM tokenizer.
 
