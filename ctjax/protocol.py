@@ -80,7 +80,7 @@ def evaluate_seed(run_dir, goal_run_dir, data_dir, out, *, split: str = "test", 
                                               for m, p in rep.predictions.items()}
         tables.write_table(rep.table, out)
         rep.save(rep_path)
-    pairs = list(stats.DEFAULT_COMPARISONS) + [(ev.VL_TRACER, NO_WORDS)]
+    pairs = list(stats.DEFAULT_COMPARISONS) + [(ev.CROSSTRACER_GOAL, ev.VL_TRACER_GOAL), (ev.VL_TRACER, NO_WORDS)]
     intervals = stats.compare(rep, pairs, n_boot=bootstrap, seed=seed)
     (out / "intervals.md").write_text(tables.intervals_markdown(intervals), encoding="utf-8")
     cl_path = out / "closed_loop.json"
