@@ -136,7 +136,8 @@ def run_protocol(config, goal_config, data_dir, out, seeds, *, split: str = "tes
                                     closed_loop_samples=closed_loop_samples, trials=trials, progress=progress, seed=s)
         t["eval"] = time.perf_counter() - t0
         timings[s] = t
-        (sd / "timings.json").write_text(json.dumps(t, indent=1))
+        if not eval_only:  # an --eval-only rerun keeps the training run's timings
+            (sd / "timings.json").write_text(json.dumps(t, indent=1))
         print(f"seed {s}: " + ", ".join(f"{k} {v:.0f} s" for k, v in t.items()), flush=True)
     agg = stats.aggregate_seeds([per_seed[s]["report"] for s in seeds], labels=list(seeds))
     intervals = {s: per_seed[s]["intervals"] for s in seeds}
@@ -155,7 +156,8 @@ def run_protocol(config, goal_config, data_dir, out, seeds, *, split: str = "tes
         if stage1_seed is not None:
             val[s]["stage1_shared_from_seed"] = int(stage1_seed)
     (out / "validation.json").write_text(json.dumps(val, indent=1))
-    (out / "timings.json").write_text(json.dumps(timings, indent=1))
+    if not eval_only:
+        (out / "timings.json").write_text(json.dumps(timings, indent=1))
     print(md.read_text())
     return {"aggregate": agg, "intervals": intervals, "closed_loop": closed, "validation": val, "timings": timings}
 
