@@ -91,14 +91,18 @@ def file_entry(name: str, data: bytes) -> dict:
     return {"file": name, "bytes": len(data), "sha256": sha256_bytes(data)}
 
 
-def read_json(path: Path, what: str, advice: str = "") -> dict:
-    """A JSON object from ``path``; IntegrityError naming the file when it is unreadable or not JSON."""
+def _read_bytes(path: Path, what: str, advice: str) -> bytes:
     try:
-        text = path.read_bytes()
+        return path.read_bytes()
     except FileNotFoundError:
         raise IntegrityError(path, f"missing ({what})", advice) from None
     except OSError as e:
         raise IntegrityError(path, f"cannot be read ({what}: {e.strerror or e})", advice) from None
+
+
+def read_json(path: Path, what: str, advice: str = "") -> dict:
+    """A JSON object from ``path``; IntegrityError naming the file when it is unreadable or not JSON."""
+    text = _read_bytes(path, what, advice)
     try:
         obj = json.loads(text)
     except (json.JSONDecodeError, UnicodeDecodeError, RecursionError, ValueError) as e:
@@ -122,12 +126,7 @@ def check_sealed(path: Path, meta: dict, what: str, advice: str = "") -> bool:
 def read_verified(path: Path, entry, what: str, advice: str = "", *, verify: bool = True) -> bytes:
     """The bytes of ``path``, checked against ``entry`` ({"bytes", "sha256"}) unless ``verify`` is False;
     IntegrityError naming the file when it is missing, unreadable, of the wrong size or checksum."""
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise IntegrityError(path, f"missing ({what})", advice) from None
-    except OSError as e:
-        raise IntegrityError(path, f"cannot be read ({what}: {e.strerror or e})", advice) from None
+    data = _read_bytes(path, what, advice)
     if not verify:
         return data
     want_n, want_sha = entry.get("bytes"), entry.get("sha256")

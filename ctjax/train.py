@@ -245,6 +245,13 @@ def _record_step(line: str) -> float:
         return math.inf
 
 
+def truncate_metrics(metrics_path: Path, step: int) -> None:
+    """Drop the records of ``metrics.jsonl`` after ``step`` (and a partly written last line): a run killed
+    after its last checkpoint logged steps that the resumed run will redo."""
+    keep = [ln for ln in metrics_path.read_text().splitlines() if _record_step(ln) <= step]
+    metrics_path.write_text("".join(ln + "\n" for ln in keep))
+
+
 class EarlyStopping:
     """Patience on a validation metric (lower is better), rebuilt from ``metrics.jsonl`` on resume."""
 
@@ -365,8 +372,7 @@ def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data
     if main and metrics_path.exists():
         # a run killed after its last checkpoint may have logged steps past it; they will be redone
         # (and a partly written last line)
-        keep = [ln for ln in metrics_path.read_text().splitlines() if _record_step(ln) <= step]
-        metrics_path.write_text("".join(ln + "\n" for ln in keep))
+        truncate_metrics(metrics_path, step)
     rr_path = None if not rerun else (run_dir / "run.rrd" if rerun is True else Path(rerun))
     rlog = RerunLog(rr_path if main else None, cfg.name)
     stopper = EarlyStopping(cfg.train.early_stop_patience if evaluate is not None else 0,

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -166,12 +167,9 @@ def _run_one_proposer(cfg: ExperimentConfig, ds, run_dir: Path, keep, val_np, *,
     metrics_path = run_dir / "metrics.jsonl"
     if step == 0 and metrics_path.exists():
         metrics_path.unlink()
-    elif metrics_path.exists():  # a run killed after its last checkpoint logged steps that will be redone
-        keep = [ln for ln in metrics_path.read_text().splitlines() if train_lib._record_step(ln) <= step]
-        metrics_path.write_text("".join(ln + "\n" for ln in keep))
+    elif metrics_path.exists():
+        train_lib.truncate_metrics(metrics_path, step)
     if step == 0 and (run_dir / "best").exists():
-        import shutil
-
         shutil.rmtree(run_dir / "best")
     t = cfg.tracer
     stopper = train_lib.EarlyStopping(t.early_stop_patience if val is not None else 0, cfg.train.early_stop_min_delta,
@@ -296,22 +294,28 @@ def compute_t_init(cfg: ExperimentConfig, ds, *, stage1_dir=None, tracer_params=
     texts = [m["instruction"] for m in ds.meta(None)]
     ids, mask = tracer_train.tokenize_instructions(cfg, texts)
     data = {"rgb64": ds.arrays(["rgb64"], None)["rgb64"], "input_ids": ids, "text_mask": mask, "goal_xy": gxy}
-    t = tracer_train.predict_tinit(params, cfg, data, has_text=True, has_pose=cfg.tracer.use_goal_pose)
+    pose = cfg.tracer.use_goal_pose
     source = np.full((len(ds),), SOURCE_MAIN, np.int64)
-    if cfg.proposer.oof == "crossfit":
-        if stage1_dir is None:
-            raise ValueError("proposer.oof = 'crossfit' needs the stage-1 run directory (its fold_k proposers), "
-                             "not only the proposer's params")
-        for k, part in enumerate(proposer_parts(cfg, ds.split_indices("train"))):
-            fold_dir = Path(stage1_dir) / f"fold_{k}"
-            if checkpoint.latest_step(fold_dir / "ckpt") is None:
-                raise FileNotFoundError(
-                    f"--stage1 {stage1_dir}: no fold proposer {fold_dir.name}/ (proposer.oof = 'crossfit', "
-                    f"folds = {cfg.proposer.folds}); train stage 1 with this config, or set proposer.oof = 'none'")
-            fold = load_stage1(cfg, fold_dir)
-            sub = {key: v[part] for key, v in data.items()}
-            t[part] = tracer_train.predict_tinit(fold, cfg, sub, has_text=True, has_pose=cfg.tracer.use_goal_pose)
-            source[part] = k
+    if cfg.proposer.oof != "crossfit":
+        return tracer_train.predict_tinit(params, cfg, data, has_text=True, has_pose=pose), source
+    if stage1_dir is None:
+        raise ValueError("proposer.oof = 'crossfit' needs the stage-1 run directory (its fold_k proposers), "
+                         "not only the proposer's params")
+    t = np.zeros((len(ds), cfg.data.num_waypoints, 2), np.float32)
+    rest = np.setdiff1d(np.arange(len(ds)), ds.split_indices("train"))  # val / test: the deployed proposer
+    if len(rest):
+        t[rest] = tracer_train.predict_tinit(params, cfg, {key: v[rest] for key, v in data.items()}, has_text=True,
+                                             has_pose=pose)
+    for k, part in enumerate(proposer_parts(cfg, ds.split_indices("train"))):  # the fold proposer that never saw it
+        fold_dir = Path(stage1_dir) / f"fold_{k}"
+        if checkpoint.latest_step(fold_dir / "ckpt") is None:
+            raise FileNotFoundError(
+                f"--stage1 {stage1_dir}: no fold proposer {fold_dir.name}/ (proposer.oof = 'crossfit', "
+                f"folds = {cfg.proposer.folds}); train stage 1 with this config, or set proposer.oof = 'none'")
+        fold = load_stage1(cfg, fold_dir)
+        sub = {key: v[part] for key, v in data.items()}
+        t[part] = tracer_train.predict_tinit(fold, cfg, sub, has_text=True, has_pose=pose)
+        source[part] = k
     return t, source
 
 
