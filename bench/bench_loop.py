@@ -23,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ctjax import train  # noqa: E402
+from ctjax.training import stage2 as train  # noqa: E402
 from ctjax.config import load_config  # noqa: E402
 
 

@@ -35,13 +35,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ctjax.client import CrossTracerClient  # noqa: E402
+from ctjax.deploy.client import CrossTracerClient  # noqa: E402
 
 EMBODIMENTS = ("human", "legged", "wheeled", "bicycle")
 
 
 def build_model(config: str, proposer: str, out_dir: Path) -> Path:
-    from ctjax import export
+    from ctjax.deploy import export
     from ctjax.config import load_config, replace
 
     cfg = load_config(config)
@@ -138,7 +138,7 @@ def run_load(url: str, args) -> dict:
 
 def direct(model_dir: Path, args) -> dict:
     """The jitted inference function alone (no HTTP, no batching thread), per batch size."""
-    from ctjax import export, inference
+    from ctjax.deploy import export, inference
 
     model = export.load_model(model_dir)
     fn = inference.cached_infer_fn(model)

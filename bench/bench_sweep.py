@@ -44,7 +44,7 @@ def main(argv=None) -> int:
 
     jax.config.update("jax_default_matmul_precision",
                       {"fp32": "highest", "tf32": "tensorfloat32", "bf16": "default"}[args.precision])
-    from ctjax import sweep, train
+    from ctjax.training import sweep, stage2 as train
     from ctjax.config import replace
     from torch_reference import bench_config
 

@@ -5,7 +5,7 @@
 
 Paper settings: 64x64 RGB, batch 64, Adam lr 1e-4, L_CE with (1.0, 1.0, 1.0, 0.05), the ResNet-18-layout
 CE-Adapter of experiments/paper.toml. Both implementations train on the same synthetic device-resident
-dataset (``ctjax.sweep.synthetic_data``), draw a random batch per step on the device and run one Adam step;
+dataset (``ctjax.training.sweep.synthetic_data``), draw a random batch per step on the device and run one Adam step;
 timings exclude compilation (a warm-up is run first) and end with a device synchronisation.
 
 Reports samples/s, the model FLOPs per training sample from XLA's cost analysis of the lowered train step
@@ -73,7 +73,7 @@ def bench_jax(cfg, data_np, steps: int, warmup: int, precision: str, loop: str =
 
     jax.config.update("jax_default_matmul_precision",
                       {"fp32": "highest", "tf32": "tensorfloat32", "bf16": "default"}[precision])
-    from ctjax import train
+    from ctjax.training import stage2 as train
     from ctjax.config import replace
 
     if precision == "bf16":  # mixed precision, as torch.autocast: bf16 activations, f32 master weights
@@ -192,7 +192,7 @@ def main(argv=None) -> int:
     import jax
 
     from ctjax.config import replace
-    from ctjax.sweep import synthetic_data
+    from ctjax.training.sweep import synthetic_data
     from torch_reference import bench_config
 
     cfg = bench_config(args.size)
@@ -203,7 +203,7 @@ def main(argv=None) -> int:
     dev = jax.devices()[0]
     kind = getattr(dev, "device_kind", dev.platform)
     if args.flops_only:
-        from ctjax import train
+        from ctjax.training import stage2 as train
 
         d = train.TrainData(*(jax.device_put(x) for x in data_np))
         st = train.init_state(cfg, jax.random.key(0))

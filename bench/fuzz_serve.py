@@ -49,7 +49,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 def build_model(out_dir: Path) -> Path:
     from conftest import make_tiny_cfg
 
-    from ctjax import export
+    from ctjax.deploy import export
 
     cfg = make_tiny_cfg(**{"proposer.kind": "straight"})
     m = export.random_model(cfg, 0)
@@ -125,7 +125,7 @@ NASTY = [None, True, -1, 0, 1e308, -1e308, "", "\u0000", "\ud800", [], {}, [[[]]
 
 
 def seeds() -> list[bytes]:
-    from ctjax.client import encode_image
+    from ctjax.deploy.client import encode_image
 
     rng = np.random.default_rng(0)
     png = encode_image((rng.random((16, 16, 3)) * 255).astype(np.uint8))
@@ -283,7 +283,7 @@ def phase_slowloris(port: int, n: int, header_timeout: float) -> dict:
 
 
 def phase_memory(model_dir: Path, images: int, side: int, decodes: int) -> dict:
-    from ctjax.client import CrossTracerClient, encode_image
+    from ctjax.deploy.client import CrossTracerClient, encode_image
 
     y, x = np.mgrid[0:side, 0:side]
     im = np.stack([(x * 255 // side), (y * 255 // side), ((x + y) * 127 // side)], -1).astype(np.uint8)

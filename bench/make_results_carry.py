@@ -38,7 +38,7 @@ def pack(datasets: list[str], out: Path) -> None:
     from safetensors.numpy import load_file, save_file
     from tokenizers import Tokenizer
 
-    from ctjax import bert
+    from ctjax.models import bert
     from data_pipeline import dataset
 
     src = bert.resolve_path("minilm")

@@ -99,9 +99,9 @@ def main(argv=None) -> int:
 
     jax.config.update("jax_default_matmul_precision",
                       {"fp32": "highest", "tf32": "tensorfloat32", "bf16": "default"}[args.precision])
-    from ctjax import train
+    from ctjax.training import stage2 as train
     from ctjax.config import load_config
-    from ctjax.sweep import synthetic_data
+    from ctjax.training.sweep import synthetic_data
     from torch_reference import bench_config
 
     cfg = load_config(args.config) if args.config else bench_config(args.size)

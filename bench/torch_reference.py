@@ -5,7 +5,7 @@
 
 Trainable ``torch.nn`` modules (NCHW convolutions, ``nn.GroupNorm``, ``nn.LayerNorm``, ``nn.Linear``), so
 eager and ``torch.compile`` timings are those of idiomatic PyTorch code. The layer layout follows
-``ctjax/adapter.py`` one to one:
+``ctjax/models/adapter.py`` one to one:
 
     z_e = RobotEmbedding[e];  F_i^e = (1 + W_g z_e) * F_i + W_b z_e             FiLM after every stage
     X   = LN_vis(Transformer([z_e || Proj(F_last^e)] + E_pos))                  pre-LN blocks
@@ -15,7 +15,7 @@ eager and ``torch.compile`` timings are those of idiomatic PyTorch code. The lay
 
 Convolutions use XLA's "SAME" padding (stride 2: the extra pixel after), GELU the tanh approximation,
 norms eps 1e-5, the cost sampler ``grid_sample(align_corners=False, padding_mode="border")`` (pixel centres
-at half-integers, edge values held: the same as ``ctjax.losses.bilinear_sample``). ``load_ctjax_params``
+at half-integers, edge values held: the same as ``ctjax.training.losses.bilinear_sample``). ``load_ctjax_params``
 copies a ctjax parameter tree in, so ``--check`` compares both implementations on the same weights.
 """
 
@@ -118,7 +118,7 @@ class CrossBlock(tnn.Module):
 
 
 class CEAdapter(tnn.Module):
-    """CE-Adapter with the layout of ``ctjax.adapter`` (``a`` and ``data`` are the config tables)."""
+    """CE-Adapter with the layout of ``ctjax.models.adapter`` (``a`` and ``data`` are the config tables)."""
 
     def __init__(self, a: dict, data: dict):
         super().__init__()
@@ -196,7 +196,7 @@ class CEAdapter(tnn.Module):
 
 
 def ce_loss(out, ref_BxNx2, cost_BxHxW, w, form="paper", cost_scale=1.0, alpha_mean=None):
-    """L_CE of ``ctjax.losses.ce_adapter_loss``; ``w`` = (trace, trav, cost, smooth)."""
+    """L_CE of ``ctjax.training.losses.ce_adapter_loss``; ``w`` = (trace, trav, cost, smooth)."""
     c = cost_BxHxW / cost_scale
     tr = out["trace"]
     l_trace = ((tr - ref_BxNx2) ** 2).sum(-1).mean()
@@ -287,8 +287,9 @@ def check(size: str = "tiny") -> dict:
     import jax
     import jax.numpy as jnp
 
-    from ctjax import adapter, train
-    from ctjax.sweep import synthetic_data
+    from ctjax.models import adapter
+    from ctjax.training import stage2 as train
+    from ctjax.training.sweep import synthetic_data
 
     jax.config.update("jax_default_matmul_precision", "highest")
     cfg = bench_config(size)

@@ -3,7 +3,7 @@
 One file an experiment. ``base = "paper.toml"`` (a path relative to the file) inherits another file, and
 the keys given here override it, table by table. Unknown keys and wrong types are errors that name the
 key and the file. The config is static under ``jit`` (hashable, frozen); everything a sweep varies is
-passed to the training function as a traced argument instead (see ``ctjax.train``).
+passed to the training function as a traced argument instead (see ``ctjax.training.stage2``).
 
 Values the paper does not state (widths, depth, delta_max) are ours and are marked "ours" below.
 """
@@ -111,7 +111,7 @@ class TrainConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TracerConfig:
-    backbone: str = "minilm"  # "minilm" (pretrained MiniLM-L6, see ctjax.bert) or a path to a BERT-family checkpoint dir
+    backbone: str = "minilm"  # "minilm" (pretrained MiniLM-L6, see ctjax.models.bert) or a path to a BERT-family checkpoint dir
     lora_rank: int = 8
     lora_alpha: float = 16.0
     lora_targets: tuple[str, ...] = ("query", "value")

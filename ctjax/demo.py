@@ -106,7 +106,7 @@ def run(args) -> int:
     viz.recording(ds, sheet_idx, viz_dir / "dataset.rrd")
 
     # 4. stage 1
-    from ctjax import train_cli
+    from ctjax.training import stages as train_cli
 
     _banner(4, f"stage 1: VL-Tracer ({cfg.tracer.backbone} + LoRA r={cfg.tracer.lora_rank}), {cfg.tracer.steps} steps")
     t = time.perf_counter()

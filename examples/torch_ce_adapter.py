@@ -9,7 +9,7 @@
 Stand-alone on purpose (torch, safetensors and the standard library; no ctjax import): it reads
 ``model.json`` (the resolved config TOML) and ``adapter.safetensors`` (flat keys such as
 ``encoder.stage0.block0.conv1.w``; dense ``w`` is [d_in, d_out], conv ``w`` is HWIO), and is a second,
-independent implementation of the CE-Adapter forward pass of ``ctjax/adapter.py``:
+independent implementation of the CE-Adapter forward pass of ``ctjax/models/adapter.py``:
 
     z_e = RobotEmbedding[e];  F_i^e = (1 + W_g z_e) * F_i + W_b z_e             FiLM after every stage
     X   = LN_vis(Transformer([z_e || Proj(F_last^e)] + E_pos))                  pre-LN blocks
@@ -18,7 +18,7 @@ independent implementation of the CE-Adapter forward pass of ``ctjax/adapter.py`
 
 Inputs follow the ctjax conventions: images NHWC float32 in [0, 1], traces [B, N, 2] in [-1, 1].
 Convolutions use TensorFlow/XLA "SAME" padding (for stride 2 the extra pad goes after), GroupNorm and
-LayerNorm use eps 1e-5 and GELU is the tanh approximation, as in ``ctjax.nn``.
+LayerNorm use eps 1e-5 and GELU is the tanh approximation, as in ``ctjax.models.nn``.
 """
 
 from __future__ import annotations

@@ -36,7 +36,7 @@ DRIVER = textwrap.dedent(r'''
     import os, signal
     kill = os.environ.get("CTJAX_TEST_KILL_AT_STEP")  # "P:S": process P kills itself (SIGKILL) at step S
     if kill and os.environ.get("JAX_PROCESS_ID") == kill.split(":")[0]:
-        import ctjax.train as T
+        import ctjax.training.stage2 as T
         _check = T.check_finite
         def _check_and_die(metrics, first_step):
             if first_step + 1 >= int(kill.split(":")[1]):
@@ -113,7 +113,7 @@ def run(workdir: Path, args: list[str], *, procs: int, devices: int, tag: str, t
 def write_synthetic_dataset(root: Path, cfg, num: int = 28, val: int = 8, shard_size: int = 8, seed: int = 0):
     """A labeled ctjax dataset (manifest, shards, labels layer) of ``sweep.synthetic_data`` samples: the
     first ``num - val`` in the train split, the rest in val; a few (sample, embodiment) pairs unlabeled."""
-    from ctjax import sweep
+    from ctjax.training import sweep
     from data_pipeline import dataset as D
 
     d = sweep.synthetic_data(cfg, num, seed)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from conftest import make_tiny_cfg
 
-from ctjax import adapter
+from ctjax.models import adapter
 
 
 @pytest.fixture(scope="module")
@@ -111,7 +111,7 @@ def test_embodiment_agnostic_and_no_robot_token_variants():
 
 
 def test_import_ctjax_pulls_neither_flax_nor_optax():
-    code = ("import sys, ctjax, ctjax.adapter, ctjax.train, ctjax.losses, ctjax.optim, ctjax.config;"
+    code = ("import sys, ctjax, ctjax.models.adapter, ctjax.training.stage2, ctjax.training.losses, ctjax.training.optim, ctjax.config;"
             "bad=[m for m in ('flax','optax','equinox') if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr

@@ -12,7 +12,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from ctjax import bert, lora, nn, optim  # noqa: E402
+from ctjax.models import bert, lora, nn  # noqa: E402
+from ctjax.training import optim
 
 TINY = bert.BertConfig(vocab_size=97, hidden=32, layers=2, heads=4, intermediate=48, max_position=40)
 TEXTS = ["Walk to the red door on the left, past the bench.", "stop", "go around the parked car"]

@@ -56,8 +56,8 @@ def test_demo_table_has_the_papers_rows_and_columns(demo_out):
 
 @pytest.mark.slow
 def test_demo_model_reloads_and_predicts(demo_out):
-    from ctjax import export
-    from ctjax.inference import predict
+    from ctjax.deploy import export
+    from ctjax.deploy.inference import predict
 
     out, _ = demo_out
     model = export.load_model(out / "runs" / "crosstracer")

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax import losses
+from ctjax.training import losses
 from ctjax.config import load_config, replace
 from ctjax.demo import packaged_config
 

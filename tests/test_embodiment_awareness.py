@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from conftest import make_tiny_cfg
 
-from ctjax import adapter, train
+from ctjax.models import adapter
+from ctjax.training import stage2 as train
 
 
 def _task(m=32, seed=0):

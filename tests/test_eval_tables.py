@@ -276,8 +276,8 @@ def test_method_with_wrong_shape_is_named():
 
 
 def test_load_model_methods_needs_ctjax_predict(tmp_path, monkeypatch):
-    monkeypatch.setitem(sys.modules, "ctjax.predict", None)  # makes the import fail
-    with pytest.raises(ImportError, match="ctjax.predict"):
+    monkeypatch.setitem(sys.modules, "ctjax.deploy.predict", None)  # makes the import fail
+    with pytest.raises(ImportError, match="ctjax.deploy.predict"):
         cli.load_model_methods(tmp_path)
     with pytest.raises(FileNotFoundError, match="RUN"):
         cli.load_model_methods(tmp_path / "missing")

@@ -17,7 +17,9 @@ import pytest
 from conftest import make_tiny_cfg
 from safetensors.numpy import load_file, save_file
 
-from ctjax import adapter, cli, export, inference, nn
+from ctjax.models import adapter, nn
+from ctjax import cli
+from ctjax.deploy import export, inference
 from ctjax.config import from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -235,8 +237,8 @@ def test_onnx_matches_onnxruntime(vl_model_dir, vl_model, tmp_path):
 
 
 def test_core_modules_never_import_flax():
-    code = ("import sys, ctjax, ctjax.export, ctjax.serve, ctjax.inference, ctjax.client, ctjax.predict, "
-            "ctjax.export_onnx; bad = [m for m in ('flax', 'jax2onnx', 'optax', 'equinox', 'onnx', 'torch') "
+    code = ("import sys, ctjax, ctjax.deploy.export, ctjax.deploy.serve, ctjax.deploy.inference, ctjax.deploy.client, ctjax.deploy.predict, "
+            "ctjax.deploy.export_onnx; bad = [m for m in ('flax', 'jax2onnx', 'optax', 'equinox', 'onnx', 'torch') "
             "if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0, r.stdout + r.stderr

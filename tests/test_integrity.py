@@ -18,8 +18,11 @@ import numpy as np
 import pytest
 from conftest import make_tiny_cfg
 
-from ctjax import checkpoint, cli, export, nn, train
-from ctjax.checkpoint import IntegrityError
+from ctjax.training import checkpoint, stage2 as train
+from ctjax import cli
+from ctjax.deploy import export
+from ctjax.models import nn
+from ctjax.training.checkpoint import IntegrityError
 
 TINY_BACKBONE = "random:vocab_size=30522,hidden=32,layers=1,heads=2,intermediate=64,max_position=64"
 
@@ -301,7 +304,7 @@ def test_corrupted_stablehlo_is_refused_naming_the_file(hlo_src, tmp_path, name,
 
 
 def test_onnx_report_lists_checksums(tmp_path):
-    """``onnx_export.json`` is sealed like the others (written by ``ctjax.export_onnx`` with
+    """``onnx_export.json`` is sealed like the others (written by ``ctjax.deploy.export_onnx`` with
     ``checkpoint.seal``; jax2onnx itself is optional): ``verify_export`` accepts it and refuses a flip."""
     (tmp_path / "ce_adapter.onnx").write_bytes(b"onnx-bytes" * 100)
     rep = {"ce_adapter": str(tmp_path / "ce_adapter.onnx"), "crosstracer": None, "errors": {},

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from conftest import make_tiny_cfg
 
-from ctjax import train_cli
+from ctjax.training import stages as train_cli
 from ctjax.config import ConfigError, from_dict, to_dict
 from data_pipeline import rrt_star
 

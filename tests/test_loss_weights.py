@@ -9,7 +9,7 @@ import pytest
 from conftest import make_tiny_cfg
 from scipy import ndimage
 
-from ctjax import losses
+from ctjax.training import losses
 from ctjax.config import ConfigError, from_dict, to_dict
 
 B, N, S = 5, 8, 16

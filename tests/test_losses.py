@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.ndimage import map_coordinates
 
-from ctjax import losses
+from ctjax.training import losses
 
 
 @pytest.mark.parametrize("shape", [(16, 16), (9, 23)])

@@ -5,9 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ctjax import adapter, nn, train
+from ctjax.models import adapter, nn
+from ctjax.training import stage2 as train
 from ctjax.config import ConfigError, from_dict, replace, to_dict
-from ctjax.sweep import synthetic_data
+from ctjax.training.sweep import synthetic_data
 
 
 

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ctjax import nn
+from ctjax.models import nn
 
 torch = pytest.importorskip("torch")
 

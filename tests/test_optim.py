@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ctjax.optim import adam, clip_by_global_norm, global_norm, warmup_cosine_schedule
+from ctjax.training.optim import adam, clip_by_global_norm, global_norm, warmup_cosine_schedule
 
 
 def _reference_adam(grads_seq, p0, lr, b1=0.9, b2=0.999, eps=1e-8):

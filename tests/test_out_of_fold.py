@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import make_tiny_cfg
 
-from ctjax import tracer_train, train_cli
+from ctjax.training import stage1 as tracer_train, stages as train_cli
 from data_pipeline import rrt_star
 
 M, TRAIN, VAL = 20, 14, 3

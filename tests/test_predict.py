@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 from conftest import make_tiny_cfg
 
-from ctjax import adapter, bert, cli, export, inference, tracer
+from ctjax.models import adapter, bert, tracer
+from ctjax import cli
+from ctjax.deploy import export, inference
 from ctjax.config import replace
 
 APPLY = jax.jit(adapter.apply, static_argnums=1)  # the oracle, weights as arguments

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from conftest import make_tiny_cfg
 
-from ctjax import adapter, pretrained, train
+from ctjax.models import adapter, pretrained
+from ctjax.training import stage2 as train
 
 torch = pytest.importorskip("torch")
 nnt = torch.nn

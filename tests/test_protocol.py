@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ctjax import protocol, train_cli
+from ctjax import results as protocol
+from ctjax.training import stages as train_cli
 from ctjax.config import load_config
 from ctjax.eval import tables
 from data_pipeline import costmap, generate, label, rrt_star

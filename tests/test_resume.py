@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from conftest import make_tiny_cfg
-from ctjax import checkpoint, sweep, train
+from ctjax.training import checkpoint, sweep, stage2 as train
 from ctjax.config import to_toml
 
 jax.config.update("jax_compilation_cache_dir", os.environ.get("CTJAX_JAX_CACHE", "/tmp/ctjax-jax-cache"))
@@ -37,7 +37,7 @@ SCRIPT = textwrap.dedent(f'''
     jax.config.update("jax_compilation_cache_dir", os.environ.get("CTJAX_JAX_CACHE", "/tmp/ctjax-jax-cache"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     from conftest import make_tiny_cfg
-    from ctjax import sweep, train
+    from ctjax.training import sweep, stage2 as train
     cfg = make_tiny_cfg(**{CFG!r})
     train.fit(cfg, sweep.synthetic_data(cfg, {NUM_SAMPLES}, 0), sys.argv[1], progress=False)
 ''')

@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 from conftest import make_tiny_cfg
 
-from ctjax import export, inference, serve
-from ctjax.client import CrossTracerClient, CrossTracerError, encode_image
+from ctjax.deploy import export, inference, serve
+from ctjax.deploy.client import CrossTracerClient, CrossTracerError, encode_image
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_BACKBONE = "random:vocab_size=30522,hidden=32,layers=1,heads=2,intermediate=64,max_position=64"

@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 from conftest import make_tiny_cfg
 
-from ctjax import export, inference, serve
-from ctjax.client import CrossTracerClient, encode_image
+from ctjax.deploy import export, inference, serve
+from ctjax.deploy.client import CrossTracerClient, encode_image
 
 MAX_BODY = 64 << 10
 HEADER_TIMEOUT, REQUEST_TIMEOUT = 1.0, 1.5
@@ -374,7 +374,7 @@ def exchange(case, timeout: float = CLIENT_TIMEOUT) -> dict:
 
 
 PORT = [0]
-serve_client_errors = (ConnectionError, OSError, __import__("ctjax.client").client.CrossTracerError)
+serve_client_errors = (ConnectionError, OSError, __import__("ctjax.deploy.client").client.CrossTracerError)
 
 
 def test_fuzz_set_gets_only_4xx_no_hangs(server):
@@ -515,7 +515,7 @@ def test_concurrent_decodes_are_bounded(model, monkeypatch):
 
 
 def test_client_reports_an_early_413_instead_of_a_broken_pipe(model):
-    from ctjax.client import CrossTracerError
+    from ctjax.deploy.client import CrossTracerError
 
     with serve.CrossTracerServer(model, "127.0.0.1", 0, warmup=False, max_body_bytes=64 << 10) as srv:
         c = CrossTracerClient(srv.url, timeout=20)

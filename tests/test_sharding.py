@@ -22,9 +22,9 @@ SCRIPT = textwrap.dedent(r'''
     jax.config.update("jax_compilation_cache_dir", os.environ.get("CTJAX_JAX_CACHE", "/tmp/ctjax-jax-cache"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     from conftest import make_tiny_cfg
-    from ctjax import distributed, sweep, train
+    from ctjax.training import distributed, sweep, stage2 as train
     from ctjax.config import replace
-    from ctjax.nn import flatten_params
+    from ctjax.models.nn import flatten_params
 
     out = sys.argv[2]
     assert jax.device_count() == 8, jax.devices()
@@ -101,7 +101,7 @@ def test_data_parallel_equals_single_device(tmp_path):
 
 
 def test_host_sample_ranges_partition_the_padded_samples():
-    from ctjax import distributed
+    from ctjax.training import distributed
 
     for num, procs, mult in ((62000, 4, 8), (10, 3, 1), (5, 8, 2)):
         ranges = [distributed.host_sample_range(num, i, procs, mult) for i in range(procs)]
@@ -112,7 +112,7 @@ def test_host_sample_ranges_partition_the_padded_samples():
 
 
 def test_cluster_env_reads_the_usual_variables(monkeypatch):
-    from ctjax import distributed
+    from ctjax.training import distributed
 
     for var in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID", "JAX_LOCAL_DEVICE_IDS",
                 "JAX_DISTRIBUTED", "SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE"):

@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ctjax import tracer, tracer_train
+from ctjax.models import tracer
+from ctjax.training import stage1 as tracer_train
 from ctjax.config import ExperimentConfig, replace
 
 SPEC = "random:hidden=32,layers=2,heads=2,intermediate=64,max_position=64"

@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 from conftest import make_tiny_cfg
 
-from ctjax import tracer, tracer_train
+from ctjax.models import tracer
+from ctjax.training import stage1 as tracer_train
 
 
 def test_python_loop_takes_the_scanned_steps():

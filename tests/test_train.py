@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from conftest import make_tiny_cfg
 
-from ctjax import checkpoint, train
+from ctjax.training import checkpoint, stage2 as train
 
 
 def _toy_data(m=8, seed=0):

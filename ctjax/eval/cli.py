@@ -217,7 +217,7 @@ def reference_methods(train_split: Sequence[Mapping] | None = None) -> dict[str,
 
 
 def methods_from_model(model, *, predict_fn: Callable | None = None) -> dict[str, BatchMethod]:
-    """The paper's model rows from one loaded CrossTracer model (``ctjax.inference``):
+    """The paper's model rows from one loaded CrossTracer model (``ctjax.deploy.inference``):
 
     * "CrossTracer": instruction only, CE-Adapter's traces ``trace_px`` for the four embodiments;
     * "VL-Tracer (CrossTracer w/o CE-Adapter)": the same call's ``t_init_px``, one trace for all embodiments;
@@ -225,11 +225,11 @@ def methods_from_model(model, *, predict_fn: Callable | None = None) -> dict[str
     * "CrossTracer w/ goal pose": that call's ``trace_px``.
 
     ``predict_fn(model, images, instructions, goal_px=None, embodiments=None) -> {"trace_px" [B,K,N,2],
-    "t_init_px" [B,N,2]}`` defaults to ``ctjax.inference.predict``. A model with the straight-line proposer
+    "t_init_px" [B,N,2]}`` defaults to ``ctjax.deploy.inference.predict``. A model with the straight-line proposer
     (no VL-Tracer) needs a goal, so it gives the goal-pose row only.
     """
     if predict_fn is None:
-        from ctjax.inference import predict as predict_fn
+        from ctjax.deploy.inference import predict as predict_fn
     names = list(EMBODIMENTS)
     cache: list = [None, None, None]  # (batch, with_goal, result); holding the batch keeps its identity
 
@@ -263,29 +263,29 @@ def load_model_methods(run_dir: str | os.PathLike) -> dict[str, BatchMethod]:
     """The trained methods of a run: VL-Tracer (CrossTracer w/o CE-Adapter), CrossTracer and CrossTracer
     with goal pose.
 
-    Contract with ``ctjax.predict`` (imported lazily), first match wins:
-    ``ctjax.predict.eval_methods(run_dir)`` returning ``{method name: callable(batch) -> pixel traces
+    Contract with ``ctjax.deploy.predict`` (imported lazily), first match wins:
+    ``ctjax.deploy.predict.eval_methods(run_dir)`` returning ``{method name: callable(batch) -> pixel traces
     [B, E, N, 2]}`` (names of ``tables.PAPER_METHODS``, batch as in this module's docstring);
-    ``ctjax.predict.load_model(run_dir)`` returning a model for ``methods_from_model``; otherwise the model
-    ``ctjax predict`` itself loads, ``ctjax.export.load_model(run_dir)`` (``RUN/model`` or a model
-    directory), through ``methods_from_model``. Raises ``ImportError`` when ``ctjax.predict`` is missing
+    ``ctjax.deploy.predict.load_model(run_dir)`` returning a model for ``methods_from_model``; otherwise the model
+    ``ctjax predict`` itself loads, ``ctjax.deploy.export.load_model(run_dir)`` (``RUN/model`` or a model
+    directory), through ``methods_from_model``. Raises ``ImportError`` when ``ctjax.deploy.predict`` is missing
     and nothing can load the model.
     """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise FileNotFoundError(f"RUN: {run_dir} is not a run directory (expected the output of `ctjax train`)")
     try:
-        import ctjax.predict as predict
+        import ctjax.deploy.predict as predict
     except ImportError as e:
         raise ImportError(
-            "load_model_methods: ctjax.predict is not available, so the trained methods (VL-Tracer, CrossTracer, "
+            "load_model_methods: ctjax.deploy.predict is not available, so the trained methods (VL-Tracer, CrossTracer, "
             "CrossTracer w/ goal pose) cannot be loaded; run with --baselines-only for the built-in methods"
         ) from e
     hook = getattr(predict, "eval_methods", None)
     loader = getattr(predict, "load_model", None)
     if loader is None:
         try:
-            from ctjax.export import load_model as loader
+            from ctjax.deploy.export import load_model as loader
         except ImportError:
             loader = None
     if hook is not None:
@@ -294,12 +294,12 @@ def load_model_methods(run_dir: str | os.PathLike) -> dict[str, BatchMethod]:
         methods = methods_from_model(loader(run_dir))
     else:
         raise ImportError(
-            "load_model_methods: ctjax.predict has neither eval_methods(run_dir) -> {name: callable(batch) -> "
+            "load_model_methods: ctjax.deploy.predict has neither eval_methods(run_dir) -> {name: callable(batch) -> "
             "pixel traces [B, E, N, 2]} nor load_model(run_dir) -> model; see ctjax/eval/cli.py"
         )
     for name, fn in methods.items():
         if not callable(fn):
-            raise TypeError(f"ctjax.predict.eval_methods: method {name!r} is not callable")
+            raise TypeError(f"ctjax.deploy.predict.eval_methods: method {name!r} is not callable")
     return methods
 
 

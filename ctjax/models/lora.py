@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 
-from ctjax import bert as _bert
+from ctjax.models import bert as _bert
 
 Array = jax.Array
 

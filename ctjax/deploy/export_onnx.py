@@ -1,12 +1,12 @@
 """ONNX conversion through jax2onnx, run as its own process (jax2onnx imports Flax; ctjax never does):
 
-    python -m ctjax.export_onnx MODEL_DIR --out DIR [--adapter-only]
+    python -m ctjax.deploy.export_onnx MODEL_DIR --out DIR [--adapter-only]
 
 Writes ``DIR/ce_adapter.onnx``: the CE-Adapter inference (inputs ``images`` f32 [B, S, S, 3] in [0, 1],
 ``t_init`` f32 [B, N, 2], ``embodiments`` i32 [B]; outputs ``trace`` [B, N, 2], ``cost_map`` [B, S, S],
 ``alpha`` [B]), and, unless ``--adapter-only``, ``DIR/crosstracer.onnx``: the full inference function of
-``ctjax.inference`` (inputs as there, outputs ``trace``, ``t_init``), when jax2onnx can convert it.
-``DIR/onnx_export.json`` reports the files (with size and sha256 each, checked by ``ctjax.export.verify_export``)
+``ctjax.deploy.inference`` (inputs as there, outputs ``trace``, ``t_init``), when jax2onnx can convert it.
+``DIR/onnx_export.json`` reports the files (with size and sha256 each, checked by ``ctjax.deploy.export.verify_export``)
 and, per model, any conversion error. B is dynamic.
 
 Importing this module imports nothing heavy; jax2onnx is imported inside ``main``.
@@ -26,7 +26,7 @@ ADAPTER_OUTPUTS = ("trace", "cost_map", "alpha")
 
 def adapter_fn(model):
     """(images, t_init, embodiments) -> (trace, cost_map, alpha), weights closed over."""
-    from ctjax import inference
+    from ctjax.deploy import inference
 
     def fn(images, t_init, embodiments):
         out = inference.adapter_rows(model, images, t_init, embodiments, gather_free=True)
@@ -36,7 +36,7 @@ def adapter_fn(model):
 
 
 def full_fn(model):
-    from ctjax import inference
+    from ctjax.deploy import inference
 
     infer = inference.make_infer_fn(model, jit=False, gather_free=True)
 
@@ -48,7 +48,7 @@ def full_fn(model):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m ctjax.export_onnx", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m ctjax.deploy.export_onnx", description=__doc__.splitlines()[0])
     ap.add_argument("model_dir")
     ap.add_argument("--out", required=True)
     ap.add_argument("--adapter-only", action="store_true")
@@ -62,7 +62,7 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from ctjax import export, inference
+    from ctjax.deploy import export, inference
 
     model = export.load_model(args.model_dir)
     out = Path(args.out)
@@ -87,7 +87,7 @@ def main(argv=None) -> int:
             report["errors"][name] = f"{type(e).__name__}: {e}"
             traceback.print_exc()
             path.unlink(missing_ok=True)
-    from ctjax import checkpoint
+    from ctjax.training import checkpoint
 
     files = {}
     for name in ("ce_adapter", "crosstracer"):

@@ -4,9 +4,9 @@
 
 Each ``*.toml`` of the folder is an experiment config overriding the paper's (``base = "../paper.toml"``);
 the common base is run too, as the reference row, unless ``--no-baseline``. Every config is trained
-(stage 2, CE-Adapter) through the lead's entry point ``ctjax.train_cli.train_from_config(cfg, data_dir,
+(stage 2, CE-Adapter) through the lead's entry point ``ctjax.training.stages.train_from_config(cfg, data_dir,
 run_dir, stage=2, resume=True)``, imported lazily; with ``--data synthetic`` a small random dataset
-(``ctjax.sweep.synthetic_data``) and ``train.fit`` stand in, for tests and smoke runs. Runs are resumable
+(``ctjax.training.sweep.synthetic_data``) and ``train.fit`` stand in, for tests and smoke runs. Runs are resumable
 (each lives in ``OUT/<name>/``); the table goes to ``OUT/ablations.md`` and ``OUT/ablations.json``, one row
 per config with the fields it changes relative to the baseline.
 """
@@ -22,9 +22,9 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from ctjax import losses, train
+from ctjax.training import losses, stage2 as train
 from ctjax.config import ExperimentConfig, load_config
-from ctjax.sweep import apply_overrides, synthetic_data, write_table
+from ctjax.training.sweep import apply_overrides, synthetic_data, write_table
 
 METRICS = ("trace", "init_trace", "trav", "cost", "smooth")
 
@@ -106,7 +106,7 @@ def run_ablations(directory: str | Path, out_dir: str | Path, *, data_dir: str |
     if synthetic:
         data, val = synthetic_data(configs[0], 64, 0), synthetic_data(configs[0], 16, 1)
     else:
-        from ctjax.train_cli import train_from_config  # the lead's stage-2 entry point
+        from ctjax.training.stages import train_from_config  # the lead's stage-2 entry point
 
     rows = []
     for cfg in configs:

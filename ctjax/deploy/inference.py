@@ -1,10 +1,10 @@
 """The full CrossTracer inference function: proposer (VL-Tracer or straight line) then CE-Adapter.
 
-    T_init = F_prop(I, G)                       VL-Tracer (``ctjax.tracer``) or the straight-line proposer
-    T_e    = T_init + Delta T_e                 CE-Adapter (``ctjax.adapter``), one embodiment per row
+    T_init = F_prop(I, G)                       VL-Tracer (``ctjax.models.tracer``) or the straight-line proposer
+    T_e    = T_init + Delta T_e                 CE-Adapter (``ctjax.models.adapter``), one embodiment per row
 
 ``make_infer_fn(model)`` returns a pure function of arrays only (the weights are closed over), the one
-``predict`` jits, ``ctjax.export`` exports to StableHLO and ``ctjax.export_onnx`` converts to ONNX:
+``predict`` jits, ``ctjax.deploy.export`` exports to StableHLO and ``ctjax.deploy.export_onnx`` converts to ONNX:
 
     infer(images_BxSxSx3 f32 [0,1], input_ids_BxL i32, text_mask_BxL bool, goal_xy_Bx2 f32 [-1,1],
           has_text_B bool, has_pose_B bool, embodiments_B i32) -> {"trace": [B,N,2], "t_init": [B,N,2]}
@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax import adapter
+from ctjax.models import adapter
 from ctjax import embodiments as emb_table
 
 INPUT_NAMES = ("images", "input_ids", "text_mask", "goal_xy", "has_text", "has_pose", "embodiments")
@@ -142,7 +142,7 @@ def adapter_rows(model, images, t_init, embodiments, *, gather_free: bool = Fals
 
 def propose(model, images, input_ids, text_mask, goal_xy, has_text, has_pose):
     """T_init [B, N, 2] of the model's proposer (VL-Tracer or straight line), clipped to [-1, 1]."""
-    from ctjax import tracer  # imported here so a straight-line model never needs the tracer's deps
+    from ctjax.models import tracer  # imported here so a straight-line model never needs the tracer's deps
 
     cfg = model.cfg
     images = jnp.asarray(images, jnp.float32)
@@ -314,7 +314,7 @@ def tokenize(model, instructions: Sequence[str | None]) -> tuple[np.ndarray, np.
         if t is not None and not isinstance(t, str):
             raise ValueError(f"instruction: expected a string or null, got {type(t).__name__}")
     if model.proposer == "vl_tracer" and has.any():
-        from ctjax import bert, tracer
+        from ctjax.models import bert, tracer
 
         texts = [t for t, h in zip(instructions, has) if h]
         with _TOK_LOCK:  # the tokenizers object is configured per call; keep calls apart

@@ -41,7 +41,7 @@ CLOSED_LOOP_ROWS = (tables.VL_TRACER, tables.CROSSTRACER, tables.VL_TRACER_GOAL,
 
 def _no_words_method(run_dir):
     """The run's VL-Tracer given the image only (language and pose masked), one trace for all embodiments."""
-    from ctjax import export, inference
+    from ctjax.deploy import export, inference
 
     model = export.load_model(Path(run_dir) / "model")
 
@@ -104,7 +104,7 @@ def run_protocol(config, goal_config, data_dir, out, seeds, *, split: str = "tes
                  eval_only: bool = False, stage1_seed: int | None = None) -> dict:
     """The protocol of the module docstring. ``stage1_seed``: every seed's stage 2 uses that seed's stage 1
     (one VL-Tracer and fold proposers for all; the seed spread is then CE-Adapter's alone)."""
-    from ctjax import train_cli
+    from ctjax.training import stages as train_cli
     from ctjax.eval import stats
 
     out = Path(out)

@@ -1,6 +1,6 @@
 """Robot-side client for ``ctjax serve`` (standard library + OpenCV for PNG/JPEG encoding).
 
-    from ctjax.client import CrossTracerClient
+    from ctjax.deploy.client import CrossTracerClient
     client = CrossTracerClient("http://127.0.0.1:8000")
     out = client.trace(frame_uint8_HxWx3_rgb, instruction="go to the red door", embodiments=("wheeled",))
     out["traces"]["wheeled"]["trace_px"]   # float32 [N, 2] pixels of the sent frame, [x, y] = [col, row]
@@ -119,7 +119,7 @@ class CrossTracerClient:
         """Traces for one frame (uint8 RGB [H, W, 3] of any size, or already encoded PNG/JPEG bytes).
 
         ``goal_px``: [x, y] pixels of this frame (x = column, y = row) or None. Returns the server's
-        JSON with traces as float32 arrays (see ``ctjax.serve``). Raises CrossTracerError on 4xx/5xx."""
+        JSON with traces as float32 arrays (see ``ctjax.deploy.serve``). Raises CrossTracerError on 4xx/5xx."""
         if isinstance(image_uint8, (bytes, bytearray)):
             data, fmt = bytes(image_uint8), ("png" if image_uint8[:4] == b"\x89PNG" else "jpeg")
         else:

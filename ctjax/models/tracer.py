@@ -15,12 +15,12 @@ even NaN, is replaced by 0 before the MLP). The layout is fixed (language always
 different masks, exactly as in training, where ``modality_dropout`` drops language and pose
 independently with probability ``tracer.p_drop`` per sample.
 
-Backbone (``tracer.backbone``): "minilm" (the pretrained MiniLM-L6, D = 384, fetched once into ~/.cache/ctjax: ctjax.bert), a path to any BERT-family
+Backbone (``tracer.backbone``): "minilm" (the pretrained MiniLM-L6, D = 384, fetched once into ~/.cache/ctjax: ctjax.models.bert), a path to any BERT-family
 checkpoint directory, or ``"random:hidden=32,layers=2,heads=2,..."`` (fields of ``bert.BertConfig``;
 weights from the init key) for tests and smoke runs; random backbones use the MiniLM tokenizer.
 
 Params: ``{"frozen": BERT tree, "train": {"lora", "visual", "pose", "pred_tokens", "head"}}``; only
-``train`` is optimised (``ctjax.tracer_train``).
+``train`` is optimised (``ctjax.training.stage1``).
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax import bert, lora, nn
+from ctjax.models import bert, lora, nn
 from ctjax.config import ExperimentConfig
 
 Array = jax.Array

@@ -3,7 +3,7 @@
     ctjax predict RUN --image a.png [--image b.jpg ...] [--instruction "go to the door"] [--goal X Y]
                   [--embodiment wheeled legged ...] [--json out.json]
 
-RUN is a run directory (with ``model/``) or a model directory (``ctjax.export.save_model``). Images of
+RUN is a run directory (with ``model/``) or a model directory (``ctjax.deploy.export.save_model``). Images of
 any size are resized with cv2.INTER_AREA to the model size; ``--goal`` is a pixel [x, y] = [col, row] of
 the given image(s). Prints, per image and embodiment, the normalised trace ([-1, 1], x = column,
 y = row) and the pixel trace in the original image frame; ``--json`` writes the same as JSON.
@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ctjax import errors, export, inference
+from ctjax import errors
+from ctjax.deploy import export, inference
 
 
 def read_image(path) -> np.ndarray:

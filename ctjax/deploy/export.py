@@ -11,7 +11,7 @@ Model directory (written by stage-2 training through ``save_model``; ``RUN/model
                           referenced by ``proposer.backbone`` ("minilm" or a checkpoint path), not copied
     backbone.safetensors  only for a ``random:...`` test backbone, which cannot be referenced
 
-``load_model`` checks ``model.json``'s own checksum (``manifest_sha256``, see ``ctjax.checkpoint``), reads
+``load_model`` checks ``model.json``'s own checksum (``manifest_sha256``, see ``ctjax.training.checkpoint``), reads
 each weight file once, checks its size and sha256 against ``model.json`` and parses the bytes it hashed;
 a missing, unreadable, truncated, damaged or edited file raises ``checkpoint.IntegrityError`` (a
 ``ValueError``) naming the file and what to do. It then rebuilds every pytree against a
@@ -29,7 +29,7 @@ Exports (``ctjax export RUN --format safetensors|stablehlo|onnx --out DIR``, RUN
                StableHLO bytecode for other StableHLO consumers) and ``DIR/crosstracer.json`` (inputs,
                outputs, conventions)
   onnx         ``DIR/ce_adapter.onnx`` (+ ``DIR/crosstracer.onnx`` where jax2onnx converts the full
-               function), converted by ``python -m ctjax.export_onnx`` in a separate process, because
+               function), converted by ``python -m ctjax.deploy.export_onnx`` in a separate process, because
                jax2onnx pulls Flax, which the core package never imports
 """
 
@@ -49,7 +49,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax import adapter, checkpoint, nn
+from ctjax.models import adapter, nn
+from ctjax.training import checkpoint
 from ctjax import config as config_mod
 from ctjax import embodiments as emb_table
 from ctjax.config import ExperimentConfig
@@ -114,13 +115,13 @@ def adapter_template(cfg: ExperimentConfig):
 
 
 def tracer_train_template(cfg: ExperimentConfig):
-    from ctjax import tracer
+    from ctjax.models import tracer
 
     return jax.eval_shape(lambda k: tracer.init_train(k, cfg), jax.random.key(0))
 
 
 def backbone_template(cfg: ExperimentConfig):
-    from ctjax import bert, tracer
+    from ctjax.models import bert, tracer
 
     return bert.param_shapes(tracer.backbone_config(cfg))
 
@@ -216,7 +217,7 @@ def resolve_model_dir(path) -> Path:
         return p / "model"
     raise FileNotFoundError(
         f"{p}: not a model directory (no model.json) nor a run directory with model/model.json; "
-        "stage-2 training writes RUN/model/ through ctjax.export.save_model"
+        "stage-2 training writes RUN/model/ through ctjax.deploy.export.save_model"
     )
 
 
@@ -273,7 +274,7 @@ def load_model(model_dir, *, verify: bool = True) -> Model:
     adapter_params = _load_tree(model_dir, files["adapter"], adapter_template(cfg), "CE-Adapter", verify)
     tracer_params = None
     if proposer == "vl_tracer":
-        from ctjax import tracer
+        from ctjax.models import tracer
 
         train = _load_tree(model_dir, files["tracer"], tracer_train_template(cfg), "VL-Tracer", verify)
         if "backbone" in files:
@@ -313,7 +314,7 @@ def random_model(cfg: ExperimentConfig, seed: int = 0, *, proposer: str = "strai
     ap = random_params(adapter_template(cfg), seed)
     tp = None
     if proposer == "vl_tracer":
-        from ctjax import tracer
+        from ctjax.models import tracer
 
         frozen = (random_params(backbone_template(cfg), seed + 1, std=0.02) if cfg.tracer.backbone.startswith("random:")
                   else tracer.load_backbone(None, cfg))
@@ -324,7 +325,7 @@ def random_model(cfg: ExperimentConfig, seed: int = 0, *, proposer: str = "strai
 # ------------------------------------------------------------------------------------------ StableHLO
 def export_stablehlo(model: Model, out_dir) -> dict[str, Path]:
     """Serialise the full inference function (symbolic batch ``b``, weights embedded) to ``out_dir``."""
-    from ctjax import inference
+    from ctjax.deploy import inference
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -416,12 +417,12 @@ def load_stablehlo(path, *, verify: bool = True):
 
 # ---------------------------------------------------------------------------------------------- ONNX
 def export_onnx(model_dir, out_dir, *, full: bool = True, timeout: float | None = 1800) -> dict:
-    """Convert through jax2onnx in a separate process (``python -m ctjax.export_onnx``); returns its
+    """Convert through jax2onnx in a separate process (``python -m ctjax.deploy.export_onnx``); returns its
     JSON report ({"ce_adapter": path, "crosstracer": path or None, "errors": {...}})."""
     model_dir = resolve_model_dir(model_dir)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "ctjax.export_onnx", str(model_dir), "--out", str(out_dir)]
+    cmd = [sys.executable, "-m", "ctjax.deploy.export_onnx", str(model_dir), "--out", str(out_dir)]
     if not full:
         cmd.append("--adapter-only")
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)

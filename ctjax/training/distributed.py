@@ -240,7 +240,7 @@ def batch_sharding(mesh: Mesh):
 
 def param_shardings(params, mesh: Mesh, param_rules=None, rules: dict | None = None):
     """A NamedSharding per leaf: replicated unless a rule of ``param_rules`` names the leaf's axes."""
-    from ctjax.nn import path_to_key
+    from ctjax.models.nn import path_to_key
 
     param_rules = PARAM_RULES if param_rules is None else param_rules
 
@@ -264,7 +264,7 @@ def put_replicated(tree, mesh: Mesh):
 def put_state(state, mesh: Mesh, param_rules=None):
     """Place a ``train.TrainState``: params (and Adam moments, which share their shapes) by the param
     rules, everything else replicated."""
-    from ctjax.train import TrainState
+    from ctjax.training.stage2 import TrainState
 
     ps = param_shardings(state.params, mesh, param_rules)
     opt = state.opt_state
@@ -302,7 +302,7 @@ def put_data(data, mesh: Mesh, *, shard_samples: bool = False):
     so training is unchanged). Data that is already global (``make_global_data``, ``load_stage2_sharded``)
     is returned as it is. Under several processes host data is replicated (every process must pass the
     same data); sample-sharded multi-process data comes from ``make_global_data``."""
-    from ctjax.train import TrainData
+    from ctjax.training.stage2 import TrainData
 
     if all(isinstance(a, jax.Array) and not a.is_fully_addressable for a in data):
         return data
@@ -328,7 +328,7 @@ def make_global_data(local: dict, pairs: np.ndarray, mesh: Mesh, num_samples: in
     ``rgb, t_init, ref_traces, cost_maps``; ``pairs`` (global sample indices, small) is the same on every
     process.
     """
-    from ctjax.train import TrainData
+    from ctjax.training.stage2 import TrainData
 
     n_local = len(mesh.local_devices)
     lo, hi = host_sample_range(num_samples, multiple=n_local)
@@ -359,7 +359,7 @@ def load_stage2_for_hosts(cfg, ds, mesh: Mesh, stage1_dir=None, *, tracer_params
     the one-process loader."""
     from pathlib import Path
 
-    from ctjax import train_cli
+    from ctjax.training import stages as train_cli
 
     stage1_dir = stage1_dir or (cfg.proposer.path or None)
     m, n = len(ds), cfg.data.num_waypoints
@@ -399,7 +399,7 @@ def load_stage2_sharded(cfg, ds, mesh: Mesh, t_init_all: np.ndarray, split: str,
     the same ``pairs``; zero padding beyond the split), so training on it is the single-process training.
     ``t_init_all`` [M, N, 2] is the proposer's T_init of every sample (small); ``keep``: only these dataset
     indices train. Returns None where the split has no labeled pair (as ``_stage2_data``)."""
-    from ctjax import train_cli
+    from ctjax.training import stages as train_cli
 
     idx = ds.split_indices(split)
     if len(idx) == 0:

@@ -81,7 +81,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ctjax import inference
+from ctjax.deploy import inference
 
 JSON_FIELDS = ("image", "instruction", "goal_px", "embodiments")
 MAX_INSTRUCTION_CHARS = 2000
@@ -967,7 +967,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from ctjax import export
+    from ctjax.deploy import export
 
     limits = Limits(max_body_bytes=int(args.max_body_mb * (1 << 20)), max_connections=args.max_connections,
                     max_decodes=args.max_decodes, header_timeout_s=args.header_timeout_s,

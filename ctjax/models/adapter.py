@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax import nn
+from ctjax.models import nn
 from ctjax.config import ExperimentConfig
 
 Params = dict
@@ -132,7 +132,7 @@ def _conv(a, p: Params, x, stride: int = 1):
 
 def _norm(a, p: Params, x):
     """Encoder norm: GroupNorm, or a per-channel affine with BatchNorm statistics folded in
-    ("frozen_bn", used with pretrained torchvision weights; see ``ctjax.pretrained``)."""
+    ("frozen_bn", used with pretrained torchvision weights; see ``ctjax.models.pretrained``)."""
     if a.norm == "frozen_bn":
         return x * p["scale"] + p["bias"]
     return nn.group_norm(p, x, groups=a.groups)

@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax import checkpoint, train
+from ctjax.training import checkpoint, stage2 as train
 from ctjax.config import ExperimentConfig, load_config, replace, to_toml
 
 # short name -> config field
@@ -155,7 +155,7 @@ def make_sweep_chunk(cfg: ExperimentConfig, mesh=None, k: int | None = None, gro
         return jax.jit(sweep_chunk, static_argnums=3, donate_argnums=0)
     from jax.sharding import PartitionSpec as P
 
-    from ctjax import distributed
+    from ctjax.training import distributed
 
     n = distributed.mesh_size(mesh)
     if k is None or k % n:
@@ -175,7 +175,7 @@ def make_sweep_chunk(cfg: ExperimentConfig, mesh=None, k: int | None = None, gro
 
 def place_runs(tree, mesh):
     """Put a stacked pytree on ``mesh`` with its run axis sharded."""
-    from ctjax import distributed
+    from ctjax.training import distributed
 
     return jax.tree_util.tree_map(
         lambda x: jax.device_put(x, distributed.leading_sharding(mesh, np.ndim(x), "runs")), tree)
@@ -210,11 +210,11 @@ def synthetic_data(cfg: ExperimentConfig, num_samples: int = 32, seed: int = 0) 
 
 def load_data(cfg: ExperimentConfig, data_dir: str | None, stage1_dir: str | None = None):
     """(train, val) ``TrainData``: synthetic for ``None``/``"synthetic"``, else the labeled dataset through
-    the stage-2 loader of ``ctjax.train_cli`` (``load_stage2_data(cfg, data_dir, stage1_dir)``), with T_init
+    the stage-2 loader of ``ctjax.training.stages`` (``load_stage2_data(cfg, data_dir, stage1_dir)``), with T_init
     from ``proposer`` (a stage-1 run for "vl_tracer", out of fold per ``proposer.oof``)."""
     if data_dir in (None, "", "synthetic"):
         return synthetic_data(cfg, 64, 0), synthetic_data(cfg, 16, 1)
-    from ctjax import train_cli
+    from ctjax.training import stages as train_cli
 
     return train_cli.load_stage2_data(cfg, data_dir, stage1_dir)
 
@@ -285,7 +285,7 @@ def run_sweep(cfg: ExperimentConfig, data: train.TrainData, out_dir: str | Path,
     step = int(np.asarray(states.step)[0])
     host_data = data  # for the per-run evaluation after training (on this process's devices)
     if use_mesh:
-        from ctjax import distributed
+        from ctjax.training import distributed
 
         if distributed.multi_process():  # process 0's state everywhere, then each process places its runs
             states, hps = distributed.broadcast_from_main((states, hps))
@@ -398,7 +398,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from ctjax import distributed
+    from ctjax.training import distributed
 
     mesh = None
     if distributed.initialize_from_env() or args.shard:  # env first, before any device is touched

@@ -28,9 +28,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax import bert, tracer
+from ctjax.models import bert, tracer
 from ctjax.config import ExperimentConfig
-from ctjax.optim import adam
+from ctjax.training.optim import adam
 
 Array = jax.Array
 

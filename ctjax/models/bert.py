@@ -16,7 +16,7 @@ The forward pass is the Hugging Face ``BertModel`` one (inference mode, no dropo
 Params are nested dicts whose flattened paths read like ``embeddings.word.table`` or
 ``layers.layer3.attention.query.w``; dense ``w`` is [d_in, d_out] (the transpose of torch's Linear).
 
-LoRA (``ctjax.lora``) is applied inside the projections when ``lora`` is given to ``bert_apply``.
+LoRA (``ctjax.models.lora``) is applied inside the projections when ``lora`` is given to ``bert_apply``.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax import nn
+from ctjax.models import nn
 
 Array = jax.Array
 
@@ -570,7 +570,7 @@ def tokenize(texts, path: str | Path = "minilm", max_len: int = 32) -> tuple[np.
 def _proj(p: dict, x: Array, lora_p: dict | None, lora_scale) -> Array:
     y = nn.dense(p, x)
     if lora_p is not None:
-        from ctjax import lora as _lora
+        from ctjax.models import lora as _lora
 
         y = y + _lora.delta(lora_p, x, lora_scale)
     return y
@@ -599,7 +599,7 @@ def bert_apply(
     embedding lookup and still get position + token-type embeddings and the embedding LayerNorm, as in
     Hugging Face). attention_mask: [B, L], nonzero/True = a real token that others may attend to
     (padding and absent modalities are 0); None = all valid. position_ids: int [L] or [B, L] rows of the
-    position table (default 0..L-1, as Hugging Face). lora: a ``ctjax.lora`` tree; ``lora_scale`` =
+    position table (default 0..L-1, as Hugging Face). lora: a ``ctjax.models.lora`` tree; ``lora_scale`` =
     alpha / rank.
     """
     if inputs_embeds is None:

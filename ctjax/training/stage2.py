@@ -24,10 +24,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax import adapter, checkpoint, nn
+from ctjax.models import adapter, nn
+from ctjax.training import checkpoint
 from ctjax.config import ExperimentConfig, to_toml
-from ctjax.losses import LossWeights, ce_adapter_loss
-from ctjax.optim import AdamState, adam, make_schedule
+from ctjax.training.losses import LossWeights, ce_adapter_loss
+from ctjax.training.optim import AdamState, adam, make_schedule
 
 
 class HParams(NamedTuple):
@@ -94,7 +95,7 @@ def init_state(cfg: ExperimentConfig, key) -> TrainState:
     k_init, k_data = jax.random.split(key)
     params = _jit_init(k_init, cfg)
     if cfg.adapter.pretrained:  # a user's torchvision ResNet for the visual branch (paper: pretrained ResNet)
-        from ctjax import pretrained
+        from ctjax.models import pretrained
 
         params = pretrained.load_into(params, cfg)
     return TrainState(params, _optimizer(cfg).init(params), k_data, jnp.zeros((), jnp.int32))
@@ -165,7 +166,7 @@ def make_eval(cfg: ExperimentConfig, batch_size: int = 256):
         out = jax.vmap(fn)(images, data.t_init[sample], emb)
         ref = data.ref_traces[sample, emb]
         cost = data.cost_maps[sample, emb].astype(jnp.float32)
-        from ctjax import losses as L
+        from ctjax.training import losses as L
 
         terms = {
             "trace": L.trace_loss(out["trace"], ref),
@@ -319,7 +320,7 @@ def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data
     resumed run rebuilds that state from ``metrics.jsonl``, so a converged run stays converged. Each
     improvement also saves the params to ``RUN/best/`` (``best_params`` reads them back).
 
-    ``mesh`` (a ``jax.sharding.Mesh`` with a ``"data"`` axis, see ``ctjax.distributed``) trains data
+    ``mesh`` (a ``jax.sharding.Mesh`` with a ``"data"`` axis, see ``ctjax.training.distributed``) trains data
     parallel: state replicated, each batch sharded along its batch axis, the dataset replicated or, with
     ``shard_samples``, sharded by sample. ``rerun`` (True or a path) also writes the scalar metrics to a
     rerun recording, by default ``RUN/run.rrd``. Under multi-host only process 0 writes files.
@@ -342,7 +343,7 @@ def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data
         _, train_chunk = make_train(cfg)
         chunk = jax.jit(train_chunk, static_argnums=(3, 4), donate_argnums=0)
     else:
-        from ctjax import distributed
+        from ctjax.training import distributed
 
         state, state_sh = distributed.put_state(state, mesh)
         hp = distributed.put_replicated(hp, mesh)

@@ -7,7 +7,7 @@ step), and trains CE-Adapter on it with the CE-RRT* labels; no gradient reaches 
 data). The proposer is selectable: ``proposer.kind = "vl_tracer" | "straight" | "file"``.
 
 A run directory holds ``config.toml``, ``metrics.jsonl``, ``ckpt/`` (safetensors + JSON), the final
-model in ``model/`` (``ctjax.export`` layout) and ``final_metrics.json``. Both stages resume from their
+model in ``model/`` (``ctjax.deploy.export`` layout) and ``final_metrics.json``. Both stages resume from their
 latest checkpoint.
 """
 
@@ -23,8 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax import checkpoint
-from ctjax import train as train_lib
+from ctjax.training import checkpoint
+from ctjax.training import stage2 as train_lib
 from ctjax.config import ExperimentConfig, check_data, load_config, replace, to_toml
 from ctjax.errors import positive_int
 from data_pipeline import rrt_star
@@ -54,7 +54,7 @@ def _require_labels(ds, data_dir):
 def stage1_arrays(cfg: ExperimentConfig, ds, split: str, keep=None) -> dict:
     """Stage-1 data of a split: images, tokenized instructions, goal pixels and agnostic traces, and
     ``index`` (the dataset indices of the rows). ``keep``: only these dataset indices of the split."""
-    from ctjax import tracer_train
+    from ctjax.training import stage1 as tracer_train
 
     a = ds.arrays(["rgb64", "agnostic_traces", "agnostic_status"], split)
     index = np.asarray(ds.split_indices(split))
@@ -124,7 +124,7 @@ _TRAINERS: dict = {}
 
 def _stage1_trainer(cfg: ExperimentConfig):
     """One jitted stage-1 trainer per config, shared by the proposers (and seeds) of a process."""
-    from ctjax import tracer_train
+    from ctjax.training import stage1 as tracer_train
 
     key = replace(cfg, **{"train.seed": 0, "name": "", "description": ""})  # the seed enters as a key only
     if key not in _TRAINERS:
@@ -134,7 +134,7 @@ def _stage1_trainer(cfg: ExperimentConfig):
 
 
 def _val_mse(params, cfg, val_np, has_pose: bool) -> float:
-    from ctjax import tracer_train
+    from ctjax.training import stage1 as tracer_train
 
     pred = tracer_train.predict_tinit(params, cfg, val_np, has_text=True, has_pose=has_pose)
     return float(np.mean(np.sum((pred - val_np["target"]) ** 2, -1)))
@@ -144,7 +144,8 @@ def _run_one_proposer(cfg: ExperimentConfig, ds, run_dir: Path, keep, val_np, *,
                       label: str) -> dict:
     from tqdm import tqdm
 
-    from ctjax import tracer, tracer_train
+    from ctjax.models import tracer
+    from ctjax.training import stage1 as tracer_train
 
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.toml").write_text(to_toml(cfg))
@@ -237,7 +238,8 @@ def _proposer_params(cfg: ExperimentConfig, run_dir: Path, frozen: dict, last_tr
 
 def load_stage1(cfg: ExperimentConfig, stage1_dir) -> dict:
     """The VL-Tracer params of a stage-1 run dir (its best or latest checkpoint) with the frozen backbone."""
-    from ctjax import tracer, tracer_train
+    from ctjax.models import tracer
+    from ctjax.training import stage1 as tracer_train
 
     stage1_dir = Path(stage1_dir)
     ckpt_dir = stage1_dir / "ckpt"
@@ -269,7 +271,7 @@ def compute_t_init(cfg: ExperimentConfig, ds, *, stage1_dir=None, tracer_params=
     ``source`` names the proposer of each row: ``SOURCE_MAIN`` (the stage-1 run's deployed proposer),
     ``k >= 0`` (its fold proposer ``fold_k``, for the training samples of part k under ``proposer.oof =
     "crossfit"``) or ``SOURCE_FIXED`` (a proposer that learns nothing: "straight" or "file")."""
-    from ctjax import inference
+    from ctjax.deploy import inference
 
     n = cfg.data.num_waypoints
     gxy = goal_xy(ds, None)
@@ -288,7 +290,7 @@ def compute_t_init(cfg: ExperimentConfig, ds, *, stage1_dir=None, tracer_params=
         if not np.all(np.isfinite(t)) or np.abs(t).max() > 1:
             raise ValueError(f"proposer.path {path}: t_init must be finite and in [-1, 1]")
         return t, fixed
-    from ctjax import tracer_train
+    from ctjax.training import stage1 as tracer_train
 
     params = tracer_params if tracer_params is not None else load_stage1(cfg, stage1_dir)
     texts = [m["instruction"] for m in ds.meta(None)]
@@ -353,7 +355,7 @@ def stage2_train_rows(cfg: ExperimentConfig, ds) -> np.ndarray:
 
 
 def _stage2_data(cfg: ExperimentConfig, ds, split: str, t_init_all: np.ndarray, keep=None):
-    from ctjax import train
+    from ctjax.training import stage2 as train
 
     idx = ds.split_indices(split)
     if len(idx) == 0:
@@ -400,7 +402,8 @@ def load_stage2_data(cfg: ExperimentConfig, data_dir_or_ds, stage1_dir=None, *, 
 # --------------------------------------------------------------------------------------------- stage 2
 def run_stage2(cfg: ExperimentConfig, data_dir, run_dir, *, stage1_dir=None, resume: bool = True,
                progress: bool = True, tracer_params=None) -> dict:
-    from ctjax import export, train
+    from ctjax.deploy import export
+    from ctjax.training import stage2 as train
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -412,7 +415,7 @@ def run_stage2(cfg: ExperimentConfig, data_dir, run_dir, *, stage1_dir=None, res
         if stage1_dir is None:
             raise ValueError("stage 2 with proposer.kind = 'vl_tracer' needs --stage1 RUN1 (or proposer.path)")
         tracer_params = load_stage1(cfg, stage1_dir)
-    from ctjax import distributed
+    from ctjax.training import distributed
 
     mesh = distributed.training_mesh()  # every device of every process (docs/scaling.md); None: one device
     if mesh is not None and distributed.multi_process():  # each process reads only its own rows
@@ -475,7 +478,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from ctjax import distributed
+    from ctjax.training import distributed
 
     distributed.initialize_from_env()  # JAX_COORDINATOR_ADDRESS etc.: before any device is touched
     cfg = load_config(args.config)
