@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from conftest import make_tiny_cfg
-from ctjax.training import ablate, checkpoint, sweep, stage2 as train
+from ctjax import checkpoint
+from ctjax.training import ablate, sweep, stage2 as train
 from ctjax.config import load_config
 
 jax.config.update("jax_compilation_cache_dir", os.environ.get("CTJAX_JAX_CACHE", "/tmp/ctjax-jax-cache"))

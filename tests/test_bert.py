@@ -12,6 +12,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+from ctjax import pytree
 from ctjax.models import bert, lora, nn  # noqa: E402
 from ctjax.training import optim
 
@@ -38,7 +39,7 @@ def _save_hf_checkpoint(dir_, params, cfg: bert.BertConfig, *, prefix="", drop=N
     """Write our tree in the Hugging Face layout (torch Linear weights are [out, in])."""
     from safetensors.numpy import save_file
 
-    flat = {k: np.asarray(v) for k, v in nn.flatten_params(params).items()}
+    flat = {k: np.asarray(v) for k, v in pytree.flatten_params(params).items()}
     tensors = {}
     for ours, (hf, transpose) in bert._hf_key_map(cfg).items():
         a = flat[ours]
@@ -190,13 +191,13 @@ def test_lora_equals_merged_weights(targets):
     assert s == 2.0
     ids, mask = _tiny_inputs()
     ours = np.asarray(bert.bert_apply(params, TINY, jnp.asarray(ids), jnp.asarray(mask), lora=lp, lora_scale=s))
-    merged = {k: np.asarray(v) for k, v in nn.flatten_params(params).items()}
+    merged = {k: np.asarray(v) for k, v in pytree.flatten_params(params).items()}
     for layer, tgts in lp.items():  # independent NumPy merge by HF names
         for t, p in tgts.items():
             name = {"query": "attention.query", "key": "attention.key", "value": "attention.value",
                     "attention_output": "attention.output"}.get(t, t)
             merged[f"layers.{layer}.{name}.w"] = merged[f"layers.{layer}.{name}.w"] + s * np.asarray(p["a"]) @ np.asarray(p["b"])
-    merged_tree = nn.unflatten_params(merged, params)
+    merged_tree = pytree.unflatten_params(merged, params)
     ref = np.asarray(bert.bert_apply(merged_tree, TINY, jnp.asarray(ids), jnp.asarray(mask)))
     base = np.asarray(bert.bert_apply(params, TINY, jnp.asarray(ids), jnp.asarray(mask)))
     assert np.abs(ours - base).max() > 1e-2  # LoRA changes the output ...

@@ -8,7 +8,8 @@ import pytest
 from conftest import make_tiny_cfg
 from test_train import _toy_data
 
-from ctjax.training import checkpoint, stage2 as train
+from ctjax import checkpoint
+from ctjax.training import stage2 as train
 from ctjax.config import ConfigError, from_dict, to_dict
 
 

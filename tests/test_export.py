@@ -17,6 +17,7 @@ import pytest
 from conftest import make_tiny_cfg
 from safetensors.numpy import load_file, save_file
 
+from ctjax import pytree
 from ctjax.models import adapter, nn
 from ctjax import cli
 from ctjax.deploy import export, inference
@@ -77,24 +78,24 @@ def test_save_load_round_trip_straight(tmp_path):
     assert from_dict(tomllib.loads(meta["config_toml"])) == cfg
     assert not (tmp_path / "tracer.safetensors").exists()
     flat = load_file(str(tmp_path / "adapter.safetensors"))
-    want = nn.flatten_params(m.adapter_params)
+    want = pytree.flatten_params(m.adapter_params)
     assert set(flat) == set(want) and "encoder.stage0.block0.conv1.w" in flat
     for k, v in want.items():
         np.testing.assert_array_equal(flat[k], np.asarray(v), err_msg=k)
     loaded = export.load_model(tmp_path)
     assert loaded.proposer == "straight" and loaded.cfg == cfg and loaded.tracer_params is None
-    for k, v in nn.flatten_params(loaded.adapter_params).items():
+    for k, v in pytree.flatten_params(loaded.adapter_params).items():
         np.testing.assert_array_equal(np.asarray(v), np.asarray(want[k]), err_msg=k)
 
 
 def test_vl_tracer_model_stores_only_trainable_subtree(vl_model_dir, vl_model):
     mdir = vl_model_dir / "model"
     tracer_keys = set(load_file(str(mdir / "tracer.safetensors")))
-    assert tracer_keys == set(nn.flatten_params(export.tracer_train_template(vl_model.cfg)))
+    assert tracer_keys == set(pytree.flatten_params(export.tracer_train_template(vl_model.cfg)))
     assert not any(k.startswith(("frozen", "embeddings", "layers.")) for k in tracer_keys)
     # a random test backbone cannot be referenced, so it is stored separately (never inside tracer.*)
     assert set(load_file(str(mdir / "backbone.safetensors"))) == set(
-        nn.flatten_params(export.backbone_template(vl_model.cfg)))
+        pytree.flatten_params(export.backbone_template(vl_model.cfg)))
     assert export.resolve_model_dir(vl_model_dir) == mdir
     assert vl_model.proposer == "vl_tracer" and set(vl_model.tracer_params) == {"frozen", "train"}
 
@@ -158,7 +159,7 @@ def test_save_rejects_wrong_tree_and_unreferenceable_backbone(tmp_path):
 def test_cli_safetensors_export_copies_verified_model(vl_model_dir, vl_model, tmp_path):
     assert cli.main(["export", str(vl_model_dir), "--format", "safetensors", "--out", str(tmp_path / "st")]) == 0
     copy = export.load_model(tmp_path / "st")
-    a, b = nn.flatten_params(copy.tracer_params), nn.flatten_params(vl_model.tracer_params)
+    a, b = pytree.flatten_params(copy.tracer_params), pytree.flatten_params(vl_model.tracer_params)
     assert set(a) == set(b)
     for k in a:
         np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), atol=1e-5, rtol=1e-5, err_msg=k)

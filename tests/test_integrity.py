@@ -18,11 +18,13 @@ import numpy as np
 import pytest
 from conftest import make_tiny_cfg
 
-from ctjax.training import checkpoint, stage2 as train
+from ctjax import pytree
+from ctjax import checkpoint
+from ctjax.training import stage2 as train
 from ctjax import cli
 from ctjax.deploy import export
 from ctjax.models import nn
-from ctjax.training.checkpoint import IntegrityError
+from ctjax.checkpoint import IntegrityError
 
 TINY_BACKBONE = "random:vocab_size=30522,hidden=32,layers=1,heads=2,intermediate=64,max_position=64"
 
@@ -241,7 +243,7 @@ def test_valid_model_loads_exactly_and_version_1_warns(model_src, tmp_path):
     src, m = model_src
     got = export.load_model(src)
     for a, b in ((got.adapter_params, m.adapter_params), (got.tracer_params, m.tracer_params)):
-        fa, fb = nn.flatten_params(a), nn.flatten_params(b)
+        fa, fb = pytree.flatten_params(a), pytree.flatten_params(b)
         assert fa.keys() == fb.keys() and all(np.array_equal(np.asarray(fa[k]), np.asarray(fb[k])) for k in fa)
     d = tmp_path / "v1"
     shutil.copytree(src, d)

@@ -62,7 +62,7 @@ def _train_args(w: Path, out: str):
 
 
 def _ckpt(run: Path) -> dict[str, np.ndarray]:
-    from ctjax.training import checkpoint
+    from ctjax import checkpoint
 
     return checkpoint.load_flat(run / "ckpt", checkpoint.latest_step(run / "ckpt"))[0]
 
@@ -101,7 +101,7 @@ def test_two_processes_train_like_one(work, trained):
     import jax
 
     from ctjax.training import stage2 as train
-    from ctjax.models.nn import flatten_params
+    from ctjax.pytree import flatten_params
 
     one, mp = work / "one", work / "mp"
     m1, m2 = _metrics(one), _metrics(mp)
@@ -147,7 +147,7 @@ def test_resume_after_one_process_is_killed(work, trained):
         ps[0].wait()
         survivor = ("killed by the test", None, None)
     (work / "killed-survivor.json").write_text(json.dumps(survivor))
-    from ctjax.training import checkpoint
+    from ctjax import checkpoint
 
     assert checkpoint.latest_step(work / "killed" / "ckpt") == 3
     # the same commands again: every process resumes from process 0's checkpoint

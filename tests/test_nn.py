@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from ctjax import pytree
 from ctjax.models import nn
 
 torch = pytest.importorskip("torch")
@@ -89,13 +90,13 @@ def test_masked_keys_do_not_influence_output():
 
 def test_flatten_unflatten_roundtrip_and_errors():
     p = {"a": {"w": jnp.ones((2, 3))}, "b": jnp.zeros(4)}
-    flat = nn.flatten_params(p)
+    flat = pytree.flatten_params(p)
     assert set(flat) == {"a.w", "b"}
-    back = nn.unflatten_params({k: np.asarray(v) for k, v in flat.items()}, p)
+    back = pytree.unflatten_params({k: np.asarray(v) for k, v in flat.items()}, p)
     assert jax.tree_util.tree_all(jax.tree_util.tree_map(lambda x, y: bool(jnp.all(x == y)), p, back))
     with pytest.raises(ValueError, match="missing keys: \\['b'\\]"):
-        nn.unflatten_params({"a.w": np.ones((2, 3))}, p)
+        pytree.unflatten_params({"a.w": np.ones((2, 3))}, p)
     with pytest.raises(ValueError, match="unexpected keys"):
-        nn.unflatten_params({**flat, "c": np.ones(1)}, p)
+        pytree.unflatten_params({**flat, "c": np.ones(1)}, p)
     with pytest.raises(ValueError, match="a.w: expected \\(2, 3\\)"):
-        nn.unflatten_params({"a.w": np.ones((3, 2)), "b": np.zeros(4)}, p)
+        pytree.unflatten_params({"a.w": np.ones((3, 2)), "b": np.zeros(4)}, p)

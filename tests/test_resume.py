@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 from conftest import make_tiny_cfg
-from ctjax.training import checkpoint, sweep, stage2 as train
+from ctjax import checkpoint
+from ctjax.training import sweep, stage2 as train
 from ctjax.config import to_toml
 
 jax.config.update("jax_compilation_cache_dir", os.environ.get("CTJAX_JAX_CACHE", "/tmp/ctjax-jax-cache"))

@@ -24,7 +24,7 @@ SCRIPT = textwrap.dedent(r'''
     from conftest import make_tiny_cfg
     from ctjax.training import distributed, sweep, stage2 as train
     from ctjax.config import replace
-    from ctjax.models.nn import flatten_params
+    from ctjax.pytree import flatten_params
 
     out = sys.argv[2]
     assert jax.device_count() == 8, jax.devices()

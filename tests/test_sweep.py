@@ -10,9 +10,10 @@ import pytest
 
 from conftest import make_tiny_cfg
 from ctjax.models import adapter
-from ctjax.training import checkpoint, sweep, stage2 as train
+from ctjax import checkpoint
+from ctjax.training import sweep, stage2 as train
 from ctjax.config import replace
-from ctjax.models.nn import flatten_params
+from ctjax.pytree import flatten_params
 
 jax.config.update("jax_compilation_cache_dir", os.environ.get("CTJAX_JAX_CACHE", "/tmp/ctjax-jax-cache"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from conftest import make_tiny_cfg
 
-from ctjax.training import checkpoint, stage2 as train
+from ctjax import checkpoint
+from ctjax.training import stage2 as train
 
 
 def _toy_data(m=8, seed=0):

@@ -11,7 +11,7 @@ Model directory (written by stage-2 training through ``save_model``; ``RUN/model
                           referenced by ``proposer.backbone`` ("minilm" or a checkpoint path), not copied
     backbone.safetensors  only for a ``random:...`` test backbone, which cannot be referenced
 
-``load_model`` checks ``model.json``'s own checksum (``manifest_sha256``, see ``ctjax.training.checkpoint``), reads
+``load_model`` checks ``model.json``'s own checksum (``manifest_sha256``, see ``ctjax.checkpoint``), reads
 each weight file once, checks its size and sha256 against ``model.json`` and parses the bytes it hashed;
 a missing, unreadable, truncated, damaged or edited file raises ``checkpoint.IntegrityError`` (a
 ``ValueError``) naming the file and what to do. It then rebuilds every pytree against a
@@ -49,8 +49,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ctjax import pytree
 from ctjax.models import adapter, nn
-from ctjax.training import checkpoint
+from ctjax import checkpoint
 from ctjax import config as config_mod
 from ctjax import embodiments as emb_table
 from ctjax.config import ExperimentConfig
@@ -83,7 +84,7 @@ _atomic_bytes = checkpoint.atomic_write_bytes  # one atomic-write helper for che
 def _write_safetensors(path: Path, tree) -> dict:
     from safetensors.numpy import save as st_save
 
-    flat = {k: np.ascontiguousarray(np.asarray(v)) for k, v in nn.flatten_params(tree).items()}
+    flat = {k: np.ascontiguousarray(np.asarray(v)) for k, v in pytree.flatten_params(tree).items()}
     data = st_save(flat, metadata={"format": FORMAT})
     _atomic_bytes(path, data)
     os.chmod(path, 0o644)
@@ -94,14 +95,14 @@ def _write_safetensors(path: Path, tree) -> dict:
 def check_tree(flat: dict, template, source: str) -> dict:
     """Rebuild a pytree from flat arrays against a ``ShapeDtypeStruct`` template; ValueError naming
     missing, extra, misshapen and wrongly typed keys (prefixed by ``source``)."""
-    want = nn.flatten_params(template)
+    want = pytree.flatten_params(template)
     wrong_dtype = sorted(
         f"{k}: expected {np.dtype(want[k].dtype).name}, got {np.asarray(flat[k]).dtype.name}"
         for k in set(want) & set(flat)
         if np.asarray(flat[k]).dtype != np.dtype(want[k].dtype)
     )
     try:
-        tree = nn.unflatten_params(flat, template)
+        tree = pytree.unflatten_params(flat, template)
     except ValueError as e:
         extra = f"; wrong dtypes: {wrong_dtype}" if wrong_dtype else ""
         raise ValueError(f"{source}: {e}{extra}") from None
@@ -173,17 +174,17 @@ def save_model(model_dir, cfg: ExperimentConfig, adapter_params, tracer_train_pa
             )
     host = lambda t: jax.tree_util.tree_map(lambda x: np.asarray(x), t)  # noqa: E731
     adapter_params = host(adapter_params)
-    check_tree(nn.flatten_params(adapter_params), adapter_template(cfg), "adapter_params")
+    check_tree(pytree.flatten_params(adapter_params), adapter_template(cfg), "adapter_params")
     files = {"adapter": _write_safetensors(model_dir / "adapter.safetensors", adapter_params)}
     prop = {"kind": proposer}
     if proposer == "vl_tracer":
         tracer_train_params = host(tracer_train_params)
-        check_tree(nn.flatten_params(tracer_train_params), tracer_train_template(cfg), "tracer_train_params")
+        check_tree(pytree.flatten_params(tracer_train_params), tracer_train_template(cfg), "tracer_train_params")
         files["tracer"] = _write_safetensors(model_dir / "tracer.safetensors", tracer_train_params)
         prop.update(backbone=cfg.tracer.backbone, max_text_len=cfg.tracer.max_text_len)
         if cfg.tracer.backbone.startswith("random:"):
             frozen = host(frozen)
-            check_tree(nn.flatten_params(frozen), backbone_template(cfg), "tracer frozen backbone")
+            check_tree(pytree.flatten_params(frozen), backbone_template(cfg), "tracer frozen backbone")
             files["backbone"] = _write_safetensors(model_dir / "backbone.safetensors", frozen)
         else:
             (model_dir / "backbone.safetensors").unlink(missing_ok=True)
@@ -301,7 +302,7 @@ def random_params(template, seed: int = 0, std: float = 0.1):
 
     def leaf(path, s):
         x = rng.normal(0.0, std, s.shape)
-        if nn.path_to_key(path).endswith(".scale"):
+        if pytree.path_to_key(path).endswith(".scale"):
             x = x + 1.0
         return x.astype(s.dtype)
 

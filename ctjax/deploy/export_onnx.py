@@ -87,7 +87,7 @@ def main(argv=None) -> int:
             report["errors"][name] = f"{type(e).__name__}: {e}"
             traceback.print_exc()
             path.unlink(missing_ok=True)
-    from ctjax.training import checkpoint
+    from ctjax import checkpoint
 
     files = {}
     for name in ("ce_adapter", "crosstracer"):

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ctjax import pytree
 from ctjax.models import nn
 
 Array = jax.Array
@@ -425,7 +426,7 @@ def _hf_key_map(cfg: BertConfig) -> dict[str, tuple[str, bool]]:
 
 
 def param_shapes(cfg: BertConfig) -> dict:
-    """The parameter tree as ShapeDtypeStructs (a template for ``nn.unflatten_params``)."""
+    """The parameter tree as ShapeDtypeStructs (a template for ``pytree.unflatten_params``)."""
     d, f = cfg.hidden, cfg.intermediate
     sd = lambda *s: jax.ShapeDtypeStruct(s, jnp.float32)  # noqa: E731
     dense = lambda i, o: {"w": sd(i, o), "b": sd(o)}  # noqa: E731
@@ -465,7 +466,7 @@ def random_init(key, cfg: BertConfig) -> dict:
 @functools.partial(jax.jit, static_argnums=1)
 def _random_init_jit(key, cfg: BertConfig) -> dict:
     spec = {}
-    for name, s in nn.flatten_params(param_shapes(cfg)).items():
+    for name, s in pytree.flatten_params(param_shapes(cfg)).items():
         zero_or_one = name.endswith((".scale", ".bias", ".b"))
         spec[name] = (s.shape, 1.0 if name.endswith(".scale") else 0.0, "const" if zero_or_one else "normal")
     std = cfg.initializer_range
@@ -511,7 +512,7 @@ def load_bert(path: str | Path = "minilm") -> tuple[dict, BertConfig]:
     tensors = load_file(str(p / "model.safetensors"))
     if not any(k.startswith("embeddings.") for k in tensors) and any(k.startswith("bert.") for k in tensors):
         tensors = {k[len("bert.") :]: v for k, v in tensors.items() if k.startswith("bert.")}
-    want = nn.flatten_params(param_shapes(cfg))
+    want = pytree.flatten_params(param_shapes(cfg))
     flat = {}
     for ours, (hf, transpose) in _hf_key_map(cfg).items():
         if hf not in tensors:
@@ -523,7 +524,7 @@ def load_bert(path: str | Path = "minilm") -> tuple[dict, BertConfig]:
                 f"{p / 'model.safetensors'}: tensor {hf!r} has shape {a.shape}, expected {want[ours].shape} from config.json"
             )
         flat[ours] = np.ascontiguousarray(a)
-    return nn.unflatten_params(flat, param_shapes(cfg)), cfg
+    return pytree.unflatten_params(flat, param_shapes(cfg)), cfg
 
 
 # ------------------------------------------------------------------------------------------ tokenizer

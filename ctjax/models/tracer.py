@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ctjax import pytree
 from ctjax.models import bert, lora, nn
 from ctjax.config import ExperimentConfig
 
@@ -186,7 +187,7 @@ def init(key, cfg: ExperimentConfig, *, frozen: dict | None = None) -> dict:
     if frozen is None:
         frozen = load_backbone(k_backbone, cfg)
     else:
-        nn.unflatten_params(nn.flatten_params(frozen), bert.param_shapes(bcfg))  # shape check, names keys
+        pytree.unflatten_params(pytree.flatten_params(frozen), bert.param_shapes(bcfg))  # shape check, names keys
     return {"frozen": frozen, "train": init_train(k_train, cfg)}
 
 

@@ -240,7 +240,7 @@ def batch_sharding(mesh: Mesh):
 
 def param_shardings(params, mesh: Mesh, param_rules=None, rules: dict | None = None):
     """A NamedSharding per leaf: replicated unless a rule of ``param_rules`` names the leaf's axes."""
-    from ctjax.models.nn import path_to_key
+    from ctjax.pytree import path_to_key
 
     param_rules = PARAM_RULES if param_rules is None else param_rules
 

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ctjax.models import adapter, nn
-from ctjax.training import checkpoint
+from ctjax import checkpoint
 from ctjax.config import ExperimentConfig, to_toml
 from ctjax.training.losses import LossWeights, ce_adapter_loss
 from ctjax.training.optim import AdamState, adam, make_schedule

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax.training import checkpoint
+from ctjax import checkpoint
 from ctjax.training import stage2 as train_lib
 from ctjax.config import ExperimentConfig, check_data, load_config, replace, to_toml
 from ctjax.errors import positive_int

@@ -44,7 +44,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax.training import checkpoint, stage2 as train
+from ctjax import checkpoint
+from ctjax.training import stage2 as train
 from ctjax.config import ExperimentConfig, load_config, replace, to_toml
 
 # short name -> config field

@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax.models.nn import flatten_params, path_to_key
+from ctjax.pytree import flatten_params, path_to_key
 
 FORMAT = "ctjax-checkpoint"
 VERSION = 2
