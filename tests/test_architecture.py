@@ -1,0 +1,223 @@
+"""The package's shape, checked from its source (docs/architecture.md): which folder may import which, no
+import cycle, no function-level import except for optional extras, no ImportError fallback around code of
+the wheel, and no private name used across modules.
+
+The oracle is the abstract syntax tree of every module of ``ctjax`` and ``data_pipeline``: nothing is
+imported, so a violation is found even in a module that no test imports.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("ctjax", "data_pipeline")
+
+#: layer of each folder (lower imports nothing above it); docs/architecture.md draws the same table
+LAYERS = {
+    "core": 0,  # ctjax/{__init__, config, embodiments, errors, conventions, pytree, checkpoint}
+    "data_pipeline": 1,
+    "models": 2,
+    "deploy": 3,
+    "training": 4,
+    "eval": 4,  # training and eval stand side by side: neither imports the other
+    "top": 5,  # ctjax/{cli, demo, results}, ctjax/commands/
+}
+SIDE_BY_SIDE = {("training", "eval"), ("eval", "training")}
+
+#: third-party modules that are optional extras (or oracles), imported where they are used
+OPTIONAL = {"jax2onnx", "onnx", "onnxruntime", "torch", "transformers", "ompl", "torchvision"}
+
+
+def layer_of(module: str) -> str:
+    parts = module.split(".")
+    if parts[0] == "data_pipeline":
+        return "data_pipeline"
+    if len(parts) == 1 or parts[1] in ("__init__", "config", "embodiments", "errors", "conventions", "pytree",
+                                       "checkpoint"):
+        return "core"
+    if parts[1] in ("models", "deploy", "training", "eval", "commands"):
+        return "top" if parts[1] == "commands" else parts[1]
+    return "top"
+
+
+def modules() -> dict[str, Path]:
+    out = {}
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            rel = path.relative_to(ROOT).with_suffix("")
+            name = ".".join(rel.parts)
+            out[name[: -len(".__init__")] if name.endswith(".__init__") else name] = path
+    return out
+
+
+MODULES = modules()
+
+
+def _resolve(node: ast.ImportFrom, current: str) -> str:
+    if not node.level:
+        return node.module or ""
+    base = current.split(".")
+    if not MODULES[current].name == "__init__.py":
+        base = base[:-1]
+    base = base[: len(base) - (node.level - 1)]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
+def imported(node, current: str) -> list[str]:
+    """Project modules an import statement names (``from pkg import mod`` names ``pkg.mod``)."""
+    if isinstance(node, ast.Import):
+        names = [a.name for a in node.names]
+    else:
+        base = _resolve(node, current)
+        names = [f"{base}.{a.name}" if f"{base}.{a.name}" in MODULES else base for a in node.names]
+    return [n for n in names if n.split(".")[0] in PACKAGES]
+
+
+def _top_level(node) -> str:
+    return (node.module or "").split(".")[0] if isinstance(node, ast.ImportFrom) else node.names[0].name.split(".")[0]
+
+
+def _is_type_checking(node: ast.If) -> bool:
+    t = node.test
+    return (isinstance(t, ast.Name) and t.id == "TYPE_CHECKING") or (
+        isinstance(t, ast.Attribute) and t.attr == "TYPE_CHECKING")
+
+
+def scan(name: str):
+    """(module-level project imports, function-level imports [(line, module)], ImportError handlers [line],
+    private names used from other project modules [(line, name)])."""
+    tree = ast.parse(MODULES[name].read_text(), filename=str(MODULES[name]))
+    top, nested, fallbacks, private = [], [], [], []
+    aliases: dict[str, str] = {}  # local name -> project module
+
+    def visit(node, depth: int, in_try_optional: bool = False):
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            mods = imported(node, name)
+            if depth == 0:
+                top.extend(mods)
+            elif _top_level(node) not in OPTIONAL:
+                nested.append((node.lineno, ", ".join(mods) or _top_level(node)))
+            for a in node.names:
+                local = (a.asname or a.name).split(".")[0]
+                if isinstance(node, ast.ImportFrom):
+                    full = f"{_resolve(node, name)}.{a.name}"
+                    if full in MODULES:
+                        aliases[a.asname or a.name] = full
+                    elif a.name.startswith("_") and _resolve(node, name).split(".")[0] in PACKAGES:
+                        private.append((node.lineno, f"{_resolve(node, name)}.{a.name}"))
+                elif a.name in MODULES and a.asname:
+                    aliases[local] = a.name
+            return
+        if isinstance(node, ast.Try):
+            for h in node.handlers:
+                names = [h.type] if not isinstance(h.type, ast.Tuple) else list(h.type.elts)
+                if any(isinstance(t, ast.Name) and t.id in ("ImportError", "ModuleNotFoundError") for t in names):
+                    body_imports = [n for b in node.body for n in ast.walk(b) if isinstance(n, (ast.Import, ast.ImportFrom))]
+                    if not body_imports or any(_top_level(n) not in OPTIONAL for n in body_imports):
+                        fallbacks.append(h.lineno)
+        if isinstance(node, ast.If) and _is_type_checking(node):
+            return
+        if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.attr.startswith("_") \
+                and not node.attr.startswith("__") and node.value.id in aliases and aliases[node.value.id] != name:
+            private.append((node.lineno, f"{aliases[node.value.id]}.{node.attr}"))
+        inner = depth + (1 if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef, ast.Lambda)) else 0)
+        for child in ast.iter_child_nodes(node):
+            visit(child, inner)
+
+    # aliases first (module-level imports), then everything
+    for node in tree.body:
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            visit(node, 0)
+    top.clear()
+    for node in tree.body:
+        visit(node, 0)
+    return top, nested, fallbacks, private
+
+
+SCANS = {m: scan(m) for m in MODULES}
+
+
+def test_no_import_cycle():
+    """Tarjan's strongly connected components over module-level imports: every component is one module."""
+    graph = {m: sorted({d for d in SCANS[m][0] if d in MODULES and d != m}) for m in MODULES}
+    index, low, stack, on, comps, counter = {}, {}, [], set(), [], [0]
+
+    def strong(v):
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on.add(v)
+        for w in graph[v]:
+            if w not in index:
+                strong(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            comps.append(comp)
+
+    for v in graph:
+        if v not in index:
+            strong(v)
+    cycles = [sorted(c) for c in comps if len(c) > 1]
+    assert not cycles, f"import cycles: {cycles}"
+
+
+def test_layers():
+    """A module imports only from its own folder or the folders below it (docs/architecture.md)."""
+    bad = []
+    for m, (top, *_rest) in SCANS.items():
+        lm = layer_of(m)
+        for d in top:
+            if d not in MODULES and d.split(".")[0] not in PACKAGES:
+                continue
+            ld = layer_of(d)
+            if ld == lm:
+                continue
+            if LAYERS[ld] > LAYERS[lm] or (lm, ld) in SIDE_BY_SIDE:
+                bad.append(f"{m} ({lm}) imports {d} ({ld})")
+    assert not bad, "imports against the layering:\n" + "\n".join(bad)
+
+
+@pytest.mark.parametrize("kind", ["function-level imports", "ImportError fallbacks", "private names across modules"])
+def test_import_hygiene(kind):
+    col = {"function-level imports": 1, "ImportError fallbacks": 2, "private names across modules": 3}[kind]
+    bad = [f"{MODULES[m].relative_to(ROOT)}:{item if isinstance(item, int) else item[0]}"
+           f"{'' if isinstance(item, int) else ' ' + item[1]}" for m, s in SCANS.items() for item in s[col]]
+    assert not bad, f"{len(bad)} {kind}:\n" + "\n".join(bad)
+
+
+def test_checker_finds_what_it_should(tmp_path, monkeypatch):
+    """The scanner against a hand-made package with one of each violation."""
+    pkg = tmp_path / "ctjax"
+    (pkg / "models").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "models" / "__init__.py").write_text("")
+    (pkg / "models" / "a.py").write_text("from ctjax.models import b\n\ndef f():\n    import json\n    return b._x\n")
+    (pkg / "models" / "b.py").write_text(
+        "from ctjax.models import a\ntry:\n    import ctjax.models.a\nexcept ImportError:\n    pass\n")
+    (pkg / "config.py").write_text("from ctjax.models import a\n")
+    monkeypatch.setattr(__import__(__name__), "ROOT", tmp_path, raising=False)
+    global MODULES
+    saved = MODULES
+    try:
+        MODULES = {"ctjax": pkg / "__init__.py", "ctjax.models": pkg / "models" / "__init__.py",
+                   "ctjax.models.a": pkg / "models" / "a.py", "ctjax.models.b": pkg / "models" / "b.py",
+                   "ctjax.config": pkg / "config.py"}
+        a, b, c = scan("ctjax.models.a"), scan("ctjax.models.b"), scan("ctjax.config")
+    finally:
+        MODULES = saved
+    assert a[0] == ["ctjax.models.b"] and a[1] == [(4, "json")] and a[3] == [(5, "ctjax.models.b._x")]
+    assert b[0] == ["ctjax.models.a", "ctjax.models.a"] and b[2] == [4]
+    assert layer_of("ctjax.config") == "core" and layer_of(c[0][0]) == "models"
