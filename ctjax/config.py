@@ -11,6 +11,7 @@ Values the paper does not state (widths, depth, delta_max) are ours and are mark
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import tomllib
 import types
@@ -176,8 +177,17 @@ class ExperimentConfig:
     proposer: ProposerConfig = ProposerConfig()
     sweep: SweepConfig = SweepConfig()
 
-    def __hash__(self):  # dict field (sweep.params) is not hashable; hash the TOML text instead
-        return hash(to_toml(self))
+    def __hash__(self):
+        """The hash of the TOML text (a dict field, sweep.params, is not hashable), computed on the first
+        call and kept on the instance: ``jit`` hashes a static config on every dispatch, so later calls
+        cost a dict lookup. The digest is stable across processes (a pickled config keeps a valid hash).
+        Configs are immutable: ``replace`` gives a new object (with its own hash); never mutate
+        ``sweep.params`` in place."""
+        h = self.__dict__.get("_hash")
+        if h is None:
+            h = int.from_bytes(hashlib.blake2b(to_toml(self).encode(), digest_size=8).digest(), "little", signed=True)
+            object.__setattr__(self, "_hash", h)  # not a field: equality, asdict and replace ignore it
+        return h
 
 
 SENSITIVITY_FORMS = ("paper", "uncertainty", "normalized")
@@ -440,7 +450,16 @@ def _toml_value(v) -> str:
 
 
 def to_toml(cfg: ExperimentConfig) -> str:
-    """The resolved config as TOML text (written into every run directory)."""
+    """The resolved config as TOML text (written into every run directory); computed once per config."""
+    text = cfg.__dict__.get("_toml") if isinstance(cfg, ExperimentConfig) else None
+    if text is None:
+        text = _render_toml(cfg)
+        if isinstance(cfg, ExperimentConfig):
+            object.__setattr__(cfg, "_toml", text)
+    return text
+
+
+def _render_toml(cfg) -> str:
     d = to_dict(cfg)
     lines = [f"{k} = {_toml_value(v)}" for k, v in d.items() if not isinstance(v, dict)]
     for k, v in d.items():

@@ -59,6 +59,56 @@ def test_config_is_hashable_and_static():
     assert hash(a) == hash(b) and a == b
 
 
+def test_hash_is_cached_and_keeps_equality_semantics():
+    """The hash is computed once per instance (the TOML is rendered once), equal configs hash equal, a
+    replaced field gives a new object with its own hash, and the cache survives pickling and copying."""
+    import copy
+    import pickle
+
+    from ctjax import config
+    from ctjax.config import replace
+
+    cfg = load_config(ROOT / "experiments" / "paper.toml")
+    calls = []
+    render = config._render_toml
+
+    def counting(c):
+        calls.append(c)
+        return render(c)
+
+    config._render_toml = counting
+    try:
+        h = hash(cfg)
+        assert [hash(cfg) for _ in range(5)] == [h] * 5 and to_toml(cfg) == render(cfg)
+        assert len(calls) == 1  # one rendering for six hashes and a to_toml
+        same = load_config(ROOT / "experiments" / "paper.toml")
+        assert same is not cfg and same == cfg and hash(same) == h
+        other = replace(cfg, **{"optim.lr": 3e-4})
+        assert other != cfg and hash(other) != h and other.optim.lr == 3e-4 and cfg.optim.lr == 1e-4
+        back = replace(other, **{"optim.lr": 1e-4})
+        assert back == cfg and hash(back) == h
+        for c in (pickle.loads(pickle.dumps(cfg)), copy.copy(cfg), copy.deepcopy(cfg)):
+            assert c == cfg and hash(c) == h and to_toml(c) == to_toml(cfg)
+        # the cache is no field: it is invisible to asdict / fields, and a config with sweep params hashes
+        assert "_hash" not in config.to_dict(cfg) and "_toml" not in config.to_dict(cfg)
+        sw = replace(cfg, **{"sweep.params": {"lr": [1e-4, 3e-4]}})
+        assert hash(sw) != h and {cfg: 1, sw: 2}[replace(cfg, **{"sweep.params": {"lr": [1e-4, 3e-4]}})] == 2
+    finally:
+        config._render_toml = render
+
+
+def test_hash_is_the_same_in_another_process():
+    """The digest does not depend on the interpreter's hash seed (a pickled config's cached hash is valid)."""
+    import os
+    import subprocess
+    import sys
+
+    code = "from ctjax.config import ExperimentConfig; print(hash(ExperimentConfig()))"
+    outs = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT,
+                           env={**os.environ, "PYTHONHASHSEED": seed}).stdout.strip() for seed in ("1", "2")}
+    assert outs == {str(hash(ExperimentConfig()))}
+
+
 @pytest.mark.parametrize("key, value", [
     ("optim.lr", -1.0), ("optim.lr", 0.0), ("optim.lr", float("nan")), ("tracer.lr", float("inf")),
     ("train.steps", 0), ("train.steps", -5), ("tracer.steps", 0), ("train.batch_size", 0),
