@@ -21,9 +21,9 @@ import math
 from collections.abc import Sequence
 
 import jax
-import jax.numpy as jnp
 
 from ctjax.models import bert as _bert
+from ctjax.models import nn
 
 Array = jax.Array
 
@@ -69,9 +69,10 @@ def init(key, cfg: _bert.BertConfig, rank: int, targets: Sequence[str]) -> dict:
     return _bert.draw_params(key, param_spec(cfg, rank, targets))
 
 
-def delta(p: dict, x: Array, lora_scale) -> Array:
-    """The low-rank update (alpha/r) * (x A) B for one projection, x [..., d_in] -> [..., d_out]."""
-    return lora_scale * jnp.einsum("...r,ro->...o", jnp.einsum("...i,ir->...r", x, p["a"]), p["b"])
+# The low-rank update (alpha/r) * (x A) B for one projection, x [..., d_in] -> [..., d_out]. It lives in
+# ``nn`` (below both this module and ``bert``, which applies it inside its projections) so that ``bert``
+# need not import this module, which imports ``bert``.
+delta = nn.lora_delta
 
 
 def merge(frozen: dict, lora_tree: dict, lora_scale: float) -> dict:

@@ -34,6 +34,12 @@ def dense(p: Params, x: Array) -> Array:
     return y + p["b"] if "b" in p else y
 
 
+def lora_delta(p: Params, x: Array, lora_scale) -> Array:
+    """The LoRA update ``lora_scale * (x A) B`` of one projection (``ctjax.models.lora``): ``p`` holds
+    ``a`` [d_in, r] and ``b`` [r, d_out]; x [..., d_in] -> [..., d_out]."""
+    return lora_scale * jnp.einsum("...r,ro->...o", jnp.einsum("...i,ir->...r", x, p["a"]), p["b"])
+
+
 # ------------------------------------------------------------------------------------------------ conv
 def conv2d_init(key, c_in: int, c_out: int, k: int, *, bias: bool = True, scale: float = 1.0) -> Params:
     """He-normal weights for ReLU nets: std = scale * sqrt(2 / (k*k*c_in))."""

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
+from safetensors.numpy import load_file
 
 from ctjax.config import ExperimentConfig
 
@@ -34,8 +35,6 @@ def load_state_dict(path: str | Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise FileNotFoundError(f"adapter.pretrained: {path} not found")
     if path.suffix == ".safetensors":
-        from safetensors.numpy import load_file
-
         return dict(load_file(str(path)))
     if path.suffix in (".pt", ".pth"):
         try:
