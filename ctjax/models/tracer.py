@@ -202,8 +202,10 @@ def _concrete(x):
         return None
 
 
-def _check_inputs(cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, has_pose):
-    """Shape/dtype checks always; value checks where the arrays are concrete. ``image`` None: skip it."""
+def check_inputs(cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, has_pose):
+    """The checks of ``apply`` on its already filled-in arguments (the form ``forward`` takes): shapes
+    and dtypes always, values where the arrays are concrete; ``image`` None skips the image. Raises
+    ValueError naming the field."""
     s, lt = cfg.data.image_size, cfg.tracer.max_text_len
     if image is not None:
         if image.ndim != 4 or tuple(image.shape[1:]) != (s, s, 3):
@@ -299,12 +301,15 @@ def apply(
     has_pose = jnp.ones((b,), bool) if has_pose is None else has_pose
     input_ids, text_mask, goal_xy = jnp.asarray(input_ids), jnp.asarray(text_mask), jnp.asarray(goal_xy)
     has_text, has_pose = jnp.asarray(has_text).astype(bool), jnp.asarray(has_pose).astype(bool)
-    _check_inputs(cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, has_pose)
-    return _forward_jit(params, cfg, bcfg, image.astype(jnp.float32), input_ids.astype(jnp.int32),
-                        text_mask.astype(bool), goal_xy.astype(jnp.float32), has_text, has_pose)
+    check_inputs(cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, has_pose)
+    return forward_jit(params, cfg, bcfg, image.astype(jnp.float32), input_ids.astype(jnp.int32),
+                       text_mask.astype(bool), goal_xy.astype(jnp.float32), has_text, has_pose)
 
 
-def _forward(params, cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, has_pose):
+def forward(params, cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, has_pose):
+    """T_init [B, N, 2] from every input given explicitly (no defaults, no checks: see ``apply``, which
+    fills the absent ones in, and ``check_inputs``); traceable, for callers that jit or grad through it.
+    ``bcfg`` is ``check_config(cfg)``; image float32, input_ids int32, masks bool."""
     frozen, tp = params["frozen"], params["train"]
     b, n = image.shape[0], cfg.data.num_waypoints
     x_v = visual_tokens(tp["visual"], cfg, image)
@@ -330,8 +335,9 @@ def _forward(params, cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, 
     return jnp.tanh(nn.mlp(tp["head"], h_pred))
 
 
-# Eager calls of ``apply`` run one compiled program per input shape; inside a caller's jit it inlines.
-_forward_jit = jax.jit(_forward, static_argnums=(1, 2))
+# ``forward`` jitted (cfg and bcfg static): eager calls of ``apply`` run one compiled program per input
+# shape; inside a caller's jit it inlines.
+forward_jit = jax.jit(forward, static_argnums=(1, 2))
 
 
 def modality_dropout(key, has_text: Array, has_pose: Array, p_drop: float) -> tuple[Array, Array]:

@@ -165,7 +165,7 @@ def stage1_loss(train_params: dict, frozen_params: dict, cfg: ExperimentConfig, 
     if cfg.tracer.pose_rate < 1.0:  # the goal pose is present on a pose_rate fraction of draws, p_drop on top
         has_pose = has_pose & (jax.random.uniform(jax.random.fold_in(key, 7), has_pose.shape) < cfg.tracer.pose_rate)
     has_text, has_pose = tracer.modality_dropout(key, batch["has_text"], has_pose, cfg.tracer.p_drop)
-    pred = tracer._forward(
+    pred = tracer.forward(
         {"frozen": frozen, "train": train_params}, cfg, bcfg, batch["rgb64"], batch["input_ids"],
         batch["text_mask"], batch["goal_xy"], has_text, has_pose,
     )
@@ -279,7 +279,7 @@ def predict_tinit(params: dict, cfg: ExperimentConfig, data: dict, batch_size: i
     tmask = np.asarray(data["text_mask"]).astype(bool) if text_given else np.zeros((m, lt), bool)
     goal = np.asarray(data["goal_xy"], np.float32) if pose_given else np.zeros((m, 2), np.float32)
     # The public boundary: shapes and values of the goal inputs, once, on the host arrays.
-    tracer._check_inputs(cfg, bcfg, None, ids, tmask, goal, ht, hp)
+    tracer.check_inputs(cfg, bcfg, None, ids, tmask, goal, ht, hp)
 
     out = np.zeros((m, cfg.data.num_waypoints, 2), np.float32)
     bs = min(batch_size, m)
@@ -288,7 +288,7 @@ def predict_tinit(params: dict, cfg: ExperimentConfig, data: dict, batch_size: i
         valid = sl < m
         sl = np.minimum(sl, m - 1)  # pad the last batch by repeating the final row (one compiled shape)
         img = jnp.asarray(rgb[sl]).astype(jnp.float32) / 255.0
-        res = tracer._forward_jit(params, cfg, bcfg, img, jnp.asarray(ids[sl]), jnp.asarray(tmask[sl]),
+        res = tracer.forward_jit(params, cfg, bcfg, img, jnp.asarray(ids[sl]), jnp.asarray(tmask[sl]),
                                   jnp.asarray(goal[sl]), jnp.asarray(ht[sl]), jnp.asarray(hp[sl]))
         out[sl[valid]] = np.asarray(res)[valid]
     return out
