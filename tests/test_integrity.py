@@ -252,7 +252,7 @@ def test_valid_model_loads_exactly_and_version_1_warns(model_src, tmp_path):
         export.load_model(d)
     new = tmp_path / "v2"  # the safetensors export writes a version-2 copy, which loads without a warning
     with pytest.warns(UserWarning, match="version-1"):
-        export.run(type("A", (), {"run": str(d), "format": "safetensors", "out": str(new), "adapter_only": False})())
+        export.export_model(d, new, "safetensors")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert export.load_model(new).meta["version"] == export.VERSION
@@ -267,8 +267,7 @@ def test_cli_export_refuses_a_damaged_model(model_src, tmp_path):
     shutil.copytree(src, d)
     _flip(d / TR, -9)
     with pytest.raises(IntegrityError, match=str(d / TR)):
-        export.run(type("A", (), {"run": str(d), "format": "safetensors", "out": str(tmp_path / "out"),
-                                  "adapter_only": False})())
+        export.export_model(d, tmp_path / "out", "safetensors")
     assert not (tmp_path / "out" / MJ).exists()
 
 

@@ -13,7 +13,7 @@ import pytest
 from conftest import make_tiny_cfg
 
 from ctjax.models import adapter, bert, tracer
-from ctjax import cli
+from ctjax import cli, conventions
 from ctjax.deploy import export, inference
 from ctjax.config import replace
 
@@ -38,9 +38,9 @@ def _image(h, w, seed=0):
 
 def test_pixel_conventions():
     # pixel (row r, col c) has centre u = c + 0.5, v = r + 0.5; x = column, y = row
-    xy = inference.px_to_xy([[0.5, 0.5], [99.5, 49.5], [50.0, 25.0]], 100, 50)
+    xy = conventions.px_to_xy([[0.5, 0.5], [99.5, 49.5], [50.0, 25.0]], 100, 50)
     np.testing.assert_allclose(xy, [[-0.99, -0.98], [0.99, 0.98], [0.0, 0.0]], atol=1e-6)
-    np.testing.assert_allclose(inference.xy_to_px(xy, 100, 50), [[0.5, 0.5], [99.5, 49.5], [50.0, 25.0]], atol=1e-4)
+    np.testing.assert_allclose(conventions.xy_to_px(xy, 100, 50), [[0.5, 0.5], [99.5, 49.5], [50.0, 25.0]], atol=1e-4)
 
 
 def test_straight_proposer_runs_from_bottom_centre_to_goal(straight_model):

@@ -25,7 +25,7 @@ import pytest
 from conftest import make_tiny_cfg
 
 from ctjax.deploy import export, inference, serve
-from ctjax.deploy.client import CrossTracerClient, encode_image
+from ctjax.deploy.client import CrossTracerClient, CrossTracerError, encode_image
 
 MAX_BODY = 64 << 10
 HEADER_TIMEOUT, REQUEST_TIMEOUT = 1.0, 1.5
@@ -374,7 +374,7 @@ def exchange(case, timeout: float = CLIENT_TIMEOUT) -> dict:
 
 
 PORT = [0]
-serve_client_errors = (ConnectionError, OSError, __import__("ctjax.deploy.client").client.CrossTracerError)
+serve_client_errors = (ConnectionError, OSError, CrossTracerError)
 
 
 def test_fuzz_set_gets_only_4xx_no_hangs(server):

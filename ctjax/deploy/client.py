@@ -19,6 +19,7 @@ import json
 import urllib.parse
 from collections.abc import Sequence
 
+import cv2
 import numpy as np
 
 
@@ -33,8 +34,6 @@ class CrossTracerError(RuntimeError):
 
 def encode_image(image_uint8: np.ndarray, fmt: str = "png", jpeg_quality: int = 90) -> bytes:
     """uint8 RGB [H, W, 3] (or grey [H, W]) -> PNG or JPEG bytes."""
-    import cv2
-
     im = np.asarray(image_uint8)
     if im.dtype != np.uint8 or im.ndim not in (2, 3) or (im.ndim == 3 and im.shape[-1] != 3):
         raise ValueError(f"image: expected uint8 RGB [H, W, 3], got {im.dtype} {tuple(im.shape)}")

@@ -48,13 +48,14 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from safetensors.numpy import save as st_save
 
-from ctjax import pytree
-from ctjax.models import adapter, nn
-from ctjax import checkpoint
+from ctjax import checkpoint, pytree
 from ctjax import config as config_mod
 from ctjax import embodiments as emb_table
 from ctjax.config import ExperimentConfig
+from ctjax.deploy import inference
+from ctjax.models import adapter, bert, nn, tracer
 
 FORMAT = "ctjax-model"
 VERSION = 2
@@ -82,8 +83,6 @@ _atomic_bytes = checkpoint.atomic_write_bytes  # one atomic-write helper for che
 
 
 def _write_safetensors(path: Path, tree) -> dict:
-    from safetensors.numpy import save as st_save
-
     flat = {k: np.ascontiguousarray(np.asarray(v)) for k, v in pytree.flatten_params(tree).items()}
     data = st_save(flat, metadata={"format": FORMAT})
     _atomic_bytes(path, data)
@@ -116,14 +115,10 @@ def adapter_template(cfg: ExperimentConfig):
 
 
 def tracer_train_template(cfg: ExperimentConfig):
-    from ctjax.models import tracer
-
     return jax.eval_shape(lambda k: tracer.init_train(k, cfg), jax.random.key(0))
 
 
 def backbone_template(cfg: ExperimentConfig):
-    from ctjax.models import bert, tracer
-
     return bert.param_shapes(tracer.backbone_config(cfg))
 
 
@@ -275,8 +270,6 @@ def load_model(model_dir, *, verify: bool = True) -> Model:
     adapter_params = _load_tree(model_dir, files["adapter"], adapter_template(cfg), "CE-Adapter", verify)
     tracer_params = None
     if proposer == "vl_tracer":
-        from ctjax.models import tracer
-
         train = _load_tree(model_dir, files["tracer"], tracer_train_template(cfg), "VL-Tracer", verify)
         if "backbone" in files:
             frozen = _load_tree(model_dir, files["backbone"], backbone_template(cfg), "backbone", verify)
@@ -315,8 +308,6 @@ def random_model(cfg: ExperimentConfig, seed: int = 0, *, proposer: str = "strai
     ap = random_params(adapter_template(cfg), seed)
     tp = None
     if proposer == "vl_tracer":
-        from ctjax.models import tracer
-
         frozen = (random_params(backbone_template(cfg), seed + 1, std=0.02) if cfg.tracer.backbone.startswith("random:")
                   else tracer.load_backbone(None, cfg))
         tp = {"frozen": frozen, "train": random_params(tracer_train_template(cfg), seed + 2)}
@@ -326,8 +317,6 @@ def random_model(cfg: ExperimentConfig, seed: int = 0, *, proposer: str = "strai
 # ------------------------------------------------------------------------------------------ StableHLO
 def export_stablehlo(model: Model, out_dir) -> dict[str, Path]:
     """Serialise the full inference function (symbolic batch ``b``, weights embedded) to ``out_dir``."""
-    from ctjax.deploy import inference
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     (b,) = jax.export.symbolic_shape("b")
@@ -434,18 +423,21 @@ def export_onnx(model_dir, out_dir, *, full: bool = True, timeout: float | None 
     return json.loads(report_path.read_text())
 
 
-# ----------------------------------------------------------------------------------------------- CLI
-def add_arguments(p) -> None:
-    p.add_argument("run", help="a run directory (with model/) or a model directory")
-    p.add_argument("--format", choices=("safetensors", "stablehlo", "onnx"), required=True)
-    p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--adapter-only", action="store_true", help="onnx: convert only the CE-Adapter")
+# ------------------------------------------------------------------------------------- entry point
+EXPORT_FORMATS = ("safetensors", "stablehlo", "onnx")
 
 
-def run(args) -> int:
-    src = resolve_model_dir(args.run)
-    out = Path(args.out)
-    if args.format == "safetensors":
+def export_model(run, out, fmt: str, *, adapter_only: bool = False):
+    """``ctjax export``: the model of ``run`` (a run or model directory) to ``out`` as ``fmt``.
+
+    safetensors: a verified copy of the model directory (an older format version is rewritten with sizes
+    and a sealed ``model.json``); returns ``out``. stablehlo: ``export_stablehlo``; returns its paths.
+    onnx: ``export_onnx`` (only the CE-Adapter with ``adapter_only``); returns its report."""
+    if fmt not in EXPORT_FORMATS:
+        raise ValueError(f"format: expected one of {list(EXPORT_FORMATS)}, got {fmt!r}")
+    src = resolve_model_dir(run)
+    out = Path(out)
+    if fmt == "safetensors":
         model = load_model(src)  # verifies every tree before copying
         out.mkdir(parents=True, exist_ok=True)
         if out.resolve() != src.resolve():
@@ -457,12 +449,7 @@ def run(args) -> int:
             meta["files"] = {k: {**e, "bytes": (out / e["file"]).stat().st_size} for k, e in meta["files"].items()}
             _atomic_bytes(out / "model.json", (json.dumps(checkpoint.seal(meta), indent=1) + "\n").encode())
         load_model(out)
-        print(f"safetensors model directory: {out}")
-    elif args.format == "stablehlo":
-        paths = export_stablehlo(load_model(src), out)
-        for k, v in paths.items():
-            print(f"{k}: {v}")
-    else:
-        report = export_onnx(src, out, full=not args.adapter_only)
-        print(json.dumps(report, indent=1))
-    return 0
+        return out
+    if fmt == "stablehlo":
+        return export_stablehlo(load_model(src), out)
+    return export_onnx(src, out, full=not adapter_only)

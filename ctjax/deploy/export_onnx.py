@@ -9,7 +9,7 @@ Writes ``DIR/ce_adapter.onnx``: the CE-Adapter inference (inputs ``images`` f32 
 ``DIR/onnx_export.json`` reports the files (with size and sha256 each, checked by ``ctjax.deploy.export.verify_export``)
 and, per model, any conversion error. B is dynamic.
 
-Importing this module imports nothing heavy; jax2onnx is imported inside ``main``.
+jax2onnx (an optional extra) is imported inside ``main`` only.
 """
 
 from __future__ import annotations
@@ -20,14 +20,18 @@ import sys
 import traceback
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
+
+from ctjax import checkpoint
+from ctjax.deploy import export, inference
+
 ADAPTER_INPUTS = ("images", "t_init", "embodiments")
 ADAPTER_OUTPUTS = ("trace", "cost_map", "alpha")
 
 
 def adapter_fn(model):
     """(images, t_init, embodiments) -> (trace, cost_map, alpha), weights closed over."""
-    from ctjax.deploy import inference
-
     def fn(images, t_init, embodiments):
         out = inference.adapter_rows(model, images, t_init, embodiments, gather_free=True)
         return out["trace"], out["cost_map"], out["alpha"]
@@ -36,8 +40,6 @@ def adapter_fn(model):
 
 
 def full_fn(model):
-    from ctjax.deploy import inference
-
     infer = inference.make_infer_fn(model, jit=False, gather_free=True)
 
     def fn(images, input_ids, text_mask, goal_xy, has_text, has_pose, embodiments):
@@ -59,11 +61,6 @@ def main(argv=None) -> int:
     except ImportError as e:
         print(f"export_onnx: jax2onnx is not installed ({e}); pip install 'ctjax[onnx]'", file=sys.stderr)
         return 3
-    import jax
-    import jax.numpy as jnp
-
-    from ctjax.deploy import export, inference
-
     model = export.load_model(args.model_dir)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -87,8 +84,6 @@ def main(argv=None) -> int:
             report["errors"][name] = f"{type(e).__name__}: {e}"
             traceback.print_exc()
             path.unlink(missing_ok=True)
-    from ctjax import checkpoint
-
     files = {}
     for name in ("ce_adapter", "crosstracer"):
         if report[name]:

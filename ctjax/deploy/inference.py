@@ -32,43 +32,17 @@ import threading
 import weakref
 from collections.abc import Callable, Sequence
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax.models import adapter
+from ctjax import conventions
 from ctjax import embodiments as emb_table
+from ctjax.models import adapter, bert, tracer
 
 INPUT_NAMES = ("images", "input_ids", "text_mask", "goal_xy", "has_text", "has_pose", "embodiments")
 OUTPUT_NAMES = ("trace", "t_init")
-
-
-# ------------------------------------------------------------------------------------------- geometry
-def start_xy(image_size: int) -> np.ndarray:
-    """The normalised start point: bottom centre, u = W/2, v = H - 1/2 (the bottom row's pixel centre)."""
-    return np.array([0.0, 1.0 - 1.0 / image_size], np.float32)
-
-
-def straight_line(goal_xy_Bx2, num_waypoints: int, image_size: int, has_pose_B=None):
-    """[B, N, 2] straight lines from the bottom-centre start to ``goal_xy`` (or to (0, 0) without pose)."""
-    goal = jnp.clip(jnp.asarray(goal_xy_Bx2, jnp.float32), -1.0, 1.0)
-    if has_pose_B is not None:
-        goal = jnp.where(jnp.asarray(has_pose_B, bool)[:, None], goal, 0.0)
-    start = jnp.asarray(start_xy(image_size))
-    t_N = jnp.linspace(0.0, 1.0, num_waypoints, dtype=jnp.float32)
-    return start + t_N[None, :, None] * (goal - start)[:, None, :]
-
-
-def px_to_xy(px, width: int, height: int) -> np.ndarray:
-    """Pixels ``[..., 2]`` ([x, y] = [col, row], centres at half-integers) -> normalised [-1, 1]."""
-    px = np.asarray(px, np.float64)
-    return np.stack([2.0 * px[..., 0] / width - 1.0, 2.0 * px[..., 1] / height - 1.0], -1).astype(np.float32)
-
-
-def xy_to_px(xy, width: int, height: int) -> np.ndarray:
-    """Normalised ``[..., 2]`` -> pixels of a W x H image: u = (x+1)/2*W, v = (y+1)/2*H."""
-    xy = np.asarray(xy, np.float64)
-    return np.stack([(xy[..., 0] + 1.0) / 2.0 * width, (xy[..., 1] + 1.0) / 2.0 * height], -1).astype(np.float32)
 
 
 # ------------------------------------------------------------------------------------------ the function
@@ -142,8 +116,6 @@ def adapter_rows(model, images, t_init, embodiments, *, gather_free: bool = Fals
 
 def propose(model, images, input_ids, text_mask, goal_xy, has_text, has_pose):
     """T_init [B, N, 2] of the model's proposer (VL-Tracer or straight line), clipped to [-1, 1]."""
-    from ctjax.models import tracer  # imported here so a straight-line model never needs the tracer's deps
-
     cfg = model.cfg
     images = jnp.asarray(images, jnp.float32)
     has_text, has_pose = jnp.asarray(has_text, bool), jnp.asarray(has_pose, bool)
@@ -152,7 +124,7 @@ def propose(model, images, input_ids, text_mask, goal_xy, has_text, has_pose):
         t_init = tracer.apply(model.tracer_params, cfg, images, jnp.asarray(input_ids), jnp.asarray(text_mask, bool),
                               goal_xy, has_text, has_pose)
     else:
-        t_init = straight_line(goal_xy, cfg.data.num_waypoints, cfg.data.image_size, has_pose)
+        t_init = conventions.straight_line(goal_xy, cfg.data.num_waypoints, cfg.data.image_size, has_pose)
     return jnp.clip(t_init, -1.0, 1.0)
 
 
@@ -288,8 +260,6 @@ def resolve_embodiment(model, e) -> int:
 
 def preprocess_image(image_uint8, size: int) -> np.ndarray:
     """uint8 HxWx3 RGB (or HxW grey, or HxWx4 RGBA) -> float32 [size, size, 3] in [0, 1] (cv2.INTER_AREA)."""
-    import cv2
-
     im = np.asarray(image_uint8)
     if im.dtype != np.uint8:
         raise ValueError(f"image: expected uint8 HxWx3 RGB, got dtype {im.dtype}")
@@ -314,8 +284,6 @@ def tokenize(model, instructions: Sequence[str | None]) -> tuple[np.ndarray, np.
         if t is not None and not isinstance(t, str):
             raise ValueError(f"instruction: expected a string or null, got {type(t).__name__}")
     if model.proposer == "vl_tracer" and has.any():
-        from ctjax.models import bert, tracer
-
         texts = [t for t, h in zip(instructions, has) if h]
         with _TOK_LOCK:  # the tokenizers object is configured per call; keep calls apart
             i, m = bert.tokenize(texts, tracer.tokenizer_path(model.cfg), lt)
@@ -376,7 +344,7 @@ def prepare_rows(model, images_uint8, instructions, goal_px, embodiments) -> tup
             raise ValueError(f"goal_px: expected [x, y] pixels (x = column, y = row), got {g!r}")
         if not (0.0 <= gp[0] <= w and 0.0 <= gp[1] <= h):
             raise ValueError(f"goal_px: {gp.tolist()} lies outside the {w}x{h} image (0 <= x <= {w}, 0 <= y <= {h})")
-        goal_xy.append(px_to_xy(gp, w, h))
+        goal_xy.append(conventions.px_to_xy(gp, w, h).astype(np.float32))
         has_pose.append(True)
     if model.proposer == "straight" and not all(has_pose):
         raise ValueError("goal_px: required for every image by this model's straight-line proposer (it has no VL-Tracer)")
@@ -407,8 +375,8 @@ def predict(model, images_uint8, instructions=None, goal_px=None, embodiments=No
     n = model.cfg.data.num_waypoints
     trace = np.asarray(out["trace"]).reshape(b, k, n, 2)
     t_init = np.asarray(out["t_init"]).reshape(b, k, n, 2)[:, 0]
-    trace_px = np.stack([xy_to_px(trace[i], *info["sizes"][i]) for i in range(b)])
-    t_init_px = np.stack([xy_to_px(t_init[i], *info["sizes"][i]) for i in range(b)])
+    trace_px = np.stack([conventions.xy_to_px(trace[i], *info["sizes"][i]).astype(np.float32) for i in range(b)])
+    t_init_px = np.stack([conventions.xy_to_px(t_init[i], *info["sizes"][i]).astype(np.float32) for i in range(b)])
     return {
         "trace": trace,
         "trace_px": trace_px,

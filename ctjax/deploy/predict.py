@@ -13,19 +13,16 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from ctjax import errors
 from ctjax.deploy import export, inference
 
 
 def read_image(path) -> np.ndarray:
     """An image file -> uint8 RGB [H, W, 3]."""
-    import cv2
-
     p = Path(path)
     if p.is_dir():
         raise IsADirectoryError(f"--image: {p} is a folder; expected an image file (PNG/JPEG)")
@@ -35,17 +32,6 @@ def read_image(path) -> np.ndarray:
     if bgr is None:
         raise ValueError(f"--image: {p} is not a readable image (PNG/JPEG expected)")
     return np.ascontiguousarray(bgr[..., ::-1])
-
-
-def add_arguments(p) -> None:
-    p.add_argument("run", help="a run directory (with model/) or a model directory")
-    p.add_argument("--image", action="append", required=True, help="image file (repeat for several)")
-    p.add_argument("--instruction", default=None, help="language instruction (for every image)")
-    p.add_argument("--goal", nargs=2, type=float, metavar=("X", "Y"), default=None,
-                   help="goal pixel [x = column, y = row] of the image(s)")
-    p.add_argument("--embodiment", nargs="+", default=None,
-                   help="embodiment names or ids (default: all of the model's)")
-    p.add_argument("--json", default=None, help="write the result as JSON to this file")
 
 
 def result_to_json(res: dict, image_paths) -> dict:
@@ -74,33 +60,41 @@ def check_json_path(path) -> Path:
     return p
 
 
-def run(args) -> int:
-    try:
-        if args.json:
-            check_json_path(args.json)  # before any work, so a typo does not cost the model load
-        if args.goal is not None and not all(np.isfinite(args.goal)):
-            raise ValueError(f"--goal: expected two finite pixel coordinates X Y, got {list(args.goal)}")
-        images = [read_image(p) for p in args.image]  # a wrong path is named before the model loads
-        model = export.load_model(args.run)
-        goal = None if args.goal is None else [list(args.goal)] * len(images)
-        res = inference.predict(model, images, args.instruction, goal, args.embodiment)
-    except (FileNotFoundError, IsADirectoryError, ValueError) as e:
-        print(f"ctjax predict: error: {errors.one_line(e)}", file=sys.stderr)
-        return 2
-    doc = result_to_json(res, args.image)
-    np.set_printoptions(precision=4, suppress=True)
+def predict_files(run, image_paths, instruction: str | None = None, goal=None, embodiments=None, *,
+                  json_path=None) -> tuple[export.Model, dict]:
+    """``ctjax predict``: (model, ``result_to_json`` document) for image files. Every input is checked
+    before the model loads (so a typo costs no load): ``json_path``'s folder, ``goal`` (one [x, y] pixel for
+    every image, finite), the images; then the model of ``run`` (a run or model directory) predicts."""
+    if json_path:
+        check_json_path(json_path)
+    if goal is not None and (len(goal) != 2 or not all(np.isfinite(goal))):
+        raise ValueError(f"--goal: expected two finite pixel coordinates X Y, got {list(goal)}")
+    images = [read_image(p) for p in image_paths]
+    model = export.load_model(run)
+    goals = None if goal is None else [list(goal)] * len(images)
+    res = inference.predict(model, images, instruction, goals, embodiments)
+    return model, result_to_json(res, image_paths)
+
+
+def format_predictions(doc: dict, proposer: str) -> str:
+    """The text ``ctjax predict`` prints: per image its size, T_init and every embodiment's trace, in
+    normalised coordinates (4 decimals) and pixels (2 decimals)."""
+    lines = []
     for pred in doc["predictions"]:
         w, h = pred["image_size"]
-        print(f"{pred['image']} ({w}x{h}, {model.proposer} proposer)")
-        print(f"  t_init     {np.round(pred['t_init'], 4).tolist()}")
-        print(f"  t_init_px  {np.round(pred['t_init_px'], 2).tolist()}")
+        lines.append(f"{pred['image']} ({w}x{h}, {proposer} proposer)")
+        lines.append(f"  t_init     {np.round(pred['t_init'], 4).tolist()}")
+        lines.append(f"  t_init_px  {np.round(pred['t_init_px'], 2).tolist()}")
         for name, tr in pred["traces"].items():
-            print(f"  {name:<9}  trace     {np.round(tr['trace'], 4).tolist()}")
-            print(f"  {'':<9}  trace_px  {np.round(tr['trace_px'], 2).tolist()}")
-    if args.json:
-        p = check_json_path(args.json)
-        tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")  # no half-written file under the final name
-        tmp.write_text(json.dumps(doc, indent=1) + "\n")
-        os.replace(tmp, p)
-        print(f"wrote {args.json}")
-    return 0
+            lines.append(f"  {name:<9}  trace     {np.round(tr['trace'], 4).tolist()}")
+            lines.append(f"  {'':<9}  trace_px  {np.round(tr['trace_px'], 2).tolist()}")
+    return "\n".join(lines)
+
+
+def write_json(path, doc: dict) -> Path:
+    """Write ``doc`` to ``path`` atomically (no half-written file under the final name)."""
+    p = check_json_path(path)
+    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    os.replace(tmp, p)
+    return p

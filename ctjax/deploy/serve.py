@@ -79,9 +79,13 @@ import time
 import urllib.parse
 from pathlib import Path
 
+import cv2
+import jax
 import numpy as np
 
-from ctjax.deploy import inference
+from ctjax import conventions
+from ctjax import embodiments as emb_table
+from ctjax.deploy import export, inference
 
 JSON_FIELDS = ("image", "instruction", "goal_px", "embodiments")
 MAX_INSTRUCTION_CHARS = 2000
@@ -134,8 +138,6 @@ def image_dims(data: bytes) -> tuple[str, int, int]:
 
 def decode_image(data: bytes, *, max_side: int, strict_size: int | None = None) -> np.ndarray:
     """PNG/JPEG bytes -> uint8 RGB [H, W, 3], with the size checked before decoding."""
-    import cv2
-
     _, w, h = image_dims(data)
     if w < 1 or h < 1:
         raise RequestError(422, f"image: empty ({w}x{h})")
@@ -356,8 +358,6 @@ class TraceService:
                 "max_text_len": inference.text_len(self.model)}
 
     def health(self) -> dict:
-        import jax
-
         dev = jax.devices()[0]
         return {"status": "ok", "model": self.model_info(), "buckets": list(self.batcher.buckets),
                 "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
@@ -422,44 +422,36 @@ class TraceService:
         wait = None if deadline is None else max(0.0, deadline - time.monotonic())
         if not self.decode_slots.acquire(timeout=wait):
             raise RequestError(503, f"server busy: {self.max_decodes} requests decoding; retry later")
-        self.batcher.arriving(+1)
-        announced = True
-        try:
+
+        def decode():
             with self._decode_lock:
                 self.decode_stats["active"] += 1
                 self.decode_stats["max_active"] = max(self.decode_stats["max_active"], self.decode_stats["active"])
             try:
                 req = self.parse_json(body) if ctype == "application/json" else self.parse_query(body, query)
-                del body
-                rows, info, t_dec = self._prepare(req)
+                return self._prepare(req)
             finally:
                 with self._decode_lock:
                     self.decode_stats["active"] -= 1
                 self.decode_slots.release()
-            self.batcher.arriving(-1)
-            announced = False
-            fut = self.batcher.submit(rows)
-        finally:
-            if announced:
-                self.batcher.arriving(-1)
-        return self._wait(fut, info, t0, t_dec)
+
+        return self._submit(decode, t0)
 
     def trace(self, req: dict, t0: float) -> dict:
         """A parsed request (``parse_json`` / ``parse_query``) -> the answer (no decode slot; for callers
         that are not the HTTP server)."""
-        self.batcher.arriving(+1)
-        announced = True
-        try:
-            rows, info, t_dec = self._prepare(req)
-            self.batcher.arriving(-1)
-            announced = False
-            fut = self.batcher.submit(rows)
-        finally:
-            if announced:
-                self.batcher.arriving(-1)
-        return self._wait(fut, info, t0, t_dec)
+        return self._submit(lambda: self._prepare(req), t0)
 
-    def _wait(self, fut, info, t0, t_dec) -> dict:
+    def _submit(self, prepare, t0: float) -> dict:
+        """Announce a request to the batcher while ``prepare()`` decodes it into (rows, info, t_dec), so a
+        batch being collected waits for it; retire it (also when ``prepare`` raises), submit its rows and
+        wait for the answer."""
+        self.batcher.arriving(+1)
+        try:
+            rows, info, t_dec = prepare()
+        finally:
+            self.batcher.arriving(-1)
+        fut = self.batcher.submit(rows)
         try:
             trace, t_init, timing = fut.result(timeout=self.request_timeout_s)
         except concurrent.futures.TimeoutError:
@@ -515,20 +507,18 @@ class TraceService:
         traces = {}
         for k, e in enumerate(info["embodiment_ids"]):
             name = names[e]
-            from ctjax import embodiments as table
-
             traces[name] = {
                 "id": int(e),
-                "navitrace_name": table.navitrace_name(name) if name in table.EMBODIMENTS else name,
+                "navitrace_name": emb_table.navitrace_name(name) if name in emb_table.EMBODIMENTS else name,
                 "trace": trace[k].tolist(),
-                "trace_px": inference.xy_to_px(trace[k], w, h).tolist(),
+                "trace_px": conventions.xy_to_px(trace[k], w, h).astype(np.float32).tolist(),
             }
         t_end = time.perf_counter()
         return {
             "image_size": [w, h],
             "model": {"image_size": self.model.cfg.data.image_size, "proposer": self.model.proposer},
             "t_init": t_init[0].tolist(),
-            "t_init_px": inference.xy_to_px(t_init[0], w, h).tolist(),
+            "t_init_px": conventions.xy_to_px(t_init[0], w, h).astype(np.float32).tolist(),
             "traces": traces,
             "timing": {"decode_ms": (t_dec - t0) * 1000.0, **timing, "total_ms": (t_end - t0) * 1000.0},
         }
@@ -942,49 +932,25 @@ class CrossTracerServer:
         self.shutdown()
 
 
-# ------------------------------------------------------------------------------------------------ CLI
-def add_arguments(p) -> None:
-    p.add_argument("run", help="a run directory (with model/) or a model directory")
-    p.add_argument("--host", default="127.0.0.1", help="bind address (default: localhost only)")
-    p.add_argument("--port", type=int, default=8000, help="port (0 = any free port, printed at start)")
-    p.add_argument("--max-batch", type=int, default=16, help="most rows (image x embodiment) in one device call")
-    p.add_argument("--max-wait-ms", type=float, default=2.0, help="how long a batch waits for more requests")
-    p.add_argument("--max-body-mb", type=float, default=16.0, help="largest request body accepted")
-    p.add_argument("--max-image-side", type=int, default=4096, help="largest image width/height accepted")
-    p.add_argument("--strict-size", action="store_true", help="accept only images of exactly the model size")
-    p.add_argument("--max-connections", type=int, default=Limits.max_connections,
-                   help="open connections at most (the next gets 503)")
-    p.add_argument("--max-decodes", type=int, default=Limits.max_decodes,
-                   help="requests parsed and decoded at once (bounds memory, see docs/benchmarks_serve.md)")
-    p.add_argument("--header-timeout-s", type=float, default=Limits.header_timeout_s,
-                   help="seconds from a request's first byte to the end of its headers (408 beyond)")
-    p.add_argument("--request-timeout-s", type=float, default=Limits.request_timeout_s,
-                   help="seconds from a request's first byte to the end of its body (408 beyond)")
-    p.add_argument("--idle-timeout-s", type=float, default=Limits.idle_timeout_s,
-                   help="seconds a kept-alive connection may wait for its next request")
-    p.add_argument("--no-warmup", action="store_true", help="do not compile the batch buckets at start")
-    p.add_argument("--verbose", action="store_true", help="log every request to stderr")
-
-
-def run(args) -> int:
-    from ctjax.deploy import export
-
-    limits = Limits(max_body_bytes=int(args.max_body_mb * (1 << 20)), max_connections=args.max_connections,
-                    max_decodes=args.max_decodes, header_timeout_s=args.header_timeout_s,
-                    request_timeout_s=args.request_timeout_s, idle_timeout_s=args.idle_timeout_s)
-    model = export.load_model(args.run)
+# --------------------------------------------------------------------------------------- entry point
+def serve(run_dir, *, host: str = "127.0.0.1", port: int = 8000, max_batch: int = 16, max_wait_ms: float = 2.0,
+          max_image_side: int = 4096, strict_size: bool = False, warmup: bool = True, verbose: bool = False,
+          limits: Limits | None = None) -> int:
+    """Load the model of ``run_dir`` (a run or model directory) and serve it until SIGTERM or Ctrl-C
+    (``ctjax serve``); prints the compiled buckets and the URL once listening. Returns 0."""
+    limits = Limits() if limits is None else limits
+    model = export.load_model(run_dir)
     try:
-        is_loopback = ipaddress.ip_address(args.host).is_loopback
+        is_loopback = ipaddress.ip_address(host).is_loopback
     except ValueError:
-        is_loopback = args.host == "localhost"
+        is_loopback = host == "localhost"
     if not is_loopback:
-        print(f"ctjax serve: WARNING binding {args.host}: reachable from other machines, no authentication",
+        print(f"ctjax serve: WARNING binding {host}: reachable from other machines, no authentication",
               file=sys.stderr)
-    srv = CrossTracerServer(model, args.host, args.port, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms,
-                            max_body_bytes=limits.max_body_bytes, max_image_side=args.max_image_side,
-                            strict_size=args.strict_size, warmup=not args.no_warmup, verbose=args.verbose,
-                            limits=limits)
-    print(f"ctjax serve: {Path(model.model_dir or args.run)} ({model.proposer} proposer), buckets "
+    srv = CrossTracerServer(model, host, port, max_batch=max_batch, max_wait_ms=max_wait_ms,
+                            max_body_bytes=limits.max_body_bytes, max_image_side=max_image_side,
+                            strict_size=strict_size, warmup=warmup, verbose=verbose, limits=limits)
+    print(f"ctjax serve: {Path(model.model_dir or run_dir)} ({model.proposer} proposer), buckets "
           f"{list(srv.service.batcher.buckets)} compiled in {srv.warmup_s:.1f} s", flush=True)
     print(f"ctjax serve: listening on {srv.url}", flush=True)
 
