@@ -36,6 +36,8 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from safetensors.numpy import load
+from safetensors.numpy import save as st_save
 
 from ctjax.pytree import flatten_params, path_to_key
 
@@ -139,8 +141,6 @@ def read_verified(path: Path, entry, what: str, advice: str = "", *, verify: boo
 
 
 def parse_safetensors(path: Path, data: bytes, what: str, advice: str = "") -> dict[str, np.ndarray]:
-    from safetensors.numpy import load
-
     try:
         flat = load(data)
     except Exception as e:  # noqa: BLE001 - safetensors raises its own SafetensorError (and others)
@@ -175,8 +175,6 @@ def _names(step: int) -> tuple[str, str]:
 
 def save(directory: str | Path, step: int, tree, *, metadata: dict | None = None, keep: int = 3) -> Path:
     """Save ``tree`` (a pytree of arrays; PRNG keys are stored as their key data) as step ``step``."""
-    from safetensors.numpy import save as st_save
-
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     flat = flatten_params(_to_numpy_tree(tree))

@@ -1,7 +1,9 @@
 """`ctjax` command line: one verb per pipeline step.
 
-Each verb lives in its own module exposing `add_arguments(parser)` and `run(args) -> int`; the module is
-imported only when its verb runs, so `ctjax --help` stays fast and optional parts stay optional.
+Each verb lives in its own module of `ctjax.commands` exposing `add_arguments(parser)` and `run(args) -> int`,
+which parse arguments and call the library; the module is imported only when its verb runs, so `ctjax
+--help` stays fast and optional parts stay optional. `ctjax --version` prints the version; `--no-progress`
+turns the progress bars off in every verb that shows one.
 
 One error boundary for every verb: a user error (`ctjax.errors.is_user_error`: a ValueError such as
 UserError, ConfigError or DatasetError, or an OSError about a named path) ends the command with exit
@@ -17,26 +19,32 @@ import importlib
 import os
 import sys
 
+import ctjax
 from ctjax import errors
 
 VERBS: dict[str, tuple[str, str]] = {
-    "generate": ("data_pipeline.generate", "render a synthetic dataset (scenes, labels, tasks)"),
-    "label": ("data_pipeline.label", "CE-RRT* labels: cost maps and reference traces per embodiment"),
-    "viz": ("data_pipeline.viz", "rerun recording and PNG contact sheets of a dataset"),
-    "train": ("ctjax.training.stages", "train VL-Tracer (stage 1) or CE-Adapter (stage 2) from a config"),
-    "predict": ("ctjax.deploy.predict", "traces for images, instructions, goal pixels and embodiments"),
-    "sweep": ("ctjax.training.sweep", "vmapped hyperparameter sweep in one jitted program"),
-    "ablate": ("ctjax.training.ablate", "run every ablation config of a folder and write one table"),
-    "eval": ("ctjax.eval.cli", "NaviTrace-style benchmark tables and closed-loop SR/SPL/STT"),
-    "results": ("ctjax.results", "the ablation table: both stages out of fold at several seeds, calibrated, with intervals"),
-    "export": ("ctjax.deploy.export", "export weights: safetensors, StableHLO, ONNX"),
-    "serve": ("ctjax.deploy.serve", "HTTP inference server for robot-side clients"),
-    "demo": ("ctjax.demo", "the whole pipeline at small scale on the CPU"),
+    "generate": ("ctjax.commands.generate", "render a synthetic dataset (scenes, labels, tasks)"),
+    "label": ("ctjax.commands.label", "CE-RRT* labels: cost maps and reference traces per embodiment"),
+    "merge": ("ctjax.commands.merge", "check and merge a dataset made in parts (--shards A:B)"),
+    "viz": ("ctjax.commands.viz", "rerun recording and PNG contact sheets of a dataset"),
+    "train": ("ctjax.commands.train", "train VL-Tracer (stage 1) or CE-Adapter (stage 2) from a config"),
+    "predict": ("ctjax.commands.predict", "traces for images, instructions, goal pixels and embodiments"),
+    "sweep": ("ctjax.commands.sweep", "vmapped hyperparameter sweep in one jitted program"),
+    "ablate": ("ctjax.commands.ablate", "run every ablation config of a folder and write one table"),
+    "eval": ("ctjax.commands.eval", "NaviTrace-style benchmark tables and closed-loop SR/SPL/STT"),
+    "results": ("ctjax.results",  # -> ctjax.commands.results once its owner adds it
+              "the ablation table: both stages out of fold at several seeds, calibrated, with intervals"),
+    "export": ("ctjax.commands.export", "export weights: safetensors, StableHLO, ONNX"),
+    "serve": ("ctjax.commands.serve", "HTTP inference server for robot-side clients"),
+    "demo": ("ctjax.demo",  # -> ctjax.commands.demo once its owner adds it
+              "the whole pipeline at small scale on the CPU"),
 }
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ctjax", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"ctjax {ctjax.__version__}",
+                        help="print the version (ctjax X.Y.Z) and exit")
     sub = parser.add_subparsers(dest="verb", metavar="VERB")
     for verb, (module, help_text) in VERBS.items():
         p = sub.add_parser(verb, help=help_text, description=help_text)

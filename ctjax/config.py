@@ -136,6 +136,9 @@ class TracerConfig:
     # with early_stop_patience > 0 the best evaluation's params (RUN1/best/) are the proposer
     eval_every: int = 0
     early_stop_patience: int = 0
+    # ours: the stage-1 learning-rate schedule on tracer.lr (the paper gives none: constant)
+    schedule: str = "constant"  # "constant" | "cosine"
+    warmup_steps: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -322,6 +325,10 @@ def _check_semantics(cfg: ExperimentConfig, source: str) -> None:
         bad("data.num_waypoints", "must be >= 3 (L_smooth uses second differences)")
     if cfg.optim.schedule not in ("constant", "cosine"):
         bad("optim.schedule", "expected 'constant' or 'cosine'")
+    if cfg.tracer.schedule not in ("constant", "cosine"):
+        bad("tracer.schedule", f"expected 'constant' or 'cosine', got {cfg.tracer.schedule!r}")
+    if cfg.tracer.warmup_steps < 0:
+        bad("tracer.warmup_steps", f"must be >= 0, got {cfg.tracer.warmup_steps}")
     if cfg.proposer.kind not in ("vl_tracer", "straight", "file"):
         bad("proposer.kind", "expected 'vl_tracer', 'straight' or 'file'")
     if cfg.proposer.oof not in ("crossfit", "split", "none"):

@@ -10,6 +10,7 @@ from test_train import _toy_data
 
 from ctjax import checkpoint
 from ctjax.training import stage2 as train
+from ctjax.training import loop
 from ctjax.config import ConfigError, from_dict, to_dict
 
 
@@ -28,16 +29,16 @@ def test_patience_rule_matches_brute_force(seed):
     rng = np.random.default_rng(seed)
     values = list(np.round(rng.uniform(0, 1, 30) + np.linspace(0.5, 0, 30), 2))  # ties happen too
     patience = int(rng.integers(1, 5))
-    es = train.EarlyStopping(patience, 0.0, "val_trace")
+    es = loop.EarlyStopping(patience, 0.0, "val_trace")
     got = next((i for i, v in enumerate(values) if es.update(i, v)), None)
     assert got == _first_stop_brute_force(values, patience)
 
 
 def test_min_delta_is_relative():
-    es = train.EarlyStopping(1, 0.1, "val_trace")
+    es = loop.EarlyStopping(1, 0.1, "val_trace")
     assert not es.update(0, 1.0)
     assert es.update(1, 0.95)  # 5 % better: not enough for a 10 % min_delta
-    es = train.EarlyStopping(1, 0.1, "val_trace")
+    es = loop.EarlyStopping(1, 0.1, "val_trace")
     es.update(0, 1.0)
     assert not es.update(1, 0.85) and es.best_step == 1
 

@@ -20,6 +20,7 @@ import pytest
 from conftest import make_tiny_cfg
 from ctjax import checkpoint
 from ctjax.training import sweep, stage2 as train
+from ctjax.training import loop
 from ctjax.config import to_toml
 
 jax.config.update("jax_compilation_cache_dir", os.environ.get("CTJAX_JAX_CACHE", "/tmp/ctjax-jax-cache"))
@@ -118,7 +119,7 @@ def test_inf_in_cost_map_stops_with_step_and_term_and_keeps_last_good_checkpoint
     cost = np.asarray(data.cost_maps).copy()
     cost[sample] = np.inf
     bad = data._replace(cost_maps=jax.numpy.asarray(cost))
-    with pytest.raises(train.NonFiniteLoss) as err:
+    with pytest.raises(loop.NonFiniteLoss) as err:
         train.fit(cfg, bad, tmp_path, progress=False, rerun=True)
     msg = str(err.value)
     good = (bad_step // 10) * 10

@@ -46,7 +46,7 @@ SCRIPT = textwrap.dedent(r'''
     # per-host loading: this process's slice (here all 12 samples) assembled into the global sharded array
     lo, hi = distributed.host_sample_range(12, multiple=8)
     local = {k: np.asarray(getattr(data, k))[lo:hi] for k in ("rgb", "t_init", "ref_traces", "cost_maps")}
-    g = distributed.make_global_data(local, np.asarray(data.pairs), mesh, 12)
+    g = train.TrainData(*distributed.global_sample_arrays(local, np.asarray(data.pairs), mesh, 12))
     placed = distributed.put_data(data, mesh, shard_samples=True)
     report["global_data"] = all(np.array_equal(np.asarray(a), np.asarray(b)) and len(a.sharding.device_set) == 8
                                 and not a.sharding.is_fully_replicated for a, b in zip(g[:4], placed[:4]))

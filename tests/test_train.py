@@ -10,6 +10,7 @@ from conftest import make_tiny_cfg
 
 from ctjax import checkpoint
 from ctjax.training import stage2 as train
+from ctjax.training import loop
 
 
 def _toy_data(m=8, seed=0):
@@ -63,7 +64,7 @@ def test_nonfinite_loss_names_step_and_term_and_keeps_last_good_checkpoint(tmp_p
     data = train.make_train_data(imgs, t_init, ref, cost, valid)
     train.fit(cfg, data, tmp_path / "run", progress=False, stop_after=10)
     bad = data._replace(cost_maps=jnp.full_like(data.cost_maps, jnp.inf))
-    with pytest.raises(train.NonFiniteLoss, match=r"step 10: term '(loss|trav|cost|cost_weighted)'.*last good checkpoint: step 10"):
+    with pytest.raises(loop.NonFiniteLoss, match=r"step 10: term '(loss|trav|cost|cost_weighted)'.*last good checkpoint: step 10"):
         train.fit(cfg, bad, tmp_path / "run", progress=False)
     assert checkpoint.latest_step(tmp_path / "run" / "ckpt") == 10
 

@@ -13,7 +13,6 @@ per config with the fields it changes relative to the baseline.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import tomllib
@@ -22,7 +21,8 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from ctjax.training import losses, stage2 as train
+from ctjax.training import losses, stages
+from ctjax.training import stage2 as train
 from ctjax.config import ExperimentConfig, load_config
 from ctjax.training.sweep import apply_overrides, synthetic_data, write_table
 
@@ -105,8 +105,6 @@ def run_ablations(directory: str | Path, out_dir: str | Path, *, data_dir: str |
     synthetic = data_dir in (None, "", "synthetic")
     if synthetic:
         data, val = synthetic_data(configs[0], 64, 0), synthetic_data(configs[0], 16, 1)
-    else:
-        from ctjax.training.stages import train_from_config  # the lead's stage-2 entry point
 
     rows = []
     for cfg in configs:
@@ -115,7 +113,7 @@ def run_ablations(directory: str | Path, out_dir: str | Path, *, data_dir: str |
             final = run_synthetic(cfg, run_dir, data, val, resume=resume, progress=progress)
         else:
             kw = {"stage1_dir": stage1_dir} if stage1_dir else {}
-            final = train_from_config(cfg, data_dir, run_dir, stage=2, resume=resume, **kw)
+            final = stages.train_from_config(cfg, data_dir, run_dir, stage=2, resume=resume, **kw)
         changes = config_changes(cfg, base_cfg) if base_cfg is not None else {}
         row = {"name": cfg.name, "changes": ", ".join(f"{k}={v}" for k, v in changes.items()) or "(baseline)",
                **{k: v for k, v in final.items() if k.startswith("val_")}}
@@ -132,24 +130,3 @@ def _write(rows: list[dict], out: Path, data_dir) -> None:
     if any("note" in r for r in rows):
         cols.append("note")
     write_table(rows, cols, out / "ablations.md", f"Ablations (stage 2, validation metrics; data: {data_dir})")
-
-
-# ------------------------------------------------------------------------------------------------- CLI
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("directory", help="folder of ablation TOMLs (e.g. experiments/ablations/)")
-    p.add_argument("--data", default="synthetic", help="labeled dataset directory, or 'synthetic' (default)")
-    p.add_argument("--out", default="runs/ablations", help="output directory (one run folder per config)")
-    p.add_argument("--stage1", default=None, help="stage-1 run directory (VL-Tracer) for real data")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override for every config")
-    p.add_argument("--only", nargs="*", default=None, help="run only these file stems")
-    p.add_argument("--no-baseline", action="store_true", help="do not run the common base config")
-    p.add_argument("--no-resume", action="store_true")
-    p.add_argument("--no-progress", action="store_true")
-
-
-def run(args) -> int:
-    rows = run_ablations(args.directory, args.out, data_dir=args.data, sets=args.set,
-                         baseline=not args.no_baseline, resume=not args.no_resume,
-                         progress=not args.no_progress, stage1_dir=args.stage1, only=args.only)
-    print(Path(args.out, "ablations.md").read_text())
-    return 0 if rows else 1

@@ -27,12 +27,18 @@ host (metrics, checkpoints) go through ``to_host``.
 
 from __future__ import annotations
 
+import json
 import os
 import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax._src import distributed as jdist  # the coordination service's barrier (no public API yet)
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from ctjax.pytree import path_to_key
 
 DATA_AXIS = "data"
 
@@ -95,8 +101,6 @@ def barrier(name: str, timeout_s: float = 1800.0) -> None:
     global _barriers
     if not multi_process():
         return
-    from jax._src import distributed as jdist
-
     _barriers += 1
     jdist.global_state.client.wait_at_barrier(f"ctjax-{name}-{_barriers}", int(timeout_s * 1000))
 
@@ -128,8 +132,6 @@ def to_host(tree):
         if isinstance(x, jax.Array) and not x.is_fully_addressable:
             if x.is_fully_replicated:
                 return np.asarray(x.addressable_data(0))
-            from jax.experimental import multihost_utils
-
             return np.asarray(multihost_utils.process_allgather(x, tiled=True))
         return np.asarray(x)
 
@@ -165,8 +167,6 @@ def _broadcast_bits(arrays: list[np.ndarray]) -> list[np.ndarray]:
     compiled before a coordination-service barrier and run right after it: gloo gives up when a peer
     reaches a new communicator more than 30 s late ("Gloo context initialization failed ... 30 s"), and
     processes drift apart most before their first collective (loading, compiling on a busy host)."""
-    from jax.experimental import multihost_utils
-
     devices = np.asarray(jax.devices()).reshape(jax.process_count(), jax.local_device_count())
     mesh = Mesh(devices, ("processes", "local_devices"))
     src = is_main_process()
@@ -182,8 +182,6 @@ def broadcast_json(obj):
     """Process 0's JSON-serialisable value on every process (e.g. a resumed run's metric history)."""
     if not multi_process():
         return obj
-    import json
-
     raw = np.frombuffer(json.dumps(obj).encode(), np.uint8) if is_main_process() else np.zeros(0, np.uint8)
     n = int(broadcast_from_main(np.asarray([raw.size], np.int64))[0])
     buf = np.zeros(n, np.uint8)
@@ -240,8 +238,6 @@ def batch_sharding(mesh: Mesh):
 
 def param_shardings(params, mesh: Mesh, param_rules=None, rules: dict | None = None):
     """A NamedSharding per leaf: replicated unless a rule of ``param_rules`` names the leaf's axes."""
-    from ctjax.pytree import path_to_key
-
     param_rules = PARAM_RULES if param_rules is None else param_rules
 
     def one(path, leaf):
@@ -262,14 +258,12 @@ def put_replicated(tree, mesh: Mesh):
 
 
 def put_state(state, mesh: Mesh, param_rules=None):
-    """Place a ``train.TrainState``: params (and Adam moments, which share their shapes) by the param
-    rules, everything else replicated."""
-    from ctjax.training.stage2 import TrainState
-
+    """Place a ``stage2.TrainState`` (params, opt_state, key, step): params (and Adam moments, which share
+    their shapes) by the param rules, everything else replicated."""
     ps = param_shardings(state.params, mesh, param_rules)
     opt = state.opt_state
     opt_sh = type(opt)(replicated(mesh), ps, ps)
-    shardings = TrainState(ps, opt_sh, replicated(mesh), replicated(mesh))
+    shardings = type(state)(ps, opt_sh, replicated(mesh), replicated(mesh))
     if multi_process():  # process 0's state (its checkpoint on a resume) on every process
         return put_global(broadcast_from_main(state), shardings), shardings
     return jax.device_put(state, shardings), shardings
@@ -299,17 +293,15 @@ def _pad_rows(x: np.ndarray, rows: int) -> np.ndarray:
 def put_data(data, mesh: Mesh, *, shard_samples: bool = False):
     """Place ``train.TrainData`` on the mesh: replicated, or sharded by sample over ``"data"`` (the sample
     axis padded with zero samples to a multiple of the mesh size; ``pairs`` never names a padded sample,
-    so training is unchanged). Data that is already global (``make_global_data``, ``load_stage2_sharded``)
+    so training is unchanged). Data that is already global (``global_sample_arrays``, ``stages.load_stage2_sharded``)
     is returned as it is. Under several processes host data is replicated (every process must pass the
-    same data); sample-sharded multi-process data comes from ``make_global_data``."""
-    from ctjax.training.stage2 import TrainData
-
+    same data); sample-sharded multi-process data comes from ``global_sample_arrays``."""
     if all(isinstance(a, jax.Array) and not a.is_fully_addressable for a in data):
         return data
     if multi_process():
         if shard_samples:
             raise ValueError("put_data: under several processes, sample-sharded data must be assembled from each "
-                             "process's rows with make_global_data / load_stage2_sharded")
+                             "process's rows with global_sample_arrays / stages.load_stage2_sharded")
         return put_global(data, replicated(mesh))
     if not shard_samples:
         return jax.device_put(data, replicated(mesh))
@@ -318,18 +310,17 @@ def put_data(data, mesh: Mesh, *, shard_samples: bool = False):
     rows = -(-m // n) * n
     arrays = [_pad_rows(np.asarray(a), rows) for a in (data.rgb, data.t_init, data.ref_traces, data.cost_maps)]
     placed = [jax.device_put(a, leading_sharding(mesh, a.ndim, "samples")) for a in arrays]
-    return TrainData(*placed, jax.device_put(data.pairs, replicated(mesh)))
+    return type(data)(*placed, jax.device_put(data.pairs, replicated(mesh)))
 
 
-def make_global_data(local: dict, pairs: np.ndarray, mesh: Mesh, num_samples: int):
-    """Assemble sample-sharded global ``TrainData`` from this process's slice.
+def global_sample_arrays(local: dict, pairs: np.ndarray, mesh: Mesh, num_samples: int) -> tuple:
+    """Sample-sharded global ``(rgb, t_init, ref_traces, cost_maps, pairs)`` (the fields of
+    ``stage2.TrainData``) from this process's slice.
 
     ``local`` holds this process's rows (``host_sample_range(num_samples, multiple=local devices)``) of
     ``rgb, t_init, ref_traces, cost_maps``; ``pairs`` (global sample indices, small) is the same on every
     process.
     """
-    from ctjax.training.stage2 import TrainData
-
     n_local = len(mesh.local_devices)
     lo, hi = host_sample_range(num_samples, multiple=n_local)
     out = []
@@ -337,95 +328,4 @@ def make_global_data(local: dict, pairs: np.ndarray, mesh: Mesh, num_samples: in
         a = _pad_rows(np.asarray(local[name]), hi - lo)
         sh = leading_sharding(mesh, a.ndim, "samples")
         out.append(jax.make_array_from_process_local_data(sh, a))
-    return TrainData(*out, put_global(np.asarray(pairs, np.int32), replicated(mesh)))
-
-
-def _read_rows(ds, names, rows) -> dict[str, np.ndarray]:
-    """Arrays ``names`` of the dataset rows ``rows`` (sorted global sample indices) only: the shards that
-    hold other rows are not read (``Dataset.arrays`` on a split made of these rows)."""
-    import copy
-
-    view = copy.copy(ds)
-    view.manifest = {**ds.manifest, "splits": {"_rows": [int(i) for i in rows]}}
-    return view.arrays(names, "_rows")
-
-
-def load_stage2_for_hosts(cfg, ds, mesh: Mesh, stage1_dir=None, *, tracer_params=None, cache=None, write_cache=None):
-    """``train_cli.load_stage2_data`` under several processes: (train, val) global sample-sharded
-    ``TrainData`` of which each process has read only its own rows.
-
-    T_init (small: [M, N, 2]) is made once, by process 0 (the proposer pass, or ``cache`` when it exists,
-    written to ``write_cache``), and broadcast; the training rows and the out-of-fold check are those of
-    the one-process loader."""
-    from pathlib import Path
-
-    from ctjax.training import stages as train_cli
-
-    stage1_dir = stage1_dir or (cfg.proposer.path or None)
-    m, n = len(ds), cfg.data.num_waypoints
-    t_init, source = np.zeros((m, n, 2), np.float32), np.full((m,), -1, np.int64)
-    if is_main_process():
-        if cache is not None and Path(cache).is_file():
-            with np.load(cache, allow_pickle=False) as z:
-                t_init = np.asarray(z["t_init"], np.float32)
-                if "source" in z.files:
-                    source = np.asarray(z["source"], np.int64)
-        else:
-            out = train_cli.compute_t_init(cfg, ds, stage1_dir=stage1_dir, tracer_params=tracer_params)
-            t_init, source = (out if isinstance(out, tuple) else (out, source))
-            t_init, source = np.asarray(t_init, np.float32), np.asarray(source, np.int64)
-            if write_cache is not None:
-                tmp = Path(write_cache).with_suffix(".tmp.npz")
-                np.savez(tmp, t_init=t_init, source=source)
-                tmp.replace(write_cache)
-        if t_init.shape != (m, n, 2):
-            raise ValueError(f"T_init: expected shape [{m}, {n}, 2], got {t_init.shape} (stale {cache}?)")
-    t_init, source = broadcast_from_main((t_init, source))
-    keep = None
-    if hasattr(train_cli, "stage2_train_rows"):
-        keep = train_cli.stage2_train_rows(cfg, ds)
-        train_cli.check_out_of_fold(cfg, ds, stage1_dir, source, keep)
-    data = load_stage2_sharded(cfg, ds, mesh, t_init, "train", keep=keep)
-    if data is None:
-        raise ValueError(f"--data {getattr(ds, 'root', '')}: the train split has no labeled (sample, embodiment) pair")
-    return data, load_stage2_sharded(cfg, ds, mesh, t_init, "val")
-
-
-def load_stage2_sharded(cfg, ds, mesh: Mesh, t_init_all: np.ndarray, split: str, keep=None):
-    """Global sample-sharded stage-2 ``TrainData`` of ``split`` in which this process has read only its
-    own rows (``host_sample_range`` of the split) of the images, cost maps and reference traces.
-
-    The result is the array ``train_cli._stage2_data`` builds in one process (same rows in the same order,
-    the same ``pairs``; zero padding beyond the split), so training on it is the single-process training.
-    ``t_init_all`` [M, N, 2] is the proposer's T_init of every sample (small); ``keep``: only these dataset
-    indices train. Returns None where the split has no labeled pair (as ``_stage2_data``)."""
-    from ctjax.training import stages as train_cli
-
-    idx = ds.split_indices(split)
-    if len(idx) == 0:
-        return None
-    traces, status = train_cli.STAGE2_TARGETS[cfg.data.label_source]
-    st = ds.arrays([status], split)[status]  # [M_split, E] int8: every process reads all (small)
-    valid = ~np.isin(st, train_cli._BAD_STATUS)
-    if keep is not None:  # only these dataset indices train (train_cli.stage2_train_rows)
-        valid &= np.isin(idx, keep)[:, None]
-    if not valid.any():
-        return None
-    pairs = np.argwhere(valid).astype(np.int32)
-    lo, hi = host_sample_range(len(idx), multiple=len(mesh.local_devices))
-    rows = idx[lo:min(hi, len(idx))]
-    if len(rows):
-        a = _read_rows(ds, ["rgb64", traces, "cost_maps"], rows)
-    else:  # this process holds padding only
-        a = {k: v[:0] for k, v in _read_rows(ds, ["rgb64", traces, "cost_maps"], idx[:1]).items()}
-    v = valid[lo:lo + len(rows)]
-    ref = np.where(v[..., None, None], a[traces], 0.0).astype(np.float32)
-    t = np.asarray(t_init_all, np.float32)[rows]
-    for name, arr in (("t_init", t), ("ref_traces", ref[v])):  # the checks of train.make_train_data
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"training data ({split}, rows {lo}:{lo + len(rows)}): {name} contains NaN or Inf")
-        if np.any(np.abs(arr) > 1):
-            raise ValueError(f"training data ({split}, rows {lo}:{lo + len(rows)}): {name} has values outside [-1, 1]")
-    local = {"rgb": a["rgb64"].astype(np.uint8), "t_init": t, "ref_traces": ref,
-             "cost_maps": a["cost_maps"].astype(np.float32)}
-    return make_global_data(local, pairs, mesh, len(idx))
+    return (*out, put_global(np.asarray(pairs, np.int32), replicated(mesh)))

@@ -23,14 +23,16 @@ inside the stage-2 step: no gradient reaches VL-Tracer either way.
 from __future__ import annotations
 
 import functools
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ctjax.config import ExperimentConfig, replace, to_toml
 from ctjax.models import bert, tracer
-from ctjax.config import ExperimentConfig
-from ctjax.training.optim import adam
+from ctjax.training import distributed, loop
+from ctjax.training.optim import adam, make_schedule
 
 Array = jax.Array
 
@@ -172,54 +174,57 @@ def stage1_loss(train_params: dict, frozen_params: dict, cfg: ExperimentConfig, 
     return tracer.loss_vl(pred, batch["target"], cfg.tracer.lambda_smooth)
 
 
-def make_train_stage1(cfg: ExperimentConfig):
+def make_train_stage1(cfg: ExperimentConfig, batch_sharding=None):
     """-> ``train(train_params, frozen_params, opt_state, key, data, num_steps, lr=None)``
     returning ``(train_params, opt_state, losses [num_steps])``.
 
-    ``lr`` (default ``tracer.lr``) is a traced argument; ``num_steps`` is static (the scan length), so
-    call it in fixed-size chunks and do host work (logging, checkpoints) between them. ``train.raw`` is
-    the jitted function without validation, over prepared data (``prepare_data``), for vmapped sweeps.
+    ``lr`` (default ``tracer.lr``) is a traced argument, scaled per step by ``tracer.schedule`` (constant:
+    by exactly 1); ``num_steps`` is static (the scan length), so call it in fixed-size chunks and do host
+    work (logging, checkpoints) between them. ``train.raw`` is the jitted function without validation,
+    over prepared data (``prepare_data``), for vmapped sweeps; ``train.chunk`` is the host loop's entry
+    (``fit``). ``batch_sharding`` (``ndim -> Sharding``, ``distributed.batch_sharding(mesh)``) constrains
+    every batch array to be sharded along its batch axis: data parallelism with the same math.
     """
     tracer.check_config(cfg)
     opt = make_optimizer(cfg)
     bsz = cfg.tracer.batch_size
     if bsz <= 0:
         raise ValueError(f"tracer.batch_size must be > 0, got {bsz}")
+    schedule = make_schedule(cfg.tracer.schedule, 1.0, cfg.tracer.steps, cfg.tracer.warmup_steps)
 
-    @functools.partial(jax.jit, static_argnames="num_steps")
-    def raw(train_params, frozen_params, opt_state, key, data, lr, num_steps: int):
-        m = data["num"] if "num" in data else data["rgb64"].shape[0]
-
-        def step(carry, k):
-            tp, st = carry
-            k_idx, k_drop = jax.random.split(k)
-            batch = gather_batch(data, jax.random.randint(k_idx, (bsz,), 0, m))
-            loss, grads = jax.value_and_grad(stage1_loss)(tp, frozen_params, cfg, batch, k_drop)
-            tp, st = opt.update(grads, st, tp, lr)
-            return (tp, st), loss
-
-        (tp, st), losses = jax.lax.scan(step, (train_params, opt_state), jax.random.split(key, num_steps))
-        return tp, st, losses
-
-    @jax.jit
-    def one(train_params, frozen_params, opt_state, step_key, data, lr):
-        """One step of ``raw``'s scan body with that step's key (``split(key, num_steps)[i]``)."""
+    def one_step(tp, frozen_params, st, step_key, data, lr, step):
         m = data["num"] if "num" in data else data["rgb64"].shape[0]
         k_idx, k_drop = jax.random.split(step_key)
         batch = gather_batch(data, jax.random.randint(k_idx, (bsz,), 0, m))
-        loss, grads = jax.value_and_grad(stage1_loss)(train_params, frozen_params, cfg, batch, k_drop)
-        tp, st = opt.update(grads, opt_state, train_params, lr)
+        if batch_sharding is not None:
+            batch = {k: jax.lax.with_sharding_constraint(v, batch_sharding(v.ndim)) for k, v in batch.items()}
+        loss, grads = jax.value_and_grad(stage1_loss)(tp, frozen_params, cfg, batch, k_drop)
+        tp, st = opt.update(grads, st, tp, lr * schedule(step))
         return tp, st, loss
 
-    def chunk(train_params, frozen_params, opt_state, key, data, lr, num_steps: int, loop: str = "auto"):
+    @functools.partial(jax.jit, static_argnames="num_steps")
+    def raw(train_params, frozen_params, opt_state, key, data, lr, num_steps: int, step0=0):
+        def step(carry, xs):
+            (tp, st), (k, i) = carry, xs
+            tp, st, loss = one_step(tp, frozen_params, st, k, data, lr, i)
+            return (tp, st), loss
+
+        xs = (jax.random.split(key, num_steps), step0 + jnp.arange(num_steps, dtype=jnp.int32))
+        (tp, st), losses = jax.lax.scan(step, (train_params, opt_state), xs)
+        return tp, st, losses
+
+    one = jax.jit(one_step)  # one step of ``raw``'s scan body with that step's key (``split(key, n)[i]``)
+
+    def chunk(train_params, frozen_params, opt_state, key, data, lr, num_steps: int, loop: str = "auto", step0: int = 0):
         """``raw``, or on the CPU the same steps as separate jitted calls: XLA:CPU runs convolutions ~20x
         slower inside a while loop (docs/benchmarks.md), and ``tracer.visual = "conv"`` has them."""
         cpu = jax.default_backend() == "cpu" if loop == "auto" else loop == "python"
         if not cpu:
-            return raw(train_params, frozen_params, opt_state, key, data, lr, num_steps=num_steps)
+            return raw(train_params, frozen_params, opt_state, key, data, lr, num_steps=num_steps, step0=step0)
         losses = []
-        for k in jax.random.split(key, num_steps):
-            train_params, opt_state, loss = one(train_params, frozen_params, opt_state, k, data, lr)
+        for i, k in enumerate(jax.random.split(key, num_steps)):
+            train_params, opt_state, loss = one(train_params, frozen_params, opt_state, k, data, lr,
+                                                jnp.int32(step0 + i))
             losses.append(loss)
         return train_params, opt_state, jnp.stack(losses)
 
@@ -233,6 +238,72 @@ def make_train_stage1(cfg: ExperimentConfig):
     train.raw = raw
     train.chunk = chunk
     return train
+
+
+# ------------------------------------------------------------------------------------------- host loop
+_TRAINERS: dict = {}
+
+
+def trainer_for(cfg: ExperimentConfig, mesh=None):
+    """One compiled stage-1 trainer per config (and mesh), shared by the proposers and seeds of a process:
+    the seed, name and description enter as keys and labels only."""
+    key = (replace(cfg, **{"train.seed": 0, "name": "", "description": ""}), mesh)
+    if key not in _TRAINERS:
+        _TRAINERS.clear()
+        _TRAINERS[key] = make_train_stage1(key[0], None if mesh is None else distributed.batch_sharding(mesh))
+    return _TRAINERS[key]
+
+
+def val_mse(params, cfg: ExperimentConfig, val_np: dict, has_pose: bool) -> float:
+    """Mean squared waypoint error of VL-Tracer on ``val_np`` (language given; the goal pose if ``has_pose``)."""
+    pred = predict_tinit(params, cfg, val_np, has_text=True, has_pose=has_pose)
+    return float(np.mean(np.sum((pred - val_np["target"]) ** 2, -1)))
+
+
+def fit(cfg: ExperimentConfig, train_np: dict, run_dir, *, val_np: dict | None = None, pad_to: int | None = None,
+        resume: bool = True, progress: bool = True, stop_after: int | None = None, rerun=False, mesh=None,
+        label: str = "all"):
+    """Train VL-Tracer for ``tracer.steps`` steps on ``ctjax.training.loop.fit_loop`` (the loop of stage 2:
+    metrics, validation every ``tracer.eval_every`` steps on the language-only ``val_np`` MSE, early stopping
+    after ``tracer.early_stop_patience`` evaluations without improvement with the best params in
+    ``RUN1/best/``, checkpoints, resume, NaN/Inf checks, progress, rerun logging; ``mesh``: data parallel).
+
+    Chunk keys come from (seed, first step of the chunk), so a resumed run is the uninterrupted one.
+    Returns ``(params {"frozen", "train"}, early stopping state)``: the last step's params."""
+    run_dir = Path(run_dir)
+    key = jax.random.key(cfg.train.seed)
+    params = tracer.init(key, cfg)
+    frozen = params["frozen"]
+    state = {"train": params["train"], "opt": init_opt_state(cfg, params["train"]), "step": jnp.zeros((), jnp.int32)}
+    data = prepare_data(cfg, train_np, pad_to=pad_to)
+    lr = jnp.asarray(cfg.tracer.lr, jnp.float32)
+    from_ckpt = lambda tree: tree  # noqa: E731
+    if mesh is not None:
+        state, frozen, data, lr = distributed.put_replicated((state, frozen, data, lr), mesh)
+        from_ckpt = lambda tree: distributed.put_replicated(tree, mesh)  # noqa: E731
+    trainer = trainer_for(cfg, mesh)
+
+    def run(state, step, n):
+        k = jax.random.fold_in(jax.random.fold_in(key, 1), step)  # chunk key from (seed, step): resumable
+        tp, opt, losses = trainer.chunk(state["train"], frozen, state["opt"], k, data, lr, n, cfg.train.loop,
+                                        step0=step)
+        return {"train": tp, "opt": opt, "step": jnp.asarray(step + n, jnp.int32)}, {"loss": losses}
+
+    t = cfg.tracer
+    evaluate = None
+    if val_np is not None and t.eval_every:
+        evaluate = lambda s: {"trace_mse": val_mse({"frozen": frozen, "train": s["train"]}, cfg, val_np, False)}  # noqa: E731
+    stage = loop.Stage(
+        name=cfg.name, total=t.steps, run=run, ckpt_every=cfg.train.ckpt_every,
+        keep_checkpoints=cfg.train.keep_checkpoints, chunk_steps=cfg.train.chunk_steps, log_every=cfg.train.log_every,
+        ckpt_tree=lambda s: s, from_ckpt=from_ckpt, ckpt_metadata={"stage": 1, "config": to_toml(cfg)},
+        best_tree=lambda s: {"train": s["train"]}, best_metadata={"stage": 1}, evaluate=evaluate,
+        eval_every=t.eval_every, early_stop_patience=t.early_stop_patience,
+        early_stop_min_delta=cfg.train.early_stop_min_delta, early_stop_metric="trace_mse",
+        desc=f"stage 1 (VL-Tracer, {label})")
+    state, stopper = loop.fit_loop(stage, state, run_dir, resume=resume, progress=progress, stop_after=stop_after,
+                                   rerun=rerun)
+    return {"frozen": frozen, "train": state["train"]}, stopper
 
 
 # ------------------------------------------------------------------------------------------ inference

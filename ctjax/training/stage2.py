@@ -13,10 +13,6 @@ uninterrupted one, and a run inside a sweep sees the same data as the same run a
 
 from __future__ import annotations
 
-import json
-import math
-import shutil
-import time
 from pathlib import Path
 from typing import NamedTuple
 
@@ -24,9 +20,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax.models import adapter, nn
 from ctjax import checkpoint
 from ctjax.config import ExperimentConfig, to_toml
+from ctjax.models import adapter, nn, pretrained
+from ctjax.training import distributed, loop
+from ctjax.training import losses as L
 from ctjax.training.losses import LossWeights, ce_adapter_loss
 from ctjax.training.optim import AdamState, adam, make_schedule
 
@@ -95,8 +93,6 @@ def init_state(cfg: ExperimentConfig, key) -> TrainState:
     k_init, k_data = jax.random.split(key)
     params = _jit_init(k_init, cfg)
     if cfg.adapter.pretrained:  # a user's torchvision ResNet for the visual branch (paper: pretrained ResNet)
-        from ctjax.models import pretrained
-
         params = pretrained.load_into(params, cfg)
     return TrainState(params, _optimizer(cfg).init(params), k_data, jnp.zeros((), jnp.int32))
 
@@ -166,8 +162,6 @@ def make_eval(cfg: ExperimentConfig, batch_size: int = 256):
         out = jax.vmap(fn)(images, data.t_init[sample], emb)
         ref = data.ref_traces[sample, emb]
         cost = data.cost_maps[sample, emb].astype(jnp.float32)
-        from ctjax.training import losses as L
-
         terms = {
             "trace": L.trace_loss(out["trace"], ref),
             "trav": L.trav_loss(out["cost_map"], cost),
@@ -192,87 +186,6 @@ def make_eval(cfg: ExperimentConfig, batch_size: int = 256):
 
 
 # ------------------------------------------------------------------------------------------ host loop
-class NonFiniteLoss(RuntimeError):
-    pass
-
-
-TERM_ORDER = ("trace", "trav", "cost", "cost_weighted", "smooth", "alpha")
-
-
-def check_finite(metrics_host: dict, first_step: int) -> None:
-    """Raise naming the first step with a NaN or Inf, and its first non-finite loss term in the order of
-    L_CE (trace, trav, cost, smooth; the total last), listing the other non-finite ones."""
-    names = [k for k in TERM_ORDER if k in metrics_host]
-    names += sorted(k for k in metrics_host if k not in names and k != "loss") + (["loss"] if "loss" in metrics_host else [])
-    for i in range(len(metrics_host[names[0]])):
-        bad = [n for n in names if not math.isfinite(float(metrics_host[n][i]))]
-        if bad:
-            also = f" (also non-finite: {', '.join(bad[1:])})" if len(bad) > 1 else ""
-            raise NonFiniteLoss(f"non-finite loss at step {first_step + i}: term '{bad[0]}' = "
-                                f"{float(metrics_host[bad[0]][i])}{also}")
-
-
-class RerunLog:
-    """Scalar time series to a rerun recording (``RUN/run.rrd``); a no-op when ``path`` is None."""
-
-    def __init__(self, path: str | Path | None, name: str):
-        self.rec = None
-        if path is None:
-            return
-        import rerun as rr
-
-        self._rr = rr
-        self.rec = rr.RecordingStream("ctjax", recording_id=name)
-        self.rec.save(str(path))
-
-    def log(self, step: int, values: dict, prefix: str = "train") -> None:
-        if self.rec is None:
-            return
-        self.rec.set_time("step", sequence=int(step))
-        for k, v in values.items():
-            if k not in ("step", "time") and isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(float(v)):
-                self.rec.log(f"{prefix}/{k}", self._rr.Scalars(float(v)))
-
-    def close(self) -> None:
-        if self.rec is not None:
-            self.rec.flush()
-            self.rec.disconnect()
-
-
-def _record_step(line: str) -> float:
-    try:
-        return json.loads(line)["step"]
-    except (ValueError, KeyError, TypeError):
-        return math.inf
-
-
-def truncate_metrics(metrics_path: Path, step: int) -> None:
-    """Drop the records of ``metrics.jsonl`` after ``step`` (and a partly written last line): a run killed
-    after its last checkpoint logged steps that the resumed run will redo."""
-    keep = [ln for ln in metrics_path.read_text().splitlines() if _record_step(ln) <= step]
-    metrics_path.write_text("".join(ln + "\n" for ln in keep))
-
-
-class EarlyStopping:
-    """Patience on a validation metric (lower is better), rebuilt from ``metrics.jsonl`` on resume."""
-
-    def __init__(self, patience: int, min_delta: float, key: str):
-        self.patience, self.min_delta, self.key = patience, min_delta, key
-        self.best, self.best_step, self.bad = math.inf, None, 0
-
-    def update(self, step: int, value: float) -> bool:
-        """Record an evaluation; True once ``patience`` evaluations in a row did not improve."""
-        if value < self.best * (1.0 - self.min_delta) or self.best_step is None:
-            self.best, self.best_step, self.bad = value, step, 0
-        else:
-            self.bad += 1
-        return self.stopped
-
-    @property
-    def stopped(self) -> bool:
-        return self.patience > 0 and self.bad >= self.patience
-
-
 def checkpoint_metadata(cfg: ExperimentConfig, **extra) -> dict:
     """What every checkpoint records besides the arrays: the resolved config (TOML) and the run name."""
     return {"config": to_toml(cfg), "name": cfg.name, **extra}
@@ -304,47 +217,38 @@ def model_params(cfg: ExperimentConfig, run_dir: str | Path, state: TrainState):
 def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data: TrainData | None = None,
         hp: HParams | None = None, resume: bool = True, progress: bool = True, stop_after: int | None = None,
         mesh=None, shard_samples: bool = False, rerun: bool | str | Path = False):
-    """Train CE-Adapter for ``cfg.train.steps`` steps in scanned chunks, with metrics, checkpoints,
-    resume and NaN/Inf checks. Returns the final ``TrainState``.
+    """Train CE-Adapter for ``cfg.train.steps`` steps on ``ctjax.training.loop.fit_loop`` (metrics,
+    validation, early stopping, checkpoints, resume, NaN/Inf checks; see there). Returns the final
+    ``TrainState``.
 
     ``run_dir`` gets ``config.toml``, ``metrics.jsonl`` and ``ckpt/``. With ``resume`` the latest
     checkpoint is restored and training continues from its step (bitwise the same trajectory on the
     CPU). ``stop_after`` ends the loop early after that many steps (for tests and time-boxed runs).
     A checkpoint holds the whole ``TrainState`` (params, Adam state, base RNG key, step) and, in its JSON,
-    the resolved config. A NaN or Inf in any loss term raises ``NonFiniteLoss`` naming the step and the
-    term; the last good checkpoint stays in place (nothing is written after the bad chunk).
+    the resolved config.
 
     With ``train.early_stop_patience > 0`` (and ``val_data``) the run ends, with a checkpoint, once
     ``val_<train.early_stop_metric>`` has not improved by the relative ``train.early_stop_min_delta`` for
-    that many evaluations in a row; ``metrics.jsonl`` gets an ``early_stop`` record naming the best step. A
-    resumed run rebuilds that state from ``metrics.jsonl``, so a converged run stays converged. Each
-    improvement also saves the params to ``RUN/best/`` (``best_params`` reads them back).
+    that many evaluations in a row; each improvement saves the params to ``RUN/best/`` (``best_params``
+    reads them back).
 
     ``mesh`` (a ``jax.sharding.Mesh`` with a ``"data"`` axis, see ``ctjax.training.distributed``) trains data
     parallel: state replicated, each batch sharded along its batch axis, the dataset replicated or, with
     ``shard_samples``, sharded by sample. ``rerun`` (True or a path) also writes the scalar metrics to a
     rerun recording, by default ``RUN/run.rrd``. Under multi-host only process 0 writes files.
     """
-    from tqdm import tqdm
-
     run_dir = Path(run_dir)
-    ckpt_dir = run_dir / "ckpt"
-    main = jax.process_index() == 0
-    if main:
+    if jax.process_index() == 0:
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.toml").write_text(to_toml(cfg))
     hp = hparams_from_config(cfg) if hp is None else hp
     state = init_state(cfg, jax.random.key(cfg.train.seed))
-    if resume and checkpoint.latest_step(ckpt_dir) is not None:
-        state, _ = checkpoint.restore(ckpt_dir, state)
-    elif main and (run_dir / "best").exists():  # a fresh start: a former run's best params are stale
-        shutil.rmtree(run_dir / "best")
+    from_ckpt = lambda tree: tree  # noqa: E731 - a checkpoint holds the whole TrainState
+    broadcast = None
     if mesh is None:
         _, train_chunk = make_train(cfg)
         chunk = jax.jit(train_chunk, static_argnums=(3, 4), donate_argnums=0)
     else:
-        from ctjax.training import distributed
-
         state, state_sh = distributed.put_state(state, mesh)
         hp = distributed.put_replicated(hp, mesh)
         data = distributed.put_data(data, mesh, shard_samples=shard_samples)
@@ -353,86 +257,37 @@ def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data
         _, train_chunk = make_train(cfg, batch_sharding=distributed.batch_sharding(mesh))
         chunk = jax.jit(train_chunk, static_argnums=(3, 4), donate_argnums=0,
                         out_shardings=(state_sh, distributed.replicated(mesh)))
+        from_ckpt = lambda tree: distributed.put_state(tree, mesh)[0]  # noqa: E731
+        if jax.process_count() > 1:  # process 0's history everywhere: early stops agree
+            broadcast = distributed.broadcast_json
     # XLA:CPU runs the convolutions of this model ~20x slower inside a while loop (lax.scan, even with a
     # one-step unrolled body) than in a plain jitted step (measured with jax 0.10.2, see
     # docs/benchmarks.md), so on the CPU each call is one jitted step; accelerators scan whole chunks.
     cpu = jax.default_backend() == "cpu" if cfg.train.loop == "auto" else cfg.train.loop == "python"
-    chunk_steps, unroll = (1, 1) if cpu else (cfg.train.chunk_steps, 1)
     if cpu:
         train_step, _ = make_train(cfg) if mesh is None else make_train(
             cfg, batch_sharding=distributed.batch_sharding(mesh))
         step_jit = jax.jit(train_step, donate_argnums=0)
 
-        def chunk(state, hp, data, n, unroll):  # noqa: F811 - the CPU replacement of the scanned chunk
+    def run(state, step, n):
+        if not cpu:
+            return chunk(state, hp, data, n, 1)
+        ms = []
+        for _ in range(n):
             state, m = step_jit(state, hp, data)
-            return state, jax.tree_util.tree_map(lambda x: x[None], m)
+            ms.append(m)
+        return state, jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ms)
+
     evaluate = make_eval(cfg) if val_data is not None else None
-    total = cfg.train.steps if stop_after is None else min(cfg.train.steps, stop_after)
-    step = int(state.step)
-    metrics_path = run_dir / "metrics.jsonl"
-    if main and metrics_path.exists():
-        # a run killed after its last checkpoint may have logged steps past it; they will be redone
-        # (and a partly written last line)
-        truncate_metrics(metrics_path, step)
-    rr_path = None if not rerun else (run_dir / "run.rrd" if rerun is True else Path(rerun))
-    rlog = RerunLog(rr_path if main else None, cfg.name)
-    stopper = EarlyStopping(cfg.train.early_stop_patience if evaluate is not None else 0,
-                            cfg.train.early_stop_min_delta, f"val_{cfg.train.early_stop_metric}")
-    history = [json.loads(ln) for ln in metrics_path.read_text().splitlines()] if main and metrics_path.exists() else []
-    if mesh is not None and jax.process_count() > 1:  # process 0's history everywhere: early stops agree
-        history = distributed.broadcast_json(history)
-    for rec in history:  # a resumed run: replay the history into the recording and the early stopping
-        rlog.log(rec["step"], rec, "val" if any(k.startswith("val_") for k in rec) else "train")
-        if stopper.key in rec:
-            stopper.update(rec["step"], rec[stopper.key])
-    last_good = step
-    bar = tqdm(total=total, initial=step, desc=f"train {cfg.name}", unit="step", disable=not (progress and main),
-               dynamic_ncols=True)
-    t0 = time.perf_counter()
-    mf = open(metrics_path, "a") if main else None
-    try:
-        while step < total and not stopper.stopped:
-            n = min(chunk_steps, total - step)
-            next_ckpt = (step // cfg.train.ckpt_every + 1) * cfg.train.ckpt_every
-            n = min(n, next_ckpt - step)
-            state, metrics = chunk(state, hp, data, n, unroll)
-            host = jax.tree_util.tree_map(np.asarray, metrics)
-            try:
-                check_finite(host, step)
-            except NonFiniteLoss as e:
-                raise NonFiniteLoss(f"{e}; last good checkpoint: step {last_good} in {ckpt_dir}") from None
-            for i in range(n):
-                s = step + i + 1
-                if s % cfg.train.log_every == 0 or s == total:
-                    rec = {"step": s, **{k: float(v[i]) for k, v in host.items()}, "time": time.perf_counter() - t0}
-                    if main:
-                        mf.write(json.dumps(rec) + "\n")
-                    rlog.log(s, rec)
-            step += n
-            if evaluate is not None and (step % cfg.train.eval_every == 0 or step == total):
-                ev = evaluate(state.params, hp, val_data)
-                if main:
-                    mf.write(json.dumps({"step": step, **{f"val_{k}": v for k, v in ev.items()}}) + "\n")
-                rlog.log(step, ev, "val")
-                stopped = stopper.update(step, ev[cfg.train.early_stop_metric])
-                if main and stopper.patience > 0 and stopper.best_step == step:
-                    checkpoint.save(run_dir / "best", step, state.params, keep=1,
-                                    metadata=checkpoint_metadata(cfg, metric=stopper.key, best=stopper.best))
-                if stopped and main:
-                    mf.write(json.dumps({"step": step, "early_stop": True, "metric": stopper.key,
-                                         "best": stopper.best, "best_step": stopper.best_step}) + "\n")
-            if main:
-                mf.flush()
-            if step % cfg.train.ckpt_every == 0 or step == total or stopper.stopped:
-                if main:
-                    checkpoint.save(ckpt_dir, step, state, metadata=checkpoint_metadata(cfg),
-                                    keep=cfg.train.keep_checkpoints)
-                last_good = step
-            bar.update(n)
-            bar.set_postfix(loss=f"{float(host['loss'][-1]):.4f}")
-    finally:
-        bar.close()
-        rlog.close()
-        if mf is not None:
-            mf.close()
+    t = cfg.train
+    stage = loop.Stage(
+        name=cfg.name, total=t.steps, run=run, ckpt_every=t.ckpt_every, keep_checkpoints=t.keep_checkpoints,
+        chunk_steps=1 if cpu else t.chunk_steps, log_every=t.log_every,
+        ckpt_tree=lambda s: s, from_ckpt=from_ckpt, ckpt_metadata=checkpoint_metadata(cfg),
+        best_tree=lambda s: s.params, best_metadata=checkpoint_metadata(cfg),
+        evaluate=None if evaluate is None else (lambda s: evaluate(s.params, hp, val_data)),
+        eval_every=t.eval_every, early_stop_patience=t.early_stop_patience, early_stop_min_delta=t.early_stop_min_delta,
+        early_stop_metric=t.early_stop_metric, desc=f"train {cfg.name}")
+    state, _ = loop.fit_loop(stage, state, run_dir, resume=resume, progress=progress, stop_after=stop_after,
+                             rerun=rerun, broadcast=broadcast)
     return state

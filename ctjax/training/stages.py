@@ -13,36 +13,32 @@ latest checkpoint.
 
 from __future__ import annotations
 
-import argparse
+import copy
 import json
-import shutil
-import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax import checkpoint
-from ctjax.training import stage2 as train_lib
-from ctjax.config import ExperimentConfig, check_data, load_config, replace, to_toml
-from ctjax.errors import positive_int
-from data_pipeline import rrt_star
+from ctjax import checkpoint, conventions
+from ctjax.config import ExperimentConfig, check_data, to_toml
+from ctjax.deploy import export
+from ctjax.models import tracer
+from ctjax.training import distributed, stage1, stage2
+from data_pipeline import dataset
 
-_BAD_STATUS = (rrt_star.NO_PATH, rrt_star.NO_FREE_SPACE)  # the (sample, embodiment) is unlabeled
+_BAD_STATUS = conventions.NO_TRACE_STATUS  # the (sample, embodiment) is unlabeled
 
 
 # ------------------------------------------------------------------------------------------ data access
 def _open(data_dir):
-    from data_pipeline import dataset
-
     return dataset.open(data_dir)
 
 
 def goal_xy(ds, split: str) -> np.ndarray:
     r = ds.resolution
-    px = ds.arrays(["goal_px"], split)["goal_px"].astype(np.float64)
-    return (2.0 * px / r - 1.0).astype(np.float32)
+    return conventions.px_to_xy(ds.arrays(["goal_px"], split)["goal_px"], r, r).astype(np.float32)
 
 
 def _require_labels(ds, data_dir):
@@ -54,12 +50,10 @@ def _require_labels(ds, data_dir):
 def stage1_arrays(cfg: ExperimentConfig, ds, split: str, keep=None) -> dict:
     """Stage-1 data of a split: images, tokenized instructions, goal pixels and agnostic traces, and
     ``index`` (the dataset indices of the rows). ``keep``: only these dataset indices of the split."""
-    from ctjax.training import stage1 as tracer_train
-
     a = ds.arrays(["rgb64", "agnostic_traces", "agnostic_status"], split)
     index = np.asarray(ds.split_indices(split))
     texts = [m["instruction"] for m in ds.meta(split)]
-    ids, mask = tracer_train.tokenize_instructions(cfg, texts)
+    ids, mask = stage1.tokenize_instructions(cfg, texts)
     ok = ~np.isin(a["agnostic_status"], _BAD_STATUS)
     if keep is not None:
         ok &= np.isin(index, keep)
@@ -119,109 +113,23 @@ def run_stage1(cfg: ExperimentConfig, data_dir, run_dir, *, resume: bool = True,
     return final
 
 
-_TRAINERS: dict = {}
-
-
-def _stage1_trainer(cfg: ExperimentConfig):
-    """One jitted stage-1 trainer per config, shared by the proposers (and seeds) of a process."""
-    from ctjax.training import stage1 as tracer_train
-
-    key = replace(cfg, **{"train.seed": 0, "name": "", "description": ""})  # the seed enters as a key only
-    if key not in _TRAINERS:
-        _TRAINERS.clear()
-        _TRAINERS[key] = tracer_train.make_train_stage1(key)
-    return _TRAINERS[key]
-
-
-def _val_mse(params, cfg, val_np, has_pose: bool) -> float:
-    from ctjax.training import stage1 as tracer_train
-
-    pred = tracer_train.predict_tinit(params, cfg, val_np, has_text=True, has_pose=has_pose)
-    return float(np.mean(np.sum((pred - val_np["target"]) ** 2, -1)))
-
-
 def _run_one_proposer(cfg: ExperimentConfig, ds, run_dir: Path, keep, val_np, *, resume: bool, progress: bool,
                       label: str) -> dict:
-    from tqdm import tqdm
-
-    from ctjax.models import tracer
-    from ctjax.training import stage1 as tracer_train
-
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.toml").write_text(to_toml(cfg))
     train_np = stage1_arrays(cfg, ds, "train", keep=keep)
     trained_on = train_np.pop("index")
     (run_dir / "proposer.json").write_text(json.dumps({"oof": cfg.proposer.oof, "trained_on": trained_on.tolist()}))
     val = None if val_np is None or not len(val_np["rgb64"]) else {k: v for k, v in val_np.items() if k != "index"}
-    key = jax.random.key(cfg.train.seed)
-    params = tracer.init(key, cfg)
-    opt_state = tracer_train.init_opt_state(cfg, params["train"])
-    state = {"train": params["train"], "opt": opt_state, "step": jnp.zeros((), jnp.int32)}
-    ckpt_dir = run_dir / "ckpt"
-    if resume and checkpoint.latest_step(ckpt_dir) is not None:
-        state, _ = checkpoint.restore(ckpt_dir, state)
-    trainer = _stage1_trainer(cfg)
-    data = tracer_train.prepare_data(cfg, train_np, pad_to=len(ds.split_indices("train")))
-    lr = jnp.asarray(cfg.tracer.lr, jnp.float32)
-    total = cfg.tracer.steps
-    step = int(state["step"])
-    metrics_path = run_dir / "metrics.jsonl"
-    if step == 0 and metrics_path.exists():
-        metrics_path.unlink()
-    elif metrics_path.exists():
-        train_lib.truncate_metrics(metrics_path, step)
-    if step == 0 and (run_dir / "best").exists():
-        shutil.rmtree(run_dir / "best")
-    t = cfg.tracer
-    stopper = train_lib.EarlyStopping(t.early_stop_patience if val is not None else 0, cfg.train.early_stop_min_delta,
-                                      "val_trace_mse")
-    if metrics_path.exists():  # a resumed run: rebuild the early stopping from the history
-        for ln in metrics_path.read_text().splitlines():
-            rec = json.loads(ln)
-            if "val_trace_mse" in rec:
-                stopper.update(rec["step"], rec["val_trace_mse"])
-    bar = tqdm(total=total, initial=step, desc=f"stage 1 (VL-Tracer, {label})", unit="step", disable=not progress)
-    t0 = time.perf_counter()
-    every = [cfg.train.chunk_steps, cfg.train.ckpt_every] + ([t.eval_every] if t.eval_every and val is not None else [])
-    with open(metrics_path, "a") as mf:
-        while step < total and not stopper.stopped:
-            n = min([total - step] + [(step // e + 1) * e - step for e in every])
-            k = jax.random.fold_in(jax.random.fold_in(key, 1), step)  # chunk key from (seed, step): resumable
-            tp, opt, losses = trainer.chunk(state["train"], params["frozen"], state["opt"], k, data, lr, n,
-                                            cfg.train.loop)
-            losses = np.asarray(losses)
-            if not np.all(np.isfinite(losses)):
-                bad = int(np.argmin(np.isfinite(losses)))
-                raise RuntimeError(f"stage 1: non-finite loss at step {step + bad}: term 'L_VL' = {losses[bad]}; "
-                                   f"last good checkpoint: step {checkpoint.latest_step(ckpt_dir)} in {ckpt_dir}")
-            step += n
-            state = {"train": tp, "opt": opt, "step": jnp.asarray(step, jnp.int32)}
-            mf.write(json.dumps({"step": step, "loss_vl": float(losses[-1]), "loss_vl_mean": float(losses.mean()),
-                                 "time": time.perf_counter() - t0}) + "\n")
-            if val is not None and t.eval_every and (step % t.eval_every == 0 or step == total):
-                mse = _val_mse({"frozen": params["frozen"], "train": tp}, cfg, val, has_pose=False)
-                mf.write(json.dumps({"step": step, "val_trace_mse": mse}) + "\n")
-                stopper.update(step, mse)
-                if stopper.patience > 0 and stopper.best_step == step:
-                    checkpoint.save(run_dir / "best", step, {"train": tp}, keep=1,
-                                    metadata={"stage": 1, "metric": "val_trace_mse", "best": mse})
-                if stopper.stopped:
-                    mf.write(json.dumps({"step": step, "early_stop": True, "best": stopper.best,
-                                         "best_step": stopper.best_step}) + "\n")
-            mf.flush()
-            if step % cfg.train.ckpt_every == 0 or step == total or stopper.stopped:
-                checkpoint.save(ckpt_dir, step, state, metadata={"stage": 1, "config": to_toml(cfg)},
-                                keep=cfg.train.keep_checkpoints)
-            bar.update(n)
-            bar.set_postfix(loss=f"{losses[-1]:.4f}")
-    bar.close()
-    final = {"stage": 1, "steps": step, "trained_on": int(len(trained_on))}
-    proposer = _proposer_params(cfg, run_dir, params["frozen"], state["train"])
+    last, stopper = stage1.fit(cfg, train_np, run_dir, val_np=val, pad_to=len(ds.split_indices("train")),
+                               resume=resume, progress=progress, mesh=distributed.training_mesh(), label=label)
+    final = {"stage": 1, "steps": int(checkpoint.latest_step(run_dir / "ckpt") or 0), "trained_on": int(len(trained_on))}
+    proposer = _proposer_params(cfg, run_dir, last["frozen"], distributed.to_host(last["train"]))
     if stopper.best_step is not None and stopper.patience > 0:
         final["best_step"] = stopper.best_step
     if val is not None:
-        final["val_trace_mse"] = _val_mse(proposer, cfg, val, has_pose=False)
-        final["val_trace_mse_goal_pose"] = _val_mse(proposer, cfg, val, has_pose=True)
+        final["val_trace_mse"] = stage1.val_mse(proposer, cfg, val, has_pose=False)
+        final["val_trace_mse_goal_pose"] = stage1.val_mse(proposer, cfg, val, has_pose=True)
     (run_dir / "final_metrics.json").write_text(json.dumps(final, indent=1))
     return final
 
@@ -238,15 +146,12 @@ def _proposer_params(cfg: ExperimentConfig, run_dir: Path, frozen: dict, last_tr
 
 def load_stage1(cfg: ExperimentConfig, stage1_dir) -> dict:
     """The VL-Tracer params of a stage-1 run dir (its best or latest checkpoint) with the frozen backbone."""
-    from ctjax.models import tracer
-    from ctjax.training import stage1 as tracer_train
-
     stage1_dir = Path(stage1_dir)
     ckpt_dir = stage1_dir / "ckpt"
     if checkpoint.latest_step(ckpt_dir) is None:
         raise FileNotFoundError(f"proposer: no stage-1 checkpoint in {ckpt_dir}; run `ctjax train ... --stage 1` first")
     params = tracer.init(jax.random.key(cfg.train.seed), cfg)
-    template = {"train": params["train"], "opt": tracer_train.init_opt_state(cfg, params["train"]),
+    template = {"train": params["train"], "opt": stage1.init_opt_state(cfg, params["train"]),
                 "step": jnp.zeros((), jnp.int32)}
     state, _ = checkpoint.restore(ckpt_dir, template)
     return _proposer_params(cfg, stage1_dir, params["frozen"], state["train"])
@@ -271,14 +176,12 @@ def compute_t_init(cfg: ExperimentConfig, ds, *, stage1_dir=None, tracer_params=
     ``source`` names the proposer of each row: ``SOURCE_MAIN`` (the stage-1 run's deployed proposer),
     ``k >= 0`` (its fold proposer ``fold_k``, for the training samples of part k under ``proposer.oof =
     "crossfit"``) or ``SOURCE_FIXED`` (a proposer that learns nothing: "straight" or "file")."""
-    from ctjax.deploy import inference
-
     n = cfg.data.num_waypoints
     gxy = goal_xy(ds, None)
     kind = cfg.proposer.kind
     fixed = np.full((len(ds),), SOURCE_FIXED, np.int64)
     if kind == "straight":
-        return np.asarray(inference.straight_line(gxy, n, cfg.data.image_size)), fixed
+        return np.asarray(conventions.straight_line(gxy, n, cfg.data.image_size)), fixed
     if kind == "file":
         path = Path(cfg.proposer.path)
         if not path.is_file():
@@ -290,23 +193,21 @@ def compute_t_init(cfg: ExperimentConfig, ds, *, stage1_dir=None, tracer_params=
         if not np.all(np.isfinite(t)) or np.abs(t).max() > 1:
             raise ValueError(f"proposer.path {path}: t_init must be finite and in [-1, 1]")
         return t, fixed
-    from ctjax.training import stage1 as tracer_train
-
     params = tracer_params if tracer_params is not None else load_stage1(cfg, stage1_dir)
     texts = [m["instruction"] for m in ds.meta(None)]
-    ids, mask = tracer_train.tokenize_instructions(cfg, texts)
+    ids, mask = stage1.tokenize_instructions(cfg, texts)
     data = {"rgb64": ds.arrays(["rgb64"], None)["rgb64"], "input_ids": ids, "text_mask": mask, "goal_xy": gxy}
     pose = cfg.tracer.use_goal_pose
     source = np.full((len(ds),), SOURCE_MAIN, np.int64)
     if cfg.proposer.oof != "crossfit":
-        return tracer_train.predict_tinit(params, cfg, data, has_text=True, has_pose=pose), source
+        return stage1.predict_tinit(params, cfg, data, has_text=True, has_pose=pose), source
     if stage1_dir is None:
         raise ValueError("proposer.oof = 'crossfit' needs the stage-1 run directory (its fold_k proposers), "
                          "not only the proposer's params")
     t = np.zeros((len(ds), cfg.data.num_waypoints, 2), np.float32)
     rest = np.setdiff1d(np.arange(len(ds)), ds.split_indices("train"))  # val / test: the deployed proposer
     if len(rest):
-        t[rest] = tracer_train.predict_tinit(params, cfg, {key: v[rest] for key, v in data.items()}, has_text=True,
+        t[rest] = stage1.predict_tinit(params, cfg, {key: v[rest] for key, v in data.items()}, has_text=True,
                                              has_pose=pose)
     for k, part in enumerate(proposer_parts(cfg, ds.split_indices("train"))):  # the fold proposer that never saw it
         fold_dir = Path(stage1_dir) / f"fold_{k}"
@@ -316,7 +217,7 @@ def compute_t_init(cfg: ExperimentConfig, ds, *, stage1_dir=None, tracer_params=
                 f"folds = {cfg.proposer.folds}); train stage 1 with this config, or set proposer.oof = 'none'")
         fold = load_stage1(cfg, fold_dir)
         sub = {key: v[part] for key, v in data.items()}
-        t[part] = tracer_train.predict_tinit(fold, cfg, sub, has_text=True, has_pose=pose)
+        t[part] = stage1.predict_tinit(fold, cfg, sub, has_text=True, has_pose=pose)
         source[part] = k
     return t, source
 
@@ -355,8 +256,6 @@ def stage2_train_rows(cfg: ExperimentConfig, ds) -> np.ndarray:
 
 
 def _stage2_data(cfg: ExperimentConfig, ds, split: str, t_init_all: np.ndarray, keep=None):
-    from ctjax.training import stage2 as train
-
     idx = ds.split_indices(split)
     if len(idx) == 0:
         return None
@@ -368,7 +267,7 @@ def _stage2_data(cfg: ExperimentConfig, ds, split: str, t_init_all: np.ndarray, 
     if not valid.any():
         return None
     ref = np.where(valid[..., None, None], a[traces], 0.0).astype(np.float32)
-    return train.make_train_data(a["rgb64"], t_init_all[idx], ref, a["cost_maps"].astype(np.float32), valid)
+    return stage2.make_train_data(a["rgb64"], t_init_all[idx], ref, a["cost_maps"].astype(np.float32), valid)
 
 
 def load_stage2_data(cfg: ExperimentConfig, data_dir_or_ds, stage1_dir=None, *, tracer_params=None, cache=None,
@@ -399,12 +298,91 @@ def load_stage2_data(cfg: ExperimentConfig, data_dir_or_ds, stage1_dir=None, *, 
     return data, _stage2_data(cfg, ds, "val", t_init)
 
 
+# ------------------------------------------------------------------------------ stage 2 under several processes
+def _read_rows(ds, names, rows) -> dict[str, np.ndarray]:
+    """Arrays ``names`` of the dataset rows ``rows`` (sorted global sample indices) only: the shards that
+    hold other rows are not read (``Dataset.arrays`` on a split made of these rows)."""
+    view = copy.copy(ds)
+    view.manifest = {**ds.manifest, "splits": {"_rows": [int(i) for i in rows]}}
+    return view.arrays(names, "_rows")
+
+
+def load_stage2_for_hosts(cfg, ds, mesh, stage1_dir=None, *, tracer_params=None, cache=None, write_cache=None):
+    """``load_stage2_data`` under several processes: (train, val) global sample-sharded
+    ``TrainData`` of which each process has read only its own rows.
+
+    T_init (small: [M, N, 2]) is made once, by process 0 (the proposer pass, or ``cache`` when it exists,
+    written to ``write_cache``), and broadcast; the training rows and the out-of-fold check are those of
+    the one-process loader."""
+    stage1_dir = stage1_dir or (cfg.proposer.path or None)
+    m, n = len(ds), cfg.data.num_waypoints
+    t_init, source = np.zeros((m, n, 2), np.float32), np.full((m,), -1, np.int64)
+    if distributed.is_main_process():
+        if cache is not None and Path(cache).is_file():
+            with np.load(cache, allow_pickle=False) as z:
+                t_init = np.asarray(z["t_init"], np.float32)
+                if "source" in z.files:
+                    source = np.asarray(z["source"], np.int64)
+        else:
+            out = compute_t_init(cfg, ds, stage1_dir=stage1_dir, tracer_params=tracer_params)
+            t_init, source = (out if isinstance(out, tuple) else (out, source))
+            t_init, source = np.asarray(t_init, np.float32), np.asarray(source, np.int64)
+            if write_cache is not None:
+                tmp = Path(write_cache).with_suffix(".tmp.npz")
+                np.savez(tmp, t_init=t_init, source=source)
+                tmp.replace(write_cache)
+        if t_init.shape != (m, n, 2):
+            raise ValueError(f"T_init: expected shape [{m}, {n}, 2], got {t_init.shape} (stale {cache}?)")
+    t_init, source = distributed.broadcast_from_main((t_init, source))
+    keep = stage2_train_rows(cfg, ds)
+    check_out_of_fold(cfg, ds, stage1_dir, source, keep)
+    data = load_stage2_sharded(cfg, ds, mesh, t_init, "train", keep=keep)
+    if data is None:
+        raise ValueError(f"--data {getattr(ds, 'root', '')}: the train split has no labeled (sample, embodiment) pair")
+    return data, load_stage2_sharded(cfg, ds, mesh, t_init, "val")
+
+
+def load_stage2_sharded(cfg, ds, mesh, t_init_all: np.ndarray, split: str, keep=None):
+    """Global sample-sharded stage-2 ``TrainData`` of ``split`` in which this process has read only its
+    own rows (``host_sample_range`` of the split) of the images, cost maps and reference traces.
+
+    The result is the array ``_stage2_data`` builds in one process (same rows in the same order,
+    the same ``pairs``; zero padding beyond the split), so training on it is the single-process training.
+    ``t_init_all`` [M, N, 2] is the proposer's T_init of every sample (small); ``keep``: only these dataset
+    indices train. Returns None where the split has no labeled pair (as ``_stage2_data``)."""
+    idx = ds.split_indices(split)
+    if len(idx) == 0:
+        return None
+    traces, status = STAGE2_TARGETS[cfg.data.label_source]
+    st = ds.arrays([status], split)[status]  # [M_split, E] int8: every process reads all (small)
+    valid = ~np.isin(st, _BAD_STATUS)
+    if keep is not None:  # only these dataset indices train (stage2_train_rows)
+        valid &= np.isin(idx, keep)[:, None]
+    if not valid.any():
+        return None
+    pairs = np.argwhere(valid).astype(np.int32)
+    lo, hi = distributed.host_sample_range(len(idx), multiple=len(mesh.local_devices))
+    rows = idx[lo:min(hi, len(idx))]
+    if len(rows):
+        a = _read_rows(ds, ["rgb64", traces, "cost_maps"], rows)
+    else:  # this process holds padding only
+        a = {k: v[:0] for k, v in _read_rows(ds, ["rgb64", traces, "cost_maps"], idx[:1]).items()}
+    v = valid[lo:lo + len(rows)]
+    ref = np.where(v[..., None, None], a[traces], 0.0).astype(np.float32)
+    t = np.asarray(t_init_all, np.float32)[rows]
+    for name, arr in (("t_init", t), ("ref_traces", ref[v])):  # the checks of train.make_train_data
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"training data ({split}, rows {lo}:{lo + len(rows)}): {name} contains NaN or Inf")
+        if np.any(np.abs(arr) > 1):
+            raise ValueError(f"training data ({split}, rows {lo}:{lo + len(rows)}): {name} has values outside [-1, 1]")
+    local = {"rgb": a["rgb64"].astype(np.uint8), "t_init": t, "ref_traces": ref,
+             "cost_maps": a["cost_maps"].astype(np.float32)}
+    return stage2.TrainData(*distributed.global_sample_arrays(local, pairs, mesh, len(idx)))
+
+
 # --------------------------------------------------------------------------------------------- stage 2
 def run_stage2(cfg: ExperimentConfig, data_dir, run_dir, *, stage1_dir=None, resume: bool = True,
                progress: bool = True, tracer_params=None) -> dict:
-    from ctjax.deploy import export
-    from ctjax.training import stage2 as train
-
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     ds = _open(data_dir)
@@ -415,27 +393,25 @@ def run_stage2(cfg: ExperimentConfig, data_dir, run_dir, *, stage1_dir=None, res
         if stage1_dir is None:
             raise ValueError("stage 2 with proposer.kind = 'vl_tracer' needs --stage1 RUN1 (or proposer.path)")
         tracer_params = load_stage1(cfg, stage1_dir)
-    from ctjax.training import distributed
-
     mesh = distributed.training_mesh()  # every device of every process (docs/scaling.md); None: one device
     if mesh is not None and distributed.multi_process():  # each process reads only its own rows
-        data, val = distributed.load_stage2_for_hosts(cfg, ds, mesh, stage1_dir, tracer_params=tracer_params,
+        data, val = load_stage2_for_hosts(cfg, ds, mesh, stage1_dir, tracer_params=tracer_params,
                                                       cache=run_dir / "t_init.npz" if resume else None,
                                                       write_cache=run_dir / "t_init.npz")
     else:
         data, val = load_stage2_data(cfg, ds, stage1_dir, tracer_params=tracer_params,
                                      cache=run_dir / "t_init.npz" if resume else None, write_cache=run_dir / "t_init.npz")
-    hp = train.hparams_from_config(cfg)
+    hp = stage2.hparams_from_config(cfg)
     best_step = None
     if cfg.use_adapter:
-        state = train.fit(cfg, data, run_dir, val_data=val, resume=resume, progress=progress, mesh=mesh,
+        state = stage2.fit(cfg, data, run_dir, val_data=val, resume=resume, progress=progress, mesh=mesh,
                           shard_samples=mesh is not None and distributed.multi_process())
-        params, best_step = train.model_params(cfg, run_dir, state)
+        params, best_step = stage2.model_params(cfg, run_dir, state)
         if distributed.multi_process():  # process 0's model (RUN/best/ may exist on its host only)
             params, hp = distributed.put_replicated((params, hp), mesh)
     else:  # ablation "w/o CE-Adapter": the model is VL-Tracer alone (adapter weights kept for the format)
         (run_dir / "config.toml").write_text(to_toml(cfg))
-        params = train.init_state(cfg, jax.random.key(cfg.train.seed)).params
+        params = stage2.init_state(cfg, jax.random.key(cfg.stage2.seed)).params
     if jax.process_index() == 0:
         export.save_model(run_dir / "model", cfg, distributed.to_host(params),
                           tracer_params if cfg.proposer.kind == "vl_tracer" else None)
@@ -444,7 +420,7 @@ def run_stage2(cfg: ExperimentConfig, data_dir, run_dir, *, stage1_dir=None, res
         final["best_step"] = best_step
     if val is not None:
         if cfg.use_adapter:
-            ev = train.make_eval(cfg)(params, hp, val)
+            ev = stage2.make_eval(cfg)(params, hp, val)
         else:
             t = np.asarray(val.t_init)[np.asarray(val.pairs)[:, 0]]
             r = np.asarray(val.ref_traces)[np.asarray(val.pairs)[:, 0], np.asarray(val.pairs)[:, 1]]
@@ -463,28 +439,3 @@ def train_from_config(cfg: ExperimentConfig, data_dir, run_dir, stage: int = 2, 
     if stage == 2:
         return run_stage2(cfg, data_dir, run_dir, stage1_dir=stage1_dir, resume=resume, progress=progress)
     raise ValueError(f"--stage: expected 1 or 2, got {stage}")
-
-
-# ------------------------------------------------------------------------------------------------ CLI
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("config", help="experiment TOML (e.g. experiments/paper.toml)")
-    p.add_argument("--stage", type=int, choices=(1, 2), default=2, help="1: VL-Tracer, 2: CE-Adapter")
-    p.add_argument("--data", required=True, help="labeled dataset directory (ctjax generate + ctjax label)")
-    p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--stage1", default=None, help="stage-1 run directory (for stage 2 with the VL-Tracer proposer)")
-    p.add_argument("--steps", type=positive_int, default=None, help="override train.steps (stage 2) / tracer.steps (stage 1)")
-    p.add_argument("--no-resume", action="store_true", help="start from scratch even if checkpoints exist")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
-def run(args) -> int:
-    from ctjax.training import distributed
-
-    distributed.initialize_from_env()  # JAX_COORDINATOR_ADDRESS etc.: before any device is touched
-    cfg = load_config(args.config)
-    if args.steps is not None:
-        cfg = replace(cfg, **{("tracer.steps" if args.stage == 1 else "train.steps"): args.steps})
-    final = train_from_config(cfg, args.data, args.out, stage=args.stage, resume=not args.no_resume,
-                              stage1_dir=args.stage1, progress=not args.quiet)
-    print(json.dumps(final, indent=1))
-    return 0

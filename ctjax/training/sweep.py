@@ -30,7 +30,6 @@ state, for resume), ``results.json`` / ``results.md`` (final metrics per run, so
 
 from __future__ import annotations
 
-import argparse
 import functools
 import itertools
 import json
@@ -44,9 +43,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jax.sharding import PartitionSpec as P
+from tqdm import tqdm
+
 from ctjax import checkpoint
+from ctjax.config import ExperimentConfig, from_dict, load_config, replace, to_dict, to_toml
+from ctjax.errors import UserError
+from ctjax.training import distributed, loop, stages
 from ctjax.training import stage2 as train
-from ctjax.config import ExperimentConfig, load_config, replace, to_toml
 
 # short name -> config field
 SWEEP_FIELDS = {
@@ -154,9 +158,6 @@ def make_sweep_chunk(cfg: ExperimentConfig, mesh=None, k: int | None = None, gro
 
     if mesh is None:
         return jax.jit(sweep_chunk, static_argnums=3, donate_argnums=0)
-    from jax.sharding import PartitionSpec as P
-
-    from ctjax.training import distributed
 
     n = distributed.mesh_size(mesh)
     if k is None or k % n:
@@ -176,7 +177,6 @@ def make_sweep_chunk(cfg: ExperimentConfig, mesh=None, k: int | None = None, gro
 
 def place_runs(tree, mesh):
     """Put a stacked pytree on ``mesh`` with its run axis sharded."""
-    from ctjax.training import distributed
 
     return jax.tree_util.tree_map(
         lambda x: jax.device_put(x, distributed.leading_sharding(mesh, np.ndim(x), "runs")), tree)
@@ -215,15 +215,12 @@ def load_data(cfg: ExperimentConfig, data_dir: str | None, stage1_dir: str | Non
     from ``proposer`` (a stage-1 run for "vl_tracer", out of fold per ``proposer.oof``)."""
     if data_dir in (None, "", "synthetic"):
         return synthetic_data(cfg, 64, 0), synthetic_data(cfg, 16, 1)
-    from ctjax.training import stages as train_cli
 
-    return train_cli.load_stage2_data(cfg, data_dir, stage1_dir)
+    return stages.load_stage2_data(cfg, data_dir, stage1_dir)
 
 
 def apply_overrides(cfg: ExperimentConfig, sets: list[str] | None) -> ExperimentConfig:
     """``--set key.sub=VALUE`` overrides (VALUE parsed as TOML: 3, 1e-4, true, "x", [8, 16])."""
-    from ctjax.config import from_dict, to_dict
-    from ctjax.errors import UserError
 
     changes = {}
     for item in sets or []:
@@ -263,7 +260,6 @@ def run_sweep(cfg: ExperimentConfig, data: train.TrainData, out_dir: str | Path,
     """Train every run of ``cfg.sweep`` in one jitted vmapped program; returns
     ``{"runs", "results" (sorted), "best", "states"}``. A run whose loss turns NaN/Inf is marked diverged
     (step and term) and ranked last; the others are unaffected (runs are independent under vmap)."""
-    from tqdm import tqdm
 
     out = Path(out_dir)
     main = jax.process_index() == 0  # under several processes only process 0 writes files
@@ -286,7 +282,6 @@ def run_sweep(cfg: ExperimentConfig, data: train.TrainData, out_dir: str | Path,
     step = int(np.asarray(states.step)[0])
     host_data = data  # for the per-run evaluation after training (on this process's devices)
     if use_mesh:
-        from ctjax.training import distributed
 
         if distributed.multi_process():  # process 0's state everywhere, then each process places its runs
             states, hps = distributed.broadcast_from_main((states, hps))
@@ -317,8 +312,8 @@ def run_sweep(cfg: ExperimentConfig, data: train.TrainData, out_dir: str | Path,
                 if r in diverged:
                     continue
                 try:
-                    train.check_finite({name: v[r] for name, v in host.items()}, step)
-                except train.NonFiniteLoss as e:
+                    loop.check_finite({name: v[r] for name, v in host.items()}, step)
+                except loop.NonFiniteLoss as e:
                     diverged[r] = str(e)
                     tqdm.write(f"sweep run {r} ({runs[r]}): {e}")
             for i in range(n):
@@ -381,38 +376,3 @@ def run_sweep(cfg: ExperimentConfig, data: train.TrainData, out_dir: str | Path,
                                           if any(c in row for row in results)]
         write_table(results, cols, out / "results.md", f"Sweep {cfg.name}: {k} runs, {step} steps, sorted by {key}")
     return {"runs": runs, "results": results, "best": best, "states": states}
-
-
-# ------------------------------------------------------------------------------------------------- CLI
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("config", help="sweep TOML (an experiment config with a [sweep] table)")
-    p.add_argument("--data", default="synthetic", help="dataset directory, or 'synthetic' (default)")
-    p.add_argument("--out", default=None, help="output directory (default runs/sweeps/<name>)")
-    p.add_argument("--stage1", default=None, help="stage-1 run directory (T_init from VL-Tracer) for real data")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
-    p.add_argument("--metric", default="trace", help="validation term to rank runs by (default trace)")
-    p.add_argument("--shard", action="store_true", help="shard the K runs over all devices (K a multiple of them)")
-    p.add_argument("--group", type=int, default=0,
-                   help="vmap groups of this many runs, looped in the same program (0: all K at once)")
-    p.add_argument("--no-resume", action="store_true")
-    p.add_argument("--no-progress", action="store_true")
-
-
-def run(args) -> int:
-    from ctjax.training import distributed
-
-    mesh = None
-    if distributed.initialize_from_env() or args.shard:  # env first, before any device is touched
-        if not args.shard:
-            raise SystemExit("ctjax sweep: under several processes (JAX_COORDINATOR_ADDRESS ...) pass --shard: "
-                             "the K runs are split over every process's devices")
-        mesh = distributed.make_mesh()
-    cfg = apply_overrides(load_config(args.config), args.set)
-    out = Path(args.out or Path("runs") / "sweeps" / cfg.name)
-    data, val = load_data(cfg, args.data, args.stage1)
-    res = run_sweep(cfg, data, out, val_data=val, metric=args.metric, mesh=mesh, resume=not args.no_resume,
-                    progress=not args.no_progress, group=args.group)
-    if jax.process_index() == 0:
-        print((out / "results.md").read_text())
-        print(f"best run {res['best']}: checkpoint in {out / 'best'}")
-    return 0

@@ -1,0 +1,234 @@
+"""The host training loop both stages run on: chunks of steps, metrics, validation, early stopping,
+checkpoints, resume, NaN/Inf checks, progress and rerun logging.
+
+A stage describes itself as a ``Stage`` (how to run ``n`` steps from a state, how to evaluate one, what a
+checkpoint holds) and ``fit_loop`` does the rest, the same way for VL-Tracer (stage 1) and CE-Adapter
+(stage 2):
+
+- Chunks end at every multiple of ``chunk_steps``, ``ckpt_every`` and (with validation) ``eval_every``, so
+  an interrupted and resumed run calls ``Stage.run`` with the same (step, n) as an uninterrupted one (stage
+  1 derives its chunk's keys from them).
+- ``RUN/metrics.jsonl`` gets one record per logged step (``log_every`` and the last step) with every
+  metric the chunk returns, one ``val_*`` record per evaluation, and an ``early_stop`` record. A resumed
+  run first drops the records after its checkpoint (they will be redone) and rebuilds the early stopping
+  from the rest, so a converged run stays converged.
+- With ``early_stop_patience > 0`` every improvement of the watched metric also saves ``Stage.best_tree``
+  to ``RUN/best/``; a fresh start removes a former run's ``best/``.
+- A NaN or Inf in any metric raises ``NonFiniteLoss`` naming the step, the term and the last good
+  checkpoint; nothing is written after the bad chunk.
+- Under several processes only process 0 writes files; early stopping decisions agree because every
+  process replays process 0's history (``broadcast``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import rerun as rr
+from tqdm import tqdm
+
+from ctjax import checkpoint
+
+
+class NonFiniteLoss(RuntimeError):
+    pass
+
+
+#: the order in which ``check_finite`` names non-finite terms (L_CE's; others alphabetically, the total last)
+TERM_ORDER = ("trace", "trav", "cost", "cost_weighted", "smooth", "alpha")
+
+
+def check_finite(metrics_host: dict, first_step: int) -> None:
+    """Raise naming the first step with a NaN or Inf, and its first non-finite loss term in the order of
+    L_CE (trace, trav, cost, smooth; the total last), listing the other non-finite ones."""
+    names = [k for k in TERM_ORDER if k in metrics_host]
+    names += sorted(k for k in metrics_host if k not in names and k != "loss") + (["loss"] if "loss" in metrics_host else [])
+    for i in range(len(metrics_host[names[0]])):
+        bad = [n for n in names if not math.isfinite(float(metrics_host[n][i]))]
+        if bad:
+            also = f" (also non-finite: {', '.join(bad[1:])})" if len(bad) > 1 else ""
+            raise NonFiniteLoss(f"non-finite loss at step {first_step + i}: term '{bad[0]}' = "
+                                f"{float(metrics_host[bad[0]][i])}{also}")
+
+
+class RerunLog:
+    """Scalar time series to a rerun recording (``RUN/run.rrd``); a no-op when ``path`` is None."""
+
+    def __init__(self, path: str | Path | None, name: str):
+        self.rec = None
+        if path is None:
+            return
+        self.rec = rr.RecordingStream("ctjax", recording_id=name)
+        self.rec.save(str(path))
+
+    def log(self, step: int, values: dict, prefix: str = "train") -> None:
+        if self.rec is None:
+            return
+        self.rec.set_time("step", sequence=int(step))
+        for k, v in values.items():
+            if k not in ("step", "time") and isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(float(v)):
+                self.rec.log(f"{prefix}/{k}", rr.Scalars(float(v)))
+
+    def close(self) -> None:
+        if self.rec is not None:
+            self.rec.flush()
+            self.rec.disconnect()
+
+
+def _record_step(line: str) -> float:
+    try:
+        return json.loads(line)["step"]
+    except (ValueError, KeyError, TypeError):
+        return math.inf
+
+
+def truncate_metrics(metrics_path: Path, step: int) -> None:
+    """Drop the records of ``metrics.jsonl`` after ``step`` (and a partly written last line): a run killed
+    after its last checkpoint logged steps that the resumed run will redo."""
+    keep = [ln for ln in metrics_path.read_text().splitlines() if _record_step(ln) <= step]
+    metrics_path.write_text("".join(ln + "\n" for ln in keep))
+
+
+class EarlyStopping:
+    """Patience on a validation metric (lower is better), rebuilt from ``metrics.jsonl`` on resume."""
+
+    def __init__(self, patience: int, min_delta: float, key: str):
+        self.patience, self.min_delta, self.key = patience, min_delta, key
+        self.best, self.best_step, self.bad = math.inf, None, 0
+
+    def update(self, step: int, value: float) -> bool:
+        """Record an evaluation; True once ``patience`` evaluations in a row did not improve."""
+        if value < self.best * (1.0 - self.min_delta) or self.best_step is None:
+            self.best, self.best_step, self.bad = value, step, 0
+        else:
+            self.bad += 1
+        return self.stopped
+
+    @property
+    def stopped(self) -> bool:
+        return self.patience > 0 and self.bad >= self.patience
+
+
+@dataclasses.dataclass
+class Stage:
+    """What ``fit_loop`` needs to know of a stage.
+
+    ``run(state, step, n) -> (state, metrics)``: ``n`` steps from ``step``; ``metrics`` maps names to
+    per-step arrays ``[n]`` (``"loss"`` is shown on the progress bar). ``evaluate(state) -> {name: float}``
+    (None: no validation); the watched metric is ``early_stop_metric`` (without the ``val_`` prefix).
+    ``ckpt_tree(state)``: what a checkpoint holds (restored into the template ``ckpt_tree(initial state)``
+    and turned back into a state by ``from_ckpt``); ``best_tree(state)``: what ``RUN/best/`` holds.
+    """
+
+    name: str
+    total: int
+    run: Callable[[Any, int, int], tuple[Any, dict]]
+    ckpt_every: int
+    keep_checkpoints: int
+    chunk_steps: int
+    log_every: int
+    ckpt_tree: Callable[[Any], Any]
+    from_ckpt: Callable[[Any], Any]
+    ckpt_metadata: dict
+    best_tree: Callable[[Any], Any]
+    best_metadata: dict
+    evaluate: Callable[[Any], dict] | None = None
+    eval_every: int = 0
+    early_stop_patience: int = 0
+    early_stop_min_delta: float = 0.0
+    early_stop_metric: str = "loss"
+    desc: str = "train"
+
+
+def fit_loop(stage: Stage, state, run_dir: str | Path, *, resume: bool = True, progress: bool = True,
+             stop_after: int | None = None, rerun: bool | str | Path = False,
+             broadcast: Callable[[list], list] | None = None):
+    """Run ``stage`` from ``state`` (its step 0 state) in ``run_dir`` (``metrics.jsonl``, ``ckpt/``,
+    ``best/``); with ``resume`` from the latest checkpoint. Returns the final state."""
+    run_dir = Path(run_dir)
+    ckpt_dir = run_dir / "ckpt"
+    main = jax.process_index() == 0
+    if main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    step = 0
+    if resume and checkpoint.latest_step(ckpt_dir) is not None:
+        tree, _ = checkpoint.restore(ckpt_dir, stage.ckpt_tree(state))
+        state = stage.from_ckpt(tree)
+        step = int(checkpoint.latest_step(ckpt_dir))
+    elif main and (run_dir / "best").exists():  # a fresh start: a former run's best params are stale
+        shutil.rmtree(run_dir / "best")
+    total = stage.total if stop_after is None else min(stage.total, stop_after)
+    metrics_path = run_dir / "metrics.jsonl"
+    if main and metrics_path.exists():
+        truncate_metrics(metrics_path, step)  # steps logged after the checkpoint will be redone
+    evaluate = stage.evaluate
+    rr_path = None if not rerun else (run_dir / "run.rrd" if rerun is True else Path(rerun))
+    rlog = RerunLog(rr_path if main else None, stage.name)
+    stopper = EarlyStopping(stage.early_stop_patience if evaluate is not None else 0, stage.early_stop_min_delta,
+                            f"val_{stage.early_stop_metric}")
+    history = [json.loads(ln) for ln in metrics_path.read_text().splitlines()] if main and metrics_path.exists() else []
+    if broadcast is not None:
+        history = broadcast(history)
+    for rec in history:  # a resumed run: replay the history into the recording and the early stopping
+        rlog.log(rec["step"], rec, "val" if any(k.startswith("val_") for k in rec) else "train")
+        if stopper.key in rec:
+            stopper.update(rec["step"], rec[stopper.key])
+    every = [stage.chunk_steps, stage.ckpt_every] + ([stage.eval_every] if evaluate is not None and stage.eval_every else [])
+    last_good = step
+    bar = tqdm(total=total, initial=step, desc=stage.desc, unit="step", disable=not (progress and main),
+               dynamic_ncols=True)
+    t0 = time.perf_counter()
+    mf = open(metrics_path, "a") if main else None
+    try:
+        while step < total and not stopper.stopped:
+            n = min([total - step] + [(step // e + 1) * e - step for e in every])
+            state, metrics = stage.run(state, step, n)
+            host = jax.tree_util.tree_map(np.asarray, metrics)
+            try:
+                check_finite(host, step)
+            except NonFiniteLoss as e:
+                raise NonFiniteLoss(f"{e}; last good checkpoint: step {last_good} in {ckpt_dir}") from None
+            for i in range(n):
+                s = step + i + 1
+                if s % stage.log_every == 0 or s == total:
+                    rec = {"step": s, **{k: float(v[i]) for k, v in host.items()}, "time": time.perf_counter() - t0}
+                    if main:
+                        mf.write(json.dumps(rec) + "\n")
+                    rlog.log(s, rec)
+            step += n
+            if evaluate is not None and ((stage.eval_every and step % stage.eval_every == 0) or step == total):
+                ev = evaluate(state)
+                if main:
+                    mf.write(json.dumps({"step": step, **{f"val_{k}": v for k, v in ev.items()}}) + "\n")
+                rlog.log(step, ev, "val")
+                stopped = stopper.update(step, ev[stage.early_stop_metric])
+                if main and stopper.patience > 0 and stopper.best_step == step:
+                    checkpoint.save(run_dir / "best", step, stage.best_tree(state), keep=1,
+                                    metadata={**stage.best_metadata, "metric": stopper.key, "best": stopper.best})
+                if stopped and main:
+                    mf.write(json.dumps({"step": step, "early_stop": True, "metric": stopper.key,
+                                         "best": stopper.best, "best_step": stopper.best_step}) + "\n")
+            if main:
+                mf.flush()
+            if step % stage.ckpt_every == 0 or step == total or stopper.stopped:
+                if main:
+                    checkpoint.save(ckpt_dir, step, stage.ckpt_tree(state), metadata=stage.ckpt_metadata,
+                                    keep=stage.keep_checkpoints)
+                last_good = step
+            bar.update(n)
+            bar.set_postfix(loss=f"{float(host['loss'][-1]):.4f}")
+    finally:
+        bar.close()
+        rlog.close()
+        if mf is not None:
+            mf.close()
+    return state, stopper
