@@ -40,7 +40,7 @@ from typing import Any, Mapping
 import cv2
 import numpy as np
 
-from ctjax.embodiments import EMBODIMENTS, embodiment_id
+from ctjax.embodiments import EMBODIMENTS, NAVITRACE_NAMES, embodiment_id
 
 _HERE = Path(__file__).resolve().parent
 REFERENCE_DIR = _HERE / "reference"
@@ -228,8 +228,6 @@ def _load_cached(path: str, _mtime: int) -> CostConfig:
 
 def read_navitrace_penalties(tsv: str | Path | None = None) -> dict[str, dict[str, int]]:
     """{ctjax embodiment name: {class name: penalty}} from NaviTrace's per-embodiment penalty TSV."""
-    from ctjax.embodiments import NAVITRACE_NAMES
-
     tsv = NAVITRACE_TSV if tsv is None else Path(tsv)
     with open(tsv, newline="") as f:
         rows = list(csv.DictReader(f, delimiter="\t"))

@@ -71,7 +71,8 @@ def split_of(scene_seed: int, fractions=SPLIT_FRACTIONS) -> str:
 # --------------------------------------------------------------------------------------------------
 # files
 # --------------------------------------------------------------------------------------------------
-def _sha256(path: Path) -> str:
+def sha256(path: Path) -> str:
+    """Hex sha256 of a file, read in 1 MiB blocks."""
     h = hashlib.sha256()
     with builtins.open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -151,7 +152,8 @@ def load_npz_mmap(path: Path) -> dict[str, np.ndarray]:
 
 
 @contextlib.contextmanager
-def _locked(root: Path):
+def locked(root: Path):
+    """Context manager: an exclusive lock on ``root/.lock`` (processes that share one dataset folder)."""
     with builtins.open(root / ".lock", "a+") as f:
         fcntl.flock(f, fcntl.LOCK_EX)
         try:
@@ -255,7 +257,7 @@ def validate_manifest(root: Path, m: dict, *, complete: bool = True) -> None:
 
 
 def write_manifest(root: Path, manifest: dict):
-    """Replace the manifest atomically (callers that read-modify-write hold `_locked(root)`)."""
+    """Replace the manifest atomically (callers that read-modify-write hold `locked(root)`)."""
     root = Path(root)
     tmp = root / f".{MANIFEST}.{os.getpid()}.tmp"
     _write_json(tmp, manifest)
@@ -263,8 +265,9 @@ def write_manifest(root: Path, manifest: dict):
     _fsync_dir(root)
 
 
-def _file_record(d: Path, files: Iterable[str]) -> tuple[dict, dict]:
-    return ({f: _sha256(d / f) for f in files}, {f: os.path.getsize(d / f) for f in files})
+def file_record(d: Path, files: Iterable[str]) -> tuple[dict, dict]:
+    """({file: sha256}, {file: bytes}) of ``files`` in folder ``d``: a shard record's checksums and sizes."""
+    return ({f: sha256(d / f) for f in files}, {f: os.path.getsize(d / f) for f in files})
 
 
 def write_shard(root: Path, k: int, base: dict[str, np.ndarray], meta: list[dict]) -> dict:
@@ -290,13 +293,13 @@ def write_shard(root: Path, k: int, base: dict[str, np.ndarray], meta: list[dict
         raise DatasetError(f"{final}: already exists; refusing to overwrite a complete shard")
     os.rename(tmp, final)
     _fsync_dir(root)
-    sha, size = _file_record(final, ["base.npz", "meta.json"])
+    sha, size = file_record(final, ["base.npz", "meta.json"])
     return {"name": name, "num": n, "sha256": sha, "bytes": size, "layers": []}
 
 
 def add_shard_to_manifest(root: Path, record: dict):
     root = Path(root)
-    with _locked(root):
+    with locked(root):
         m = read_manifest(root)
         m["shards"] = sorted([s for s in m["shards"] if s["name"] != record["name"]] + [record],
                              key=lambda s: s["name"])
@@ -337,11 +340,11 @@ def write_layer(root, shard, name: str, arrays: dict[str, np.ndarray], attrs: di
     d = root / sname
     tmp = d / f".{name}.npz.{os.getpid()}.tmp"
     _write_npz(tmp, arrays)
-    sha = _sha256(tmp)
+    sha = sha256(tmp)
     size = os.path.getsize(tmp)
     os.replace(tmp, d / f"{name}.npz")
     _fsync_dir(d)
-    with _locked(root):
+    with locked(root):
         m = read_manifest(root)
         rec = next(s for s in m["shards"] if s["name"] == sname)
         rec["sha256"][f"{name}.npz"] = sha
@@ -420,7 +423,7 @@ class Dataset:
             got = f"{os.path.getsize(p)} bytes" if p.is_file() else "missing"
             raise DatasetError(f"{self.root}: shard {s['name']}: file {filename} is {got}, the manifest says "
                                f"{s['bytes'][filename]} bytes (partial or corrupt shard)")
-        if self.verify_on_read and (s["name"] not in self._verified and _sha256(p) != s["sha256"][filename]):
+        if self.verify_on_read and (s["name"] not in self._verified and sha256(p) != s["sha256"][filename]):
             raise DatasetError(f"{self.root}: shard {s['name']}: file {filename} fails its SHA-256 check (corrupt shard)")
         arrays = load_npz_mmap(p)
         for key, a in arrays.items():
@@ -445,7 +448,7 @@ class Dataset:
             return
         d = self.root / s["name"]
         for f, h in s["sha256"].items():
-            if _sha256(d / f) != h:
+            if sha256(d / f) != h:
                 raise DatasetError(f"{self.root}: shard {s['name']}: file {f} fails its SHA-256 check (corrupt shard)")
         self._verified.add(s["name"])
 
@@ -526,3 +529,24 @@ def open(root, verify: bool = True, check_layers: bool = True) -> Dataset:  # no
     """Open a dataset directory for reading (see `Dataset`); `verify=False` skips the checksums (not the other
     checks), `check_layers=False` the size checks of layer files (for a writer that replaces them)."""
     return Dataset(root, verify=verify, check_layers=check_layers)
+
+
+class SplitView:
+    """The samples of one split of a ``Dataset`` as a sequence: ``view[i]`` is ``dataset[indices[i]]``
+    (``indices``: global sample indices, e.g. ``dataset.split_indices(name)``)."""
+
+    def __init__(self, dataset: Dataset, indices):
+        self.dataset, self.indices = dataset, [int(i) for i in indices]
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        return self.dataset[self.indices[i]]
+
+
+def open_split(root, split: str, verify: bool = True) -> SplitView:
+    """One split (``"train"``, ``"val"``, ``"test"``, ...) of a dataset directory as a sequence of sample
+    dicts: ``open(root, verify)`` with its ``split_indices(split)``."""
+    ds = open(root, verify=verify)
+    return SplitView(ds, ds.split_indices(split))

@@ -20,7 +20,6 @@ semaphores are then unlinked by multiprocessing's resource tracker.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import multiprocessing as mp
@@ -38,8 +37,8 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from ctjax.errors import non_negative_int, positive_int
 from data_pipeline import dataset as D
+from data_pipeline import merge as MG
 from data_pipeline import render as RD
 from data_pipeline import scenes as S
 from data_pipeline import tasks as TK
@@ -418,7 +417,7 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
              "splits": splits, "shards": [], "layer_fields": {},
              "label_names": {str(k): v for k, v in S.ID2LABEL.items()},
              "layouts": list(S.LAYOUTS), "categories": list(TK.CATEGORIES)}
-        with D._locked(root):  # processes started at once on one --out (--shards): the first one writes it
+        with D.locked(root):  # processes started at once on one --out (--shards): the first one writes it
             if not mpath.exists():
                 D.write_manifest(root, m)
         if D.read_manifest(root)["generator"] != gen:
@@ -439,7 +438,7 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
             except (OSError, json.JSONDecodeError):
                 ok = False
             if ok:
-                sha, size = D._file_record(root / name, ["base.npz", "meta.json"])
+                sha, size = D.file_record(root / name, ["base.npz", "meta.json"])
                 D.add_shard_to_manifest(root, {"name": name, "num": want, "sha256": sha, "bytes": size, "layers": []})
                 recorded.add(name)
             else:
@@ -449,8 +448,6 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
         raise ValueError(f"generate: shards must be START:STOP with 0 <= START < STOP <= {n_shards}, got {lo_k}:{hi_k}")
     todo = [k for k in range(lo_k, hi_k) if D.shard_name(k) not in recorded]
     if shards is not None:  # one of several parts (data_pipeline/merge.py): refused if it overlaps another
-        from data_pipeline import merge as MG
-
         MG.begin_part(root, "generate", lo_k, hi_k, gen)
     span = sum(min(shard_size, num - k * shard_size) for k in range(lo_k, hi_k))
     done_samples = span - sum(min(shard_size, num - k * shard_size) for k in todo)
@@ -479,51 +476,3 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
         MG.end_part(root, "generate", lo_k, hi_k)
         MG.after_part(root, "generate", progress)
     return root
-
-
-def add_arguments(parser: argparse.ArgumentParser):
-    parser.add_argument("--num", type=positive_int, required=True, help="number of samples")
-    parser.add_argument("--out", type=Path, required=True, help="dataset directory (created or resumed)")
-    parser.add_argument("--seed", type=non_negative_int, default=0, help="global seed; sample i is a function of (seed, i)")
-    parser.add_argument("--resolution", type=int, default=256, help="render resolution R (square), default 256")
-    parser.add_argument("--chunk", type=positive_int, default=None, help="scenes per vmapped render chunk (default by R)")
-    parser.add_argument("--shard-size", type=positive_int, default=256, help="samples per shard")
-    parser.add_argument("--train-resolution", type=int, default=TRAIN_RESOLUTION, help="size of rgb64/seg64 copies")
-    parser.add_argument("--layouts", type=str, default=",".join(S.LAYOUTS),
-                        help=f"comma-separated subset of {','.join(S.LAYOUTS)}")
-    parser.add_argument("--shards", type=str, default=None, metavar="START:STOP",
-                        help="only these shard indices (run several processes on disjoint ranges)")
-    parser.add_argument("--workers", type=str, default="auto",
-                        help="host worker processes (scenes, tasks, shard writing) beside the rendering process: "
-                             f"an integer (0 = all in this process) or auto (0 below {AUTO_WORKERS_MIN_SAMPLES} "
-                             "samples, else one per CPU core, at most 16). Same dataset either way")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def run(args) -> int:
-    layouts = tuple(x.strip() for x in args.layouts.split(",") if x.strip())
-    bad = [x for x in layouts if x not in S.LAYOUTS]
-    if bad or not layouts:
-        raise ValueError(f"--layouts: expected a comma-separated subset of {','.join(S.LAYOUTS)}, got {args.layouts!r}")
-    cfg = S.SceneConfig(layouts=layouts)
-    shards = None
-    if args.shards:
-        try:
-            a, b = (int(x) for x in args.shards.split(":"))
-        except ValueError:
-            raise ValueError(f"--shards: expected START:STOP (two integers), got {args.shards!r}") from None
-        if not 0 <= a < b:
-            raise ValueError(f"--shards: expected START:STOP with 0 <= START < STOP, got {args.shards!r}")
-        shards = (a, b)
-    if args.workers == "auto":
-        workers = auto_workers(args.num)
-    else:
-        try:
-            workers = int(args.workers)
-        except ValueError:
-            raise ValueError(f"--workers: expected a non-negative integer or auto, got {args.workers!r}") from None
-        if workers < 0:
-            raise ValueError(f"--workers: expected a non-negative integer or auto, got {args.workers!r}")
-    generate(args.out, args.num, args.seed, args.resolution, args.chunk, args.shard_size, args.train_resolution,
-             cfg, progress=not args.no_progress, shards=shards, workers=workers)
-    return 0

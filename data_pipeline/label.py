@@ -30,7 +30,6 @@ embodiment names of its axis (``layer_attrs.labels.embodiments``). Workers die w
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import os
 import sys
@@ -42,11 +41,13 @@ from typing import Any
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from ctjax.embodiments import EMBODIMENTS
-from ctjax.errors import UserError, non_negative_int, positive_int
+from ctjax.errors import UserError
 from data_pipeline import costmap as cm
 from data_pipeline import dataset as D
+from data_pipeline import merge as MG
 from data_pipeline import rrt_star as rs
 from data_pipeline import worker_lifecycle as WL
 from data_pipeline.grid_planner import grid_plan
@@ -56,23 +57,6 @@ TRAIN_RES = 64
 AGNOSTIC_SLOT = len(EMBODIMENTS)
 LABEL_KEYS = ("cost_maps", "ref_traces", "label_status", "ref_cost", "agnostic_traces", "agnostic_status",
               "grid_traces", "grid_status", "grid_cost")
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", required=True, type=Path, help="dataset directory (with manifest.json)")
-    p.add_argument("--preset", choices=sorted(rs.PRESETS), default="paper",
-                   help="planner preset: 'paper' (10,000 iterations) or 'fast' (reduced, for demos)")
-    p.add_argument("--iterations", type=positive_int, default=None, help="override the preset's RRT* iterations")
-    p.add_argument("--early-stop", type=non_negative_int, default=None, help="override early stopping patience (0 = off)")
-    p.add_argument("--costs", type=Path, default=None, help="cost config TOML (default: data_pipeline/costs.toml)")
-    p.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1, help="worker processes")
-    p.add_argument("--batch", type=positive_int, default=128, help="plans advanced in lockstep per NumPy batch")
-    p.add_argument("--chunk", type=positive_int, default=24, help="samples per work unit (x5 plans: 4 embodiments + agnostic)")
-    p.add_argument("--seed", type=non_negative_int, default=0, help="global planner seed")
-    p.add_argument("--force", action="store_true", help="relabel shards that already have a labels layer")
-    p.add_argument("--shards", type=str, default=None, metavar="START:STOP",
-                   help="only these shard indices (processes or hosts on disjoint ranges, docs/scaling.md)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -203,8 +187,6 @@ def label_dataset(
     """Label every shard that lacks a complete labels layer; returns a summary (shards, samples, seconds).
 
     ``shards = (start, stop)``: only those shard indices, one part of several (data_pipeline/merge.py)."""
-    from tqdm import tqdm
-
     root = Path(root)
     cc = cm.load_cost_config(costs_path)
     rrt_config = rs.config_from_costs(cc) if rrt_config is None else rrt_config
@@ -218,8 +200,6 @@ def label_dataset(
     m = ds.manifest
     todo_k = [k for k in range(len(m["shards"])) if force or not shard_done(ds, k)]
     if shards is not None:  # one of several parts (data_pipeline/merge.py): refused if it overlaps another
-        from data_pipeline import merge as MG
-
         if not (0 <= shards[0] < shards[1] <= len(m["shards"])):
             raise ValueError(f"--shards: expected START:STOP with 0 <= START < STOP <= {len(m['shards'])}, "
                              f"got {shards[0]}:{shards[1]}")
@@ -263,34 +243,23 @@ def label_dataset(
             "samples": sum(s["num"] for s in todo), "seconds": time.perf_counter() - t0}
 
 
-def _parse_shards(text: str | None) -> tuple[int, int] | None:
-    if not text:
-        return None
-    try:
-        a, b = (int(x) for x in text.split(":"))
-    except ValueError:
-        raise ValueError(f"--shards: expected START:STOP (two integers), got {text!r}") from None
-    return a, b
-
-
-def run(args: argparse.Namespace) -> int:
-    cfg = rs.PRESETS[args.preset]
+def planner_config(preset: str = "paper", *, iterations: int | None = None, early_stop: int | None = None,
+                   costs: str | Path | None = None) -> rs.RRTConfig:
+    """The CE-RRT* config of ``ctjax label``: a preset of ``rrt_star.PRESETS`` with optional overrides of its
+    iterations and early-stopping patience, tied to the cost config ``costs`` (default
+    data_pipeline/costs.toml) for C_obs and C_max."""
+    if preset not in rs.PRESETS:
+        raise UserError(f"--preset: expected one of {sorted(rs.PRESETS)}, got {preset!r}")
     over = {}
-    if args.iterations is not None:
-        over["iterations"] = args.iterations
-    if args.early_stop is not None:
-        over["early_stop"] = args.early_stop
-    if args.costs is not None and not Path(args.costs).is_file():
-        raise UserError(f"--costs: {args.costs} is not a file; expected a cost config TOML "
+    if iterations is not None:
+        over["iterations"] = iterations
+    if early_stop is not None:
+        over["early_stop"] = early_stop
+    if costs is not None and not Path(costs).is_file():
+        raise UserError(f"--costs: {costs} is not a file; expected a cost config TOML "
                         f"(like data_pipeline/costs.toml)")
     try:
-        cc = cm.load_cost_config(args.costs)
+        cc = cm.load_cost_config(costs)
     except ValueError as e:  # TOML syntax (tomllib names no file) or a bad value
-        raise UserError(f"--costs {args.costs or cm.DEFAULT_COSTS_TOML}: {e}") from e
-    cfg = rs.config_from_costs(cc, base=dataclasses.replace(cfg, **over))
-    s = label_dataset(args.data, rrt_config=cfg, costs_path=args.costs, workers=args.workers, batch=args.batch,
-                      chunk=args.chunk, seed=args.seed, force=args.force, progress=not args.no_progress,
-                      shards=_parse_shards(args.shards))
-    print(f"labeled {s['shards_labeled']} shards ({s['samples']} samples) in {s['seconds']:.1f} s; "
-          f"{s['shards_skipped']} already complete", file=sys.stderr)
-    return 0
+        raise UserError(f"--costs {costs or cm.DEFAULT_COSTS_TOML}: {e}") from e
+    return rs.config_from_costs(cc, base=dataclasses.replace(rs.PRESETS[preset], **over))

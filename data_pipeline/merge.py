@@ -1,6 +1,6 @@
 """Datasets made in parts: several processes or hosts that share one dataset folder each take a disjoint
 shard range (``ctjax generate --shards A:B``, ``ctjax label --shards A:B``); the run that finishes the
-last part, or ``python -m data_pipeline.merge --data DIR``, checks and merges them.
+last part, or ``ctjax merge --data DIR``, checks and merges them.
 
 A part is recorded in ``DIR/parts/<step>-<A>-<B>.json`` (step ``generate`` or ``label``) when it starts
 (``begin_part``: refused, naming the other part, when its range overlaps another part's or its settings
@@ -20,7 +20,6 @@ part records of the step, so the folder is the one-process dataset file for file
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import socket
@@ -86,7 +85,7 @@ def begin_part(root, step: str, lo: int, hi: int, settings: dict) -> str:
     root = Path(root)
     name = part_name(step, lo, hi)
     settings = json.loads(json.dumps(settings, default=_plain))
-    with D._locked(root):
+    with D.locked(root):
         for other, rec in read_parts(root, step).items():
             if other == name:
                 continue
@@ -110,7 +109,7 @@ def begin_part(root, step: str, lo: int, hi: int, settings: dict) -> str:
 def end_part(root, step: str, lo: int, hi: int) -> None:
     root = Path(root)
     name = part_name(step, lo, hi)
-    with D._locked(root):
+    with D.locked(root):
         rec = read_parts(root, step).get(name)
         if rec is None:
             raise MergeError(f"{step} part {name}: no record in {root / PARTS_DIR} (removed while it ran?)")
@@ -133,7 +132,7 @@ def _verify_shard(root: Path, rec: dict) -> list[str]:
         elif os.path.getsize(p) != rec["bytes"].get(f):
             out.append(f"corrupt: {rec['name']}: file {f} has {os.path.getsize(p)} bytes, the manifest says "
                        f"{rec['bytes'].get(f)}")
-        elif D._sha256(p) != h:
+        elif D.sha256(p) != h:
             out.append(f"corrupt: {rec['name']}: file {f} fails its SHA-256 check")
     return out
 
@@ -186,7 +185,7 @@ def merge(root, step: str, verify: bool = True) -> dict:
     problems = check(root, step, verify)
     if problems:
         raise MergeError(f"{root}: {step} is not complete ({len(problems)} problem(s)):\n  " + "\n  ".join(problems))
-    with D._locked(root):
+    with D.locked(root):
         m = D.read_manifest(root)
         m["shards"] = sorted(m["shards"], key=lambda s: s["name"])
         D.write_manifest(root, m)
@@ -202,7 +201,7 @@ def merge(root, step: str, verify: bool = True) -> dict:
 def after_part(root, step: str, progress: bool = True) -> bool:
     """Called by a part's run when it ends: merge if every part is done and verified (True), otherwise
     say what is still missing (False; the first 8 problems, 3 without ``progress``): a later part's run,
-    or ``python -m data_pipeline.merge``, merges. Both outcomes are printed to stderr."""
+    or ``ctjax merge``, merges. Both outcomes are printed to stderr."""
     root = Path(root)
     problems = check(root, step, verify=False)
     if problems:
@@ -220,29 +219,16 @@ def after_part(root, step: str, progress: bool = True) -> bool:
 
 
 # ------------------------------------------------------------------------------------------------ CLI
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", required=True, type=Path, help="dataset directory made in parts (--shards A:B)")
-    p.add_argument("--step", choices=("generate", "label", "all"), default="all",
-                   help="which step's parts to check and merge (default: generate, then label if any label part)")
-    p.add_argument("--no-verify", action="store_true", help="do not hash the shard files")
 
 
-def run(args) -> int:
-    steps = ["generate", "label"] if args.step == "all" else [args.step]
-    root = Path(args.data)
-    for step in steps:
-        if step == "label" and args.step == "all" and not read_parts(root, "label"):
+def merge_steps(root, step: str = "all", verify: bool = True):
+    """``ctjax merge``: check and merge the parts of ``step`` ("generate", "label", or "all": generate, then
+    label if any label part was recorded), yielding (step, ``merge``'s summary) as each step is merged;
+    MergeError (listing what is missing) stops at the first step that cannot be merged."""
+    if step not in ("generate", "label", "all"):
+        raise ValueError(f"--step: expected generate, label or all, got {step!r}")
+    root = Path(root)
+    for s in (["generate", "label"] if step == "all" else [step]):
+        if s == "label" and step == "all" and not read_parts(root, "label"):
             continue
-        try:
-            s = merge(root, step, verify=not args.no_verify)
-        except MergeError as e:
-            print(str(e), file=sys.stderr)
-            return 1
-        print(f"{step}: {s['shards']} shards verified; merged parts: {', '.join(s['parts']) or 'none'}")
-    return 0
-
-
-if __name__ == "__main__":  # python -m data_pipeline.merge --data DIR
-    _p = argparse.ArgumentParser(prog="python -m data_pipeline.merge", description=__doc__.splitlines()[0])
-    add_arguments(_p)
-    raise SystemExit(run(_p.parse_args()))
+        yield s, merge(root, s, verify=verify)

@@ -24,7 +24,9 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
+from mujoco import mjx
 
 from data_pipeline import scenes as S
 
@@ -32,13 +34,10 @@ _BIG = 1e30
 
 
 # --------------------------------------------------------------------------------------------------
-# Geometry: MJX kinematics (or the same formula in JAX when MJX is not installed)
+# Geometry: MJX kinematics (or the same formula in JAX, `use_mjx=False`)
 # --------------------------------------------------------------------------------------------------
 @functools.lru_cache(maxsize=8)
 def _mjx_template(cfg: S.SceneConfig):
-    import mujoco
-    from mujoco import mjx
-
     m = mujoco.MjModel.from_xml_string(S.template_xml(cfg))
     mx = mjx.put_model(m)
     dx = mjx.make_data(mx)
@@ -52,8 +51,6 @@ def geometry_mjx(cfg: S.SceneConfig, geom_pos, geom_quat):
     or tilted plane is rendered as given, as on the pure-JAX path. The template model is built and put
     on the device outside any trace (call once eagerly first, as `render_batch_fn` does).
     """
-    from mujoco import mjx
-
     mx, dx = _mjx_template(cfg)
     m = mx.replace(geom_pos=jnp.asarray(geom_pos, mx.geom_pos.dtype), geom_quat=jnp.asarray(geom_quat, mx.geom_quat.dtype))
     d = mjx.kinematics(m, dx)
@@ -466,14 +463,6 @@ def render_batch_fn(cfg: S.SceneConfig, resolution: int, chunk: int, use_mjx: bo
     return f
 
 
-def mjx_available() -> bool:
-    try:
-        from mujoco import mjx  # noqa: F401
-        return True
-    except Exception:  # noqa: BLE001 - any import problem means "use the JAX fallback"
-        return False
-
-
 @functools.lru_cache(maxsize=16)
 def _cached_fn(cfg, resolution, chunk, use_mjx, hit_impl="scan"):
     return render_batch_fn(cfg, resolution, chunk, use_mjx, hit_impl)
@@ -514,7 +503,7 @@ def render(batch: S.SceneBatch, resolution: int = 256, cfg: S.SceneConfig = S.Sc
     block = chunk if block is None else int(block)
     if block < 1 or block % chunk:
         raise ValueError(f"render: block must be a positive multiple of chunk={chunk}, got {block}")
-    use_mjx = mjx_available() if use_mjx is None else use_mjx
+    use_mjx = True if use_mjx is None else use_mjx
     hit_impl = default_hit_impl() if hit_impl is None else hit_impl
     fn = _cached_fn(cfg, int(resolution), chunk, bool(use_mjx), hit_impl)
     b = batch.batch_size

@@ -294,7 +294,8 @@ def template_xml(cfg: SceneConfig = SceneConfig()) -> str:
     return "\n".join(parts)
 
 
-def _quat_to_mat(q: np.ndarray) -> np.ndarray:
+def quat_to_mat(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix [3, 3] of a quaternion (w, x, y, z) (MuJoCo's order), normalised first."""
     w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
     return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
@@ -956,7 +957,7 @@ def topdown_maps(scene: Scene, cfg: SceneConfig = SceneConfig(), clearance: floa
     for g in range(1, len(types)):
         if not scene.geom_visible[g]:
             continue
-        R = _quat_to_mat(scene.geom_quat[g])
+        R = quat_to_mat(scene.geom_quat[g])
         s = scene.geom_size[g].astype(np.float64)
         p = scene.geom_pos[g].astype(np.float64)
         t = types[g]

@@ -182,7 +182,7 @@ def occluded_fraction(scene: S.Scene, obj: dict, inst: np.ndarray) -> float | No
     for g in obj["slots"]:
         t = scene_types(scene)[g]
         e = _extent(t, scene.geom_size[g])
-        Rg = S._quat_to_mat(scene.geom_quat[g])
+        Rg = S.quat_to_mat(scene.geom_quat[g])
         signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
         uv, z = project(scene, R, scene.geom_pos[g] + (signs * e) @ Rg.T)
         if np.any(z <= 0.05):

@@ -8,13 +8,12 @@ instruction and categories), so a person can check what was made.
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import cv2
 import numpy as np
+import rerun as rr
 
-from ctjax.errors import positive_int
 from data_pipeline import dataset as D
 from data_pipeline import scenes as S
 
@@ -94,8 +93,6 @@ def contact_sheets(ds: D.Dataset, indices, out: Path, tile: int = 192) -> list[P
 
 def recording(ds: D.Dataset, indices, path: Path) -> Path:
     """A rerun .rrd with one `sample` timeline step per sample."""
-    import rerun as rr
-
     rec = rr.RecordingStream("ctjax_dataset")
     pal = palette()
     ctx = rr.AnnotationContext([(int(i), S.ID2LABEL[i], tuple(int(v) for v in pal[i])) for i in range(S.NUM_LABELS)])
@@ -118,27 +115,20 @@ def recording(ds: D.Dataset, indices, path: Path) -> Path:
     return path
 
 
-def add_arguments(parser: argparse.ArgumentParser):
-    parser.add_argument("--data", type=Path, required=True, help="dataset directory")
-    parser.add_argument("--out", type=Path, required=True, help="output directory for PNGs and dataset.rrd")
-    parser.add_argument("--num", type=positive_int, default=16, help="samples to show (default 16)")
-    parser.add_argument("--split", type=str, default=None, help="only this split (train/val/test)")
-    parser.add_argument("--no-rrd", action="store_true", help="PNG contact sheets only")
-
-
-def run(args) -> int:
-    if args.num < 1:
-        raise ValueError(f"--num: expected >= 1, got {args.num}")
-    if args.out.exists() and not args.out.is_dir():
-        raise NotADirectoryError(f"--out {args.out}: exists and is not a folder; expected an output folder")
-    ds = D.open(args.data)
-    idx = np.arange(len(ds)) if args.split is None else ds.split_indices(args.split)
+def visualize(data, out, *, num: int = 16, split: str | None = None, rrd: bool = True) -> list[Path]:
+    """``ctjax viz``: contact sheets (and, with ``rrd``, ``dataset.rrd``) of the first ``num`` samples of the
+    dataset ``data`` (of one ``split`` if given) in folder ``out``; returns the paths written."""
+    out = Path(out)
+    if num < 1:
+        raise ValueError(f"--num: expected >= 1, got {num}")
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out {out}: exists and is not a folder; expected an output folder")
+    ds = D.open(data)
+    idx = np.arange(len(ds)) if split is None else ds.split_indices(split)
     if len(idx) == 0:
-        raise D.DatasetError(f"--split {args.split}: no samples in {args.data}")
-    idx = idx[: args.num]
-    paths = contact_sheets(ds, idx, args.out)
-    if not args.no_rrd:
-        paths.append(recording(ds, idx, args.out / "dataset.rrd"))
-    for p in paths:
-        print(p)
-    return 0
+        raise D.DatasetError(f"--split {split}: no samples in {data}")
+    idx = idx[:num]
+    paths = contact_sheets(ds, idx, out)
+    if rrd:
+        paths.append(recording(ds, idx, out / "dataset.rrd"))
+    return paths

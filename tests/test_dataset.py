@@ -284,7 +284,7 @@ def test_open_is_the_validated_way_in(made, tmp_path):
     d = root / "shard-00001"
     arrays = {k: np.array(v[:1]) for k, v in D.load_npz_mmap(d / "base.npz").items()}
     D._write_npz(d / "base.npz", arrays)
-    sha, size = D._file_record(d, ["base.npz"])
+    sha, size = D.file_record(d, ["base.npz"])
     m["shards"][1]["sha256"].update(sha)
     m["shards"][1]["bytes"].update(size)
     D.write_manifest(root, m)
