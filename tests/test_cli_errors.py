@@ -406,7 +406,7 @@ def test_which_errors_are_user_errors():
 
 
 def test_a_bug_keeps_its_traceback(monkeypatch):
-    from data_pipeline import viz
+    from ctjax.commands import viz
 
     def boom(args):
         raise TypeError("a bug, not a user error")

@@ -122,7 +122,7 @@ def test_missing_duplicated_and_corrupt_parts_are_reported_by_name(synthetic):
     with pytest.raises(MG.MergeError, match="4 problem"):
         MG.merge(synthetic, "generate")
     assert (synthetic / MG.PARTS_DIR).is_dir()  # nothing merged, nothing lost
-    rc = subprocess.run([sys.executable, "-m", "data_pipeline.merge", "--data", str(synthetic)], cwd=ROOT,
+    rc = subprocess.run([sys.executable, "-m", "ctjax.cli", "merge", "--data", str(synthetic)], cwd=ROOT,
                         env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True)
     assert rc.returncode == 1 and "missing: shard-00003" in rc.stderr
 

@@ -1,0 +1,1 @@
+"""Thin command-line verbs: each parses its arguments and calls the library."""
