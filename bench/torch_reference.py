@@ -1,7 +1,13 @@
-"""PyTorch implementation of the SAME CE-Adapter architecture and L_CE loss as ``ctjax`` (for benchmarks).
+"""The PyTorch reference port of CE-Adapter: the SAME architecture and L_CE loss as ``ctjax``, written
+independently (for benchmarks, for parity tests, and to run a trained ctjax model in PyTorch).
 
     python bench/torch_reference.py --check            # parity with ctjax: loss, outputs and gradients
     python bench/torch_reference.py --check --size paper
+    python bench/torch_reference.py --model-dir RUN/model   # a saved model on a random image, traces printed
+
+    from torch_reference import from_model_dir                 # (bench/ on sys.path)
+    net = from_model_dir("RUN/model").eval()
+    out = net(images_BxHxWx3, t_init_BxNx2, embodiments_B)     # dict trace, delta, cost_map, alpha
 
 Trainable ``torch.nn`` modules (NCHW convolutions, ``nn.GroupNorm``, ``nn.LayerNorm``, ``nn.Linear``), so
 eager and ``torch.compile`` timings are those of idiomatic PyTorch code. The layer layout follows
@@ -16,20 +22,26 @@ eager and ``torch.compile`` timings are those of idiomatic PyTorch code. The lay
 Convolutions use XLA's "SAME" padding (stride 2: the extra pixel after), GELU the tanh approximation,
 norms eps 1e-5, the cost sampler ``grid_sample(align_corners=False, padding_mode="border")`` (pixel centres
 at half-integers, edge values held: the same as ``ctjax.training.losses.bilinear_sample``). ``load_ctjax_params``
-copies a ctjax parameter tree in, so ``--check`` compares both implementations on the same weights.
+copies a ctjax parameter tree in, so ``--check`` compares both implementations on the same weights;
+``from_model_dir`` builds the module from a ctjax model directory (``model.json``'s config TOML and
+``adapter.safetensors``, flat keys such as ``encoder.stage0.block0.conv1.w``; dense ``w`` is [d_in, d_out],
+conv ``w`` HWIO) with torch, safetensors and the standard library only (no ctjax import).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
+import tomllib
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn as tnn
 import torch.nn.functional as F
+from safetensors.numpy import load_file
 
 
 class Conv(tnn.Module):
@@ -122,7 +134,7 @@ class CEAdapter(tnn.Module):
 
     def __init__(self, a: dict, data: dict):
         super().__init__()
-        self.a = a
+        self.a, self.data = a, data
         d, g = a["d_model"], a["groups"]
         chans = a["stage_channels"]
         n_emb = 1 if a["embodiment_agnostic"] else len(data["embodiments"])
@@ -157,8 +169,12 @@ class CEAdapter(tnn.Module):
             for i in range(len(chans) - 1)})
         self.dec_out = Conv(dc, 1, 3)
 
-    def forward(self, images_BxHxWx3, t_init_BxNx2, emb_B, delta_max: float):
+    def forward(self, images_BxHxWx3, t_init_BxNx2, emb_B, delta_max: float | None = None):
+        """(images [B, S, S, 3] in [0, 1], T_init [B, N, 2], embodiment ids [B]) -> dict trace, delta,
+        cost_map, alpha; ``delta_max`` defaults to the config's."""
         a = self.a
+        delta_max = a["delta_max"] if delta_max is None else delta_max
+        emb_B = torch.as_tensor(emb_B).long()
         z = self.robot_emb[torch.zeros_like(emb_B)] if a["embodiment_agnostic"] else self.robot_emb[emb_B]
         x = images_BxHxWx3.permute(0, 3, 1, 2)
         x = F.relu(self.stem_norm(self.stem(x)))
@@ -192,7 +208,7 @@ class CEAdapter(tnn.Module):
             y = F.interpolate(y, scale_factor=2, mode="nearest")
         cost = self.dec_out(y)[:, 0]
         alpha = F.softplus(self.sens_head(z))[:, 0]
-        return {"trace": t_init_BxNx2 + delta, "cost_map": cost, "alpha": alpha}
+        return {"trace": t_init_BxNx2 + delta, "delta": delta, "cost_map": cost, "alpha": alpha}
 
 
 def ce_loss(out, ref_BxNx2, cost_BxHxW, w, form="paper", cost_scale=1.0, alpha_mean=None):
@@ -218,7 +234,7 @@ def ce_loss(out, ref_BxNx2, cost_BxHxW, w, form="paper", cost_scale=1.0, alpha_m
 # ----------------------------------------------------------------------------------- ctjax interop
 def load_ctjax_params(model: CEAdapter, params: dict) -> None:
     """Copy a ctjax CE-Adapter parameter tree (nested dict of arrays) into ``model``."""
-    t = lambda x: torch.as_tensor(np.asarray(x, np.float32))  # noqa: E731
+    t = lambda x: torch.as_tensor(np.array(x, np.float32))  # noqa: E731 - a copy (safetensors arrays are read-only)
 
     def dense(lin, p):
         lin.weight.data.copy_(t(p["w"]).T)
@@ -273,6 +289,54 @@ def load_ctjax_params(model: CEAdapter, params: dict) -> None:
     for name, m in model.dec_up.items():
         conv(m["skip"], dec[name]["skip"]), conv(m["conv"], dec[name]["conv"]), norm(m["norm"], dec[name]["norm"])
     conv(model.dec_out, dec["out"])
+
+
+def unflatten(flat: dict) -> dict:
+    """Flat keys (``encoder.stage0.block0.conv1.w``) -> the nested dict that ``load_ctjax_params`` reads."""
+    tree: dict = {}
+    for key, v in flat.items():
+        *path, leaf = key.split(".")
+        node = tree
+        for part in path:
+            node = node.setdefault(part, {})
+        node[leaf] = v
+    return tree
+
+
+def from_model_dir(model_dir) -> CEAdapter:
+    """The CE-Adapter of a ctjax model directory (``RUN/model``, or RUN itself) with its saved weights:
+    the config tables from ``model.json``'s ``config_toml``, the weights from ``adapter.safetensors``. A
+    missing key raises KeyError naming it; a file with more or other weights than the architecture
+    raises ValueError. ``.embodiments`` holds the model's embodiment names (id order)."""
+    d = Path(model_dir)
+    if not (d / "model.json").is_file() and (d / "model" / "model.json").is_file():
+        d = d / "model"
+    meta = json.loads((d / "model.json").read_text())
+    cfg = tomllib.loads(meta["config_toml"])
+    flat = load_file(str(d / meta["files"]["adapter"]["file"]))
+    model = CEAdapter(cfg["adapter"], cfg["data"])
+    try:
+        load_ctjax_params(model, unflatten(flat))
+    except KeyError as e:
+        raise KeyError(f"adapter.safetensors: missing key {e.args[0]!r} (expected the layout of ctjax.models.adapter)") from None
+    n_file, n_model = sum(v.size for v in flat.values()), sum(p.numel() for p in model.parameters())
+    if n_file != n_model:
+        raise ValueError(f"adapter.safetensors: {n_file} weights, the architecture of its config has {n_model}")
+    model.embodiments = list(meta.get("embodiments") or cfg["data"]["embodiments"])
+    return model
+
+
+def run_model_dir(model_dir) -> None:
+    """Print each embodiment's trace of a saved model for one random image and a fixed T_init."""
+    net = from_model_dir(model_dir).eval()
+    s, n = net.data["image_size"], net.data["num_waypoints"]
+    g = torch.Generator().manual_seed(0)
+    images = torch.rand(1, s, s, 3, generator=g)
+    t_init = torch.stack([torch.zeros(n), torch.linspace(1.0, -0.5, n)], -1)[None]
+    with torch.no_grad():
+        for e, name in enumerate(net.embodiments):
+            out = net(images, t_init, torch.tensor([e]))
+            print(f"{name:<9} alpha={out['alpha'].item():.4f} trace={[[round(float(v), 4) for v in pt] for pt in out['trace'][0]]}")
 
 
 def config_tables(cfg) -> tuple[dict, dict]:
@@ -343,8 +407,12 @@ def bench_config(size: str):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--check", action="store_true", help="compare with ctjax on the same weights and batch")
-    p.add_argument("--size", default="tiny", choices=("paper", "small", "tiny"))
+    p.add_argument("--size", default="tiny", choices=("paper", "small", "tiny"), help="model size for --check")
+    p.add_argument("--model-dir", default=None, help="run a saved ctjax model directory on a random image")
     args = p.parse_args(argv)
+    if args.model_dir:
+        run_model_dir(args.model_dir)
+        return 0
     if not args.check:
         p.print_help()
         return 0

@@ -2,7 +2,7 @@
 
 Oracles: the live JAX functions (``adapter.apply``, ``inference.make_infer_fn``) for the deserialised
 StableHLO and the ONNX models run by onnxruntime, and an independent PyTorch implementation
-(``examples/torch_ce_adapter.py``) for the saved adapter weights.
+(``bench/torch_reference.py``, ``from_model_dir``) for the saved adapter weights.
 """
 
 import json
@@ -189,15 +189,15 @@ def test_stablehlo_symbolic_batch_matches_live_function(vl_model_dir, vl_model, 
                                           "adapter.blocks_per_stage": (2, 1)}])
 def test_torch_reference_reproduces_adapter(tmp_path, changes):
     torch = pytest.importorskip("torch")
-    sys.path.insert(0, str(ROOT / "examples"))
+    sys.path.insert(0, str(ROOT / "bench"))
     try:
-        from torch_ce_adapter import TorchCEAdapter
+        from torch_reference import from_model_dir
     finally:
-        sys.path.remove(str(ROOT / "examples"))
+        sys.path.remove(str(ROOT / "bench"))
     cfg = straight_cfg(**changes)
     export.save_model(tmp_path, cfg, export.random_model(cfg, 7).adapter_params)
     model = export.load_model(tmp_path)
-    net = TorchCEAdapter.from_model_dir(tmp_path).eval()
+    net = from_model_dir(tmp_path).eval()
     rng = np.random.default_rng(1)
     im = rng.random((3, 32, 32, 3), dtype=np.float32)
     t = rng.uniform(-0.9, 0.9, (3, 8, 2)).astype(np.float32)
