@@ -32,12 +32,11 @@ VERBS: dict[str, tuple[str, str]] = {
     "sweep": ("ctjax.commands.sweep", "vmapped hyperparameter sweep in one jitted program"),
     "ablate": ("ctjax.commands.ablate", "run every ablation config of a folder and write one table"),
     "eval": ("ctjax.commands.eval", "NaviTrace-style benchmark tables and closed-loop SR/SPL/STT"),
-    "results": ("ctjax.results",  # -> ctjax.commands.results once its owner adds it
+    "results": ("ctjax.commands.results",
               "the ablation table: both stages out of fold at several seeds, calibrated, with intervals"),
     "export": ("ctjax.commands.export", "export weights: safetensors, StableHLO, ONNX"),
     "serve": ("ctjax.commands.serve", "HTTP inference server for robot-side clients"),
-    "demo": ("ctjax.demo",  # -> ctjax.commands.demo once its owner adds it
-              "the whole pipeline at small scale on the CPU"),
+    "demo": ("ctjax.commands.demo", "the whole pipeline at small scale on the CPU"),
 }
 
 

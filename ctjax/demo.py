@@ -16,14 +16,18 @@ meant for a GPU machine.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
+import sys
 import time
 from importlib import resources
 from pathlib import Path
 
-from ctjax.errors import non_negative_int, positive_int
+from ctjax.config import load_config, replace, to_toml
+from ctjax.eval import benchmark
+from ctjax.training import stages
+from data_pipeline import costmap, dataset, label, rrt_star, viz
+from data_pipeline import generate as gen
 
 SCALES = {
     # name: scenes, render resolution, RRT* preset, config file, eval samples, closed-loop samples
@@ -44,24 +48,15 @@ def _banner(i: int, text: str) -> None:
     print(f"\n== [{i}/6] {text}", flush=True)
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", default="demo_out", help="output directory (default: ./demo_out)")
-    p.add_argument("--scale", choices=sorted(SCALES), default="small",
-                   help="small (default, ~minutes on 2 CPU cores), tiny (smoke test), paper (GPU machine)")
-    p.add_argument("--num", type=positive_int, default=None, help="override the number of scenes")
-    p.add_argument("--seed", type=non_negative_int, default=0)
-    p.add_argument("--workers", type=positive_int, default=None, help="labeler processes (default: CPU count)")
-    p.add_argument("--no-progress", action="store_true")
-
-
-def run(args) -> int:
-    from ctjax.config import load_config, replace
-
-    scale = SCALES[args.scale]
-    out = Path(args.out)
+def run_demo(out="demo_out", *, scale: str = "small", num: int | None = None, seed: int = 0,
+             workers: int | None = None, progress: bool = True) -> dict:
+    """The whole pipeline at ``scale`` into ``out`` (see the module docstring); returns the summary that
+    ``OUT/summary.json`` holds. ``num`` overrides the scale's scene count, ``workers`` the labeler's
+    process count (default: the CPU count). Every step resumes from what ``out`` already holds."""
+    scale_name, scale = scale, SCALES[scale]
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    progress = not args.no_progress
-    num = args.num or scale["num"]
+    num = num or scale["num"]
     data_dir = out / "data"
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
@@ -70,16 +65,14 @@ def run(args) -> int:
     cfg = load_config(packaged_config(scale["config"]))
     over = dict(scale["overrides"])
     over["data.render_resolution"] = scale["resolution"]
-    over["train.seed"] = args.seed
+    over["train.seed"] = seed
     cfg = replace(cfg, **over)
-    (out / "config.toml").write_text(__import__("ctjax.config", fromlist=["to_toml"]).to_toml(cfg))
+    (out / "config.toml").write_text(to_toml(cfg))
 
     # 1. generate
     _banner(1, f"generate {num} scenes at {scale['resolution']}x{scale['resolution']} -> {data_dir}")
     t = time.perf_counter()
-    from data_pipeline import generate as gen
-
-    gen.generate(data_dir, num=num, seed=args.seed, resolution=scale["resolution"], progress=progress,
+    gen.generate(data_dir, num=num, seed=seed, resolution=scale["resolution"], progress=progress,
                  workers=gen.auto_workers(num))
     timings["generate"] = time.perf_counter() - t
 
@@ -87,17 +80,13 @@ def run(args) -> int:
     _banner(2, f"CE-RRT* labels for {len(cfg.data.embodiments)} embodiments + embodiment-agnostic traces "
                f"(preset '{scale['preset']}')")
     t = time.perf_counter()
-    from data_pipeline import costmap, label, rrt_star
-
     rrt_cfg = rrt_star.config_from_costs(costmap.load_cost_config(None), base=rrt_star.PRESETS[scale["preset"]])
-    label.label_dataset(data_dir, rrt_config=rrt_cfg, workers=args.workers or max(1, os.cpu_count() or 1),
-                        progress=progress, seed=args.seed)
+    label.label_dataset(data_dir, rrt_config=rrt_cfg, workers=workers or max(1, os.cpu_count() or 1),
+                        progress=progress, seed=seed)
     timings["label"] = time.perf_counter() - t
 
     # 3. viz of the data
     _banner(3, "contact sheets and a rerun recording of the data")
-    from data_pipeline import dataset, viz
-
     ds = dataset.open(data_dir)
     viz_dir = out / "data_viz"
     viz_dir.mkdir(exist_ok=True)
@@ -106,18 +95,16 @@ def run(args) -> int:
     viz.recording(ds, sheet_idx, viz_dir / "dataset.rrd")
 
     # 4. stage 1
-    from ctjax.training import stages as train_cli
-
     _banner(4, f"stage 1: VL-Tracer ({cfg.tracer.backbone} + LoRA r={cfg.tracer.lora_rank}), {cfg.tracer.steps} steps")
     t = time.perf_counter()
-    s1 = train_cli.train_from_config(cfg, data_dir, out / "runs" / "stage1", stage=1, progress=progress)
+    s1 = stages.train_from_config(cfg, data_dir, out / "runs" / "stage1", stage=1, progress=progress)
     timings["stage1"] = time.perf_counter() - t
 
     # 5. stage 2
     _banner(5, f"stage 2: CE-Adapter on frozen VL-Tracer traces, {cfg.train.steps} steps")
     t = time.perf_counter()
     run_dir = out / "runs" / "crosstracer"
-    s2 = train_cli.train_from_config(cfg, data_dir, run_dir, stage=2, stage1_dir=out / "runs" / "stage1",
+    s2 = stages.train_from_config(cfg, data_dir, run_dir, stage=2, stage1_dir=out / "runs" / "stage1",
                                      progress=progress)
     timings["stage2"] = time.perf_counter() - t
 
@@ -127,25 +114,23 @@ def run(args) -> int:
     _banner(5, "stage 2 (w/ goal pose): CE-Adapter on VL-Tracer traces given the instruction and the goal pixel")
     t = time.perf_counter()
     goal_dir = out / "runs" / "crosstracer_goal_pose"
-    s2g = train_cli.train_from_config(replace(cfg, **{"tracer.use_goal_pose": True}), data_dir, goal_dir, stage=2,
+    s2g = stages.train_from_config(replace(cfg, **{"tracer.use_goal_pose": True}), data_dir, goal_dir, stage=2,
                                       stage1_dir=out / "runs" / "stage1", progress=progress)
     timings["stage2_goal_pose"] = time.perf_counter() - t
 
     # 6. eval
     _banner(6, "evaluation on the held-out test split")
     t = time.perf_counter()
-    from ctjax.eval import cli as eval_cli
-
-    p = argparse.ArgumentParser()
-    eval_cli.add_arguments(p)
-    eval_args = p.parse_args([str(run_dir), "--goal-pose-run", str(goal_dir), "--data", str(data_dir),
-                              "--out", str(out / "eval"), "--closed-loop",
-                              "--closed-loop-samples", str(scale["closed_loop"]), "--trials", str(scale["trials"]),
-                              "--rerun", "8", "--score-resolution", "1024"] + (["--no-progress"] if not progress else []))
-    rc = eval_cli.run(eval_args)
+    bench = benchmark.run_benchmark(data_dir, run=run_dir, goal_pose_run=goal_dir, out=out / "eval",
+                                    closed_loop_eval=True, closed_loop_samples=scale["closed_loop"],
+                                    trials=scale["trials"], rerun=8, score_resolution=1024, progress=progress)
+    for note in bench.notes:
+        print(f"ctjax eval: warning: {note}", file=sys.stderr)
+    for chunk in bench.text:
+        print(chunk)
     timings["eval"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
-    summary = {"scale": args.scale, "scenes": num, "stage1": s1, "stage2": s2, "stage2_goal_pose": s2g,
+    summary = {"scale": scale_name, "scenes": num, "stage1": s1, "stage2": s2, "stage2_goal_pose": s2g,
                "seconds": timings,
                "outputs": {"data": str(data_dir), "data_viz": str(viz_dir), "stage1": str(out / "runs" / "stage1"),
                            "crosstracer": str(run_dir), "crosstracer_goal_pose": str(goal_dir),
@@ -154,4 +139,4 @@ def run(args) -> int:
     print(f"\ndemo finished in {timings['total']:.0f} s: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()
                                                                    if k != "total"))
     print(f"outputs in {out}/: eval/table.md, eval/*.png, eval/eval.rrd, data_viz/*.png, runs/")
-    return rc
+    return summary

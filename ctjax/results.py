@@ -23,7 +23,6 @@ Choose settings on the validation split (``final_metrics.json`` of each stage); 
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -31,7 +30,10 @@ from pathlib import Path
 import numpy as np
 
 from ctjax.config import load_config, replace
-from ctjax.eval import tables
+from ctjax.eval import benchmark as ev
+from ctjax.eval import closed_loop, stats, tables
+from ctjax.eval import report as report_mod
+from ctjax.training import stages
 
 NO_WORDS = "VL-Tracer w/o words"
 #: rows whose closed loop is run
@@ -39,27 +41,10 @@ CLOSED_LOOP_ROWS = (tables.VL_TRACER, tables.CROSSTRACER, tables.VL_TRACER_GOAL,
                     tables.STRAIGHT)
 
 
-def _no_words_method(run_dir):
-    """The run's VL-Tracer given the image only (language and pose masked), one trace for all embodiments."""
-    from ctjax.deploy import export, inference
-
-    model = export.load_model(Path(run_dir) / "model")
-
-    def method(batch):
-        out = inference.predict(model, [np.asarray(im) for im in batch["rgb"]], None)
-        t = np.asarray(out["t_init_px"])
-        return np.repeat(t[:, None], len(model.embodiments), axis=1)
-
-    return method
-
-
 def evaluate_seed(run_dir, goal_run_dir, data_dir, out, *, split: str = "test", score_resolution: int = 1024,
                   bootstrap: int = 10_000, closed_loop_samples: int = 48, trials: int = 2, batch_size: int = 16,
                   progress: bool = True, seed: int = 0) -> dict:
     """Benchmark one seed's runs; returns ``{"report", "intervals", "closed_loop"}`` (and writes them)."""
-    from ctjax.eval import cli as ev
-    from ctjax.eval import closed_loop, report as report_mod, stats
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rep_path = out / "report.json"
@@ -67,11 +52,12 @@ def evaluate_seed(run_dir, goal_run_dir, data_dir, out, *, split: str = "test", 
     if rep_path.is_file():
         rep = report_mod.load(rep_path)
     else:
-        methods = dict(ev.load_model_methods(run_dir))
+        model = ev.load_model(run_dir)  # once: the model rows and the no-words row
+        methods = ev.methods_from_model(model)
         goal = ev.load_model_methods(goal_run_dir)
         for m in (ev.VL_TRACER_GOAL, ev.CROSSTRACER_GOAL):
             methods[m] = goal[m]
-        methods[NO_WORDS] = _no_words_method(run_dir)
+        methods[NO_WORDS] = ev.no_words_method(model)
         rep = ev.evaluate(test, methods, train_split=ev.open_split(data_dir, "train"), batch_size=batch_size,
                           score_resolution=score_resolution, progress=progress,
                           meta={"seed": seed, "split": split, "run": str(run_dir), "goal_pose_run": str(goal_run_dir)})
@@ -93,7 +79,7 @@ def evaluate_seed(run_dir, goal_run_dir, data_dir, out, *, split: str = "test", 
         n = min(len(test), closed_loop_samples, *(len(p) for p in chosen.values()))
         cl = closed_loop.evaluate_closed_loop({m: p[:n] for m, p in chosen.items()}, [test[i] for i in range(n)],
                                               n_trials=trials, progress=progress)
-        cl_path.write_text(json.dumps(tables._json_safe(cl), indent=2) + "\n")
+        cl_path.write_text(json.dumps(tables.json_safe(cl), indent=2) + "\n")
         (out / "closed_loop.md").write_text(tables.closed_loop_markdown(cl))
     cl = json.loads(cl_path.read_text()) if cl_path.is_file() else None
     return {"report": rep, "intervals": intervals, "closed_loop": cl}
@@ -104,9 +90,6 @@ def run_protocol(config, goal_config, data_dir, out, seeds, *, split: str = "tes
                  eval_only: bool = False, stage1_seed: int | None = None) -> dict:
     """The protocol of the module docstring. ``stage1_seed``: every seed's stage 2 uses that seed's stage 1
     (one VL-Tracer and fold proposers for all; the seed spread is then CE-Adapter's alone)."""
-    from ctjax.training import stages as train_cli
-    from ctjax.eval import stats
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     base, goal_base = load_config(config), load_config(goal_config)
@@ -122,13 +105,13 @@ def run_protocol(config, goal_config, data_dir, out, seeds, *, split: str = "tes
         t = {}
         if not eval_only:
             t0 = time.perf_counter()
-            train_cli.run_stage1(s1_cfg, data_dir, s1, progress=progress)
+            stages.run_stage1(s1_cfg, data_dir, s1, progress=progress)
             t["stage1"] = time.perf_counter() - t0
             t0 = time.perf_counter()
-            train_cli.run_stage2(cfg, data_dir, sd / "crosstracer", stage1_dir=s1, progress=progress)
+            stages.run_stage2(cfg, data_dir, sd / "crosstracer", stage1_dir=s1, progress=progress)
             t["stage2"] = time.perf_counter() - t0
             t0 = time.perf_counter()
-            train_cli.run_stage2(gcfg, data_dir, sd / "crosstracer_goal_pose", stage1_dir=s1, progress=progress)
+            stages.run_stage2(gcfg, data_dir, sd / "crosstracer_goal_pose", stage1_dir=s1, progress=progress)
             t["stage2_goal_pose"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         per_seed[s] = evaluate_seed(sd / "crosstracer", sd / "crosstracer_goal_pose", data_dir, sd / "eval",
@@ -160,41 +143,3 @@ def run_protocol(config, goal_config, data_dir, out, seeds, *, split: str = "tes
         (out / "timings.json").write_text(json.dumps(timings, indent=1))
     print(md.read_text())
     return {"aggregate": agg, "intervals": intervals, "closed_loop": closed, "validation": val, "timings": timings}
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default="experiments/results/crosstracer.toml",
-                   help="stage-1 + language-only stage-2 config (default: experiments/results/crosstracer.toml)")
-    p.add_argument("--goal-pose-config", default="experiments/results/crosstracer_goal_pose.toml",
-                   help="the w/ goal pose stage-2 config (same stage 1; tracer.use_goal_pose = true)")
-    p.add_argument("--data", required=True, help="labeled dataset directory (ctjax generate + ctjax label)")
-    p.add_argument("--out", required=True, help="results directory (one seed{S}/ folder per seed)")
-    p.add_argument("--seeds", default="0,1,2", help="comma-separated training seeds (default 0,1,2)")
-    p.add_argument("--split", default="test", help="evaluation split (default test; val while choosing settings)")
-    p.add_argument("--score-resolution", type=int, default=1024, help="scoring frame in pixels (default 1024)")
-    p.add_argument("--bootstrap", type=int, default=10_000, help="paired bootstrap replicates (default 10000)")
-    p.add_argument("--closed-loop-samples", type=int, default=48, help="test scenes in the closed loop (0 = off)")
-    p.add_argument("--trials", type=int, default=2, help="closed-loop starts per scene and embodiment")
-    p.add_argument("--eval-only", action="store_true", help="skip training (the runs must exist)")
-    p.add_argument("--stage1-seed", type=int, default=None,
-                   help="share this seed's stage 1 with every seed's stage 2 (default: one stage 1 per seed)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-
-
-def run(args) -> int:
-    try:
-        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-    except ValueError:
-        raise ValueError(f"--seeds {args.seeds!r}: expected comma-separated integers, e.g. 0,1,2") from None
-    if not seeds or len(set(seeds)) != len(seeds):
-        raise ValueError(f"--seeds {args.seeds!r}: expected distinct integers, e.g. 0,1,2")
-    for name in ("score_resolution", "bootstrap", "trials"):
-        if getattr(args, name) < (1 if name != "bootstrap" else 0):
-            raise ValueError(f"--{name.replace('_', '-')}: expected a positive integer, got {getattr(args, name)}")
-    if args.closed_loop_samples < 0:
-        raise ValueError(f"--closed-loop-samples: expected >= 0, got {args.closed_loop_samples}")
-    run_protocol(args.config, args.goal_pose_config, args.data, args.out, seeds, split=args.split,
-                 score_resolution=args.score_resolution, bootstrap=args.bootstrap,
-                 closed_loop_samples=args.closed_loop_samples, trials=args.trials, progress=not args.no_progress,
-                 eval_only=args.eval_only, stage1_seed=args.stage1_seed)
-    return 0
