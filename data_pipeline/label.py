@@ -4,8 +4,9 @@ Per sample (render resolution R, start_px / goal_px in pixels [x, y]) and per em
   cost_maps       f32[n, E, 64, 64]  C_e (data_pipeline.costmap, eqs. 8-12) at R, area-resampled to 64x64
                                      (cv2.INTER_AREA)
   ref_traces      f32[n, E, N, 2]    CE-RRT* trace T_e* on C_e at R, normalised to [-1, 1]; zeros where no path
-  label_status    i8[n, E]           rrt_star status: 0 ok, 1 no path, 2 start snapped, 3 goal snapped,
-                                     4 both snapped, 5 no traversable pixel; usable iff status in {0, 2, 3, 4}
+  label_status    i8[n, E]           planner status (ctjax.conventions: 0 OK, 1 NO_PATH, 2 START_SNAPPED,
+                                     3 GOAL_SNAPPED, 4 BOTH_SNAPPED, 5 NO_FREE_SPACE); usable iff not in
+                                     conventions.NO_TRACE_STATUS
   ref_cost        f32[n, E]          J of the raw RRT* path (eq. 13) on C_e at R; -1 where no path
   agnostic_traces f32[n, N, 2]       RRT* trace on the embodiment-agnostic cost (hard obstacles only)
   agnostic_status i8[n]
