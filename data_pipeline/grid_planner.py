@@ -46,6 +46,45 @@ def grid_graph(cost_map_HxW: np.ndarray, *, c_obs: float, eta: float, c_max: flo
     return csr_matrix((val, (src, dst)), shape=(h * w, h * w))
 
 
+#: ``shortest_paths`` keyword arguments that make it plain 8-connected geometry on a boolean grid
+#: (``free_cost_map``): blocked cells at C = C_obs, free cells at C = 0, so every step costs its length
+FREE_GRID = {"c_obs": 1.0, "eta": 0.0, "c_max": 1.0}
+
+
+def free_cost_map(free_HxW) -> np.ndarray:
+    """A boolean traversability grid as a cost map for ``FREE_GRID``: 0 where free, 1 (= C_obs) where blocked."""
+    return np.where(np.asarray(free_HxW, bool), 0.0, 1.0)
+
+
+def shortest_paths(cost_map_HxW, source_rc, *, c_obs: float, eta: float, c_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """Dijkstra over ``grid_graph`` from the pixel ``source_rc`` = (row, col): ``(dist [H, W], pred [H, W])``,
+    the optimal path cost to every pixel (``inf`` where unreachable or blocked) and each pixel's predecessor
+    on its optimal path (flat index ``r * W + c``; negative for the source and unreachable pixels). The
+    source must be traversable."""
+    c = np.asarray(cost_map_HxW, np.float64)
+    if c.ndim != 2:
+        raise ValueError(f"cost_map: shape {c.shape}; expected a cost map [H, W]")
+    h, w = c.shape
+    r, col = (int(v) for v in source_rc)
+    if not (0 <= r < h and 0 <= col < w) or not c[r, col] < c_obs:
+        raise ValueError(f"source_rc: {source_rc!r}; expected a traversable pixel (row, col) of the {h}x{w} map")
+    graph = grid_graph(c, c_obs=c_obs, eta=eta, c_max=c_max)
+    dist, pred = dijkstra(graph, directed=True, indices=r * w + col, return_predecessors=True)
+    return dist.reshape(h, w), pred.reshape(h, w)
+
+
+def trace_back(pred_HxW: np.ndarray, target_rc) -> np.ndarray:
+    """The optimal path to ``target_rc`` from ``shortest_paths``' predecessors: pixels ``[K, 2]`` as (row,
+    col), the source first (one pixel when the target is the source)."""
+    pred = np.asarray(pred_HxW).ravel()
+    w = pred_HxW.shape[1]
+    chain = [int(target_rc[0]) * w + int(target_rc[1])]
+    while pred[chain[-1]] >= 0:
+        chain.append(int(pred[chain[-1]]))
+    chain = np.array(chain[::-1], np.int64)
+    return np.stack([chain // w, chain % w], 1)
+
+
 def grid_plan(cost_map_HxW, start_xy, goal_xy, *, config: RRTConfig | None = None) -> PlanResult:
     """Optimal grid path (module docstring); same result type and status codes as ``rrt_star.plan``."""
     cfg = PAPER if config is None else config
@@ -60,15 +99,11 @@ def grid_plan(cost_map_HxW, start_xy, goal_xy, *, config: RRTConfig | None = Non
         return PlanResult(empty, np.inf, None, NO_FREE_SPACE, 0, s_snap, g_snap, starts[0], goals[0])
     si = int(min(s[1], h - 1)) * w + int(min(s[0], w - 1))
     gi = int(min(g[1], h - 1)) * w + int(min(g[0], w - 1))
-    graph = grid_graph(c, c_obs=cfg.c_obs, eta=cfg.eta, c_max=cfg.c_max)
-    dist, pred = dijkstra(graph, directed=True, indices=si, return_predecessors=True)
-    if not np.isfinite(dist[gi]):
+    dist, pred = shortest_paths(c, divmod(si, w), c_obs=cfg.c_obs, eta=cfg.eta, c_max=cfg.c_max)
+    if not np.isfinite(dist.ravel()[gi]):
         return PlanResult(empty, np.inf, None, NO_PATH, 0, s_snap, g_snap, s, g)
-    chain = [gi]
-    while chain[-1] != si:
-        chain.append(int(pred[chain[-1]]))
-    chain = np.array(chain[::-1])
-    path = np.stack([chain % w + 0.5, chain // w + 0.5], 1).astype(np.float64)
+    cells = trace_back(pred, divmod(gi, w))
+    path = np.stack([cells[:, 1] + 0.5, cells[:, 0] + 0.5], 1).astype(np.float64)
     if len(path) == 1:
         path = np.stack([s, g])
     else:

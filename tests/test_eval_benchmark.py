@@ -4,6 +4,7 @@ the TRAINING split only), an extensible method set, and the report's JSON round 
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 
@@ -11,8 +12,12 @@ import cv2
 import numpy as np
 import pytest
 
-from ctjax.eval import cli, navitrace as nt, tables
+from ctjax import conventions
+from ctjax.commands import eval as eval_cmd
+from ctjax.eval import benchmark as bm
+from ctjax.eval import navitrace as nt, tables
 from ctjax.eval import report as report_mod
+from data_pipeline import dataset as D
 
 FREE, WALL, ROAD = 8, 6, 13
 R = 40  # render resolution of the fake split
@@ -39,7 +44,7 @@ def fake_split(n, seed, *, offset=0):
             "seg64": cv2.resize(seg, (64, 64), interpolation=cv2.INTER_NEAREST),
             "start_px": start.astype(np.float32), "goal_px": goal.astype(np.float32), "instruction": "Go.",
             "categories": [["Visibility"], ["social_norms", "Accessibility"]][i % 2],
-            "ref_traces": cli.to_normalised(ref, R, R).astype(np.float32), "label_status": status,
+            "ref_traces": conventions.px_to_xy(ref, R, R).astype(np.float32), "label_status": status,
         })
     return out
 
@@ -62,7 +67,7 @@ def upsampled(seg, size):
 def test_vertical_line_scores_zero_on_average_and_a_ground_truth_trace_100():
     split, train = fake_split(7, 0), fake_split(5, 1, offset=100)
     S = 80  # scoring resolution != render resolution
-    rep = cli.evaluate(split, {"label": cli.planner_reference}, train_split=train, grid_gt=False,
+    rep = bm.evaluate(split, {"label": bm.planner_reference}, train_split=train, grid_gt=False,
                        score_resolution=S, batch_size=3, progress=False)
     values = {r["method"]: r["values"] for r in rep.table["rows"]}
     # the normaliser recomputed here: the vertical line x = S/2, y = S .. S/2 in 8 steps, official raw
@@ -71,14 +76,14 @@ def test_vertical_line_scores_zero_on_average_and_a_ground_truth_trace_100():
     raws = [nt.raw_score(vertical, gt_list(s, e, S), upsampled(s["seg"], S), e)
             for s in split for e in range(4) if gt_list(s, e, S)]
     assert rep.normaliser == pytest.approx(np.mean(raws), rel=1e-12)
-    assert rep.calibration == {"kind": "calibrated", "method": cli.VERTICAL, "rows": len(raws),
+    assert rep.calibration == {"kind": "calibrated", "method": bm.VERTICAL, "rows": len(raws),
                                "score_resolution": [S, S]}
     # vertical line: 0 on average (up to float rounding of a mean of ~20 terms of size ~100)
-    assert values[cli.VERTICAL][tables.TOTAL] == pytest.approx(0.0, abs=1e-10)
-    assert np.nanmean(rep.scores(cli.VERTICAL)[rep.has_gt]) == pytest.approx(0.0, abs=1e-10)
-    assert rep.scores(cli.VERTICAL)[rep.has_gt].std() > 1.0  # per pair it is not 0: only the mean is
+    assert values[bm.VERTICAL][tables.TOTAL] == pytest.approx(0.0, abs=1e-10)
+    assert np.nanmean(rep.scores(bm.VERTICAL)[rep.has_gt]) == pytest.approx(0.0, abs=1e-10)
+    assert rep.scores(bm.VERTICAL)[rep.has_gt].std() > 1.0  # per pair it is not 0: only the mean is
     # a ground-truth trace scores exactly 100 on every pair (DTW = FDE = semantic = 0)
-    for m in ("label", cli.PLANNER):
+    for m in ("label", bm.PLANNER):
         np.testing.assert_array_equal(rep.scores(m)[rep.has_gt], 100.0)
     # the official column: the reproduced official scorer's mean, row by row
     for m in rep.methods:
@@ -89,19 +94,19 @@ def test_vertical_line_scores_zero_on_average_and_a_ground_truth_trace_100():
         # and the calibrated score is the same raw error under the other normaliser
         calibrated = 100 - (100 - np.asarray(official)) * nt.MAX_RAW / rep.normaliser
         np.testing.assert_allclose(rep.scores(m)[rep.has_gt], calibrated, rtol=1e-9, atol=1e-9)
-    assert values[cli.STRAIGHT][tables.TOTAL] > values[cli.VERTICAL][tables.TOTAL]  # knows the goal
+    assert values[bm.STRAIGHT][tables.TOTAL] > values[bm.VERTICAL][tables.TOTAL]  # knows the goal
     md = tables.to_markdown(rep.table)
     assert f"normaliser {rep.normaliser:.2f}" in md and "3234.75" in md
 
 
 def test_fixed_normaliser_gives_the_official_scores():
     split = fake_split(3, 2)
-    rep = cli.evaluate_methods(split, {cli.STRAIGHT: cli.straight_line}, grid_gt=False, normaliser=nt.MAX_RAW,
+    rep = bm.evaluate_methods(split, {bm.STRAIGHT: bm.straight_line}, grid_gt=False, normaliser=nt.MAX_RAW,
                                progress=False)
     assert rep.calibration["kind"] == "fixed"
-    np.testing.assert_array_equal(rep.scores(cli.STRAIGHT), rep.scores(cli.STRAIGHT, official=True))
+    np.testing.assert_array_equal(rep.scores(bm.STRAIGHT), rep.scores(bm.STRAIGHT, official=True))
     with pytest.raises(ValueError, match="normaliser"):
-        cli.evaluate_methods(split, {cli.STRAIGHT: cli.straight_line}, grid_gt=False, normaliser=-1.0,
+        bm.evaluate_methods(split, {bm.STRAIGHT: bm.straight_line}, grid_gt=False, normaliser=-1.0,
                              progress=False)
 
 
@@ -113,26 +118,26 @@ def test_constant_trace_is_the_mean_of_the_training_labels_only():
     ref = np.stack([s["ref_traces"] for s in train]).astype(np.float64)
     ok = np.stack([s["label_status"] for s in train]) != 1
     want = np.stack([ref[ok[:, e], e].mean(axis=0) for e in range(4)])
-    np.testing.assert_allclose(cli.train_mean_traces(train), want, rtol=1e-12)
-    method = cli.constant_trace(cli.train_mean_traces(train))
-    batch = cli.collate(test)
+    np.testing.assert_allclose(bm.train_mean_traces(train), want, rtol=1e-12)
+    method = bm.constant_trace(bm.train_mean_traces(train))
+    batch = bm.collate(test)
     out = method(batch)
     assert out.shape == (4, 4, 8, 2)
-    np.testing.assert_allclose(out[2], cli.to_pixels(want, R, R))  # the same for every sample
+    np.testing.assert_allclose(out[2], conventions.xy_to_px(want, R, R))  # the same for every sample
     for s in test:  # the test split's labels do not move it
         s["ref_traces"] = s["ref_traces"] * 0.5
-    np.testing.assert_array_equal(method(cli.collate(test)), out)
+    np.testing.assert_array_equal(method(bm.collate(test)), out)
     with pytest.raises(ValueError, match="TRAINING"):
-        cli.evaluate(test, train_split=test, progress=False)
+        bm.evaluate(test, train_split=test, progress=False)
     # an embodiment without any training label gets the mean over every embodiment's labels
     for s in train:
         s["label_status"] = np.array([0, 0, 1, 0], np.int8)
-    got = cli.train_mean_traces(train)
+    got = bm.train_mean_traces(train)
     np.testing.assert_allclose(got[2], ref[:, [0, 1, 3]].reshape(-1, 8, 2).mean(axis=0), rtol=1e-12)
     for s in train:
         s["label_status"] = np.ones(4, np.int8)
     with pytest.raises(ValueError, match="no labelled trace"):
-        cli.train_mean_traces(train, name="--train-split train")
+        bm.train_mean_traces(train, name="--train-split train")
 
 
 def test_train_mean_reads_a_dataset_split_in_bulk_with_the_same_result():
@@ -148,8 +153,8 @@ def test_train_mean_reads_a_dataset_split_in_bulk_with_the_same_result():
         def arrays(self, names, split=None):
             return {n: np.stack([s[n] for s in samples]) for n in names}
 
-    view = cli.SplitView(FakeDataset(), [4, 1, 3])
-    np.testing.assert_allclose(cli.train_mean_traces(view), cli.train_mean_traces([samples[i] for i in (4, 1, 3)]),
+    view = bm.SplitView(FakeDataset(), [4, 1, 3])
+    np.testing.assert_allclose(bm.train_mean_traces(view), bm.train_mean_traces([samples[i] for i in (4, 1, 3)]),
                                rtol=1e-12)
 
 
@@ -157,18 +162,18 @@ def test_rows_follow_the_paper_order_and_any_method_can_be_added():
     split, train = fake_split(3, 6), fake_split(3, 7, offset=10)
 
     def shifted(batch):  # any callable of the batch contract is a method
-        return cli.straight_line(batch) + 1.0
+        return bm.straight_line(batch) + 1.0
 
-    methods = {"my method": shifted, tables.CROSSTRACER: cli.straight_line, tables.VL_TRACER: cli.vertical_line}
-    rep = cli.evaluate(split, methods, train_split=train, grid_gt=False, progress=False)
+    methods = {"my method": shifted, tables.CROSSTRACER: bm.straight_line, tables.VL_TRACER: bm.vertical_line}
+    rep = bm.evaluate(split, methods, train_split=train, grid_gt=False, progress=False)
     assert rep.methods == [tables.VERTICAL, tables.CONSTANT, tables.STRAIGHT, tables.VL_TRACER, tables.CROSSTRACER,
                            "my method", tables.PLANNER]
     assert [r["method"] for r in rep.table["rows"]] == rep.methods
     np.testing.assert_array_equal(rep.raw[tables.VL_TRACER], rep.raw[tables.VERTICAL])  # same traces, same scores
-    no_ref = cli.evaluate(split, {"my method": shifted}, references=False, planner=False, grid_gt=False,
+    no_ref = bm.evaluate(split, {"my method": shifted}, references=False, planner=False, grid_gt=False,
                           progress=False)
     assert no_ref.methods == ["my method"] and no_ref.normaliser == rep.normaliser  # calibrated all the same
-    without_train = cli.evaluate(split, grid_gt=False, progress=False)
+    without_train = bm.evaluate(split, grid_gt=False, progress=False)
     assert tables.CONSTANT not in without_train.methods and without_train.meta["notes"]
 
 
@@ -179,11 +184,11 @@ def test_report_round_trips_through_json_and_refuses_other_files(tmp_path):
     split = fake_split(4, 8)
 
     def sometimes_invalid(batch):
-        t = cli.straight_line(batch)
+        t = bm.straight_line(batch)
         t[0, 1] = np.nan  # sample 0, legged: an invalid prediction
         return t
 
-    rep = cli.evaluate(split, {"flaky": sometimes_invalid}, grid_gt=False, progress=False, meta={"seed": 3})
+    rep = bm.evaluate(split, {"flaky": sometimes_invalid}, grid_gt=False, progress=False, meta={"seed": 3})
     assert math.isnan(rep.raw["flaky"][0, 1]) and rep.has_gt[0, 1]
     assert math.isnan(rep.raw["flaky"][0, 2]) and not rep.has_gt[0, 2]  # no path: not scored
     p = rep.save(tmp_path / "r" / "report.json")
@@ -211,21 +216,19 @@ def test_report_round_trips_through_json_and_refuses_other_files(tmp_path):
 
 
 def test_cli_aggregates_seed_reports_into_docs_tables(tmp_path, capsys):
-    import argparse
-
     split = fake_split(4, 9)
     paths = []
     for seed in (0, 1):
         def crosstracer(batch, seed=seed):  # the straight line, nudged per seed: better than "VL-Tracer"
-            return cli.straight_line(batch) + 0.5 * seed
+            return bm.straight_line(batch) + 0.5 * seed
 
-        rep = cli.evaluate(split, {tables.VL_TRACER: cli.vertical_line, tables.CROSSTRACER: crosstracer},
+        rep = bm.evaluate(split, {tables.VL_TRACER: bm.vertical_line, tables.CROSSTRACER: crosstracer},
                            grid_gt=False, progress=False, meta={"seed": seed})
         paths.append(str(rep.save(tmp_path / f"seed{seed}" / "report.json")))
     parser = argparse.ArgumentParser()
-    cli.add_arguments(parser)
+    eval_cmd.add_arguments(parser)
     args = parser.parse_args(["--aggregate", *paths, "--out", str(tmp_path / "agg"), "--bootstrap", "300"])
-    assert cli.run(args) == 0
+    assert eval_cmd.run(args) == 0
     data = json.loads((tmp_path / "agg" / "seeds.json").read_text())
     reports = [report_mod.load(p) for p in paths]
     row = next(r for r in data["aggregate"]["rows"] if r["method"] == tables.CROSSTRACER)
@@ -240,4 +243,77 @@ def test_cli_aggregates_seed_reports_into_docs_tables(tmp_path, capsys):
     md = (tmp_path / "agg" / "seeds.md").read_text()
     assert "± " in md and "Paired bootstrap" in md
     args = parser.parse_args(["--aggregate", str(tmp_path / "missing.json"), "--out", str(tmp_path / "x")])
-    assert cli.run(args) == 2 and "--aggregate" in capsys.readouterr().err
+    assert eval_cmd.run(args) == 2 and "--aggregate" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- on disk: the library entry point and the CLI
+
+
+def write_dataset(root, splits: dict[str, list[dict]]):
+    """A dataset directory in the layout of ``data_pipeline.dataset`` (one shard, a labels layer) holding
+    the samples of ``splits`` in order; returns the global indices of each split."""
+    samples = [s for v in splits.values() for s in v]
+    n = len(samples)
+    root.mkdir(parents=True)
+    base = {k: np.stack([np.asarray(s[k]) for s in samples]) for k in ("rgb", "seg", "seg64", "start_px", "goal_px")}
+    base["index"] = np.arange(n, dtype=np.int64)
+    names = [name for name, v in splits.items() for _ in v]
+    meta = [{"instruction": s["instruction"], "categories": s["categories"], "split": sp}
+            for s, sp in zip(samples, names)]
+    rec = D.write_shard(root, 0, base, meta)
+    index = {name: [i for i, sp in enumerate(names) if sp == name] for name in splits}
+    D.write_manifest(root, {"schema": D.SCHEMA, "num_samples": n, "shard_size": n, "resolution": R,
+                            "shards": [rec], "splits": index})
+    D.write_layer(root, 0, "labels", {"ref_traces": np.stack([s["ref_traces"] for s in samples]),
+                                      "label_status": np.stack([s["label_status"] for s in samples])})
+    return index
+
+
+def test_open_split_reads_one_split_of_a_dataset_directory(tmp_path):
+    train, test = fake_split(4, 11), fake_split(3, 12)
+    index = write_dataset(tmp_path / "d", {"train": train, "test": test})
+    split = bm.open_split(tmp_path / "d", "test")
+    assert len(split) == 3 and split.indices == index["test"] == [4, 5, 6]
+    for i, s in enumerate(test):
+        got = split[i]
+        assert int(got["index"]) == index["test"][i] and got["categories"] == s["categories"]
+        np.testing.assert_array_equal(got["ref_traces"], s["ref_traces"])
+        np.testing.assert_array_equal(got["seg"], s["seg"])
+    # the bulk read of the training labels agrees with the sample-by-sample one
+    np.testing.assert_array_equal(bm.train_mean_traces(bm.open_split(tmp_path / "d", "train")),
+                                  bm.train_mean_traces(train))
+    with pytest.raises(ValueError, match="split"):
+        bm.open_split(tmp_path / "d", "nope")
+
+
+def test_library_entry_point_gives_the_report_of_the_cli(tmp_path, capsys):
+    train, test = fake_split(5, 13, offset=100), fake_split(4, 14)
+    write_dataset(tmp_path / "d", {"train": train, "test": test})
+    parser = argparse.ArgumentParser()
+    eval_cmd.add_arguments(parser)
+    args = parser.parse_args(["--data", str(tmp_path / "d"), "--baselines-only", "--out", str(tmp_path / "cli"),
+                              "--bootstrap", "200", "--rerun", "0", "--no-grid-gt", "--no-progress"])
+    assert eval_cmd.run(args) == 0
+    printed = capsys.readouterr().out
+    res = bm.run_benchmark(tmp_path / "d", baselines_only=True, out=tmp_path / "lib", bootstrap=200, rerun=0,
+                           grid_gt=False, progress=False)
+    for f in ("table.json", "table.md", "report.json"):
+        assert (tmp_path / "cli" / f).read_bytes() == (tmp_path / "lib" / f).read_bytes(), f
+    cli_rep = report_mod.load(tmp_path / "cli" / "report.json")
+    for m in res.report.methods:
+        np.testing.assert_array_equal(cli_rep.raw[m], res.report.raw[m])
+    assert printed.replace(str(tmp_path / "cli"), "OUT") == (res.summary() + "\n").replace(str(tmp_path / "lib"), "OUT")
+    # and what both report is the benchmark: the test split's samples, the constant trace the mean of the
+    # training labels (status 1 = no path left out), the planner reference the labels themselves (100)
+    assert res.report.sample_ids == ["5", "6", "7", "8"]  # global indices of the test split
+    ref = np.stack([s["ref_traces"] for s in train]).astype(np.float64)
+    ok = np.stack([s["label_status"] for s in train]) != 1
+    mean = np.stack([ref[ok[:, e], e].mean(axis=0) for e in range(4)])
+    np.testing.assert_allclose(res.report.predictions[bm.CONSTANT][2], conventions.xy_to_px(mean, R, R), rtol=1e-12)
+    np.testing.assert_array_equal(res.report.scores(bm.PLANNER)[res.report.has_gt], 100.0)
+    assert [r["method"] for r in res.report.table["rows"]] == [bm.VERTICAL, bm.CONSTANT, bm.STRAIGHT, bm.PLANNER]
+    assert (tmp_path / "lib" / "intervals.json").is_file() is False  # no model rows: nothing to compare
+    with pytest.raises(ValueError, match="train_split"):
+        bm.run_benchmark(tmp_path / "d", baselines_only=True, train_split="test", out=tmp_path / "x")
+    with pytest.raises(ValueError, match="run"):
+        bm.run_benchmark(tmp_path / "d", out=tmp_path / "x")

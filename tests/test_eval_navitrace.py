@@ -437,7 +437,7 @@ def test_dtw_one_point_visits_every_cell():
 def test_cli_scores_a_navitrace_prediction_file(tmp_path, capsys):
     import argparse
 
-    from ctjax.eval import cli
+    from ctjax.commands import eval as eval_cmd
 
     mask = np.full((40, 48), FREE, np.uint8)
     mask[:, :10] = WALL
@@ -453,10 +453,10 @@ def test_cli_scores_a_navitrace_prediction_file(tmp_path, capsys):
     nt.write_predictions(tmp_path / "p.tsv", [nt.PredictionRow("s1", "Human", ["Visibility"], prediction=pred),
                                              nt.PredictionRow("s1", "Legged Robot", ["Visibility"])])
     parser = argparse.ArgumentParser()
-    cli.add_arguments(parser)
+    eval_cmd.add_arguments(parser)
     args = parser.parse_args(["--navitrace-predictions", str(tmp_path / "p.tsv"), "--navitrace-data",
                               str(tmp_path / "validation.parquet"), "--out", str(tmp_path / "o"), "--no-progress"])
-    assert cli.run(args) == 0
+    assert eval_cmd.run(args) == 0
     table = json.loads((tmp_path / "o" / "navitrace.json").read_text())
     want = (3234.75 - reference_raw(pred, gt, mask, 0)) / 3234.75 * 100  # real NaviTrace: the official constant
     assert table["rows"][0]["values"]["Total Score"] == pytest.approx(want)

@@ -6,13 +6,15 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 
 import cv2
 import numpy as np
 import pytest
 
-from ctjax.eval import cli, figures, navitrace as nt, tables
+from ctjax import conventions
+from ctjax.commands import eval as eval_cmd
+from ctjax.eval import benchmark as bm
+from ctjax.eval import figures, navitrace as nt, tables
 from ctjax.eval import report as report_mod
 
 FREE, WALL = 8, 6
@@ -145,26 +147,26 @@ def fake_sample(i, rng, wall=False):
         "goal_px": goal.astype(np.float32),
         "instruction": "Go to the red car.",
         "categories": ["stationary_obstacle", "Visibility"],
-        "ref_traces": cli.to_normalised(ref, R, R).astype(np.float32),
+        "ref_traces": conventions.px_to_xy(ref, R, R).astype(np.float32),
         "label_status": np.array([0, 0, 1, 0], np.int8),
     }
 
 
 def test_pixel_conversion_convention():
-    px = cli.to_pixels(np.array([[-1.0, -1.0], [1.0, 1.0], [0.0, 0.0]]), 256, 128)
+    px = conventions.xy_to_px(np.array([[-1.0, -1.0], [1.0, 1.0], [0.0, 0.0]]), 256, 128)
     np.testing.assert_allclose(px, [[0, 0], [256, 128], [128, 64]])
-    np.testing.assert_allclose(cli.to_normalised(px, 256, 128), [[-1, -1], [1, 1], [0, 0]])
+    np.testing.assert_allclose(conventions.px_to_xy(px, 256, 128), [[-1, -1], [1, 1], [0, 0]])
 
 
 def test_evaluate_methods_scores_against_independent_gt_pixels():
     rng = np.random.default_rng(0)
     ds = [fake_sample(i, rng) for i in range(5)]
-    res = cli.evaluate_methods(ds, dict(cli.BUILTIN_METHODS), batch_size=2, grid_gt=False, progress=False)
+    res = bm.evaluate_methods(ds, dict(bm.BUILTIN_METHODS), batch_size=2, grid_gt=False, progress=False)
     # embodiment 2 has label_status 1 ("no path") and no grid GT: skipped for every sample
-    assert res.skipped == 5 and len(res.rows[cli.STRAIGHT]) == 15
+    assert res.skipped == 5 and len(res.rows[bm.STRAIGHT]) == 15
     assert res.sample_ids == ["100", "101", "102", "103", "104"]
     # the planner reference is its own first GT: DTW = FDE = semantic = 0, score exactly 100
-    assert all(r.score == pytest.approx(100.0) for r in res.rows[cli.PLANNER])
+    assert all(r.score == pytest.approx(100.0) for r in res.rows[bm.PLANNER])
     # the calibration by hand: the vertical line (x = W/2, y from H down to H/2 in 8 steps) scored with the
     # official scorer on every scored pair, averaged
     vertical = np.stack([np.full(8, R / 2), np.linspace(R, R / 2, 8)], axis=-1)
@@ -173,7 +175,7 @@ def test_evaluate_methods_scores_against_independent_gt_pixels():
     assert res.normaliser == pytest.approx(np.mean(v_raw), rel=1e-12)
     assert res.calibration["rows"] == 15 and res.calibration["kind"] == "calibrated"
     # the straight line scored by hand: GT pixels u = (x+1)/2*W of the normalised labels
-    for r, off in zip(res.rows[cli.STRAIGHT], res.rows_official[cli.STRAIGHT]):
+    for r, off in zip(res.rows[bm.STRAIGHT], res.rows_official[bm.STRAIGHT]):
         s = ds[int(r.sample_id) - 100]
         e = nt.NAVITRACE_NAMES.index(r.embodiment)
         gt = (s["ref_traces"][e].astype(np.float64) + 1) / 2 * R
@@ -183,45 +185,37 @@ def test_evaluate_methods_scores_against_independent_gt_pixels():
         raw = nt.raw_score(pred, [gt], s["seg"], e)
         assert r.score == pytest.approx((res.normaliser - raw) / res.normaliser * 100, rel=1e-12, abs=1e-12)
         assert r.categories == ("Stationary Obstacle", "Visibility")
-    assert res.predictions[cli.STRAIGHT].shape == (5, 4, 8, 2)
-    assert cli.VERTICAL not in res.predictions and cli.VERTICAL not in res.raw  # calibration only
+    assert res.predictions[bm.STRAIGHT].shape == (5, 4, 8, 2)
+    assert bm.VERTICAL not in res.predictions and bm.VERTICAL not in res.raw  # calibration only
     t = res.table
-    assert [row["method"] for row in t["rows"]] == [cli.STRAIGHT, cli.PLANNER]
+    assert [row["method"] for row in t["rows"]] == [bm.STRAIGHT, bm.PLANNER]
     assert t["rows"][1]["values"]["Total Score"] == pytest.approx(100.0)
     assert t["rows"][0]["values"]["Bicycle"] < 100.0  # the bent bicycle reference is not a straight line
     assert t["columns"][:2] == ["Total Score", tables.OFFICIAL_TOTAL] and t["normaliser"]["value"] == res.normaliser
 
 
-@pytest.mark.parametrize("planner", ["labeler", "fallback"])
-def test_grid_ground_truth_goes_around_a_wall(planner, monkeypatch):
-    if planner == "fallback":  # as without data_pipeline: shortest path over the traversable cells
-        monkeypatch.setitem(sys.modules, "data_pipeline.grid_planner", None)
-    else:
-        pytest.importorskip("data_pipeline.grid_planner")
+def test_grid_ground_truth_goes_around_a_wall():
     rng = np.random.default_rng(1)
     s = fake_sample(0, rng, wall=True)
-    grid = cli.grid_reference_traces(s)
+    grid = bm.grid_reference_traces(s)
     assert grid.shape == (4, 8, 2) and np.isfinite(grid).all()
-    px = cli.to_pixels(grid, R, R)
+    px = conventions.xy_to_px(grid, R, R)
     for p, q in ((px[0, 0], s["start_px"]), (px[0, -1], s["goal_px"])):
-        if planner == "labeler":  # the labeler's grid planner keeps the exact start and goal
-            np.testing.assert_allclose(p, q, atol=1e-4)
-        else:  # centres of the start and goal cells at 64x64, mapped back to the 48x48 frame
-            np.testing.assert_allclose(p, (np.floor(q * 64 / R) + 0.5) * R / 64, atol=1e-9)
+        np.testing.assert_allclose(p, q, atol=1e-4)  # the labeler's grid planner keeps the exact start and goal
     # the path passes the wall (rows 20..23, columns < 40) through the gap on the right
     crossing = px[0][(px[0, :, 1] > 19) & (px[0, :, 1] < 25)]
     assert len(crossing) == 0 or (crossing[:, 0] >= 39).all()
     mid = np.interp(22.0, px[0, ::-1, 1], px[0, ::-1, 0])  # x where the polyline crosses the wall row
     assert mid >= 39.0
     # with the grid GT, the embodiment without a labeler path is scored too
-    res = cli.evaluate_methods([s], {cli.STRAIGHT: cli.straight_line}, grid_gt=True, progress=False)
-    assert res.skipped == 0 and len(res.rows[cli.STRAIGHT]) == 4
+    res = bm.evaluate_methods([s], {bm.STRAIGHT: bm.straight_line}, grid_gt=True, progress=False)
+    assert res.skipped == 0 and len(res.rows[bm.STRAIGHT]) == 4
 
 
 def test_score_resolution_scales_traces_and_upsamples_labels():
     rng = np.random.default_rng(6)
     s = fake_sample(0, rng, wall=True)
-    res = cli.evaluate_methods([s], {cli.STRAIGHT: cli.straight_line}, grid_gt=False, score_resolution=96,
+    res = bm.evaluate_methods([s], {bm.STRAIGHT: bm.straight_line}, grid_gt=False, score_resolution=96,
                                progress=False)
     mask96 = np.repeat(np.repeat(s["seg"], 2, axis=0), 2, axis=1)  # exact 2x nearest upsampling
     pred = np.linspace(s["start_px"], s["goal_px"], 8).astype(np.float64) * 2
@@ -229,10 +223,10 @@ def test_score_resolution_scales_traces_and_upsamples_labels():
     gts = {e: (s["ref_traces"][e].astype(np.float64) + 1) / 2 * 96 for e in (0, 1, 3)}
     assert res.normaliser == pytest.approx(np.mean([nt.raw_score(vertical, [gts[e]], mask96, e) for e in gts]))
     assert res.calibration["score_resolution"] == [96, 96]
-    for r in res.rows_official[cli.STRAIGHT]:
+    for r in res.rows_official[bm.STRAIGHT]:
         e = nt.NAVITRACE_NAMES.index(r.embodiment)
         assert r.score == pytest.approx(nt.score_sample(pred, [gts[e]], mask96, e))
-    np.testing.assert_allclose(res.predictions[cli.STRAIGHT][0, 0], pred / 2)  # kept at render pixels
+    np.testing.assert_allclose(res.predictions[bm.STRAIGHT][0, 0], pred / 2)  # kept at render pixels
 
 
 def test_grid_ground_truth_on_cost_maps_uses_the_labelers_planner():
@@ -240,7 +234,7 @@ def test_grid_ground_truth_on_cost_maps_uses_the_labelers_planner():
     s = fake_sample(0, np.random.default_rng(5), wall=False)  # labels all free: only the cost map has the wall
     wall64 = fake_sample(0, np.random.default_rng(5), wall=True)["seg64"] == WALL
     s["cost_maps"] = np.stack([np.where(wall64, 1.5, 0.0)] * 4).astype(np.float32)  # C_obs = 1: the wall blocks
-    px = cli.to_pixels(cli.grid_reference_traces(s), R, R)
+    px = conventions.xy_to_px(bm.grid_reference_traces(s), R, R)
     assert np.isfinite(px).all()
     assert np.interp(22.0, px[0, ::-1, 1], px[0, ::-1, 0]) >= 39.0  # through the gap
 
@@ -256,14 +250,14 @@ def test_embodiment_spread_separates_pairs_by_cost_map_difference():
         ds.append(s)
 
     def aware(batch):  # moves the bicycle's trace by 3 px right, 4 px down
-        t = cli.straight_line(batch)
+        t = bm.straight_line(batch)
         t[:, 3] += [3.0, 4.0]
         return t
 
-    res = cli.evaluate_methods(ds, {"aware": aware, "blind": cli.straight_line}, grid_gt=False, progress=False)
+    res = bm.evaluate_methods(ds, {"aware": aware, "blind": bm.straight_line}, grid_gt=False, progress=False)
     assert res.cost_differs.shape == (2, 4, 4) and res.cost_differs[0, 0, 3] and not res.cost_differs[0, 0, 1]
-    a = cli.embodiment_spread(res.predictions["aware"], res.cost_differs)
-    b = cli.embodiment_spread(res.predictions["blind"], res.cost_differs)
+    a = bm.embodiment_spread(res.predictions["aware"], res.cost_differs)
+    b = bm.embodiment_spread(res.predictions["blind"], res.cost_differs)
     assert (a["pairs_differing"], a["pairs_equal"]) == (2 * 3, 2 * 3)
     assert a["differing_cost"] == pytest.approx(5.0) and a["equal_cost"] == 0.0
     assert b["differing_cost"] == 0.0
@@ -272,15 +266,14 @@ def test_embodiment_spread_separates_pairs_by_cost_map_difference():
 def test_method_with_wrong_shape_is_named():
     ds = [fake_sample(0, np.random.default_rng(2))]
     with pytest.raises(ValueError, match="method 'bad'"):
-        cli.evaluate_methods(ds, {"bad": lambda b: np.zeros((1, 8, 2))}, grid_gt=False, progress=False)
+        bm.evaluate_methods(ds, {"bad": lambda b: np.zeros((1, 8, 2))}, grid_gt=False, progress=False)
 
 
-def test_load_model_methods_needs_ctjax_predict(tmp_path, monkeypatch):
-    monkeypatch.setitem(sys.modules, "ctjax.deploy.predict", None)  # makes the import fail
-    with pytest.raises(ImportError, match="ctjax.deploy.predict"):
-        cli.load_model_methods(tmp_path)
-    with pytest.raises(FileNotFoundError, match="RUN"):
-        cli.load_model_methods(tmp_path / "missing")
+def test_load_model_methods_names_a_missing_model(tmp_path):
+    with pytest.raises(FileNotFoundError, match="model.json"):  # a directory without a model
+        bm.load_model_methods(tmp_path)
+    with pytest.raises(FileNotFoundError, match="run"):
+        bm.load_model_methods(tmp_path / "missing")
 
 
 def test_methods_from_model_maps_the_paper_rows():
@@ -298,9 +291,9 @@ def test_methods_from_model_maps_the_paper_rows():
         proposer = "vl_tracer"
 
     ds = [fake_sample(i, np.random.default_rng(7)) for i in range(3)]
-    methods = cli.methods_from_model(Model(), predict_fn=fake_predict)
+    methods = bm.methods_from_model(Model(), predict_fn=fake_predict)
     assert list(methods) == list(tables.MODEL_METHODS)
-    batch = cli.collate(ds)
+    batch = bm.collate(ds)
     vl, ct, vlg, goal = (methods[m](batch) for m in tables.MODEL_METHODS)  # paper order
     assert calls == [False, True]  # the language-only rows share one call per batch, the goal rows another
     np.testing.assert_array_equal(ct[2, 3], np.full((8, 2), 2 + 30))  # sample 2, bicycle
@@ -308,67 +301,43 @@ def test_methods_from_model_maps_the_paper_rows():
     np.testing.assert_array_equal(goal[0, 1], np.full((8, 2), 110.0))
     np.testing.assert_array_equal(vlg, vl)  # the fake's t_init ignores the goal
     Model.proposer = "straight"
-    assert list(cli.methods_from_model(Model(), predict_fn=fake_predict)) == [tables.CROSSTRACER_GOAL]
-
-
-def test_disk_split_reads_the_documented_layout(tmp_path):
-    rng = np.random.default_rng(3)
-    samples = [fake_sample(i, rng) for i in range(3)]
-    shard = tmp_path / "shard-00000"
-    shard.mkdir()
-    base_keys = ("rgb", "seg", "rgb64", "seg64", "start_px", "goal_px")
-    np.savez(shard / "base.npz", index=np.array([100, 101, 102]),
-             **{k: np.stack([s[k] for s in samples]) for k in base_keys})
-    np.savez(shard / "labels.npz", ref_traces=np.stack([s["ref_traces"] for s in samples]),
-             label_status=np.stack([s["label_status"] for s in samples]))
-    meta = [{"instruction": "Go.", "categories": ["Visibility"], "split": sp} for sp in ("train", "test", "test")]
-    (shard / "meta.json").write_text(json.dumps(meta))
-    (tmp_path / "manifest.json").write_text(json.dumps({
-        "schema": 1, "num_samples": 3, "splits": {"train": [0], "test": [1, 2]},
-        "shards": [{"name": "shard-00000", "num": 3}]}))
-    split = cli.DiskSplit(tmp_path, "test")
-    assert len(split) == 2
-    s = split[1]
-    assert int(s["index"]) == 102 and s["instruction"] == "Go."
-    np.testing.assert_array_equal(s["ref_traces"], samples[2]["ref_traces"])
-    with pytest.raises(ValueError, match="--split"):
-        cli.DiskSplit(tmp_path, "nope")
+    assert list(bm.methods_from_model(Model(), predict_fn=fake_predict)) == [tables.CROSSTRACER_GOAL]
 
 
 def test_cli_writes_tables_figures_and_recording(tmp_path, monkeypatch, capsys):
     rng = np.random.default_rng(4)
     ds = [fake_sample(i, rng) for i in range(3)]
-    monkeypatch.setattr(cli, "open_split", lambda data, split: ds)
+    monkeypatch.setattr(bm, "open_split", lambda data, split: ds)
     parser = argparse.ArgumentParser()
-    cli.add_arguments(parser)
+    eval_cmd.add_arguments(parser)
     args = parser.parse_args(["--data", str(tmp_path), "--baselines-only", "--out", str(tmp_path / "o"),
                               "--no-progress", "--rerun", "2"])
-    assert cli.run(args) == 0
+    assert eval_cmd.run(args) == 0
     out = tmp_path / "o"
     for f in ("table.md", "table.json", "bars_embodiments.png", "bars_categories.png",
               "four_embodiments_vertical_centre_line.png", "report.json", "eval.rrd"):
         assert (out / f).stat().st_size > 0, f
     printed = capsys.readouterr().out
-    for m in (cli.VERTICAL, cli.CONSTANT, cli.STRAIGHT, cli.PLANNER):
+    for m in (bm.VERTICAL, bm.CONSTANT, bm.STRAIGHT, bm.PLANNER):
         assert f"| {m} |" in printed, m
     t = tables.table_from_json((out / "table.json").read_text())
-    assert [r["method"] for r in t["rows"]] == [cli.VERTICAL, cli.CONSTANT, cli.STRAIGHT, cli.PLANNER]
+    assert [r["method"] for r in t["rows"]] == [bm.VERTICAL, bm.CONSTANT, bm.STRAIGHT, bm.PLANNER]
     assert t["rows"][-1]["values"]["Total Score"] == pytest.approx(100.0)
     assert t["rows"][0]["values"]["Total Score"] == pytest.approx(0.0, abs=1e-9)  # the calibration line
     rep = report_mod.load(out / "report.json")
     assert rep.normaliser == t["normaliser"]["value"] and rep.methods == [r["method"] for r in t["rows"]]
-    np.testing.assert_allclose(rep.scores(cli.STRAIGHT)[rep.has_gt],
-                               [r.score for r in rep.rows[cli.STRAIGHT]])
+    np.testing.assert_allclose(rep.scores(bm.STRAIGHT)[rep.has_gt],
+                               [r.score for r in rep.rows[bm.STRAIGHT]])
     assert "calibrated" in (out / "table.md").read_text()
     # the constant trace may not come from the evaluated split
     args = parser.parse_args(["--data", str(tmp_path), "--baselines-only", "--out", str(out), "--train-split", "test"])
-    assert cli.run(args) == 2
+    assert eval_cmd.run(args) == 2
     # without --baselines-only, RUN is required
     args = parser.parse_args(["--data", str(tmp_path), "--out", str(out)])
-    assert cli.run(args) == 2
+    assert eval_cmd.run(args) == 2
     # the closed loop needs the camera and the top-down map: a clear error naming the field
     args = parser.parse_args(["--data", str(tmp_path), "--baselines-only", "--out", str(out), "--no-progress",
                               "--rerun", "0", "--closed-loop"])
     capsys.readouterr()
-    assert cli.run(args) == 2
+    assert eval_cmd.run(args) == 2
     assert "cam_K" in capsys.readouterr().err

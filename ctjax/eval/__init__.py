@@ -10,10 +10,14 @@
   normaliser (JSON ``report.json``, ``load``).
 * ``ctjax.eval.stats``: paired bootstrap intervals over test samples, aggregation over seeds.
 * ``ctjax.eval.closed_loop``: lifting pixel traces to the ground, a per-embodiment unicycle controller,
-  the optimal-planner reference and the paper's SR, SPL and STT.
+  the optimal-planner reference (``data_pipeline.grid_planner``) and the paper's SR, SPL and STT.
 * ``ctjax.eval.figures``: bar charts and the four-embodiment figure (OpenCV), ``write_rerun``.
-* ``ctjax.eval.cli``: ``ctjax eval``, the benchmark ``evaluate(split, methods, train_split=...)`` and its
-  runner ``evaluate_methods(split, methods)``.
+* ``ctjax.eval.baselines``: the reference rows that need no model (vertical centre line, constant trace,
+  straight line to the goal, planner reference).
+* ``ctjax.eval.benchmark``: the library entry points: ``run_benchmark(data, run=..., out=...)`` (what
+  ``ctjax eval`` does, returns a ``BenchmarkRun``), ``evaluate(split, methods, train_split=...)`` (one
+  ``BenchmarkReport``) and its runner ``evaluate_methods(split, methods)``, the model rows
+  (``load_model_methods``), ``score_navitrace`` and ``aggregate_reports``.
 
-Submodules are imported on use, so importing ``ctjax.eval`` stays cheap.
+The command line (``ctjax.commands.eval``) only parses arguments and calls ``ctjax.eval.benchmark``.
 """

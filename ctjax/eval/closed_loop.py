@@ -47,8 +47,12 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
+from tqdm import tqdm
 
 from ctjax.embodiments import EMBODIMENTS, embodiment_id, navitrace_name
+from ctjax.eval.navitrace import load_penalty_table
+from data_pipeline.costmap import class_tables
+from data_pipeline.grid_planner import FREE_GRID, free_cost_map, shortest_paths, trace_back
 
 TRAVERSABLE_BELOW = 600.0
 
@@ -144,26 +148,18 @@ def metrics(trials: Sequence[Trial]) -> dict:
 def traversable_labels(embodiment: int | str, *, source: str = "auto") -> np.ndarray:
     """Boolean ``[256]``: which label ids the embodiment can traverse (ids above 64 never).
 
-    ``source="costmap"``: the labeler's traversable set T_e (``data_pipeline.costmap.class_tables``, the
-    paper's eq. 9 from ``data_pipeline/costs.toml``); ``"penalty"``: NaviTrace's penalty table with
-    ``penalty < TRAVERSABLE_BELOW``; ``"auto"``: the costmap when importable, else the penalty table.
+    ``source="costmap"`` (or ``"auto"``, the same): the labeler's traversable set T_e
+    (``data_pipeline.costmap.class_tables``, the paper's eq. 9 from ``data_pipeline/costs.toml``);
+    ``"penalty"``: NaviTrace's penalty table with ``penalty < TRAVERSABLE_BELOW``.
     """
     e = embodiment_id(embodiment)
     lut = np.zeros(256, dtype=bool)
     if source in ("auto", "costmap"):
-        try:
-            from data_pipeline.costmap import class_tables
-        except ImportError:
-            if source == "costmap":
-                raise
-        else:
-            trav = np.asarray(class_tables(e)[1], dtype=bool)
-            lut[: len(trav)] = trav
-            return lut
-    elif source != "penalty":
+        trav = np.asarray(class_tables(e)[1], dtype=bool)
+        lut[: len(trav)] = trav
+        return lut
+    if source != "penalty":
         raise ValueError(f"source: {source!r}; expected 'auto', 'costmap' or 'penalty'")
-    from ctjax.eval.navitrace import load_penalty_table
-
     pen = load_penalty_table()[:, e]
     lut[: len(pen)] = pen < TRAVERSABLE_BELOW
     return lut
@@ -179,38 +175,36 @@ def traversable_grid(topdown: np.ndarray, embodiment: int | str) -> np.ndarray:
     return lut[np.clip(li, 0, 255)] & (li >= 0) & (li < 256)
 
 
+def _inside_free(free: np.ndarray, rc) -> bool:
+    r, c = rc
+    return bool(0 <= r < free.shape[0] and 0 <= c < free.shape[1] and free[r, c])
+
+
+def _free_paths(free: np.ndarray, start_rc) -> tuple[np.ndarray, np.ndarray]:
+    """``data_pipeline.grid_planner.shortest_paths`` on a boolean grid: (lengths in cells, predecessors)."""
+    return shortest_paths(free_cost_map(free), start_rc, **FREE_GRID)
+
+
 def grid_distances(free: np.ndarray, start_rc: tuple[int, int]) -> np.ndarray:
     """Optimal 8-connected path length (in cells; diagonal sqrt 2) from ``start_rc`` to every cell over the
-    ``free`` cells (``inf`` where unreachable or blocked)."""
-    from skimage.graph import MCP_Geometric
-
+    ``free`` cells (``inf`` where unreachable or blocked): the grid planner of ``data_pipeline.grid_planner``
+    on ``free_cost_map(free)``."""
     free = np.asarray(free, dtype=bool)
-    r, c = start_rc
-    if not (0 <= r < free.shape[0] and 0 <= c < free.shape[1]) or not free[r, c]:
+    if not _inside_free(free, start_rc):
         return np.full(free.shape, np.inf)
-    costs = np.where(free, 1.0, np.inf)
-    cum, _ = MCP_Geometric(costs, fully_connected=True).find_costs([(int(r), int(c))])
-    return np.where(free, cum, np.inf)
+    return _free_paths(free, start_rc)[0]
 
 
-def grid_path(free: np.ndarray, start_rc: tuple[int, int], goal_rc: tuple[int, int],
-              weights: np.ndarray | None = None) -> np.ndarray | None:
-    """Optimal 8-connected path (cells ``[K, 2]`` as (row, col)) from start to goal over ``free`` cells,
-    minimising sum of step length * mean of the two cells' ``weights`` (1 when omitted); None if none."""
-    from skimage.graph import MCP_Geometric
-
+def grid_path(free: np.ndarray, start_rc: tuple[int, int], goal_rc: tuple[int, int]) -> np.ndarray | None:
+    """Optimal 8-connected path (cells ``[K, 2]`` as (row, col)) from start to goal over ``free`` cells
+    (``data_pipeline.grid_planner``); None if there is none."""
     free = np.asarray(free, dtype=bool)
-    (r0, c0), (r1, c1) = start_rc, goal_rc
-    for r, c in ((r0, c0), (r1, c1)):
-        if not (0 <= r < free.shape[0] and 0 <= c < free.shape[1]) or not free[r, c]:
-            return None
-    w = np.ones(free.shape) if weights is None else np.asarray(weights, dtype=np.float64)
-    costs = np.where(free, w, np.inf)
-    mcp = MCP_Geometric(costs, fully_connected=True)
-    cum, _ = mcp.find_costs([(int(r0), int(c0))], [(int(r1), int(c1))])
-    if not np.isfinite(cum[r1, c1]):
+    if not (_inside_free(free, start_rc) and _inside_free(free, goal_rc)):
         return None
-    return np.asarray(mcp.traceback((int(r1), int(c1))), dtype=np.int64)
+    dist, pred = _free_paths(free, start_rc)
+    if not np.isfinite(dist[goal_rc[0], goal_rc[1]]):
+        return None
+    return trace_back(pred, goal_rc)
 
 
 def world_to_cell(xy: np.ndarray, origin: np.ndarray, cell: float) -> np.ndarray:
@@ -248,8 +242,6 @@ def reference_path(free: np.ndarray, start_xy, goal_xy, goal_radius: float, orig
     shortened by line-of-sight string pulling on the traversable cells (so it is not longer than the grid
     path and not penalised by the grid's 45-degree steps), and cut where it first enters the goal disc.
     """
-    from skimage.graph import MCP_Geometric
-
     origin = np.asarray(origin, dtype=np.float64)
     free = np.asarray(free, dtype=bool)
     start = np.asarray(start_xy, dtype=np.float64)[:2]
@@ -259,15 +251,14 @@ def reference_path(free: np.ndarray, start_xy, goal_xy, goal_radius: float, orig
         return None
     if np.linalg.norm(start - goal) <= goal_radius:
         return start[None]
-    mcp = MCP_Geometric(np.where(free, 1.0, np.inf), fully_connected=True)
-    cum, _ = mcp.find_costs([(int(r0), int(c0))])
+    cum, pred = _free_paths(free, (int(r0), int(c0)))
     rows, cols = np.mgrid[: free.shape[0], : free.shape[1]]
     centres = cell_centre(np.stack([rows, cols], -1), origin, cell)
     near = free & np.isfinite(cum) & (np.linalg.norm(centres - goal, axis=-1) <= goal_radius)
     if not near.any():
         return None
     target = np.unravel_index(np.argmin(np.where(near, cum, np.inf)), free.shape)
-    cells = np.asarray(mcp.traceback((int(target[0]), int(target[1]))), dtype=np.int64)
+    cells = trace_back(pred, (int(target[0]), int(target[1])))
     pts = cell_centre(cells, origin, cell)
     pts[0] = start
     pulled = [pts[0]]
@@ -515,8 +506,6 @@ def evaluate_closed_loop(
 ) -> dict[str, dict[str, dict[str, float]]]:
     """SR / SPL / STT per method and embodiment: ``{method: {NaviTrace name: {"SR", "SPL", "STT",
     "trials"}}}``. ``traces_px[method]`` is ``[S, E, N, 2]`` pixels for the S scenes (``E`` in ctjax order)."""
-    from tqdm import tqdm
-
     emb = [embodiment_id(e) for e in embodiments]
     out: dict[str, dict[str, dict[str, float]]] = {}
     for method, tr in traces_px.items():

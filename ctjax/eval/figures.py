@@ -19,8 +19,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import rerun as rr
 
 from ctjax.embodiments import NAVITRACE_NAMES
+from data_pipeline.costmap import NAVITRACE_TSV
 
 #: RGB colours, one per method / embodiment (colour-blind-friendly Okabe-Ito palette).
 PALETTE: tuple[tuple[int, int, int], ...] = (
@@ -162,9 +164,8 @@ def four_embodiments_figure(
 
 
 def _label_annotation() -> list[tuple[int, str]]:
-    ref = Path(__file__).with_name("navitrace_category_penalty.tsv")
     out = []
-    for line in ref.read_text(encoding="utf-8").splitlines()[1:]:
+    for line in NAVITRACE_TSV.read_text(encoding="utf-8").splitlines()[1:]:
         parts = line.split("\t")
         if len(parts) >= 2 and parts[0].strip().isdigit():
             out.append((int(parts[0]), parts[1]))
@@ -186,8 +187,6 @@ def write_rerun(
     (``{method: [E]}``). Entities: ``image``, ``image/predicted/<method>/<embodiment>``,
     ``image/initial``, ``image/reference/<embodiment>``, ``labels``, ``cost/<embodiment>``, ``scores``.
     """
-    import rerun as rr
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream(application_id)

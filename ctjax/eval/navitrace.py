@@ -45,17 +45,22 @@ from typing import Any
 
 import cv2
 import numpy as np
+import pyarrow.parquet as pq
+from PIL import Image
+from scipy.spatial import cKDTree
 from skimage.draw import line as _sk_line
 from skimage.draw import line_aa as _sk_line_aa
+from tqdm import tqdm
 
 from ctjax.embodiments import NAVITRACE_NAMES, embodiment_id, navitrace_name
+from data_pipeline.costmap import NAVITRACE_TSV
 
 PENALTY_SCALE = 0.8
 DISTANCE_THRESHOLD = 35.0
 MAX_RAW = 3234.75
 NUM_LABELS = 65
 MAX_SEGMENT_PIXELS = 10_000_000  # longer prediction segments make the row invalid (see semantic_penalty)
-PENALTY_TABLE_PATH = Path(__file__).with_name("navitrace_category_penalty.tsv")
+PENALTY_TABLE_PATH = NAVITRACE_TSV  # the one copy in the wheel: data_pipeline/reference/
 
 #: Embodiment columns in the paper's table order.
 TABLE_EMBODIMENTS: tuple[str, ...] = ("Bicycle", "Human", "Legged Robot", "Wheeled Robot")
@@ -177,8 +182,6 @@ class SparsePenaltyMap:
     """
 
     def __init__(self, mask: np.ndarray, gt_px: np.ndarray, embodiment: int | str):
-        from scipy.spatial import cKDTree
-
         self._mask = np.asarray(mask)
         self.shape = self._mask.shape
         h, w = self.shape
@@ -490,29 +493,15 @@ def decode_image(value: Any, *, field: str, unchanged: bool = False) -> np.ndarr
 
 
 def _decode_bytes(data: bytes, *, field: str, unchanged: bool) -> np.ndarray:
-    """Decode like ``np.array(PIL.Image.open(...))`` does for HF datasets (palette PNGs give their indices);
-    OpenCV when Pillow is absent."""
+    """Decode like ``np.array(PIL.Image.open(...))`` does for HF datasets (palette PNGs give their indices)."""
     try:
-        from PIL import Image
-    except ImportError:  # pragma: no cover - Pillow comes with scikit-image
-        Image = None
-    if Image is not None:
-        try:
-            im = Image.open(io.BytesIO(data))
-            im.load()
-        except Exception as e:  # noqa: BLE001 - any decoder error is a bad field
-            raise ValueError(f"{field}: bytes are not a decodable image ({e}); expected PNG/JPEG bytes") from None
-        if not unchanged:
-            im = im.convert("RGB")
-        return np.array(im)
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ValueError(f"{field}: bytes are not a decodable image; expected PNG/JPEG bytes")
-    if not unchanged and img.ndim == 3:
-        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
-    if not unchanged and img.ndim == 2:
-        return np.repeat(img[..., None], 3, axis=2)
-    return img
+        im = Image.open(io.BytesIO(data))
+        im.load()
+    except Exception as e:  # noqa: BLE001 - any decoder error is a bad field
+        raise ValueError(f"{field}: bytes are not a decodable image ({e}); expected PNG/JPEG bytes") from None
+    if not unchanged:
+        im = im.convert("RGB")
+    return np.array(im)
 
 
 @dataclasses.dataclass
@@ -556,10 +545,6 @@ def load_navitrace(path: str | os.PathLike, *, split: str | None = None) -> dict
     (lists of [x, y]) or null (hidden). With ``split``, only files whose name contains it are read.
     Returns samples keyed by ``str(sample_id)``.
     """
-    try:
-        import pyarrow.parquet as pq
-    except ImportError as e:  # pragma: no cover - depends on the environment
-        raise ImportError("load_navitrace needs pyarrow (pip install pyarrow)") from e
     files = _parquet_files(path)
     if split is not None:
         files = [f for f in files if split in f.name] or files
@@ -669,8 +654,6 @@ def score_predictions(
     predictions: Iterable[PredictionRow], samples: Mapping[str, NaviTraceSample], *, progress: bool = True
 ) -> list[ScoredRow]:
     """Score prediction rows against loaded NaviTrace samples (one mask decode per sample)."""
-    from tqdm import tqdm
-
     preds = list(predictions)
     mask_cache: dict[str, np.ndarray] = {}
     out = []

@@ -152,8 +152,8 @@ class BenchmarkReport:
             "categories": [list(c) for c in self.categories],
             "has_gt": self.has_gt.astype(int).tolist(),
             "normaliser": self.normaliser,
-            "calibration": tables._json_safe(self.calibration),
-            "meta": tables._json_safe(self.meta),
+            "calibration": tables.json_safe(self.calibration),
+            "meta": tables.json_safe(self.meta),
             "raw": {m: nan_to_none(self.raw[m]) for m in self.methods},
         }
 

@@ -21,7 +21,7 @@ TOTAL = "Total Score"
 OFFICIAL_TOTAL = f"Total (official {MAX_RAW:g})"
 COLUMNS: tuple[str, ...] = (TOTAL, *TABLE_EMBODIMENTS, *CATEGORIES)
 
-# Reference rows and model rows of every benchmark table (``ctjax.eval.cli.evaluate``), in table order.
+# Reference rows and model rows of every benchmark table (``ctjax.eval.benchmark.evaluate``), in table order.
 VERTICAL = "vertical centre line"
 CONSTANT = "constant trace (train mean)"
 STRAIGHT = "straight line to goal (oracle goal)"
@@ -96,7 +96,9 @@ def to_markdown(table: Mapping, *, digits: int = 2, columns: Sequence[str] | Non
     return "\n".join(lines) + "\n"
 
 
-def _json_safe(obj):
+def json_safe(obj):
+    """``obj`` with NumPy arrays and scalars as Python lists and numbers, mapping keys as strings and
+    non-finite floats as None: what ``json.dumps(..., allow_nan=False)`` accepts."""
     if isinstance(obj, np.ndarray):
         obj = obj.tolist()
     elif isinstance(obj, np.generic):
@@ -104,15 +106,15 @@ def _json_safe(obj):
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     if isinstance(obj, Mapping):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
+        return {str(k): json_safe(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
+        return [json_safe(v) for v in obj]
     return obj
 
 
 def to_json(table: Mapping) -> str:
     """JSON text of the table; NaN becomes ``null`` (strict JSON)."""
-    return json.dumps(_json_safe(table), indent=2, allow_nan=False)
+    return json.dumps(json_safe(table), indent=2, allow_nan=False)
 
 
 def table_from_json(text: str) -> dict:
@@ -258,7 +260,7 @@ def write_seed_tables(agg: Mapping, intervals: Mapping | Sequence | None, out_di
         md += ["### Paired bootstrap intervals", "", intervals_markdown(intervals)]
     paths = [out / f"{stem}.md", out / f"{stem}.json"]
     payload = {"aggregate": agg, "intervals": intervals}
-    for p, text in zip(paths, ("\n".join(md), json.dumps(_json_safe(payload), indent=2, allow_nan=False) + "\n")):
+    for p, text in zip(paths, ("\n".join(md), json.dumps(json_safe(payload), indent=2, allow_nan=False) + "\n")):
         tmp = p.with_name(p.name + ".tmp")
         tmp.write_text(text, encoding="utf-8")
         os.replace(tmp, p)
