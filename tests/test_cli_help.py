@@ -55,7 +55,9 @@ def test_no_progress_is_the_one_spelling(verb):
     p = verb_parser(verb)
     flags = {s for a in p._actions for s in a.option_strings}
     assert "--no-progress" in flags, f"ctjax {verb}: no --no-progress flag"
-    assert "--quiet" not in flags and "-q" not in flags, f"ctjax {verb}: a second spelling of --no-progress"
+    # a former spelling may stay as a hidden alias (it still parses old command lines), never a documented one
+    shown = {s for a in p._actions if a.help is not argparse.SUPPRESS for s in a.option_strings}
+    assert not shown & {"--quiet", "-q"}, f"ctjax {verb}: a second documented spelling of --no-progress"
     assert p.parse_args(_required(p) + ["--no-progress"]).no_progress is True
     assert p.parse_args(_required(p)).no_progress is False
 
