@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from ctjax.eval import closed_loop as cl
+from data_pipeline import grid_planner as gp
 
 FREE, WALL = 11, 6  # Pedestrian Area (penalty 0), Wall (1000)
 
@@ -142,6 +143,23 @@ def test_grid_path_is_connected_and_optimal():
     steps = np.abs(np.diff(path, axis=0))
     assert (steps.max(1) == 1).all() and free[path[:, 0], path[:, 1]].all()
     assert np.hypot(steps[:, 0], steps[:, 1]).sum() == pytest.approx(d[19, 19])
+
+
+def test_grid_planner_on_a_boolean_grid_matches_dijkstra_and_refuses_a_blocked_source():
+    # the one grid planner (data_pipeline.grid_planner) on free_cost_map: plain 8-connected lengths, and the
+    # traced-back path costs exactly its distance
+    rng = np.random.default_rng(4)
+    free = rng.random((15, 19)) > 0.3
+    free[7, 9] = True
+    dist, pred = gp.shortest_paths(gp.free_cost_map(free), (7, 9), **gp.FREE_GRID)
+    np.testing.assert_allclose(dist, dijkstra(free, (7, 9)), atol=1e-9)
+    for goal in zip(*np.nonzero(np.isfinite(dist))):
+        cells = gp.trace_back(pred, goal)
+        assert tuple(cells[0]) == (7, 9) and tuple(cells[-1]) == tuple(goal)
+        assert np.hypot(*np.diff(cells, axis=0).T).sum() == pytest.approx(dist[goal], abs=1e-9)
+    blocked = tuple(np.argwhere(~free)[0])
+    with pytest.raises(ValueError, match="source_rc"):
+        gp.shortest_paths(gp.free_cost_map(free), blocked, **gp.FREE_GRID)
 
 
 def test_reference_is_any_angle_in_open_field():
