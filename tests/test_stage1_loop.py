@@ -42,20 +42,20 @@ def _records(run_dir):
 def test_resumed_stage1_is_the_uninterrupted_run(tmp_path):
     cfg = _cfg()
     data = _data(cfg, 10, 0)
-    full, _ = stage1.fit(cfg, data, tmp_path / "full", progress=False)
+    full, _, steps = stage1.fit(cfg, data, tmp_path / "full", progress=False)
     stage1.fit(cfg, data, tmp_path / "cut", progress=False, stop_after=4)
     assert checkpoint.latest_step(tmp_path / "cut" / "ckpt") == 4
-    resumed, _ = stage1.fit(cfg, data, tmp_path / "cut", progress=False)
+    resumed, _, steps_resumed = stage1.fit(cfg, data, tmp_path / "cut", progress=False)
     for a, b in zip(jax.tree.leaves(full["train"]), jax.tree.leaves(resumed["train"])):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert _records(tmp_path / "full") == _records(tmp_path / "cut")
+    assert steps == steps_resumed == 6 and _records(tmp_path / "full") == _records(tmp_path / "cut")
     assert [r["step"] for r in _records(tmp_path / "full")] == [1, 2, 3, 4, 5, 6]
 
 
 def test_early_stopping_keeps_the_best_evaluation(tmp_path):
     cfg = _cfg(**{"tracer.steps": 12, "tracer.eval_every": 1, "tracer.early_stop_patience": 2, "tracer.lr": 3e-2})
     data, val = _data(cfg, 10, 1), _data(cfg, 6, 2)
-    last, stopper = stage1.fit(cfg, data, tmp_path / "run", val_np=val, progress=False)
+    last, stopper, _ = stage1.fit(cfg, data, tmp_path / "run", val_np=val, progress=False)
     recs = _records(tmp_path / "run")
     vals = [(r["step"], r["val_trace_mse"]) for r in recs if "val_trace_mse" in r]
     best_step = min(vals, key=lambda x: (x[1], x[0]))[0]

@@ -269,7 +269,7 @@ def fit(cfg: ExperimentConfig, train_np: dict, run_dir, *, val_np: dict | None =
     ``RUN1/best/``, checkpoints, resume, NaN/Inf checks, progress, rerun logging; ``mesh``: data parallel).
 
     Chunk keys come from (seed, first step of the chunk), so a resumed run is the uninterrupted one.
-    Returns ``(params {"frozen", "train"}, early stopping state)``: the last step's params."""
+    Returns ``(params {"frozen", "train"}, early stopping state, steps taken)``: the last step's params."""
     run_dir = Path(run_dir)
     key = jax.random.key(cfg.train.seed)
     params = tracer.init(key, cfg)
@@ -303,7 +303,7 @@ def fit(cfg: ExperimentConfig, train_np: dict, run_dir, *, val_np: dict | None =
         desc=f"stage 1 (VL-Tracer, {label})")
     state, stopper = loop.fit_loop(stage, state, run_dir, resume=resume, progress=progress, stop_after=stop_after,
                                    rerun=rerun)
-    return {"frozen": frozen, "train": state["train"]}, stopper
+    return {"frozen": frozen, "train": state["train"]}, stopper, int(state["step"])
 
 
 # ------------------------------------------------------------------------------------------ inference

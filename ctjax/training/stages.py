@@ -121,9 +121,9 @@ def _run_one_proposer(cfg: ExperimentConfig, ds, run_dir: Path, keep, val_np, *,
     trained_on = train_np.pop("index")
     (run_dir / "proposer.json").write_text(json.dumps({"oof": cfg.proposer.oof, "trained_on": trained_on.tolist()}))
     val = None if val_np is None or not len(val_np["rgb64"]) else {k: v for k, v in val_np.items() if k != "index"}
-    last, stopper = stage1.fit(cfg, train_np, run_dir, val_np=val, pad_to=len(ds.split_indices("train")),
+    last, stopper, steps = stage1.fit(cfg, train_np, run_dir, val_np=val, pad_to=len(ds.split_indices("train")),
                                resume=resume, progress=progress, mesh=distributed.training_mesh(), label=label)
-    final = {"stage": 1, "steps": int(checkpoint.latest_step(run_dir / "ckpt") or 0), "trained_on": int(len(trained_on))}
+    final = {"stage": 1, "steps": steps, "trained_on": int(len(trained_on))}
     proposer = _proposer_params(cfg, run_dir, last["frozen"], distributed.to_host(last["train"]))
     if stopper.best_step is not None and stopper.patience > 0:
         final["best_step"] = stopper.best_step
