@@ -18,9 +18,9 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from data_pipeline.rrt_star import (BOTH_SNAPPED, GOAL_SNAPPED, NO_FREE_SPACE, NO_PATH, OK, PAPER, START_SNAPPED,
-                                    PlanResult, RRTConfig, _check_inputs, path_cost, resample_normalize,
-                                    snap_to_free)
+from ctjax.conventions import (BOTH_SNAPPED, GOAL_SNAPPED, NO_FREE_SPACE, NO_PATH, OK, START_SNAPPED,
+                               resample_normalize, snap_to_free)
+from data_pipeline.rrt_star import PAPER, PlanResult, RRTConfig, _check_inputs, path_cost
 
 _MOVES = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
 
