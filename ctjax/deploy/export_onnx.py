@@ -51,9 +51,9 @@ def full_fn(model):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m ctjax.deploy.export_onnx", description=__doc__.splitlines()[0])
-    ap.add_argument("model_dir")
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--adapter-only", action="store_true")
+    ap.add_argument("model_dir", help="a model directory (ctjax.deploy.export.save_model)")
+    ap.add_argument("--out", required=True, help="output directory")
+    ap.add_argument("--adapter-only", action="store_true", help="convert only the CE-Adapter")
     ap.add_argument("--opset", type=int, default=23, help="ONNX opset (jax2onnx emits opset >= 18 forms)")
     args = ap.parse_args(argv)
     try:

@@ -1,4 +1,6 @@
-"""`ctjax predict`: traces for images, instructions, goal pixels and embodiments from a trained model.
+"""Traces for image files, instructions, goal pixels and embodiments from a trained model: the library of
+``ctjax predict`` (``predict_files``, ``format_predictions``, ``write_json``; the verb is
+``ctjax/commands/predict.py``).
 
     ctjax predict RUN --image a.png [--image b.jpg ...] [--instruction "go to the door"] [--goal X Y]
                   [--embodiment wheeled legged ...] [--json out.json]
