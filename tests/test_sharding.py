@@ -57,6 +57,22 @@ SCRIPT = textwrap.dedent(r'''
     np.savez(out + "/params.npz", **{f"{name}/{k}": np.asarray(v) for name, st in
              (("single", single), ("dp", dp), ("dps", dps), ("sweep0", sweep.take_run(res["states"], 0)))
              for k, v in flatten_params(st.params).items()})
+    # stage 1 on the same loop: a mesh run is the single-device run (the batch of 8 split over 8 devices)
+    from ctjax.training import stage1
+    tcfg = make_tiny_cfg(**{"tracer.backbone": "random:hidden=32,layers=1,heads=2,intermediate=64",
+                            "tracer.batch_size": 8, "tracer.max_text_len": 8, "tracer.steps": 4,
+                            "train.ckpt_every": 2, "train.chunk_steps": 2, "train.log_every": 1})
+    rng = np.random.default_rng(0)
+    s = tcfg.data.image_size
+    tdata = {"rgb64": rng.integers(0, 255, (10, s, s, 3), dtype=np.uint8),
+             "input_ids": rng.integers(1, 100, (10, 8)).astype(np.int32), "text_mask": np.ones((10, 8), bool),
+             "goal_xy": rng.uniform(-1, 1, (10, 2)).astype(np.float32),
+             "target": rng.uniform(-1, 1, (10, 8, 2)).astype(np.float32)}
+    t_single, _, _ = stage1.fit(tcfg, tdata, out + "/s1_single", progress=False)
+    t_mesh, _, _ = stage1.fit(tcfg, tdata, out + "/s1_mesh", progress=False, mesh=mesh)
+    report["stage1_ndev"] = len(jax.tree.leaves(t_mesh["train"])[0].sharding.device_set)
+    np.savez(out + "/stage1.npz", **{f"{name}/{k}": np.asarray(v) for name, t in (("single", t_single), ("mesh", t_mesh))
+                                     for k, v in flatten_params(t["train"]).items()})
     json.dump(report, open(out + "/report.json", "w"))
 ''')
 
@@ -75,7 +91,11 @@ def test_data_parallel_equals_single_device(tmp_path):
     assert proc.returncode == 0, proc.stderr[-4000:]
     report = json.loads((tmp_path / "report.json").read_text())
     assert report == {"replicated": True, "ndev": 8, "batch_sharded": True, "global_data": True,
-                      "sweep_ndev": 2}
+                      "sweep_ndev": 2, "stage1_ndev": 8}
+    s1 = np.load(tmp_path / "stage1.npz")
+    for k in [k.split("/", 1)[1] for k in s1.files if k.startswith("single/")]:  # four Adam steps, lr 1e-4
+        x, y = s1[f"mesh/{k}"].astype(np.float64), s1[f"single/{k}"].astype(np.float64)
+        np.testing.assert_allclose(x, y, rtol=0, atol=2e-5, err_msg=f"stage 1: {k}")
     p = np.load(tmp_path / "params.npz")
     keys = [k.split("/", 1)[1] for k in p.files if k.startswith("single/")]
     assert len(keys) > 20
