@@ -12,7 +12,7 @@ py=${PYTHON:-python3}
 t() { local name=$1; shift; local t0; t0=$(date +%s%N); "$@"; echo "PHASE $name $(( ($(date +%s%N) - t0) / 1000000 )) ms"; }
 t generate $py -m ctjax.cli generate --num "$num" --out "$dir/data" --resolution "$res" --workers "$(( $(nproc) > 1 ? $(nproc) - 1 : 0 ))" --no-progress
 t label $py -m ctjax.cli label --data "$dir/data" --preset fast --workers "$(nproc)" --no-progress
-t train $py -m ctjax.cli train "$cfg" --stage 2 --data "$dir/data" --out "$dir/run" --quiet "$@"
+t train $py -m ctjax.cli train "$cfg" --stage 2 --data "$dir/data" --out "$dir/run" --no-progress "$@"
 grep val_ "$dir/run/metrics.jsonl" | tail -n 1
 grep early_stop "$dir/run/metrics.jsonl" || echo "no early stop (ran to train.steps)"
 t eval $py -m ctjax.cli eval "$dir/run" --data "$dir/data" --max-samples "${EVAL_SAMPLES:-2000}" --score-resolution 1024 --no-progress

@@ -51,7 +51,7 @@ for s in 0 1 2; do
     --closed-loop-samples $CL" > "$W/seed$s.log" 2>&1 &
 done
 timeout $(( $(left) - 25 )) bash -c "$(declare -f ctjax); ctjax train $W/cfg/patch.toml --stage 1 --data $W/data \
-  --out $W/patch_stage1 --quiet" > "$W/patch.log" 2>&1 &
+  --out $W/patch_stage1 --no-progress" > "$W/patch.log" 2>&1 &
 wait
 echo "three seeds: $(( $(date +%s) - t )) s"; tail -n 5 "$W"/seed*.log
 ctjax results --config "$W/cfg/$CFG.toml" --goal-pose-config "$W/cfg/${CFG}_goal_pose.toml" \

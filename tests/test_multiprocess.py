@@ -58,7 +58,7 @@ def work(tmp_path_factory):
 
 
 def _train_args(w: Path, out: str):
-    return ["train", str(w / "train.toml"), "--stage", "2", "--data", str(w / "ds"), "--out", str(w / out), "--quiet"]
+    return ["train", str(w / "train.toml"), "--stage", "2", "--data", str(w / "ds"), "--out", str(w / out), "--no-progress"]
 
 
 def _ckpt(run: Path) -> dict[str, np.ndarray]:
