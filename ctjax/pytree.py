@@ -7,10 +7,30 @@ parameter's name or initial value.
 
 from __future__ import annotations
 
+import hashlib
+
 import jax
 import jax.numpy as jnp
 
 Array = jax.Array
+
+
+def path_hash(path: str) -> tuple[int, int]:
+    """A stable 64-bit hash of a parameter path (blake2b, the same in every process and on every
+    machine), as two 32-bit halves (low, high) for ``jax.random.fold_in``."""
+    if not isinstance(path, str):
+        raise TypeError(f"path_hash: path must be a dotted string like 'encoder.stem.w', got {type(path).__name__}")
+    h = int.from_bytes(hashlib.blake2b(path.encode(), digest_size=8).digest(), "little")
+    return h & 0xFFFFFFFF, h >> 32
+
+
+def key_for(key, path: str):
+    """The key of the parameter at ``path`` (a dotted string) in a tree initialised from ``key``: the path's
+    64-bit hash folded into ``key`` (``fold_in`` of the low half, then of the high half). It depends on
+    nothing but ``key`` and ``path``, so adding, removing or renaming one parameter leaves every other
+    parameter's key, hence its initial value, unchanged."""
+    lo, hi = path_hash(path)
+    return jax.random.fold_in(jax.random.fold_in(key, lo), hi)
 
 
 def path_to_key(path) -> str:

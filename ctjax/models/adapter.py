@@ -35,84 +35,76 @@ def _num_embodiments(cfg: ExperimentConfig) -> int:
     return 1 if cfg.adapter.embodiment_agnostic else len(cfg.data.embodiments)
 
 
-def _film_init(key, d: int, c: int, scale: float) -> Params:
+def _film_spec(d: int, c: int, scale: float) -> nn.Spec:
     """FiLM generator z_e -> (gamma, beta); gamma = 1 + dg(z), beta = db(z) with small weights, zero bias,
     so that at init gamma ~ 1 and beta ~ 0 (near identity, as the paper requires)."""
-    kg, kb = jax.random.split(key)
-    return {"gamma": nn.dense_init(kg, d, c, scale=scale), "beta": nn.dense_init(kb, d, c, scale=scale)}
+    return {**nn.prefixed("gamma", nn.dense_spec(d, c, scale=scale)),
+            **nn.prefixed("beta", nn.dense_spec(d, c, scale=scale))}
 
 
-def _block_init(key, c_in: int, c_out: int, stride: int) -> Params:
-    k1, k2, k3 = jax.random.split(key, 3)
-    p = {
-        "conv1": nn.conv2d_init(k1, c_in, c_out, 3, bias=False),
-        "norm1": nn.group_norm_init(c_out),
-        "conv2": nn.conv2d_init(k2, c_out, c_out, 3, bias=False),
-        "norm2": nn.group_norm_init(c_out),
+def _block_spec(c_in: int, c_out: int, stride: int) -> nn.Spec:
+    s = {
+        **nn.prefixed("conv1", nn.conv2d_spec(c_in, c_out, 3, bias=False)),
+        **nn.prefixed("norm1", nn.group_norm_spec(c_out)),
+        **nn.prefixed("conv2", nn.conv2d_spec(c_out, c_out, 3, bias=False)),
+        **nn.prefixed("norm2", nn.group_norm_spec(c_out)),
     }
     if stride != 1 or c_in != c_out:
-        p["down"] = nn.conv2d_init(k3, c_in, c_out, 1, bias=False)
-        p["down_norm"] = nn.group_norm_init(c_out)
-    return p
+        s.update(nn.prefixed("down", nn.conv2d_spec(c_in, c_out, 1, bias=False)))
+        s.update(nn.prefixed("down_norm", nn.group_norm_spec(c_out)))
+    return s
 
 
-def init(key, cfg: ExperimentConfig) -> Params:
-    """Initialise CE-Adapter parameters (nested dict; flattened paths are checkpoint keys)."""
+def param_spec(cfg: ExperimentConfig) -> nn.Spec:
+    """Every CE-Adapter parameter described, ``{"encoder.stem.w": (shape, std or value, kind)}`` (see
+    ``nn.draw_params``): He-normal convolutions, Lecun-normal dense layers, zero biases, unit norm scales,
+    normal(0, 0.02) embeddings; FiLM and the residual head's last layer small (near identity at init)."""
     a = cfg.adapter
     d = a.d_model
     n = cfg.data.num_waypoints
-    keys = iter(jax.random.split(key, 64))
     chans = a.stage_channels
-    enc: Params = {
-        "stem": nn.conv2d_init(next(keys), 3, a.stem_channels, a.stem_kernel, bias=False),
-        "stem_norm": nn.group_norm_init(a.stem_channels),
+    spec: nn.Spec = {
+        **nn.prefixed("encoder.stem", nn.conv2d_spec(3, a.stem_channels, a.stem_kernel, bias=False)),
+        **nn.prefixed("encoder.stem_norm", nn.group_norm_spec(a.stem_channels)),
     }
     c_in = a.stem_channels
     for i, (c, nb) in enumerate(zip(chans, a.blocks_per_stage)):
-        stage = {}
         for j in range(nb):
-            stage[f"block{j}"] = _block_init(next(keys), c_in, c, 2 if (j == 0 and i > 0) else 1)
+            spec.update(nn.prefixed(f"encoder.stage{i}.block{j}", _block_spec(c_in, c, 2 if (j == 0 and i > 0) else 1)))
             c_in = c
-        stage["film"] = _film_init(next(keys), d, c, a.film_init_scale)
-        enc[f"stage{i}"] = stage
+        spec.update(nn.prefixed(f"encoder.stage{i}.film", _film_spec(d, c, a.film_init_scale)))
     side = cfg.data.image_size // (a.stem_stride * 2 ** (len(chans) - 1))
     num_tokens = side * side
-    params: Params = {
-        "robot_emb": 0.02 * jax.random.normal(next(keys), (_num_embodiments(cfg), d), jnp.float32),
-        "encoder": enc,
-        "tokens": {
-            "proj": nn.dense_init(next(keys), chans[-1], d),
-            "pos": 0.02 * jax.random.normal(next(keys), (1 + num_tokens, d), jnp.float32),
-        },
-        "transformer": {
-            f"block{i}": nn.transformer_block_init(next(keys), d, mlp_ratio=a.mlp_ratio)
-            for i in range(a.num_layers)
-        },
-        "ln_vis": nn.layer_norm_init(d),
-        "trace": {
-            "mlp": nn.mlp_init(next(keys), (2, d, d)),
-            "pos": 0.02 * jax.random.normal(next(keys), (n, d), jnp.float32),
-            **{
-                f"cross{i}": nn.cross_attention_block_init(next(keys), d, mlp_ratio=a.mlp_ratio)
-                for i in range(a.num_cross_layers)
-            },
-            "ln": nn.layer_norm_init(d),
-        },
-        # small last layer: Delta starts near 0, so T_e starts at T_init
-        "res_head": nn.mlp_init(next(keys), (d, d, 2), final_scale=0.01),
-        "sens_head": nn.mlp_init(next(keys), (d, max(d // 4, 8), 1)),
-    }
+    spec["robot_emb"] = ((_num_embodiments(cfg), d), 0.02, "normal")
+    spec.update(nn.prefixed("tokens.proj", nn.dense_spec(chans[-1], d)))
+    spec["tokens.pos"] = ((1 + num_tokens, d), 0.02, "normal")
+    for i in range(a.num_layers):
+        spec.update(nn.prefixed(f"transformer.block{i}", nn.transformer_block_spec(d, mlp_ratio=a.mlp_ratio)))
+    spec.update(nn.prefixed("ln_vis", nn.layer_norm_spec(d)))
+    spec.update(nn.prefixed("trace.mlp", nn.mlp_spec((2, d, d))))
+    spec["trace.pos"] = ((n, d), 0.02, "normal")
+    for i in range(a.num_cross_layers):
+        spec.update(nn.prefixed(f"trace.cross{i}", nn.cross_attention_block_spec(d, mlp_ratio=a.mlp_ratio)))
+    spec.update(nn.prefixed("trace.ln", nn.layer_norm_spec(d)))
+    # small last layer: Delta starts near 0, so T_e starts at T_init
+    spec.update(nn.prefixed("res_head", nn.mlp_spec((d, d, 2), final_scale=0.01)))
+    spec.update(nn.prefixed("sens_head", nn.mlp_spec((d, max(d // 4, 8), 1))))
     dc = a.decoder_channels
-    dec: Params = {"in": nn.conv2d_init(next(keys), d, dc, 1), "in_norm": nn.group_norm_init(dc)}
+    spec.update(nn.prefixed("feas_decoder.in", nn.conv2d_spec(d, dc, 1)))
+    spec.update(nn.prefixed("feas_decoder.in_norm", nn.group_norm_spec(dc)))
     for i in reversed(range(len(chans) - 1)):
-        dec[f"up{i}"] = {
-            "skip": nn.conv2d_init(next(keys), chans[i], dc, 1),
-            "conv": nn.conv2d_init(next(keys), 2 * dc, dc, 3),
-            "norm": nn.group_norm_init(dc),
-        }
-    dec["out"] = nn.conv2d_init(next(keys), dc, 1, 3)
-    params["feas_decoder"] = dec
-    return params
+        spec.update(nn.prefixed(f"feas_decoder.up{i}.skip", nn.conv2d_spec(chans[i], dc, 1)))
+        spec.update(nn.prefixed(f"feas_decoder.up{i}.conv", nn.conv2d_spec(2 * dc, dc, 3)))
+        spec.update(nn.prefixed(f"feas_decoder.up{i}.norm", nn.group_norm_spec(dc)))
+    spec.update(nn.prefixed("feas_decoder.out", nn.conv2d_spec(dc, 1, 3)))
+    return spec
+
+
+def init(key, cfg: ExperimentConfig) -> Params:
+    """Initialise CE-Adapter parameters (nested dict; flattened paths are checkpoint keys). Each leaf is
+    drawn from a key derived from its path (``nn.draw_params``), so a config with one more layer leaves
+    every other parameter's initial value bit-identical."""
+    return nn.draw_params(key, param_spec(cfg))
 
 
 # ----------------------------------------------------------------------------------------------- apply

@@ -468,33 +468,7 @@ def _random_init_jit(key, cfg: BertConfig) -> dict:
         zero_or_one = name.endswith((".scale", ".bias", ".b"))
         spec[name] = (s.shape, 1.0 if name.endswith(".scale") else 0.0, "const" if zero_or_one else "normal")
     std = cfg.initializer_range
-    return draw_params(key, {k: (shape, v if kind == "const" else std, kind) for k, (shape, v, kind) in spec.items()})
-
-
-def draw_params(key, spec: dict) -> dict:
-    """Make a nested param tree from a description ``{"a.b.w": (shape, value, kind)}``: kind "normal"
-    draws normal(0, value), kind "const" fills with value. All normal leaves come from ONE draw cut into
-    pieces (a single random op compiles far faster on CPU than one per leaf); keys are sorted, so the
-    result depends only on (key, spec)."""
-    names = sorted(spec)
-    bad = [n for n in names if spec[n][2] not in ("normal", "const")]
-    if bad:
-        raise ValueError(f"draw_params: unknown kind for {bad}; expected 'normal' or 'const'")
-    normal = [n for n in names if spec[n][2] == "normal"]
-    sizes = [math.prod(spec[n][0]) for n in normal]
-    z = jax.random.normal(key, (sum(sizes),), jnp.float32) if sizes else None
-    offsets = np.cumsum([0] + sizes)
-    flat = {n: jnp.full(spec[n][0], spec[n][1], jnp.float32) for n in names if spec[n][2] == "const"}
-    for n, lo, hi in zip(normal, offsets[:-1], offsets[1:]):
-        flat[n] = spec[n][1] * z[int(lo) : int(hi)].reshape(spec[n][0])
-    tree: dict = {}
-    for n in names:
-        *parents, leaf = n.split(".")
-        node = tree
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[leaf] = flat[n]
-    return tree
+    return nn.draw_params(key, {k: (shape, v if kind == "const" else std, kind) for k, (shape, v, kind) in spec.items()})
 
 
 def load_bert(path: str | Path = "minilm") -> tuple[dict, BertConfig]:

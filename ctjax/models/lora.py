@@ -51,7 +51,7 @@ def _dims(cfg: _bert.BertConfig, target: str) -> tuple[int, int]:
 
 
 def param_spec(cfg: _bert.BertConfig, rank: int, targets: Sequence[str]) -> dict:
-    """The LoRA tree described for ``bert.draw_params``: A normal(0, 1/sqrt(d_in)), B zeros."""
+    """The LoRA tree described for ``nn.draw_params``: A normal(0, 1/sqrt(d_in)), B zeros."""
     targets = check_targets(targets)
     scale(rank, 1.0)  # validates rank
     spec = {}
@@ -66,7 +66,7 @@ def param_spec(cfg: _bert.BertConfig, rank: int, targets: Sequence[str]) -> dict
 def init(key, cfg: _bert.BertConfig, rank: int, targets: Sequence[str]) -> dict:
     """``{"layer{i}": {target: {"a": [d_in, r], "b": [r, d_out]}}}`` with A small normal, B = 0, so the
     adapted backbone starts exactly at the frozen one."""
-    return _bert.draw_params(key, param_spec(cfg, rank, targets))
+    return nn.draw_params(key, param_spec(cfg, rank, targets))
 
 
 # The low-rank update (alpha/r) * (x A) B for one projection, x [..., d_in] -> [..., d_out]. It lives in

@@ -4,29 +4,107 @@ Every layer is a pair ``<layer>_init(key, ...) -> params`` and ``<layer>(params,
 plain nested dicts of arrays, so their flattened paths are readable checkpoint keys. Shapes follow the
 nanodo habit of shape-suffixed names: ``x_BxLxD`` is [batch, length, model dim].
 
+Parameters are described before they are made: ``<layer>_spec(...)`` is a flat dict ``{"path.to.leaf":
+(shape, value, kind)}`` (kind "normal": normal(0, value); "const": filled with value), specs nest with
+``prefixed``, and ``draw_params(key, spec)`` makes the tree, each leaf from a key derived from its path
+alone (``pytree.key_for``): adding a layer leaves every other parameter's initial value unchanged.
+``<layer>_init(key, ...)`` is ``draw_params(key, <layer>_spec(...))``.
+
 Layouts: dense ``w`` is [d_in, d_out]; conv ``w`` is HWIO [k, k, c_in, c_out] on NHWC inputs.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+from ctjax import pytree
 
 Params = dict
 Array = jax.Array
+Spec = dict  # {"path.to.leaf": (shape, value, kind)}
+
+
+# ------------------------------------------------------------------------------------- parameter specs
+def prefixed(prefix: str, spec: Spec) -> Spec:
+    """``spec`` with every path under ``prefix`` (``prefixed("attn", {"q.w": ...}) == {"attn.q.w": ...}``)."""
+    return {f"{prefix}.{k}": v for k, v in spec.items()}
+
+
+def draw_params(key, spec: Spec) -> Params:
+    """Make a nested param tree from a description ``{"a.b.w": (shape, value, kind)}``: kind "normal"
+    draws normal(0, value) (value = the standard deviation), kind "const" fills with value; float32.
+
+    A normal leaf at path ``P`` with std ``s`` and ``size`` elements is ``s`` times the first ``size``
+    values (row-major) of ``normal(fold_in(key_for(key, P), j), (DRAW_BLOCK,))`` for blocks j = 0, 1, ...
+    concatenated: it depends only on ``key``, ``P``, its shape and std, never on the other leaves, so adding
+    a layer changes no other initial value. One compiled program per spec, with ONE random op for all the
+    blocks of all leaves (one op per leaf, or per shape, compiled far slower on CPU: ~1 s an op)."""
+    if not isinstance(spec, dict):
+        raise TypeError(f"draw_params: spec must be a dict {{'path.to.leaf': (shape, value, kind)}}, got {type(spec).__name__}")
+    items = []
+    for n in sorted(spec):
+        try:
+            shape, value, kind = spec[n]
+        except (TypeError, ValueError):
+            raise ValueError(f"draw_params: spec[{n!r}] must be (shape, value, kind), got {spec[n]!r}") from None
+        if kind not in ("normal", "const"):
+            raise ValueError(f"draw_params: spec[{n!r}]: unknown kind {kind!r}; expected 'normal' or 'const'")
+        items.append((n, tuple(int(d) for d in shape), float(value), kind))
+    return _draw(key, tuple(items))
+
+
+DRAW_BLOCK = 1024  # normal values per key in ``draw_params`` (a leaf of n values uses ceil(n / 1024) keys)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _draw(key, items: tuple) -> Params:
+    flat = {n: jnp.full(shape, v, jnp.float32) for n, shape, v, kind in items if kind == "const"}
+    normal = [(n, shape, std) for n, shape, std, kind in items if kind == "normal"]
+    if normal:
+        sizes = [math.prod(shape) for _, shape, _ in normal]
+        blocks = [-(-size // DRAW_BLOCK) for size in sizes]
+        first = np.concatenate([[0], np.cumsum(blocks)]).astype(np.int64)
+        leaf_of_block = np.repeat(np.arange(len(normal)), blocks)
+        block_in_leaf = np.concatenate([np.arange(b) for b in blocks]).astype(np.uint32)
+        lo, hi = (jnp.asarray(np.asarray(h, np.uint32)) for h in zip(*(pytree.path_hash(n) for n, _, _ in normal)))
+        leaf_keys = jax.vmap(lambda a, b: jax.random.fold_in(jax.random.fold_in(key, a), b))(lo, hi)  # key_for
+        block_keys = jax.vmap(jax.random.fold_in)(leaf_keys[leaf_of_block], jnp.asarray(block_in_leaf))
+        z = jax.vmap(lambda k: jax.random.normal(k, (DRAW_BLOCK,), jnp.float32))(block_keys)
+        # the barrier keeps XLA from folding a std into the normal's own constants, which it does for some
+        # leaves and not others (depending on their neighbours): a leaf's value must not depend on the
+        # other leaves, to the last bit, jitted or not
+        z = jax.lax.optimization_barrier(z)
+        for (n, shape, std), size, a, b in zip(normal, sizes, first[:-1], first[1:]):
+            flat[n] = std * z[int(a) : int(b)].reshape(-1)[:size].reshape(shape)
+    tree: dict = {}
+    for n, *_ in items:
+        *parents, leaf = n.split(".")
+        node = tree
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = flat[n]
+    return tree
 
 
 # ----------------------------------------------------------------------------------------------- dense
-def dense_init(key, d_in: int, d_out: int, *, bias: bool = True, scale: float | None = None) -> Params:
+def dense_spec(d_in: int, d_out: int, *, bias: bool = True, scale: float | None = None) -> Spec:
     """Lecun-normal weights (std = scale / sqrt(d_in)), zero bias."""
     std = (1.0 if scale is None else scale) / math.sqrt(d_in)
-    p = {"w": std * jax.random.normal(key, (d_in, d_out), jnp.float32)}
+    s = {"w": ((d_in, d_out), std, "normal")}
     if bias:
-        p["b"] = jnp.zeros((d_out,), jnp.float32)
-    return p
+        s["b"] = ((d_out,), 0.0, "const")
+    return s
+
+
+def dense_init(key, d_in: int, d_out: int, *, bias: bool = True, scale: float | None = None) -> Params:
+    """Lecun-normal weights (std = scale / sqrt(d_in)), zero bias."""
+    return draw_params(key, dense_spec(d_in, d_out, bias=bias, scale=scale))
 
 
 def dense(p: Params, x: Array) -> Array:
@@ -41,13 +119,18 @@ def lora_delta(p: Params, x: Array, lora_scale) -> Array:
 
 
 # ------------------------------------------------------------------------------------------------ conv
+def conv2d_spec(c_in: int, c_out: int, k: int, *, bias: bool = True, scale: float = 1.0) -> Spec:
+    """He-normal weights for ReLU nets: std = scale * sqrt(2 / (k*k*c_in)); zero bias."""
+    std = scale * math.sqrt(2.0 / (k * k * c_in))
+    s = {"w": ((k, k, c_in, c_out), std, "normal")}
+    if bias:
+        s["b"] = ((c_out,), 0.0, "const")
+    return s
+
+
 def conv2d_init(key, c_in: int, c_out: int, k: int, *, bias: bool = True, scale: float = 1.0) -> Params:
     """He-normal weights for ReLU nets: std = scale * sqrt(2 / (k*k*c_in))."""
-    std = scale * math.sqrt(2.0 / (k * k * c_in))
-    p = {"w": std * jax.random.normal(key, (k, k, c_in, c_out), jnp.float32)}
-    if bias:
-        p["b"] = jnp.zeros((c_out,), jnp.float32)
-    return p
+    return draw_params(key, conv2d_spec(c_in, c_out, k, bias=bias, scale=scale))
 
 
 def conv2d(p: Params, x_BxHxWxC: Array, *, stride: int = 1, padding: str | Sequence = "SAME") -> Array:
@@ -71,6 +154,10 @@ def upsample2x(x_BxHxWxC: Array) -> Array:
 
 
 # ----------------------------------------------------------------------------------------------- norms
+def layer_norm_spec(d: int) -> Spec:
+    return {"scale": ((d,), 1.0, "const"), "bias": ((d,), 0.0, "const")}
+
+
 def layer_norm_init(d: int) -> Params:
     return {"scale": jnp.ones((d,), jnp.float32), "bias": jnp.zeros((d,), jnp.float32)}
 
@@ -86,6 +173,10 @@ def layer_norm(p: Params, x: Array, *, eps: float = 1e-5) -> Array:
     mean = jnp.mean(x32, axis=-1, keepdims=True)
     var = jnp.mean(jnp.square(x32 - mean), axis=-1, keepdims=True)
     return ((x32 - mean) * jax.lax.rsqrt(var + eps)).astype(x.dtype) * p["scale"] + p["bias"]
+
+
+def group_norm_spec(c: int) -> Spec:
+    return {"scale": ((c,), 1.0, "const"), "bias": ((c,), 0.0, "const")}
 
 
 def group_norm_init(c: int) -> Params:
@@ -105,14 +196,19 @@ def group_norm(p: Params, x_BxHxWxC: Array, *, groups: int, eps: float = 1e-5) -
 
 
 # ------------------------------------------------------------------------------------------------- mlp
+def mlp_spec(dims: Sequence[int], *, final_scale: float = 1.0) -> Spec:
+    """An MLP with layers dims[0]->dims[1]->... (``l0``, ``l1``, ...); the last layer's weights scaled by
+    ``final_scale``."""
+    n = len(dims) - 1
+    s = {}
+    for i in range(n):
+        s.update(prefixed(f"l{i}", dense_spec(dims[i], dims[i + 1], scale=final_scale if i == n - 1 else 1.0)))
+    return s
+
+
 def mlp_init(key, dims: Sequence[int], *, final_scale: float = 1.0) -> Params:
     """An MLP with layers dims[0]->dims[1]->...; the last layer's weights scaled by ``final_scale``."""
-    keys = jax.random.split(key, len(dims) - 1)
-    n = len(dims) - 1
-    return {
-        f"l{i}": dense_init(keys[i], dims[i], dims[i + 1], scale=final_scale if i == n - 1 else 1.0)
-        for i in range(n)
-    }
+    return draw_params(key, mlp_spec(dims, final_scale=final_scale))
 
 
 def mlp(p: Params, x: Array, *, act: Callable[[Array], Array] = jax.nn.gelu) -> Array:
@@ -125,16 +221,20 @@ def mlp(p: Params, x: Array, *, act: Callable[[Array], Array] = jax.nn.gelu) -> 
 
 
 # ------------------------------------------------------------------------------------------- attention
-def mha_init(key, d_model: int, *, d_kv: int | None = None) -> Params:
+def mha_spec(d_model: int, *, d_kv: int | None = None) -> Spec:
     """Multi-head attention projections; ``d_kv`` is the key/value input width (cross-attention)."""
     d_kv = d_model if d_kv is None else d_kv
-    kq, kk, kv, ko = jax.random.split(key, 4)
     return {
-        "q": dense_init(kq, d_model, d_model),
-        "k": dense_init(kk, d_kv, d_model),
-        "v": dense_init(kv, d_kv, d_model),
-        "o": dense_init(ko, d_model, d_model),
+        **prefixed("q", dense_spec(d_model, d_model)),
+        **prefixed("k", dense_spec(d_kv, d_model)),
+        **prefixed("v", dense_spec(d_kv, d_model)),
+        **prefixed("o", dense_spec(d_model, d_model)),
     }
+
+
+def mha_init(key, d_model: int, *, d_kv: int | None = None) -> Params:
+    """Multi-head attention projections; ``d_kv`` is the key/value input width (cross-attention)."""
+    return draw_params(key, mha_spec(d_model, d_kv=d_kv))
 
 
 def attention_weights(q_BxHxQxK: Array, k_BxHxLxK: Array, mask_BxL: Array | None) -> Array:
@@ -177,14 +277,17 @@ def mha(
 
 
 # ----------------------------------------------------------------------------------------- transformer
-def transformer_block_init(key, d_model: int, *, mlp_ratio: int = 4) -> Params:
-    ka, km = jax.random.split(key)
+def transformer_block_spec(d_model: int, *, mlp_ratio: int = 4) -> Spec:
     return {
-        "ln1": layer_norm_init(d_model),
-        "attn": mha_init(ka, d_model),
-        "ln2": layer_norm_init(d_model),
-        "mlp": mlp_init(km, (d_model, mlp_ratio * d_model, d_model)),
+        **prefixed("ln1", layer_norm_spec(d_model)),
+        **prefixed("attn", mha_spec(d_model)),
+        **prefixed("ln2", layer_norm_spec(d_model)),
+        **prefixed("mlp", mlp_spec((d_model, mlp_ratio * d_model, d_model))),
     }
+
+
+def transformer_block_init(key, d_model: int, *, mlp_ratio: int = 4) -> Params:
+    return draw_params(key, transformer_block_spec(d_model, mlp_ratio=mlp_ratio))
 
 
 def transformer_block(p: Params, x_BxLxD: Array, *, num_heads: int, mask_BxL: Array | None = None) -> Array:
@@ -195,15 +298,18 @@ def transformer_block(p: Params, x_BxLxD: Array, *, num_heads: int, mask_BxL: Ar
     return x_BxLxD + mlp(p["mlp"], h)
 
 
-def cross_attention_block_init(key, d_model: int, *, mlp_ratio: int = 4) -> Params:
-    ka, km = jax.random.split(key)
+def cross_attention_block_spec(d_model: int, *, mlp_ratio: int = 4) -> Spec:
     return {
-        "ln_q": layer_norm_init(d_model),
-        "ln_kv": layer_norm_init(d_model),
-        "attn": mha_init(ka, d_model),
-        "ln2": layer_norm_init(d_model),
-        "mlp": mlp_init(km, (d_model, mlp_ratio * d_model, d_model)),
+        **prefixed("ln_q", layer_norm_spec(d_model)),
+        **prefixed("ln_kv", layer_norm_spec(d_model)),
+        **prefixed("attn", mha_spec(d_model)),
+        **prefixed("ln2", layer_norm_spec(d_model)),
+        **prefixed("mlp", mlp_spec((d_model, mlp_ratio * d_model, d_model))),
     }
+
+
+def cross_attention_block_init(key, d_model: int, *, mlp_ratio: int = 4) -> Params:
+    return draw_params(key, cross_attention_block_spec(d_model, mlp_ratio=mlp_ratio))
 
 
 def cross_attention_block(

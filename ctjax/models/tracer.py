@@ -146,7 +146,7 @@ def init_train(key, cfg: ExperimentConfig) -> dict:
 
 
 def train_param_spec(cfg: ExperimentConfig, bcfg: bert.BertConfig) -> dict:
-    """Every trainable leaf described (shape, std or value, kind) for ``bert.draw_params``.
+    """Every trainable leaf described (shape, std or value, kind) for ``nn.draw_params``.
 
     Dense layers are Lecun-normal (std = scale / sqrt(d_in)) with zero bias, as ``nn.dense_init``.
     """
@@ -177,13 +177,15 @@ def train_param_spec(cfg: ExperimentConfig, bcfg: bert.BertConfig) -> dict:
 
 @functools.partial(jax.jit, static_argnums=(1, 2))
 def _init_train_jit(key, cfg: ExperimentConfig, bcfg: bert.BertConfig) -> dict:
-    return bert.draw_params(key, train_param_spec(cfg, bcfg))
+    return nn.draw_params(key, train_param_spec(cfg, bcfg))
 
 
 def init(key, cfg: ExperimentConfig, *, frozen: dict | None = None) -> dict:
-    """``{"frozen": backbone, "train": trainable}``. ``frozen`` reuses an already loaded backbone."""
+    """``{"frozen": backbone, "train": trainable}``. ``frozen`` reuses an already loaded backbone. The two
+    parts are drawn from ``key_for(key, "frozen")`` and ``key_for(key, "train")`` (``ctjax.pytree``), each
+    leaf of a part from its path in it (``nn.draw_params``)."""
     bcfg = check_config(cfg)
-    k_backbone, k_train = jax.random.split(key)
+    k_backbone, k_train = pytree.key_for(key, "frozen"), pytree.key_for(key, "train")
     if frozen is None:
         frozen = load_backbone(k_backbone, cfg)
     else:
