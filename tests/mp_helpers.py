@@ -36,7 +36,7 @@ DRIVER = textwrap.dedent(r'''
     import os, signal
     kill = os.environ.get("CTJAX_TEST_KILL_AT_STEP")  # "P:S": process P kills itself (SIGKILL) at step S
     if kill and os.environ.get("JAX_PROCESS_ID") == kill.split(":")[0]:
-        import ctjax.training.stage2 as T
+        import ctjax.training.loop as T  # the shared fit loop calls loop.check_finite after every chunk
         _check = T.check_finite
         def _check_and_die(metrics, first_step):
             if first_step + 1 >= int(kill.split(":")[1]):
