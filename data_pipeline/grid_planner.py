@@ -20,7 +20,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from ctjax.conventions import (BOTH_SNAPPED, GOAL_SNAPPED, NO_FREE_SPACE, NO_PATH, OK, START_SNAPPED,
                                resample_normalize, snap_to_free)
-from data_pipeline.rrt_star import PAPER, PlanResult, RRTConfig, _check_inputs, path_cost
+from data_pipeline.rrt_star import PAPER, PlanResult, RRTConfig, check_inputs, path_cost
 
 _MOVES = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
 
@@ -88,7 +88,7 @@ def trace_back(pred_HxW: np.ndarray, target_rc) -> np.ndarray:
 def grid_plan(cost_map_HxW, start_xy, goal_xy, *, config: RRTConfig | None = None) -> PlanResult:
     """Optimal grid path (module docstring); same result type and status codes as ``rrt_star.plan``."""
     cfg = PAPER if config is None else config
-    cmap, starts, goals, _ = _check_inputs(np.asarray(cost_map_HxW)[None], np.asarray(start_xy, np.float64)[None],
+    cmap, starts, goals, _ = check_inputs(np.asarray(cost_map_HxW)[None], np.asarray(start_xy, np.float64)[None],
                                            np.asarray(goal_xy, np.float64)[None], [0])
     c = cmap[0]
     h, w = c.shape

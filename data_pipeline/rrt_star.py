@@ -79,16 +79,13 @@ import dataclasses
 from typing import Any, Sequence
 
 import numpy as np
+from scipy.ndimage import distance_transform_edt
 
-# status codes (also the "label_status" values of the dataset's labels layer)
-OK = 0
-NO_PATH = 1
-START_SNAPPED = 2
-GOAL_SNAPPED = 3
-BOTH_SNAPPED = 4
-NO_FREE_SPACE = 5
-STATUS_NAMES = {OK: "ok", NO_PATH: "no path", START_SNAPPED: "start snapped", GOAL_SNAPPED: "goal snapped",
-                BOTH_SNAPPED: "start and goal snapped", NO_FREE_SPACE: "no traversable pixel"}
+# the label status codes and the trace conventions live in ctjax.conventions; rrt_star re-exports them as
+# the statuses of its PlanResult (rrt_star.OK, rrt_star.NO_PATH, ...)
+from ctjax.conventions import (BOTH_SNAPPED, GOAL_SNAPPED, NO_FREE_SPACE, NO_PATH, OK, START_SNAPPED,  # noqa: F401
+                               STATUS_NAMES, pixel_lookup, resample_normalize, snap_to_free)
+from data_pipeline.costmap import load_cost_config
 
 _FAR = np.float32(1e6)  # position of unused node slots
 
@@ -143,8 +140,6 @@ PRESETS = {"paper": PAPER, "fast": FAST}
 
 def config_from_costs(cost_config: Any = None, base: RRTConfig = PAPER, **overrides: Any) -> RRTConfig:
     """An RRTConfig whose c_obs and c_max match a costmap.CostConfig (default: packaged costs.toml)."""
-    from data_pipeline.costmap import load_cost_config
-
     cc = load_cost_config() if cost_config is None else cost_config
     return dataclasses.replace(base, c_obs=cc.params.c_obs, c_max=cc.params.clip[1], **overrides)
 
@@ -173,15 +168,6 @@ class PlanResult:
 # Path utilities (eqs. 13-14, ResampleAndNormalize)
 
 
-def pixel_lookup(cost_map_HxW: np.ndarray, pts_Px2: np.ndarray) -> np.ndarray:
-    """C(q) for points [x, y]: the pixel containing q (row floor(y), col floor(x))."""
-    h, w = cost_map_HxW.shape
-    pts = np.asarray(pts_Px2, np.float64)
-    col = np.minimum(np.floor(pts[..., 0]).astype(np.int64), w - 1)
-    row = np.minimum(np.floor(pts[..., 1]).astype(np.int64), h - 1)
-    return cost_map_HxW[row, col]
-
-
 def path_cost(path_Mx2: np.ndarray, cost_map_HxW: np.ndarray, *, eta: float, c_max: float) -> float:
     """J(P; C) = sum d(q_i, q_{i+1}) * (1 + eta * C(q_{i+1}) / C_max)  (eqs. 13-14), in float64."""
     p = np.asarray(path_Mx2, np.float64)
@@ -205,38 +191,13 @@ def densify(path_Mx2: np.ndarray, spacing: float = 1.0) -> np.ndarray:
     return np.concatenate(out)
 
 
-def resample_normalize(path_Mx2: np.ndarray, num_points: int, width: int, height: int) -> np.ndarray:
-    """Uniform arc-length resampling to N points (endpoints kept), then x/W, y/H to [-1, 1]:
-    x_n = 2 u / W - 1, y_n = 2 v / H - 1 (inverse of u = (x+1)/2*W)."""
-    p = np.asarray(path_Mx2, np.float64)
-    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    if s[-1] <= 0:
-        q = np.repeat(p[:1], num_points, 0)
-    else:
-        t = np.linspace(0.0, s[-1], num_points)
-        q = np.stack([np.interp(t, s, p[:, 0]), np.interp(t, s, p[:, 1])], 1)
-    return np.stack([2 * q[:, 0] / width - 1, 2 * q[:, 1] / height - 1], 1).astype(np.float32)
-
-
-def snap_to_free(cost_map_HxW: np.ndarray, pt: np.ndarray, c_obs: float) -> tuple[np.ndarray | None, bool]:
-    """(point, snapped): ``pt`` itself if its pixel has C < C_obs, else the centre of the traversable pixel
-    nearest to it (first in raster order on ties); (None, True) if no pixel is traversable."""
-    if pixel_lookup(cost_map_HxW, pt[None])[0] < c_obs:
-        return np.asarray(pt, np.float64), False
-    rows, cols = np.nonzero(cost_map_HxW < c_obs)
-    if rows.size == 0:
-        return None, True
-    d2 = (cols + 0.5 - pt[0]) ** 2 + (rows + 0.5 - pt[1]) ** 2
-    i = int(np.argmin(d2))
-    return np.array([cols[i] + 0.5, rows[i] + 0.5]), True
-
-
 # ----------------------------------------------------------------------------------------------------
 # Input checks
 
 
-def _check_inputs(cost_maps: Any, starts: Any, goals: Any, seeds: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
+def check_inputs(cost_maps: Any, starts: Any, goals: Any, seeds: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
+    """Validated planner inputs: cost maps f32 [B, H, W] (finite, >= 0), starts and goals float64 [B, 2] pixels
+    [x, y] inside the map, and one seed per plan; ValueError / TypeError names the field and the expected form."""
     c = np.asarray(cost_maps)
     if c.ndim != 3 or min(c.shape) < 1:
         raise ValueError(f"cost_maps: expected float [B, H, W], got shape {c.shape}")
@@ -281,7 +242,7 @@ def plan_batch(
 ) -> list[PlanResult]:
     """B independent CE-RRT* plans advanced in lockstep; see the module docstring."""
     cfg = PAPER if config is None else config
-    cmap, starts, goals, seeds = _check_inputs(cost_maps_BxHxW, starts_Bx2, goals_Bx2, seeds)
+    cmap, starts, goals, seeds = check_inputs(cost_maps_BxHxW, starts_Bx2, goals_Bx2, seeds)
     # Plans with similar tree sizes side by side (the node passes run over blocks of plans, each up to its
     # own largest tree): order by the traversable fraction of the map, which the tree growth follows.
     # Results do not depend on the order (every plan is computed on its own row).
@@ -992,8 +953,6 @@ def _clearance(blocked_BxHxW: np.ndarray, pad: bool = False) -> np.ndarray:
     """f32[B, H, W]: a lower bound on the distance from any point of a pixel to any blocked pixel (the
     Euclidean distance between pixel centres minus sqrt(2)), 1e9 on maps without blocked pixels; ``pad``: as
     ``_pad`` of that, [B, H + 1, W + 1], written in place."""
-    from scipy.ndimage import distance_transform_edt
-
     B, H, W = blocked_BxHxW.shape
     out = np.full((B, H + pad, W + pad), 1e9, np.float32)
     for b, blk in enumerate(blocked_BxHxW):
