@@ -45,10 +45,15 @@ def test_film_is_near_identity_at_init_for_every_embodiment(setup):
 def test_vmap_over_embodiments_equals_python_loop(setup):
     cfg, params, images, t_init = setup
     allout = adapter.apply_all_embodiments(params, cfg, images, t_init)
+    # the vmapped and the looped programs sum in other orders: float32 reassociation, through layers whose
+    # normalisations keep activations O(1), bounds each difference by a few tens of eps times the output's
+    # scale (measured worst: ~10 eps); 32 eps x max(1, max |out|)
     for e in range(4):
         one = adapter.apply(params, cfg, images, t_init, np.full(3, e))
         for k in ("trace", "delta", "cost_map", "alpha"):
-            np.testing.assert_allclose(allout[k][:, e], one[k], rtol=1e-5, atol=1e-6)
+            y = np.asarray(one[k])
+            tol = 32 * np.finfo(np.float32).eps * max(1.0, float(np.abs(y).max()))
+            np.testing.assert_allclose(allout[k][:, e], y, rtol=0, atol=tol, err_msg=k)
     # embodiments differ (distinct robot embeddings), so the loop is not trivially constant
     assert float(jnp.max(jnp.abs(allout["alpha"][:, 0] - allout["alpha"][:, 1]))) > 0
 

@@ -90,8 +90,12 @@ def test_vmapped_sweep_matches_each_run_alone(tmp_path):
         images = val.rgb[:4].astype(jnp.float32) / 255.0
         out_sweep = adapter.apply(got, cfg, images, val.t_init[:4], jnp.arange(4) % 4, hp.delta_max)
         out_alone = adapter.apply(st.params, cfg, images, val.t_init[:4], jnp.arange(4) % 4, hp.delta_max)
+        # the outputs of parameters that assert_params_close accepts: as close in relative L2 (2e-4), and
+        # elementwise within the 5e-5 an isolated parameter may differ by, times 2 for the layers it feeds
         for name in ("trace", "cost_map", "alpha"):
-            np.testing.assert_allclose(out_sweep[name], out_alone[name], rtol=1e-4, atol=1e-5, err_msg=name)
+            x, y = np.asarray(out_sweep[name], np.float64), np.asarray(out_alone[name], np.float64)
+            assert np.linalg.norm(x - y) <= 2e-4 * np.linalg.norm(y) + 1e-7, name
+            np.testing.assert_allclose(x, y, rtol=0, atol=1e-4, err_msg=name)
         # the runs really differ from each other (the test would catch a sweep that ignores hparams)
         if r:
             first = jax.tree_util.tree_leaves(sweep.take_run(states.params, 0))
