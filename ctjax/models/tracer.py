@@ -218,7 +218,7 @@ def check_inputs(cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, has_
     if tuple(input_ids.shape) != (b, lt) or tuple(text_mask.shape) != (b, lt):
         raise ValueError(
             f"tracer.apply: input_ids and text_mask must be [B, tracer.max_text_len] = {(b, lt)}, got "
-            f"{tuple(input_ids.shape)} and {tuple(text_mask.shape)} (use tracer_train.tokenize_instructions)"
+            f"{tuple(input_ids.shape)} and {tuple(text_mask.shape)} (use ctjax.training.stage1.tokenize_instructions)"
         )
     if not jnp.issubdtype(input_ids.dtype, jnp.integer):
         raise ValueError(f"tracer.apply: input_ids must be integer token ids, got dtype {input_ids.dtype}")
@@ -280,7 +280,7 @@ def apply(
 ) -> Array:
     """T_init [B, N, 2] in [-1, 1] from image [B, S, S, 3] float in [0,1] and the available goal inputs.
 
-    input_ids/text_mask: [B, tracer.max_text_len] from ``tracer_train.tokenize_instructions`` (None = no
+    input_ids/text_mask: [B, tracer.max_text_len] from ``ctjax.training.stage1.tokenize_instructions`` (None = no
     language). goal_xy: [B, 2] goal pixel normalised to [-1, 1], x = column, y = row (None = no pose).
     has_text/has_pose: bool [B] per-sample availability (default: True where the input was given).
     """
