@@ -383,87 +383,6 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
     near_d2 = np.zeros(B, np.float32)
     best = np.zeros(B, np.int64)
     cmin = np.zeros(B, np.float32)
-    # Node pass over spatial cells (``_CELL_PASS``): every plan's nodes are also kept by cell of a grid of
-    # cs x cs px (slots in insertion order: a lower slot is a lower node index), with per-cell bounds (Cmin <= every
-    # cost, Cmax >= every cost, Wmin <= every w; costs only decrease, so Cmax stays valid and Cmin is lowered
-    # with them). Each query reads only the cells its bound cannot exclude (see the loop).
-    cellp = _CELL_PASS
-    if cellp:
-        cs = max(1, int(round(np.sqrt(_CELL_NODES * H * W / max(T, 1)))))
-        gxn, gyn = -(-W // cs), -(-H // cs)
-        NC = gxn * gyn
-        cap = 8
-        SX = np.full((B * NC, cap), _FAR, np.float32)
-        SY = np.full((B * NC, cap), _FAR, np.float32)
-        SC = np.zeros((B * NC, cap), np.float32)  # Cost (0 in empty slots: never a rewire candidate)
-        SW = np.ones((B * NC, cap), np.float32)
-        SID = np.full((B * NC, cap), np.iinfo(np.int32).max, np.int32)  # node index j of the slot
-        cnt = np.zeros(B * NC, np.int64)
-        Cmin = np.full(B * NC, np.inf, np.float32)
-        Cmax = np.full(B * NC, -np.inf, np.float32)
-        Wmin = np.full(B * NC, 1e30, np.float32)  # above any w (0 x inf would be NaN)
-        cellof = np.zeros(B * M, np.int64)
-        slotof = np.zeros(B * M, np.int64)
-        ccx = np.arange(gxn, dtype=np.float32) * np.float32(cs)  # cell boxes [c cs, (c + 1) cs)
-        ccy = np.arange(gyn, dtype=np.float32) * np.float32(cs)
-        lo_m, hi_m = np.float32(1.0 - _CELL_EPS), np.float32(1.0 + _CELL_EPS)
-        r2hi = r2 * hi_m
-
-        def box_d2(px, py):
-            """[A, NC] squared distances from points to the cell boxes: lower bound, upper bound (float32,
-            relative error ~1e-7, inside the _CELL_EPS margins)."""
-            dxl = np.maximum(ccx - px[:, None], px[:, None] - (ccx + np.float32(cs)))
-            np.maximum(dxl, 0, out=dxl)
-            dyl = np.maximum(ccy - py[:, None], py[:, None] - (ccy + np.float32(cs)))
-            np.maximum(dyl, 0, out=dyl)
-            dxu = np.maximum(np.abs(ccx - px[:, None]), np.abs(px[:, None] - (ccx + np.float32(cs))))
-            dyu = np.maximum(np.abs(ccy - py[:, None]), np.abs(py[:, None] - (ccy + np.float32(cs))))
-            lb = (dyl * dyl)[:, :, None] + (dxl * dxl)[:, None, :]
-            ub = (dyu * dyu)[:, :, None] + (dxu * dxu)[:, None, :]
-            return lb.reshape(len(px), NC), ub.reshape(len(px), NC)
-
-        def seg_min(V, seg, ids):
-            """Per segment (runs of equal ``seg``, one row per cell): the minimum of V and the lowest node index
-            attaining it (rows hold slots in index order, the segments' rows are contiguous in V)."""
-            mm_ = V.shape[1]
-            st = _first_of_runs(seg)
-            pm = np.minimum.reduceat(V.reshape(-1), st * mm_)
-            ln = np.diff(np.append(st, len(V))) * mm_
-            h = np.flatnonzero(V.reshape(-1) == np.repeat(pm, ln))  # few: the minima and their ties
-            hid = ids.reshape(-1)[h]
-            hs = np.searchsorted(st * mm_, h, side="right") - 1  # segment of each hit
-            out = np.full(len(st), np.iinfo(np.int32).max, np.int32)
-            np.minimum.at(out, hs, hid)
-            return st, pm, out
-
-        def cell_insert(rows, j, x, y, c, w):
-            """Add node j of each plan in ``rows`` (one per plan) to its cell."""
-            nonlocal SX, SY, SC, SW, SID, cap
-            cell = rows * NC + np.minimum((y // cs).astype(np.int64), gyn - 1) * gxn \
-                + np.minimum((x // cs).astype(np.int64), gxn - 1)
-            sl = cnt[cell]
-            if sl.size and int(sl.max()) >= cap:  # a full cell: double every cell's capacity
-                new = cap * 2
-                grow = [(SX, _FAR), (SY, _FAR), (SC, 0), (SW, 1), (SID, np.iinfo(np.int32).max)]
-                SX, SY, SC, SW, SID = (np.concatenate([a, np.full((len(a), new - cap), v, a.dtype)], 1)
-                                       for a, v in grow)
-                cap = new
-            SX[cell, sl], SY[cell, sl], SC[cell, sl], SW[cell, sl], SID[cell, sl] = x, y, c, w, j
-            cnt[cell] += 1
-            Cmin[cell] = np.minimum(Cmin[cell], c)
-            Cmax[cell] = np.maximum(Cmax[cell], c)
-            Wmin[cell] = np.minimum(Wmin[cell], w)
-            g = offs[rows] + j
-            cellof[g] = cell
-            slotof[g] = sl
-
-        def cell_costs(g):
-            """The costs of nodes g (flat) changed (they only decrease): copy them, lower their cells' Cmin."""
-            c = Cf[g]
-            SC[cellof[g], slotof[g]] = c
-            np.minimum.at(Cmin, cellof[g], c)
-
-        cell_insert(rows_all, np.zeros(B, np.int64), X[:, 0], Y[:, 0], C[:, 0], Wn[:, 0])
 
     def free(base, x0, y0, x1, y1, tk, cert="first"):
         return _edges_free(blockedp, clearp, W, H, base, x0, y0, x1, y1, tk, cert, cover)
@@ -533,6 +452,7 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                 is_goal, qx, qy = IS_GOAL[t], QX[t], QY[t]
             ptr += 1
             np.minimum(ptr, T, out=ptr)
+            rb_ = max(1, min(B, _BLOCK // nm))  # plans per block
             # Nearest, and where q_rand is within one step (q_new = q_rand, the usual case once the tree covers
             # the map) in the same pass over the nodes: Q_near, the unconstrained argmin of Cost(q) + d w(q_new)
             # (choose-parent) and the rewire candidates {q : d w(q) + min cand < Cost(q) (1 - 1e-6)}, a superset
@@ -541,124 +461,53 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
             w_q = np.float32(1.0) + wscale * cflat[cbase + _pix(qx, qy, W, H)]  # w(q_rand)
             rew_b, rew_j = [], []
             outr[:] = False
-            if cellp:
-                # Nearest: the cells that can hold a node no farther than the upper bound of the nearest distance
-                # (the farthest point of the nearest non-empty cell)
-                act = np.flatnonzero(active)
-                qxa, qya = qx[act], qy[act]
-                lb2, ub2 = box_d2(qxa, qya)
-                cn2 = cnt.reshape(B, NC)[act]
-                ne = cn2 > 0
-                ub = np.where(ne, ub2, inf32).min(1)
-                f = np.flatnonzero(ne & (lb2 <= (ub * hi_m)[:, None]))
-                pa, fc = np.divmod(f, NC)
-                cf = act[pa] * NC + fc
-                mm = int(cnt[cf].max())
-                d2 = sq_dist(SX[cf, :mm], SY[cf, :mm], qxa[pa, None], qya[pa, None],
-                             np.empty((len(cf), mm), np.float32), np.empty((len(cf), mm), np.float32))
-                st, nd, ni = seg_min(d2, pa, SID[cf, :mm])  # every active plan has a node (segments = act)
-                near_i[act] = ni
-                near_d2[act] = nd
-                rch = np.sqrt(nd) <= step  # = reach below
-                rr = np.flatnonzero(rch)
-                cpu_ = None
-                if rr.size:
-                    # choose-parent and rewire where q_new = q_rand, on one gather of the cells either may need:
-                    # the argmin of cand = Cost(q) + d w(q_new) over Q_near lies where Cmin + d_box w <= cand(q_near)
-                    # (these cells also hold every candidate the lazy search needs); the rewire superset
-                    # d w(q) + cm < Cost(q) where d_box Wmin + lcm < Cmax, lcm <= cm the least bound of those cells
-                    ar_ = act[rr]
-                    wr = w_q[ar_]
-                    u = np.sqrt(nd[rr])
-                    u *= wr
-                    u += C[ar_, ni[rr]]  # cand(q_near), the same operations as below
-                    lbr = lb2[rr]
-                    ner = ne[rr] & (lbr <= r2hi)
-                    sq = np.sqrt(lbr)
-                    lbc = sq * wr[:, None]
-                    lbc += Cmin.reshape(B, NC)[ar_]
-                    lbc *= lo_m
-                    cpm = ner & (lbc <= u[:, None])
-                    f = np.flatnonzero(cpm)
-                    pa, fc = np.divmod(f, NC)
-                    cf = ar_[pa] * NC + fc
-                    mm = int(cnt[cf].max())
-                    d2 = sq_dist(SX[cf, :mm], SY[cf, :mm], qx[ar_[pa], None], qy[ar_[pa], None],
-                                 np.empty((len(cf), mm), np.float32), np.empty((len(cf), mm), np.float32))
-                    dn = np.sqrt(d2)
-                    dn[d2 > r2] = inf32
-                    cand = np.multiply(dn, wr[pa, None])
-                    cand += SC[cf, :mm]
-                    sid = SID[cf, :mm]
-                    _, cm, bi = seg_min(cand, pa, sid)  # every reached plan has q_near's cell
-                    best[ar_] = bi
-                    lbw = sq * Wmin.reshape(B, NC)[ar_]
-                    lbw += cm[:, None]
-                    lbw *= lo_m
-                    f2 = np.flatnonzero(ner & (lbw < Cmax.reshape(B, NC)[ar_]))
-                    if f2.size:
-                        pb, fc = np.divmod(f2, NC)
-                        cf2 = ar_[pb] * NC + fc
-                        m2 = int(cnt[cf2].max())
-                        newc = sq_dist(SX[cf2, :m2], SY[cf2, :m2], qx[ar_[pb], None], qy[ar_[pb], None],
-                                       np.empty((len(cf2), m2), np.float32), np.empty((len(cf2), m2), np.float32))
-                        np.sqrt(newc, out=newc)
-                        newc *= SW[cf2, :m2]
-                        newc += cm[pb, None]
-                        fb, fs = np.divmod(np.flatnonzero(newc < SC[cf2, :m2]), m2)
-                        if fb.size:
-                            rew_b.append(ar_[pb[fb]])
-                            rew_j.append(SID[cf2[fb], fs].astype(np.int64))
-                    cpu_ = (ar_[pa], cand, sid, u, ar_)  # for the lazy choose-parent search
-            else:
-                rb_ = max(1, min(B, _BLOCK // nm))  # plans per block
-                trim = not active.all()  # plans done (all samples used) or inactive: blocks leave out their end rows
-                for a in range(0, B, rb_):
-                    e = min(B, a + rb_)
-                    if trim:
-                        act = np.flatnonzero(active[a:e])
-                        if act.size == 0:
-                            continue
-                        a, e = a + int(act[0]), a + int(act[-1]) + 1
-                    k = e - a
-                    nb = int(n[a:e].max())
-                    ar = np.arange(k)
-                    d2 = sq_dist(X[a:e, :nb], Y[a:e, :nb], qx[a:e, None], qy[a:e, None],
-                                 wa[: k * nb].reshape(k, nb), wb[: k * nb].reshape(k, nb))
-                    ni = d2.argmin(1)
-                    near_i[a:e] = ni
-                    nd = d2[ar, ni]
-                    near_d2[a:e] = nd
-                    rch = np.sqrt(nd) <= step  # = reach below
-                    if not rch.any():
+            trim = not active.all()  # plans done (all samples used) or inactive: blocks leave out their end rows
+            for a in range(0, B, rb_):
+                e = min(B, a + rb_)
+                if trim:
+                    act = np.flatnonzero(active[a:e])
+                    if act.size == 0:
                         continue
-                    # small maps (the radius covers most of the tree): choose-parent argmin over all nodes, without
-                    # the radius; where it lies inside the radius it is also the argmin over Q_near (same minimum, same
-                    # first index); plans where it lies outside (`outr`) get the lazy choose-parent search below,
-                    # which applies the radius. Large maps: d = +inf outside the radius (d / 1 inside, d / 0 outside)
-                    dn = np.sqrt(d2, out=wb[: k * nb].reshape(k, nb))
-                    if masked:
-                        np.divide(dn, np.less_equal(d2, r2, out=wm[: k * nb].reshape(k, nb)), out=dn)
-                    cb = C[a:e, :nb]
-                    cand = np.multiply(dn, w_q[a:e, None], out=CB[a:e, :nb])
-                    cand += cb
-                    bi = cand.argmin(1)
-                    best[a:e] = bi
-                    if not masked:
-                        outr[a:e] = d2[ar, bi] > r2
-                    cm = cand[ar, bi]
-                    cm[~(rch & active[a:e])] = inf32
-                    # rewire superset: the exact test fl(fl(d w(q)) + Cost(q_new)) < Cost(q) (1 - 1e-6) implies
-                    # fl(fl(d w(q)) + cm) < Cost(q), as Cost(q_new) >= cm and float32 rounding is monotone (nodes
-                    # outside the radius may pass; the exact test drops them)
-                    newc = np.multiply(dn, Wn[a:e, :nb], out=wa[: k * nb].reshape(k, nb))
-                    newc += cm[:, None]
-                    msk = np.less(newc, cb, out=wm[: k * nb].reshape(k, nb))
-                    f = np.flatnonzero(msk)
-                    if f.size:
-                        fb, fj = np.divmod(f, nb)
-                        rew_b.append(fb + a)
-                        rew_j.append(fj)
+                    a, e = a + int(act[0]), a + int(act[-1]) + 1
+                k = e - a
+                nb = int(n[a:e].max())
+                ar = np.arange(k)
+                d2 = sq_dist(X[a:e, :nb], Y[a:e, :nb], qx[a:e, None], qy[a:e, None],
+                             wa[: k * nb].reshape(k, nb), wb[: k * nb].reshape(k, nb))
+                ni = d2.argmin(1)
+                near_i[a:e] = ni
+                nd = d2[ar, ni]
+                near_d2[a:e] = nd
+                rch = np.sqrt(nd) <= step  # = reach below
+                if not rch.any():
+                    continue
+                # small maps (the radius covers most of the tree): choose-parent argmin over all nodes, without
+                # the radius; where it lies inside the radius it is also the argmin over Q_near (same minimum, same
+                # first index); plans where it lies outside (`outr`) get the lazy choose-parent search below,
+                # which applies the radius. Large maps: d = +inf outside the radius (d / 1 inside, d / 0 outside)
+                dn = np.sqrt(d2, out=wb[: k * nb].reshape(k, nb))
+                if masked:
+                    np.divide(dn, np.less_equal(d2, r2, out=wm[: k * nb].reshape(k, nb)), out=dn)
+                cb = C[a:e, :nb]
+                cand = np.multiply(dn, w_q[a:e, None], out=CB[a:e, :nb])
+                cand += cb
+                bi = cand.argmin(1)
+                best[a:e] = bi
+                if not masked:
+                    outr[a:e] = d2[ar, bi] > r2
+                cm = cand[ar, bi]
+                cm[~(rch & active[a:e])] = inf32
+                # rewire superset: the exact test fl(fl(d w(q)) + Cost(q_new)) < Cost(q) (1 - 1e-6) implies
+                # fl(fl(d w(q)) + cm) < Cost(q), as Cost(q_new) >= cm and float32 rounding is monotone (nodes
+                # outside the radius may pass; the exact test drops them)
+                newc = np.multiply(dn, Wn[a:e, :nb], out=wa[: k * nb].reshape(k, nb))
+                newc += cm[:, None]
+                msk = np.less(newc, cb, out=wm[: k * nb].reshape(k, nb))
+                f = np.flatnonzero(msk)
+                if f.size:
+                    fb, fj = np.divmod(f, nb)
+                    rew_b.append(fb + a)
+                    rew_j.append(fj)
             dist = np.sqrt(near_d2)
             nx, ny = X[rows_all, near_i], Y[rows_all, near_i]
             # Steer
@@ -707,15 +556,12 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                     # rounds of _ROUND0, x _ROUNDF, ... per plan until each plan has its first free one
                     nr = len(rows)
                     ar = np.arange(nr)
-                    if not cellp:
-                        cr = CB[rows, :nm]  # valid up to each plan's tree size, not masked by the radius
-                        lim = cr[ar, near_i[rows]]
-                        cr[ar, best[rows]] = inf32  # checked above: blocked (or outside the radius)
-                        fl = np.flatnonzero(cr <= lim[:, None])  # includes q_near
-                        cv = cr.ravel()[fl]
-                        li, lj = np.divmod(fl, nm)
-                    else:  # the same candidates (by plan, then index): from the cell pass's cells where q_new = q_rand
-                        li, lj, cv = _lazy_candidates(rows, reach, best, near_i, CB, nm, cpu_, B)
+                    cr = CB[rows, :nm]  # valid up to each plan's tree size, not masked by the radius
+                    lim = cr[ar, near_i[rows]]
+                    cr[ar, best[rows]] = inf32  # checked above: blocked (or outside the radius)
+                    fl = np.flatnonzero(cr <= lim[:, None])  # includes q_near
+                    cv = cr.ravel()[fl]
+                    li, lj = np.divmod(fl, nm)
                     rl = rows[li]
                     gl = offs[rl] + lj
                     bx, by = Xf.take(gl), Yf.take(gl)
@@ -802,8 +648,6 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
             Cf[gnew] = c_new
             Ctf[gnew] = c_new * shrink
             Wf[gnew] = w_new[vr]
-            if cellp:
-                cell_insert(vr, slot, newx[vr], newy[vr], c_new, w_new[vr])
             n[vr] += 1
             hit = valid & reach & is_goal & (goal_idx < 0)
             goal_idx[hit] = n[hit] - 1
@@ -839,8 +683,6 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                 Ef[g] = de
                 Cf[g] = nc
                 Ctf[g] = nc * shrink
-                if cellp:
-                    cell_costs(g)
                 # propagate the new costs down the rewired subtrees, level by level (only nodes with children)
                 nm1 = nm + 1
                 prev = g[nch[g] > 0]
@@ -858,8 +700,6 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                     gc = offs[lr] + lj
                     Cf[gc] = Cf[Pf[gc]] + Ef[gc]
                     Ctf[gc] = Cf[gc] * shrink
-                    if cellp:
-                        cell_costs(gc)
                     prev = gc[nch[gc] > 0]
             if early:
                 active, since, best_j = _early_stop(cfg, t, active, since, best_j, goal_idx, Cf, offs, stopped_at)
@@ -895,43 +735,6 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                                   start_snapped=bool(s_snap[b]), goal_snapped=bool(g_snap[b]),
                                   start=s_eff[b].copy(), goal=g_eff[b].copy()))
     return results
-
-
-def _lazy_candidates(rows, reach, best, near_i, CB, nm, cpu_, B):
-    """(li, lj, cv) of the lazy choose-parent search for plans ``rows``: every node j of Q_near (as row li of
-    ``rows``) but ``best`` with cand <= cand(q_near), ordered by li, then j. Plans that reached q_rand: from the
-    cells of the cell pass (``cpu_``: plan of each cell row, cand, node index, cand(q_near) per reached plan, the
-    reached plans), which hold all of them; the others from CB (``near_costs``)."""
-    nr = len(rows)
-    ar = np.arange(nr)
-    rch = reach[rows]
-    out = []
-    if rch.any():
-        plan_r, cand, sid, u, ar_ = cpu_
-        lim = np.full(B, -np.inf, np.float32)
-        lim[ar_] = u
-        lz = np.zeros(B, bool)
-        lz[rows[rch]] = True
-        sel = np.flatnonzero(lz[plan_r])
-        pl = plan_r[sel]
-        sub = cand[sel]
-        ids = sid[sel]
-        h = (sub <= lim[pl][:, None]) & (ids != best[pl][:, None])  # includes q_near
-        hr, hs = np.divmod(np.flatnonzero(h), sub.shape[1])
-        pos = np.zeros(B, np.int64)
-        pos[rows] = ar
-        out.append((pos[pl[hr]], ids[hr, hs].astype(np.int64), sub[hr, hs]))
-    fr = np.flatnonzero(~rch)
-    if fr.size:
-        cr = CB[rows[fr], :nm]
-        lim = cr[np.arange(fr.size), near_i[rows[fr]]]
-        cr[np.arange(fr.size), best[rows[fr]]] = np.inf
-        fl = np.flatnonzero(cr <= lim[:, None])
-        fi, fj = np.divmod(fl, nm)
-        out.append((fr[fi], fj, cr.ravel()[fl]))
-    li, lj, cv = (np.concatenate(x) for x in zip(*out))
-    o = np.argsort((li << 32) | lj)
-    return li[o], lj[o], cv[o]
 
 
 def _early_stop(cfg, t, active, since, best_j, goal_idx, Cf, offs, stopped_at):
@@ -1182,9 +985,6 @@ def _rows_all(g: np.ndarray) -> np.ndarray:
 
 _SKIP_CONNECTED_GOAL = True  # skip goal samples once the goal is a node (False: one sample per step; same plans)
 _MASK_PASS = None  # None: radius mask in the node pass on large maps only; True / False force it (same plans)
-_CELL_PASS = True  # node pass over spatial cells with cost bounds (False: the block pass over every node; same plans)
-_CELL_NODES = 32  # cell side chosen so that a cell of a free map holds about this many of the T nodes
-_CELL_EPS = 1e-5  # relative margin of the cell bounds (float32 rounding of distances and costs is ~1e-7)
 _BLOCK = 1 << 16  # elements per block of the row-blocked passes over the nodes (temporaries stay in L2)
 
 
