@@ -166,6 +166,7 @@ def main(argv=None) -> int:
            "config": dataclasses.asdict(cfg), "sizes": {}}
     print(f"# CE-RRT* benchmark  {out['cpu']}  {out['date']}")
     print(f"# iterations={cfg.iterations} step={cfg.step} radius={cfg.radius} p_goal={cfg.p_goal} eta={cfg.eta}")
+    out["loadavg_start"] = os.getloadavg()  # other load on the machine (CPU times are inflated under it)
     for size in args.sizes:
         maps, starts, goals = make_problems(size, args.num, args.seed, cfg)
         seeds = [[args.seed, size, i] for i in range(len(maps))]
@@ -236,6 +237,7 @@ def main(argv=None) -> int:
                         "Jdense_ours_over_ompl_median": float(np.median(r_om_dense)) if r_om_dense else None,
                         "J_ompl_over_grid_median": float(np.median(om_grid)) if om_grid else None,
                         "ompl_touch_0.02px": _touch_frac([p for p, _ in om_paths], maps[[i for _, i in om_paths]], cfg)})
+        res["loadavg_after"] = os.getloadavg()
         out["sizes"][str(size)] = res
         print(f"\n## {size}x{size}  ({res['num']} problems, ours solved {res['ours_solved']})")
         for k, v in res.items():

@@ -16,8 +16,14 @@
 # the paper's 62,000 scenes x (4 embodiments + agnostic). The machine needs what ctjax generate needs
 # (mujoco; on the GPU machine: python3 -m pip install -q --no-index --no-deps --target /tmp/site
 # .xwhl/*.whl and export PYTHONPATH=/tmp/site:$PWD before this script).
-# Env: PYTHON (python3), PRESET (paper), SCALE_NUM, SCALE_CHUNK (8: samples per work unit, so that 16
-# workers get >= 2 units each), WORKERS_LIST, K_WORKERS, K_CHUNK (24, label's default), GEN_WORKERS (auto).
+# Env: PYTHON (python3), PRESET (paper), PHASES ("scaling k": either or both), SCALE_NUM, SCALE_CHUNK (8: samples
+# per work unit, so that 16 workers get 2 units each), WORKERS_LIST, K_WORKERS, K_CHUNK (24, label's default),
+# GEN_WORKERS (auto). The JSON is $OUT/label_scaling_<phases>.json.
+# Time (paper preset, 256 px, ~1.2 CPU s per sample: 4 embodiments + agnostic RRT* plans and the grid plans):
+# the scaling set ~5 min at 1 worker, the K = 6,000 run ~8 min on 16 cores, plus generation. Under a limit
+# of 10 minutes a command, split it: PHASES=scaling WORKERS_LIST="16 2 1" bash bench/label_scaling.sh 580,
+# then PHASES=k bash bench/label_scaling.sh 580 6000 (generation resumes a dataset left by an earlier call;
+# labelling K always starts over, --force).
 set -uo pipefail
 limit=${1:?usage: bash bench/label_scaling.sh LIMIT_S [K=6000] [RESOLUTION=256] [DIR=/tmp/label_scaling]}
 K=${2:-6000}
@@ -40,6 +46,9 @@ preset = E.get("PRESET", "paper")
 scale_num = int(E.get("SCALE_NUM", "256"))
 scale_chunk = int(E.get("SCALE_CHUNK", "8"))
 workers_list = [int(w) for w in E.get("WORKERS_LIST", "16 2 1").split()]
+phases = E.get("PHASES", "scaling k").split()
+if not phases or set(phases) - {"scaling", "k"}:
+    sys.exit(f"label_scaling.sh: PHASES: expected 'scaling', 'k' or both, got {E.get('PHASES')!r}")
 k_workers = int(E.get("K_WORKERS", str(os.cpu_count() or 1)))
 k_chunk = int(E.get("K_CHUNK", "24"))
 gen_workers = E.get("GEN_WORKERS", "auto")
@@ -59,15 +68,16 @@ report = {
     "k_workers": k_workers, "k_chunk": k_chunk, "nproc": os.cpu_count(), "host": platform.node(),
     "cpu": sh("grep -m1 'model name' /proc/cpuinfo | cut -d: -f2"), "python": sys.version.split()[0],
     "numpy": sh(f"{py} -c 'import numpy; print(numpy.__version__)'"), "git": sh("git rev-parse HEAD"),
-    "loadavg_start": os.getloadavg(), "phases": [],
+    "loadavg_start": os.getloadavg(), "phases_run": phases, "phases": [],
 }
 
 
 def save():
     report["elapsed_s"] = round(time.time() - t0, 1)
-    tmp = out / "label_scaling.json.tmp"
+    name = "label_scaling_" + "_".join(phases)
+    tmp = out / f"{name}.json.tmp"
     tmp.write_text(json.dumps(report, indent=1))
-    tmp.replace(out / "label_scaling.json")
+    tmp.replace(out / f"{name}.json")
 
 
 def phase(name, cmd, min_s=20, **info):
@@ -131,7 +141,7 @@ def generate(name, ds, num, seed):
 
 
 scale = root / f"scale_{scale_num}_r{res}"
-g = generate("generate_scaling_set", scale, scale_num, 1)
+g = generate("generate_scaling_set", scale, scale_num, 1) if "scaling" in phases else {}
 runs = {}
 if g.get("rc") == 0:
     for w in workers_list:
@@ -145,7 +155,7 @@ if g.get("rc") == 0:
                          for w, r in sorted(runs.items())]
     save()
 big = root / f"k_{K}_r{res}"
-g = generate("generate_K", big, K, 2)
+g = generate("generate_K", big, K, 2) if "k" in phases else {}
 if g.get("rc") == 0:
     r = label("label_K", big, k_workers, k_chunk, K)
     if r.get("rc") == 0:
