@@ -47,11 +47,11 @@ little there; instead the per-iteration passes over the nodes are made cheap:
   where one lies in a blocked pixel, or free where consecutive samples' clearances cover the gap between
   them; only the edges left undecided are traversed. Conservative only within float32 rounding (~1e-4 px)
   of a blocked pixel.
-- choose-parent is exact and lazy: if the cheapest candidate's edge is blocked, the candidates no dearer
-  than q_near (always free) lose those with a blocked sample at t = 1/8, 2/8, .., 1 of the edge (one
-  vectorised check), the rest are sorted by cost (ties: lower index); the first one that is q_near or that
-  the clearance certificate proves free bounds the search, and only the cheaper ones are checked, in rounds
-  of growing size, until each plan has its first free one (the bounded search, max_parent_checks > 0,
+- choose-parent is exact and lazy: if the cheapest candidate's edge is blocked, among the candidates no
+  dearer than q_near (always free) the first in (cost, index) order that is q_near or that the clearance
+  certificate proves free bounds the search (a segmented minimum, no sort); only the cheaper ones are
+  filtered (a blocked sample at t = 1/8, 2/8, .., 1 of the edge drops one), sorted, and checked in rounds
+  of growing size until each plan has its first free one (the bounded search, max_parent_checks > 0,
   checks the candidates in cost order without these shortcuts).
 - rewiring checks only candidates whose cost would improve (their edges, mostly blocked, are sampled at
   the first coarse level before the clearance certificate). Simultaneous rewiring of all improving
@@ -572,42 +572,46 @@ def _plan_core(cmap: np.ndarray, starts: np.ndarray, goals: np.ndarray, seeds: l
                     ex += ey
                     keep = ex <= r2
                     li, lj, cv, rl, gl, bx, by = li[keep], lj[keep], cv[keep], rl[keep], gl[keep], bx[keep], by[keep]
+                    res = near_i[rows].copy()
+                    done = np.zeros(nr, bool)
                     if not cfg.max_parent_checks:
-                        # drop the candidates with a blocked sample at t = 1/8, 2/8, .., 1 of their edge (sample
-                        # points of the full check, so such edges are blocked), all at once; this leaves the
-                        # cheapest free candidate unchanged (li stays sorted)
-                        tq = t_rad[16::16]
+                        # known free: q_near and the edges the clearance certificate proves free. The answer is the
+                        # first known-free one of each plan in (cost, index) order or a cheaper one: only the cheaper
+                        # ones are filtered by their samples and need the full check
                         nx_, ny_ = newx.take(rl), newy.take(rl)
+                        ex, ey = nx_ - bx, ny_ - by
+                        kf = np.ones(len(li), bool)
+                        kf[_cert(clearp, W + 1, pbase.take(rl), bx, by, nx_, ny_, np.sqrt(ex * ex + ey * ey))] = False
+                        kf |= lj == near_i.take(rl)
+                        # (cost, index) as one int64: float32 bits of the cost (finite, >= +0: they order as the
+                        # values) above the index (< 2**31)
+                        key = cv.view(np.int32).astype(np.int64)
+                        key <<= 31
+                        key |= lj
+                        thr = np.minimum.reduceat(np.where(kf, key, np.iinfo(np.int64).max), _first_of_runs(li))
+                        res = thr & (2**31 - 1)  # one per plan (q_near is always a candidate), in plan order
+                        keep = np.flatnonzero(key < thr[li])
+                        li, lj, key, rl, bx, by, nx_, ny_ = (v[keep] for v in (li, lj, key, rl, bx, by, nx_, ny_))
+                        # drop those with a blocked sample at t = 1/8, 2/8, .., 1 of their edge (sample points of the
+                        # full check, so such edges are blocked; a certified edge has none, so the first known-free
+                        # one is the same with or without this filter)
+                        tq = t_rad[16::16]
                         px = bx[:, None] + (nx_ - bx)[:, None] * tq
                         py = by[:, None] + (ny_ - by)[:, None] * tq
                         row = py.astype(np.int32)
                         row *= W + 1
                         row += px.astype(np.int32)
                         row += pbase.take(rl)[:, None]
-                        keep = ~_rows_any(blockedp.take(row)) | (lj == near_i.take(rl))
-                        li, lj, cv = li[keep], lj[keep], cv[keep]
-                        rl, bx, by, nx_, ny_ = rl[keep], bx[keep], by[keep], nx_[keep], ny_[keep]
-                    # by plan, then cost, then index: one stable sort of (plan << 32 | float32 bits of cost), costs
-                    # being finite and >= +0 (their bit patterns order as the values)
-                    o = np.argsort((li << 32) | cv.view(np.int32).astype(np.int64), kind="stable")
-                    li, lj = li[o], lj[o]
+                        keep = ~_rows_any(blockedp.take(row))
+                        li, lj, key = li[keep], lj[keep], key[keep]
+                        o = np.lexsort((key, li))  # by plan, then cost, then index
+                        li, lj = li[o], lj[o]
+                    else:
+                        # by plan, then cost, then index: one stable sort of (plan << 32 | float32 bits of cost), costs
+                        # being finite and >= +0 (their bit patterns order as the values)
+                        o = np.argsort((li << 32) | cv.view(np.int32).astype(np.int64), kind="stable")
+                        li, lj = li[o], lj[o]
                     rank = np.arange(len(li)) - np.searchsorted(li, ar)[li]
-                    res = near_i[rows].copy()
-                    done = np.zeros(nr, bool)
-                    if not cfg.max_parent_checks:
-                        # known free: q_near and the edges the clearance certificate proves free. The answer is the
-                        # first known-free one of each plan or a cheaper one: only those cheaper need the full check
-                        rl, bx, by, nx_, ny_ = rl[o], bx[o], by[o], nx_[o], ny_[o]
-                        ex, ey = nx_ - bx, ny_ - by
-                        kf = np.ones(len(li), bool)
-                        kf[_cert(clearp, W + 1, pbase.take(rl), bx, by, nx_, ny_, np.sqrt(ex * ex + ey * ey))] = False
-                        kf |= lj == near_i.take(rl)
-                        pos = np.flatnonzero(kf)
-                        first = _first_of_runs(li[pos])
-                        fk = pos[first]  # one per plan (q_near is always there), in plan order
-                        res = lj[fk]
-                        keep = rank < rank[fk][li]
-                        li, lj, rank = li[keep], lj[keep], rank[keep]
                     lo, kk = 0, _ROUND0
                     while lo < lim_rank:
                         hi = min(lo + kk, lim_rank)

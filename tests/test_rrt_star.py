@@ -457,3 +457,55 @@ def test_skipping_connected_goal_samples_does_not_change_results(monkeypatch):
     for a, b in zip(ref, got):
         np.testing.assert_array_equal(a.path, b.path)
         assert a.cost == b.cost and a.iterations == b.iterations == cfg.iterations
+
+
+_REF_REV = "bd64114"  # the planner before issue 19's second round (= 20b51cb's)
+
+
+def _planner_at(rev):
+    """data_pipeline/rrt_star.py of commit ``rev`` as a module of its own (skips without that git history)."""
+    import subprocess
+    import sys
+    import types
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        src = subprocess.run(["git", "-C", str(root), "show", f"{rev}:data_pipeline/rrt_star.py"],
+                             capture_output=True, check=True, text=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip(f"git show {rev}:data_pipeline/rrt_star.py not available (a checkout without that history)")
+    name = f"_rrt_star_{rev}"
+    mod = types.ModuleType(name)
+    sys.modules[name] = mod  # dataclasses look their module up
+    exec(compile(src, f"{rev}:data_pipeline/rrt_star.py", "exec"), mod.__dict__)
+    return mod
+
+
+@pytest.mark.parametrize("bounded", [False, True])
+def test_plans_equal_the_planner_before_issue19_round2(bounded):
+    """The lazy choose-parent search that filters only the candidates cheaper than the first known-free one
+    (issue 19, round 2) gives bitwise the plans of the version before it (from git history), on maps with many
+    blocked cheapest candidates (blocky obstacles at 64 px, paper step and radius) and on the small test maps;
+    ``bounded``: the bounded search (max_parent_checks > 0), whose path is unchanged."""
+    old = _planner_at(_REF_REV)
+    rng = np.random.default_rng([19, 2])
+    maps = np.kron(rng.uniform(0.0, 1.4, (6, 8, 8)), np.ones((8, 8))).astype(np.float32)
+    maps[:, 56:, 28:36] = 0.1  # start region free
+    starts = np.tile([32.0, 63.5], (6, 1))
+    goals = np.stack([rng.uniform(2, 62, 6), rng.uniform(1, 20, 6)], 1)
+    extra = dict(max_parent_checks=8) if bounded else {}
+    cfg = dataclasses.replace(rs.PAPER, iterations=1500, **extra)
+    ocfg = old.RRTConfig(**dataclasses.asdict(cfg))
+    got = rs.plan_batch(maps, starts, goals, seeds=range(6), config=cfg)
+    ref = old.plan_batch(maps, starts, goals, seeds=range(6), config=ocfg)
+    small = np.stack([_wall_map(), np.zeros((48, 48), np.float32)])
+    s2, g2 = np.array([[8.5, 46.5], [24.0, 47.5]]), np.array([[10.5, 3.5], [3.0, 8.0]])
+    c2 = dataclasses.replace(CFG, iterations=600, **extra)
+    got += rs.plan_batch(small, s2, g2, seeds=[1, 2], config=c2)
+    ref += old.plan_batch(small, s2, g2, seeds=[1, 2], config=old.RRTConfig(**dataclasses.asdict(c2)))
+    assert sum(r.ok for r in ref) >= 4
+    for a, b in zip(ref, got):
+        np.testing.assert_array_equal(a.path, b.path)
+        assert (a.cost == b.cost or (np.isinf(a.cost) and np.isinf(b.cost))) and a.status == b.status
+        assert a.iterations == b.iterations
