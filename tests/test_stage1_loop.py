@@ -6,6 +6,7 @@ it), and the closed form of the learning-rate schedule (one Adam step with lr x 
 step of a constant-schedule trainer handed that product as its lr)."""
 
 import json
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -14,6 +15,7 @@ from conftest import make_tiny_cfg
 
 from ctjax import checkpoint
 from ctjax.config import replace
+from ctjax.models import tracer
 from ctjax.training import stage1
 from ctjax.training.optim import make_schedule
 
@@ -77,8 +79,6 @@ def test_schedule_scales_each_steps_lr():
     cfg_c = _cfg(**{"tracer.schedule": "cosine", "tracer.warmup_steps": 2, "tracer.steps": 10})
     cfg_k = replace(cfg_c, **{"tracer.schedule": "constant", "tracer.warmup_steps": 0})
     data = stage1.prepare_data(cfg_c, _data(cfg_c, 8, 3))
-    from ctjax.models import tracer
-
     p = tracer.init(jax.random.key(0), cfg_c)
     opt = stage1.init_opt_state(cfg_c, p["train"])
     key, lr, step = jax.random.key(5), 1e-2, 7
@@ -92,3 +92,23 @@ def test_schedule_scales_each_steps_lr():
     for x, y in zip(jax.tree.leaves(a[0]), jax.tree.leaves(b[0])):
         x, y = np.asarray(x), np.asarray(y)
         assert np.all(np.abs(x - y) <= np.spacing(np.abs(y).astype(np.float32)) + lr * 1e-6)
+
+
+def test_resume_from_an_older_checkpoint_under_fallback(tmp_path, monkeypatch):
+    """With CTJAX_CHECKPOINT_FALLBACK=1 a corrupt newest checkpoint is skipped: the loop continues from the
+    step of the checkpoint it restored (not the newest file's), so the run still equals the uninterrupted one."""
+    cfg = _cfg()
+    data = _data(cfg, 10, 4)
+    full, _, _ = stage1.fit(cfg, data, tmp_path / "full", progress=False)
+    stage1.fit(cfg, data, tmp_path / "cut", progress=False, stop_after=4)
+    newest = sorted((tmp_path / "cut" / "ckpt").glob("step_00000004*.safetensors"))[0]
+    raw = bytearray(newest.read_bytes())
+    raw[-1] ^= 0xFF
+    newest.write_bytes(bytes(raw))
+    monkeypatch.setenv("CTJAX_CHECKPOINT_FALLBACK", "1")
+    with warnings.catch_warnings():  # the skipped file is announced by a warning
+        warnings.simplefilter("ignore")
+        resumed, _, steps = stage1.fit(cfg, data, tmp_path / "cut", progress=False)
+    assert steps == 6
+    for a, b in zip(jax.tree.leaves(full["train"]), jax.tree.leaves(resumed["train"])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

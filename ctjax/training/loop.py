@@ -126,7 +126,9 @@ class Stage:
     per-step arrays ``[n]`` (``"loss"`` is shown on the progress bar). ``evaluate(state) -> {name: float}``
     (None: no validation); the watched metric is ``early_stop_metric`` (without the ``val_`` prefix).
     ``ckpt_tree(state)``: what a checkpoint holds (restored into the template ``ckpt_tree(initial state)``
-    and turned back into a state by ``from_ckpt``); ``best_tree(state)``: what ``RUN/best/`` holds.
+    and turned back into a state by ``from_ckpt``); ``step_of(state)``: the step a state is at (a restored
+    one: the step of the checkpoint that verified, which under CTJAX_CHECKPOINT_FALLBACK may be older than
+    the newest file); ``best_tree(state)``: what ``RUN/best/`` holds.
     """
 
     name: str
@@ -141,6 +143,7 @@ class Stage:
     ckpt_metadata: dict
     best_tree: Callable[[Any], Any]
     best_metadata: dict
+    step_of: Callable[[Any], int]
     evaluate: Callable[[Any], dict] | None = None
     eval_every: int = 0
     early_stop_patience: int = 0
@@ -163,7 +166,7 @@ def fit_loop(stage: Stage, state, run_dir: str | Path, *, resume: bool = True, p
     if resume and checkpoint.latest_step(ckpt_dir) is not None:
         tree, _ = checkpoint.restore(ckpt_dir, stage.ckpt_tree(state))
         state = stage.from_ckpt(tree)
-        step = int(checkpoint.latest_step(ckpt_dir))
+        step = stage.step_of(state)
     elif main and (run_dir / "best").exists():  # a fresh start: a former run's best params are stale
         shutil.rmtree(run_dir / "best")
     total = stage.total if stop_after is None else min(stage.total, stop_after)

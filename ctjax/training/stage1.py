@@ -297,7 +297,8 @@ def fit(cfg: ExperimentConfig, train_np: dict, run_dir, *, val_np: dict | None =
         name=cfg.name, total=t.steps, run=run, ckpt_every=cfg.train.ckpt_every,
         keep_checkpoints=cfg.train.keep_checkpoints, chunk_steps=cfg.train.chunk_steps, log_every=cfg.train.log_every,
         ckpt_tree=lambda s: s, from_ckpt=from_ckpt, ckpt_metadata={"stage": 1, "config": to_toml(cfg)},
-        best_tree=lambda s: {"train": s["train"]}, best_metadata={"stage": 1}, evaluate=evaluate,
+        best_tree=lambda s: {"train": s["train"]}, best_metadata={"stage": 1}, step_of=lambda s: int(s["step"]),
+        evaluate=evaluate,
         eval_every=t.eval_every, early_stop_patience=t.early_stop_patience,
         early_stop_min_delta=cfg.train.early_stop_min_delta, early_stop_metric="trace_mse",
         desc=f"stage 1 (VL-Tracer, {label})")

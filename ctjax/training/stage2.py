@@ -284,7 +284,7 @@ def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data
         name=cfg.name, total=t.steps, run=run, ckpt_every=t.ckpt_every, keep_checkpoints=t.keep_checkpoints,
         chunk_steps=1 if cpu else t.chunk_steps, log_every=t.log_every,
         ckpt_tree=lambda s: s, from_ckpt=from_ckpt, ckpt_metadata=checkpoint_metadata(cfg),
-        best_tree=lambda s: s.params, best_metadata=checkpoint_metadata(cfg),
+        best_tree=lambda s: s.params, best_metadata=checkpoint_metadata(cfg), step_of=lambda s: int(s.step),
         evaluate=None if evaluate is None else (lambda s: evaluate(s.params, hp, val_data)),
         eval_every=t.eval_every, early_stop_patience=t.early_stop_patience, early_stop_min_delta=t.early_stop_min_delta,
         early_stop_metric=t.early_stop_metric, desc=f"train {cfg.name}")
