@@ -198,7 +198,7 @@ def test_import_hygiene(kind):
     assert not bad, f"{len(bad)} {kind}:\n" + "\n".join(bad)
 
 
-def test_checker_finds_what_it_should(tmp_path, monkeypatch):
+def test_checker_finds_what_it_should(tmp_path):
     """The scanner against a hand-made package with one of each violation."""
     pkg = tmp_path / "ctjax"
     (pkg / "models").mkdir(parents=True)
@@ -208,7 +208,6 @@ def test_checker_finds_what_it_should(tmp_path, monkeypatch):
     (pkg / "models" / "b.py").write_text(
         "from ctjax.models import a\ntry:\n    import ctjax.models.a\nexcept ImportError:\n    pass\n")
     (pkg / "config.py").write_text("from ctjax.models import a\n")
-    monkeypatch.setattr(__import__(__name__), "ROOT", tmp_path, raising=False)
     global MODULES
     saved = MODULES
     try:
