@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from safetensors.numpy import load_file
+import tokenizers
 from tokenizers import Tokenizer
 from tqdm import tqdm
 
@@ -505,10 +506,25 @@ def _tokenizer(path: str, max_len: int, pad_id: int):
     f = Path(path) / "tokenizer.json"
     if not f.is_file():
         raise FileNotFoundError(f"tokenize: {Path(path)} has no tokenizer.json (for the 'tokenizers' library)")
-    tok = Tokenizer.from_file(str(f))
-    tok.enable_truncation(max_length=max_len)
-    tok.enable_padding(length=max_len, pad_id=pad_id)
-    return tok
+    return fixed_length(Tokenizer.from_file(str(f)), max_len, pad_id)
+
+
+def fixed_length(tok: Tokenizer, max_len: int, pad_id: int):
+    """``tok`` set to truncate (``longest_first``, special tokens kept) and pad (right, ``[PAD]`` =
+    ``pad_id``) every text to exactly ``max_len`` tokens -> an object with ``encode_batch``.
+
+    The ``tokenizers`` releases we allow (0.15 through 1.x) spell this two ways: before 1.0 the
+    ``Tokenizer`` itself is configured in place (``enable_truncation`` / ``enable_padding``) and encodes;
+    from 1.0 on it is a builder whose ``truncation`` / ``padding`` properties take ``Truncation`` /
+    ``Padding`` objects, and ``compile()`` returns the ``CompiledTokenizer`` that encodes. Both give the
+    same ids (tests/test_bert.py checks each release against a hand-made vocabulary)."""
+    if hasattr(tok, "enable_truncation"):  # tokenizers < 1.0
+        tok.enable_truncation(max_length=max_len)
+        tok.enable_padding(length=max_len, pad_id=pad_id, pad_token="[PAD]")
+        return tok
+    tok.truncation = tokenizers.Truncation(max_length=max_len)
+    tok.padding = tokenizers.Padding(length=max_len, pad_id=pad_id, pad_token="[PAD]")
+    return tok.compile()
 
 
 def tokenize(texts, path: str | Path = "minilm", max_len: int = 32) -> tuple[np.ndarray, np.ndarray]:
