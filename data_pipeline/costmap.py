@@ -82,6 +82,9 @@ class EmbodimentCost:
 
     free: frozenset[int]
     soft: tuple[tuple[int, float], ...]  # (class id, rho) pairs, sorted by id
+    # (class id, radius px at reference_width): pixels within the radius of that class are obstacles
+    # (a clearance kept from it, e.g. a robot from people); from [overrides.<name>].inflate
+    inflate: tuple[tuple[int, float], ...] = ()
 
     @property
     def rho(self) -> dict[int, float]:
@@ -137,7 +140,7 @@ def _float(v: Any, where: str) -> float:
 
 def parse_cost_config(raw: Mapping[str, Any], source: str = "<dict>") -> CostConfig:
     """Validate a TOML-shaped dict (see costs.toml) into a CostConfig; errors name the key and source."""
-    _check_keys(raw, {"params", "embodiments", "derivation"}, source)
+    _check_keys(raw, {"params", "embodiments", "derivation", "overrides"}, source)
     p_raw = dict(raw.get("params", {}))
     fields = {f.name for f in dataclasses.fields(CostParams)}
     _check_keys(p_raw, fields, f"{source} [params]")
@@ -203,10 +206,73 @@ def parse_cost_config(raw: Mapping[str, Any], source: str = "<dict>") -> CostCon
             raise CostConfigError(f"{where}: classes both free and soft: {[CLASS_NAMES[i] for i in both]}")
         if len(set(free)) != len(free):
             raise CostConfigError(f"{where}.free: duplicate class names")
-        out.append((name, EmbodimentCost(frozenset(free), tuple(sorted(soft.items())))))
+        inflate: dict[int, float] = {}
+        ov = raw.get("overrides", {}).get(name) if isinstance(raw.get("overrides", {}), Mapping) else None
+        if ov is not None:
+            free, soft, inflate = _apply_overrides(set(free), soft, ov, params, f"{source} [overrides.{name}]")
+        out.append((name, EmbodimentCost(frozenset(free), tuple(sorted(soft.items())), tuple(sorted(inflate.items())))))
+    ov_all = raw.get("overrides", {})
+    if not isinstance(ov_all, Mapping):
+        raise CostConfigError(f"{source} [overrides]: expected tables [overrides.<embodiment>]")
+    unknown = sorted(set(ov_all) - {n for n, _ in out})
+    if unknown:
+        raise CostConfigError(f"{source} [overrides]: embodiment(s) {unknown} have no [embodiments.<name>] table")
     order = {n: i for i, n in enumerate(EMBODIMENTS)}
     out.sort(key=lambda t: (order.get(t[0], len(order)), t[0]))
     return CostConfig(params, tuple(out))
+
+
+def _apply_overrides(free: set[int], soft: dict[int, float], ov: Any, params: CostParams, where: str):
+    """Apply one [overrides.<name>] table (docs/costmaps.md, "Overrides"): each listed class moves to
+    obstacle / free / soft(rho); ``inflate`` = {class = radius px at reference_width} adds a clearance."""
+    if not isinstance(ov, Mapping):
+        raise CostConfigError(f"{where}: expected a table with obstacle / free / soft / inflate / why")
+    _check_keys(ov, {"obstacle", "free", "soft", "inflate", "why"}, where)
+    free, soft = set(free), dict(soft)
+    seen: set[int] = set()
+
+    def once(cid: int, key: str) -> int:
+        if cid in seen:
+            raise CostConfigError(f"{where}.{key}: class {CLASS_NAMES[cid]!r} is overridden twice")
+        seen.add(cid)
+        return cid
+
+    for key in ("obstacle", "free"):
+        lst = ov.get(key, [])
+        if not isinstance(lst, (list, tuple)):
+            raise CostConfigError(f"{where}.{key}: expected a list of class names")
+        for c in lst:
+            cid = once(_class_id(c, f"{where}.{key}"), key)
+            free.discard(cid)
+            soft.pop(cid, None)
+            if key == "free":
+                free.add(cid)
+    soft_t = ov.get("soft", {})
+    if not isinstance(soft_t, Mapping):
+        raise CostConfigError(f"{where}.soft: expected a table {{class name = rho}}")
+    for c, rho in soft_t.items():
+        cid = once(_class_id(c, f"{where}.soft"), "soft")
+        r = _float(rho, f"{where}.soft.{c!r}")
+        if not (0 < r and r + params.lambda_ext < params.c_obs):
+            raise CostConfigError(f"{where}.soft.{c!r}: rho must satisfy 0 < rho and rho + lambda_ext < c_obs, got {r}")
+        free.discard(cid)
+        soft[cid] = r
+    inf_t = ov.get("inflate", {})
+    if not isinstance(inf_t, Mapping):
+        raise CostConfigError(f"{where}.inflate: expected a table {{class name = radius in pixels at reference_width}}")
+    inflate: dict[int, float] = {}
+    for c, rad in inf_t.items():
+        cid = _class_id(c, f"{where}.inflate")
+        r = _float(rad, f"{where}.inflate.{c!r}")
+        if r <= 0:
+            raise CostConfigError(f"{where}.inflate.{c!r}: expected a radius > 0 pixels, got {r}")
+        if cid in free or cid in soft:
+            raise CostConfigError(f"{where}.inflate.{c!r}: only an obstacle class can be inflated (list it under obstacle)")
+        inflate[cid] = r
+    why = ov.get("why", "")
+    if not isinstance(why, str):
+        raise CostConfigError(f"{where}.why: expected a string (the paper's words behind the override)")
+    return free, soft, inflate
 
 
 def load_cost_config(path: str | Path | None = None) -> CostConfig:
@@ -348,6 +414,14 @@ def cost_map(seg_HxW: Any, embodiment: int | str, config: CostConfig | None = No
     trav = trav_lut[seg]
     scale = seg.shape[1] / p.reference_width if p.reference_width else 1.0
     d_max, d_int = p.d_max * scale, p.d_int * scale
+    if not (isinstance(embodiment, str) and embodiment.strip().lower() == AGNOSTIC):
+        k = config.get(EMBODIMENTS[embodiment_id(embodiment)])
+        for cid, rad in k.inflate:  # clearance from a class: pixels within rad of it become obstacle
+            m = seg == cid
+            if m.any():
+                near = distance_to(m) <= rad * scale
+                trav = trav & ~near
+                base = np.where(near, p.c_obs, base)
     d_free = distance_to(~trav)  # for p in T_e: distance to the nearest pixel outside T_e
     d_obs = distance_to(trav)  # for p not in T_e: distance to the nearest pixel in T_e
     p_ext = p.lambda_ext * np.maximum(0.0, 1.0 - d_free / d_max)  # eq. 10

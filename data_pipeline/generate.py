@@ -38,10 +38,12 @@ import numpy as np
 from tqdm import tqdm
 
 from data_pipeline import dataset as D
+from data_pipeline import layouts as LY
 from data_pipeline import merge as MG
 from data_pipeline import render as RD
 from data_pipeline import scenes as S
 from data_pipeline import tasks as TK
+from data_pipeline import tasks2 as TK2
 from data_pipeline import worker_lifecycle as WL
 
 MAX_ATTEMPTS = 12
@@ -71,6 +73,18 @@ def resize_train(rgb: np.ndarray, seg: np.ndarray, size: int = TRAIN_RESOLUTION)
     return rgb_s, seg_s
 
 
+def sample_scene(seed: int, index: int, cfg: S.SceneConfig, attempt: int = 0) -> S.Scene:
+    """The scene of (seed, index, attempt) by the generator `cfg.generator` ("v1": scenes, "v2": layouts)."""
+    fn = LY.sample_scene if cfg.generator == "v2" else S.sample_scene
+    return fn(seed, index, cfg, attempt=attempt)
+
+
+def make_task(cfg: S.SceneConfig, scene: S.Scene, seg, inst, depth, rng):
+    """The task of a rendered scene by the generator `cfg.generator` (tasks / tasks2)."""
+    fn = TK2.make_task if cfg.generator == "v2" else TK.make_task
+    return fn(scene, seg, inst, depth, rng)
+
+
 def generate_samples(seed: int, indices, cfg: S.SceneConfig, resolution: int, chunk: int | None = None,
                      train_resolution: int = TRAIN_RESOLUTION,
                      render_fn: Callable[[S.SceneBatch], dict] | None = None):
@@ -87,12 +101,12 @@ def generate_samples(seed: int, indices, cfg: S.SceneConfig, resolution: int, ch
     done: dict[int, tuple] = {}
     pending = list(indices)
     while pending:
-        scenes = [S.sample_scene(seed, i, cfg, attempt=attempt[i]) for i in pending]
+        scenes = [sample_scene(seed, i, cfg, attempt=attempt[i]) for i in pending]
         out = render_fn(S.stack(scenes))
         again = []
         for j, (i, sc) in enumerate(zip(pending, scenes)):
-            task = TK.make_task(sc, out["seg"][j], out["instance"][j], out["depth"][j],
-                                np.random.default_rng([seed, i, attempt[i], 1]))
+            task = make_task(cfg, sc, out["seg"][j], out["instance"][j], out["depth"][j],
+                             np.random.default_rng([seed, i, attempt[i], 1]))
             if task is None:
                 attempt[i] += 1
                 if attempt[i] >= MAX_ATTEMPTS:
@@ -131,7 +145,8 @@ def generate_samples(seed: int, indices, cfg: S.SceneConfig, resolution: int, ch
             "index": i, "seed": seed, "attempt": sc.attempt, "scene_seed": sc.scene_seed,
             "split": D.split_of(sc.scene_seed), "layout": sc.layout, "instruction": task["instruction"],
             "categories": task["categories"], "target": task["target"], "candidates": task["candidates"],
-            "objects": objs, "flags": sc.flags,
+            "objects": objs, "flags": sc.flags, "generator": cfg.generator,
+            **({"candidate_goals": task["candidate_goals"]} if "candidate_goals" in task else {}),
             "camera": {"height": sc.cam_height, "pitch": sc.cam_pitch, "fovy": sc.cam_fovy},
         }))
     return base, meta
@@ -405,6 +420,11 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
     mpath = root / D.MANIFEST
     if mpath.exists():
         m = D.read_manifest(root)
+        old_sc = m["generator"].get("scene_config")
+        if isinstance(old_sc, dict):  # made before the generator field: v1 (and tiers did not exist)
+            old_sc.setdefault("generator", "v1")
+            if old_sc["generator"] == "v1":
+                old_sc.setdefault("tier_shares", gen["scene_config"]["tier_shares"])
         if m["generator"] != gen:
             diff = sorted(k for k in set(gen) | set(m["generator"]) if gen.get(k) != m["generator"].get(k))
             raise ValueError(f"generate: {root} holds a dataset made with different settings ({', '.join(diff)}); "

@@ -50,7 +50,7 @@ L = {n: label_id(n) for n in (
     "Ground Animal", "Curb", "Barrier", "Wall", "Bike Lane", "Crosswalk - Plain", "Curb Cut", "Parking",
     "Pedestrian Area", "Road", "Sidewalk", "Building", "Person", "Bicyclist", "Sand", "Sky", "Snow",
     "Terrain", "Vegetation", "Water", "Bench", "Bike Rack", "Fire Hydrant", "Mailbox", "Street Light",
-    "Pole", "Traffic Sign (Front)", "Trash Can", "Bicycle", "Car", "Junction Box", "Phone Booth")}
+    "Pole", "Traffic Sign (Front)", "Trash Can", "Bicycle", "Car", "Junction Box", "Phone Booth", "Fence", "Bridge")}
 SKY = L["Sky"]
 
 #: Ground classes a ray hitting the plane can return (used by tests, tasks and the cost maps).
@@ -98,6 +98,10 @@ for _n, _t in {
 # Configuration and containers
 # --------------------------------------------------------------------------------------------------
 LAYOUTS = ("street", "park", "plaza", "indoor")
+GENERATORS = ("v1", "v2")
+#: Description tiers of the v2 generator (`target.tier`): the noun alone, colour + noun, left/right,
+#: nearest/farthest, a relation to another object.
+TIERS = ("noun", "colour", "side", "distance", "relation")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,6 +119,8 @@ class SceneConfig:
     cell: float = 0.25  # metres per cell
     layouts: tuple[str, ...] = LAYOUTS
     layout_weights: tuple[float, ...] | None = None
+    generator: str = "v2"  # "v2" (data_pipeline.layouts, default) or "v1" (sample_scene below)
+    tier_shares: tuple[float, ...] = (0.4, 0.2, 0.15, 0.15, 0.1)  # v2: shares of TIERS
 
     def __post_init__(self):
         for f in ("n_box", "n_cylinder", "n_capsule", "n_sphere"):
@@ -130,6 +136,12 @@ class SceneConfig:
             raise ValueError(f"SceneConfig.layouts: expected a non-empty subset of {LAYOUTS}, got {self.layouts!r}")
         if self.layout_weights is not None and len(self.layout_weights) != len(self.layouts):
             raise ValueError("SceneConfig.layout_weights: expected one weight per layout")
+        if self.generator not in GENERATORS:
+            raise ValueError(f"SceneConfig.generator: expected one of {GENERATORS}, got {self.generator!r}")
+        ts = tuple(self.tier_shares)
+        if len(ts) != len(TIERS) or any(not isinstance(x, (int, float)) or x < 0 for x in ts) or sum(ts) <= 0:
+            raise ValueError(f"SceneConfig.tier_shares: expected {len(TIERS)} non-negative shares of {TIERS} "
+                             f"with a positive sum, got {self.tier_shares!r}")
 
     @property
     def num_geoms(self) -> int:
@@ -525,6 +537,10 @@ class _Builder:
             if self.clear(x, y, r):
                 return fn(x, y, **kw)
         return None
+
+
+Builder = _Builder  # public name for the v2 layouts (data_pipeline.layouts), which extend it
+STUFF_RGB = _STUFF_RGB
 
 
 # ---- layouts -------------------------------------------------------------------------------------

@@ -26,6 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="host worker processes (scenes, tasks, shard writing) beside the rendering process: "
                         f"an integer (0 = all in this process) or auto (0 below {G.AUTO_WORKERS_MIN_SAMPLES} "
                         "samples, else one per CPU core, at most 16). Same dataset either way")
+    p.add_argument("--generator", choices=S.GENERATORS, default="v2",
+                   help="scene and task generator: v2 (default; docs/dataset.md) or v1 (the old one, for old datasets)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -58,5 +60,5 @@ def run(args) -> int:
         if workers < 0:
             raise ValueError(f"--workers: expected a non-negative integer or auto, got {args.workers!r}")
     G.generate(args.out, args.num, args.seed, args.resolution, args.chunk, args.shard_size, args.train_resolution,
-               S.SceneConfig(layouts=layouts), progress=not args.no_progress, shards=shards, workers=workers)
+               S.SceneConfig(layouts=layouts, generator=getattr(args, "generator", "v2")), progress=not args.no_progress, shards=shards, workers=workers)
     return 0
