@@ -197,7 +197,7 @@ class Builder(S.Builder):
         if f == "ramp":
             self.rect(a, b, y0 - 0.6, y1 + 0.3, "Curb Cut")
         if f in ("people", "step_people"):
-            n = 2 if b - a > 1.3 else 1
+            n = 2 if b - a > 1.1 else 1  # passages of 0.1-0.35 m: a person squeezes by, a robot does not
             for k in range(n):
                 x = a + (k + 1) * (b - a) / (n + 1)
                 self.person(x, (y0 + y1) / 2 + self.rng.uniform(-0.2, 0.2), moving=False)

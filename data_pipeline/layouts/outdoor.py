@@ -13,9 +13,9 @@ from data_pipeline.layouts.builder import Builder
 
 #: Feature of the gap nearer the direct line (the other gap is plain, or a ramp where this one has a
 #: step): who takes which gap. step: feet vs wheels; people: a person vs robots; snow: feet vs wheels.
-FEATURES_OUT = {"step": 0.25, "people": 0.3, "step_people": 0.2, "snow": 0.1, "plain": 0.15}
-FEATURES_IN = {"step": 0.3, "people": 0.35, "step_people": 0.2, "plain": 0.15}
-P_TWO_GAPS = 0.85
+FEATURES_OUT = {"step": 0.25, "people": 0.3, "step_people": 0.25, "snow": 0.15, "plain": 0.05}
+FEATURES_IN = {"step": 0.3, "people": 0.35, "step_people": 0.3, "plain": 0.05}
+P_TWO_GAPS = 0.95
 
 
 def band_scene(b: Builder, kinds: tuple[str, ...], floor: str, path: str, features: dict[str, float],
@@ -27,8 +27,9 @@ def band_scene(b: Builder, kinds: tuple[str, ...], floor: str, path: str, featur
     depth = rng.uniform(1.0, 2.0) if kind == "water" else rng.uniform(0.5, 1.1)
     hb = 0.0 if kind == "water" else min(rng.uniform(0.15, 0.3) * b.h, 0.55)
     y_min = b.hidden_to(y0 + depth, hb) + 0.9
-    plan = TG.place_target(b, y_min, y_min + 2.0, indoor=indoor)
     gaps = b.gaps_for(y0, 2 if rng.random() < P_TWO_GAPS else 1, features)
+    # the target on the side of the first gap, so the gap with the split feature is the shorter way
+    plan = TG.place_target(b, y_min, y_min + 2.0, indoor=indoor, side=1 if gaps[0]["x"] > 0 else -1)
     rec = b.crossing(kind, y0, depth, hb, gaps, floor, path)
     b.flags["target_zone"] = (float(y_min), float(y_min + 2.0))
     return {"crossing": rec, "plan": plan, "y_min": y_min}
@@ -42,10 +43,11 @@ def dress(b: Builder, y_min: float, kinds, n: int, moving_p: float = 0.3):
         y = b.rng.uniform(y_min, y_min + 3.0)
         hw = b.half_width(y)
         b.try_place(fn, (s * 0.55 * hw, s * 0.9 * hw), (y, y + 0.5), r=0.6)
-    if b.rng.random() < moving_p:
-        y = b.rng.uniform(y_min + 0.5, y_min + 3.0)
+    if b.rng.random() < moving_p:  # someone walking by at a side, beyond the target
+        y = b.rng.uniform(y_min + 2.0, y_min + 4.0)
         hw = b.half_width(y)
-        b.try_place(lambda x, y_: b.person(x, y_, moving=True), (-0.8 * hw, 0.8 * hw), (y, y + 0.3), r=0.5)
+        s = 1 if b.rng.random() < 0.5 else -1
+        b.try_place(lambda x, y_: b.person(x, y_, moving=True), (s * 0.6 * hw, s * 0.9 * hw), (y, y + 0.3), r=0.5)
 
 
 def _light(b):

@@ -44,8 +44,8 @@ def street(b: Builder):
     TG.place_target(b, y_min, y_min + 1.5, x_frac=0.3)
     yb = y_min + rng.uniform(2.5, 4.0)  # building line behind the far sidewalk
     b.box_stuff("building", "Building", 0.0, yb + 3, rng.uniform(3, 6), xr, 3, rng.uniform(3, 6))
-    if rng.random() < 0.6:  # a car passing on the road, beyond the direct way
-        x = (1 if rng.random() < 0.5 else -1) * rng.uniform(0.8, 1.0) * b.half_width(y_c + bw + road_w / 2)
+    if rng.random() < 0.5:  # a car passing on the road, coming into view at an edge
+        x = (1 if rng.random() < 0.5 else -1) * (b.half_width(y_c + bw + road_w / 2) + rng.uniform(0.8, 1.6))
         b.car(x, y_c + bw + road_w / 2, yaw=1.5708, moving=True)
     dress(b, y_min, (lambda x, y: b.pole(x, y, light=True), b.hydrant, b.tree), int(rng.integers(1, 3)),
           moving_p=0.3)

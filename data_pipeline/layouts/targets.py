@@ -16,12 +16,13 @@ import numpy as np
 from data_pipeline import scenes as S
 from data_pipeline.layouts.builder import PALETTE, Builder
 
-#: Target kinds: (noun, builder method, width m, height m). Large enough to cover >= 64 px of the
+#: Target kinds: (noun, builder method, width m, height m). No people: a robot keeps clear of them, so a
+#: goal in front of a person would lie inside its clearance (docs/costmaps.md). Large enough to cover >= 64 px of the
 #: 64 x 64 input at the distances the layouts place them (checked per scene by `Builder.coverage64`).
 OUTDOOR = (("trash can", "big_bin", 0.72, 1.1), ("mailbox", "post_box", 0.72, 1.4),
-           ("phone booth", "phone_booth", 1.05, 2.25), ("bench", "bench_", 1.7, 0.5), ("person", "person_", 0.45, 1.65))
+           ("phone booth", "phone_booth", 1.05, 2.25), ("bench", "bench_", 1.7, 0.5))
 INDOOR = (("cabinet", "cabinet", 0.95, 1.7), ("sofa", "sofa", 1.7, 0.5), ("plant", "plant", 0.9, 1.4),
-          ("trash can", "big_bin", 0.72, 1.1), ("person", "person_", 0.45, 1.65))
+          ("trash can", "big_bin", 0.72, 1.1))
 ANCHORS_OUT = ("street_light", "tree")
 ANCHORS_IN = ("pillar", "plant_anchor")
 MIN_COVER = 110.0  # analytic pixels at 64 x 64 the plan asks of a target (the task keeps those >= 72 rendered)
@@ -62,20 +63,21 @@ def _kind_for(b: Builder, lib, x: float, y: float):
 
 
 def place_target(b: Builder, y_min: float, y_max: float, x_frac: float = 0.35, indoor: bool = False,
-                 x_lim: tuple[float, float] | None = None) -> dict | None:
+                 x_lim: tuple[float, float] | None = None, side: int = 0) -> dict | None:
     """Plan and place the target in y_min..y_max (|x| <= x_frac of the half width), with the objects
-    its tier needs; returns the plan (also flags["plan"]) or None when the target did not fit."""
+    its tier needs (`side` = +1 / -1: the target on that side of the view); returns the plan (also flags["plan"]) or None when the target did not fit."""
     rng = b.rng
     lib = INDOOR if indoor else OUTDOOR
     tier = choose_tier(b)
     y_t = rng.uniform(y_min, max(y_min + 0.1, min(y_max, y_min + 1.2)))
     hw = b.half_width(y_t)
-    x_t = rng.uniform(-x_frac, x_frac) * hw
+    x_t = rng.uniform(-x_frac, x_frac) * hw if side == 0 else side * rng.uniform(0.0, x_frac) * hw
     if tier == "side":  # target well to one side, its twin on the other
-        x_t = (1 if rng.random() < 0.5 else -1) * rng.uniform(0.3, 0.5) * hw
+        x_t = (side or (1 if rng.random() < 0.5 else -1)) * rng.uniform(0.3, 0.5) * hw
     if x_lim is not None:
         x_t = float(np.clip(x_t, *x_lim))
     noun, method, w, hgt = _kind_for(b, lib, x_t, y_t)
+    y_t = max(y_t, y_min + w / 2 + 0.3)  # y_min bounds the goal point (GOAL_OFFSET in front), not the centre
     b.reserved.add(noun)
     col = b.colour()
     tgt = _make(b, method, x_t, y_t, col)
