@@ -147,3 +147,82 @@ def test_toml_roundtrip(tmp_path):
     cfg = cm.load_cost_config(p)
     assert "Bike Lane" not in {cm.CLASS_NAMES[i] for i, _ in cfg.get("human").soft}
     assert cfg.get("human").rho[cm.CLASS_ID["Road"]] == pytest.approx(0.4)
+
+
+def _brute_inflated(seg, table, inflate, params):
+    """Eqs. 8-12 by brute force after the clearance: pixels within r (pixel centres, r scaled like
+    d_max) of a pixel of an inflated class are obstacles."""
+    h, w = seg.shape
+    scale = w / params.reference_width if params.reference_width else 1.0
+    rr, cc = np.mgrid[:h, :w]
+    near = np.zeros((h, w), bool)
+    for cid, r in inflate:
+        for y, x in zip(*np.nonzero(seg == cid)):
+            near |= (rr - y) ** 2 + (cc - x) ** 2 <= (r * scale) ** 2
+    obstacle = cm.NUM_CLASSES  # a class id in neither set
+    seg2 = np.where(near, obstacle, seg)
+    free, rho = table
+    return _brute_cost(seg2, (set(free), rho), params)
+
+
+@pytest.mark.parametrize("emb", EMBODIMENTS)
+def test_cost_map_with_overrides_and_clearance_matches_bruteforce(emb):
+    cfg = cm.load_cost_config()
+    k = cfg.get(emb)
+    classes = [cm.CLASS_ID[n] for n in ("Sidewalk", "Road", "Curb", "Person", "Snow", "Crosswalk - Plain")]
+    seg = _blob_seg(21, 27, seed=10 + EMBODIMENTS.index(emb), classes=classes)
+    want = _brute_inflated(seg, (set(k.free), k.rho), k.inflate, cfg.params)
+    np.testing.assert_allclose(cm.cost_map(seg, emb, cfg), want, atol=1e-5)
+
+
+def test_overrides_are_what_docs_costmaps_md_says():
+    """The per-embodiment overrides (hand-written oracle of docs/costmaps.md, "Overrides")."""
+    cfg = cm.load_cost_config()
+    base = {e: cm.class_tables(e, cfg) for e in EMBODIMENTS}
+    c_obs = cfg.params.c_obs
+    cid = cm.CLASS_ID
+
+    def cost(e, n):
+        return float(base[e][0][cid[n]])
+
+    for e in ("human", "legged", "wheeled"):  # pedestrians and sidewalk robots: road only at a crosswalk
+        assert cost(e, "Road") == c_obs and cost(e, "Crosswalk - Plain") == 0.0
+    assert cost("bicycle", "Road") == 0.0
+    for e in ("wheeled", "bicycle"):  # wheels cannot climb curbs or steps; curb cuts are the way
+        assert cost(e, "Curb") == c_obs and cost(e, "Curb Cut") == 0.0
+    assert cost("human", "Curb") == pytest.approx(0.2) and cost("legged", "Curb") == 0.0
+    assert cost("legged", "Sand") == 0.0 and cost("legged", "Snow") == 0.0 and cost("human", "Snow") == pytest.approx(0.15)
+    assert cost("legged", "Terrain") == c_obs  # rough ground, not grass: NaviTrace's scorer gives it 800
+    assert cost("human", "Person") == pytest.approx(0.2)
+    for e in ("legged", "wheeled", "bicycle"):
+        assert cost(e, "Person") == c_obs and dict(cfg.get(e).inflate)[cid["Person"]] > 0
+    assert not dict(cfg.get("human").inflate)
+    # legged is no longer a copy of human
+    assert not np.array_equal(base["human"][0], base["legged"][0])
+
+
+def test_clearance_closes_a_gap_for_robots_only():
+    """Two people 6 px apart on a sidewalk at 128 px width: a person passes between, a robot does not."""
+    seg = np.full((40, 128), cm.CLASS_ID["Sidewalk"], np.uint8)
+    seg[18:22, 58:61] = cm.CLASS_ID["Person"]
+    seg[18:22, 67:70] = cm.CLASS_ID["Person"]
+    cfg = cm.load_cost_config()
+    mid = (20, 64)
+    assert cm.cost_map(seg, "human", cfg)[mid] < cfg.params.c_obs
+    assert cm.cost_map(seg, "legged", cfg)[mid] >= cfg.params.c_obs
+
+
+def test_override_errors_name_the_key():
+    raw = cm.derive_cost_config()
+    raw["overrides"] = {"legged": {"obstacle": ["Roadd"]}}
+    with pytest.raises(cm.CostConfigError, match=r"overrides.legged\].obstacle"):
+        cm.parse_cost_config(raw)
+    raw["overrides"] = {"legged": {"free": ["Person"], "inflate": {"Person": 4.0}}}
+    with pytest.raises(cm.CostConfigError, match="only an obstacle class"):
+        cm.parse_cost_config(raw)
+    raw["overrides"] = {"robot": {"obstacle": ["Road"]}}
+    with pytest.raises(cm.CostConfigError, match="robot"):
+        cm.parse_cost_config(raw)
+    raw["overrides"] = {"human": {"obstacle": ["Road"], "free": ["Road"]}}
+    with pytest.raises(cm.CostConfigError, match="twice"):
+        cm.parse_cost_config(raw)
