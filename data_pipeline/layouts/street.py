@@ -42,7 +42,7 @@ def street(b: Builder):
                    driveway_x=(float(x_dw), float(w_dw)), bike_lane=bool(bike))
     y_min = y_f + 0.9
     TG.place_target(b, y_min, y_min + 1.5, x_frac=0.3)
-    yb = y_min + rng.uniform(2.5, 4.0)  # building line behind the far sidewalk
+    yb = y_min + rng.uniform(3.5, 5.0)  # building line behind the far sidewalk
     b.box_stuff("building", "Building", 0.0, yb + 3, rng.uniform(3, 6), xr, 3, rng.uniform(3, 6))
     if rng.random() < 0.5:  # a car passing on the road, coming into view at an edge
         x = (1 if rng.random() < 0.5 else -1) * (b.half_width(y_c + bw + road_w / 2) + rng.uniform(0.8, 1.6))

@@ -36,17 +36,22 @@ def _make(b: Builder, method: str, x: float, y: float, colour: str | None, plann
     return getattr(b, method)(x, y, colour=colour, planned=planned)
 
 
+ANCHOR_NOUNS = {"street_light": "street light", "tree": "tree", "pillar": "pillar", "plant_anchor": "potted tree"}
+
+
 def _anchor(b: Builder, kind: str, x: float, y: float):
+    """The relation anchor; its noun is reserved, so no dressing repeats it (it stays unique)."""
+    b.reserved.add(ANCHOR_NOUNS[kind])
     if kind == "street_light":
-        return b.pole(x, y, light=True, colour=b.colour(["grey", "black"]))
+        return b.pole(x, y, light=True, colour=b.colour(["grey", "black"]), planned=True)
     if kind == "tree":
-        return b.tree(x, y)
+        return b.tree(x, y, planned=True)
     if kind == "pillar":
         return b.add("pillar", "pillar", "Pole", [(S.CYLINDER, (x, y, 1.4), (0.2, 1.4), 0.0)],
-                     rgb=np.array([0.8, 0.78, 0.74]), xy=(x, y), radius=0.2, target=True)
+                     rgb=np.array([0.8, 0.78, 0.74]), xy=(x, y), radius=0.2, target=True, planned=True)
     return b.add("plant", "potted tree", "Vegetation", [(S.CYLINDER, (x, y, 0.3), (0.25, 0.3), 0.0),
                                                         (S.SPHERE, (x, y, 1.2), (0.5,), 0.0)],
-                 rgb=S.STUFF_RGB["Vegetation"], xy=(x, y), radius=0.5, target=True)
+                 rgb=S.STUFF_RGB["Vegetation"], xy=(x, y), radius=0.5, target=True, planned=True)
 
 
 def choose_tier(b: Builder) -> str:
@@ -93,7 +98,7 @@ def place_target(b: Builder, y_min: float, y_max: float, x_frac: float = 0.35, i
     elif tier == "distance":
         twins.append((col, *_twin_spot(b, x_t, y_t, y_min, y_max, "farther")))
     elif tier == "relation":
-        s = 1 if x_t < 0 else -1
+        s = 1 if x_t >= 0 else -1  # the anchor on the target's outer side, its twin on the other side
         kinds = ANCHORS_IN if indoor else ANCHORS_OUT
         a = _anchor(b, kinds[int(rng.integers(len(kinds)))], x_t + s * (w / 2 + rng.uniform(0.5, 0.8)), y_t + 0.2)
         if a is not None:
@@ -109,9 +114,10 @@ def place_target(b: Builder, y_min: float, y_max: float, x_frac: float = 0.35, i
 
 def _twin_spot(b: Builder, x_t, y_t, y_min, y_max, how):
     rng = b.rng
-    if how == "farther":
+    if how == "farther":  # behind and beside the target (not hidden by it), towards the view's centre
         y = y_t * rng.uniform(1.4, 1.6)
-        return float(x_t * 0.6 + rng.uniform(-0.5, 0.5)), float(y)
+        s = -1 if x_t > 0 else 1
+        return float(x_t + s * rng.uniform(1.0, 1.6)), float(y)
     y = rng.uniform(y_min, max(y_min + 0.1, min(y_max, y_t + 1.0)))
     hw = b.half_width(y)
     s = -1 if x_t > 0 else 1
