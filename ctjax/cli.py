@@ -25,6 +25,7 @@ from ctjax import errors
 VERBS: dict[str, tuple[str, str]] = {
     "generate": ("ctjax.commands.generate", "render a synthetic dataset (scenes, labels, tasks)"),
     "label": ("ctjax.commands.label", "CE-RRT* labels: cost maps and reference traces per embodiment"),
+    "data": ("ctjax.commands.data", "dataset figures: `ctjax data stats DATA` (issue 31's table, Markdown + JSON)"),
     "merge": ("ctjax.commands.merge", "check and merge a dataset made in parts (--shards A:B)"),
     "viz": ("ctjax.commands.viz", "rerun recording and PNG contact sheets of a dataset"),
     "train": ("ctjax.commands.train", "train VL-Tracer (stage 1) or CE-Adapter (stage 2) from a config"),
