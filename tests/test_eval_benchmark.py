@@ -317,3 +317,84 @@ def test_library_entry_point_gives_the_report_of_the_cli(tmp_path, capsys):
         bm.run_benchmark(tmp_path / "d", baselines_only=True, train_split="test", out=tmp_path / "x")
     with pytest.raises(ValueError, match="run"):
         bm.run_benchmark(tmp_path / "d", out=tmp_path / "x")
+
+
+# ---------------------------------------------------------------- object selection and description tiers (issue 31)
+
+
+def with_candidates(split):
+    """The fake split with two candidates per task (one for the last task) and a tier on every other task.
+    Tasks 0-2 carry ``candidate_goals`` (v2): the target's is the goal pixel, the other's 10 px to the right;
+    tasks 3.. only an instance map (v1 fallback: mask bottom centres)."""
+    out = []
+    for i, s in enumerate(split):
+        s = dict(s)
+        g = np.asarray(s["goal_px"], np.float64)
+        s["target"] = {"inst": 1, **({"tier": "side"} if i % 2 else {})}
+        s["candidates"] = [2, 1] if i < len(split) - 1 else [1]
+        if i < 3:
+            s["candidate_goals"] = [[g[0] + 10, g[1]], g.tolist()]
+        else:
+            inst = np.zeros((R, R), np.int32)
+            inst[5:9, 3:7] = 1  # bottom centre (5.0, 8.5)
+            inst[30:34, 30:34] = 2  # bottom centre (32.0, 33.5)
+            s["instance"] = inst
+        out.append(s)
+    return out
+
+
+def test_object_selection_and_tier_columns_beside_the_table(tmp_path):
+    split = with_candidates(fake_split(6, 21))
+
+    def to_other(batch):  # ends at the other candidate's point: never right
+        t = bm.straight_line(batch).copy()
+        for b in range(len(t)):
+            s = split[b]
+            other = np.asarray(s["candidate_goals"][0]) if "candidate_goals" in s else np.array([32.0, 33.5])
+            t[b, :, -1] = other
+        return t
+
+    rep = bm.evaluate(split, {"to other": to_other}, grid_gt=False, progress=False)
+    info = rep.selection_info()
+    assert info == {"multi_candidate_tasks": 5, "single_candidate_tasks": 1, "unknown_tasks": 0,
+                    "source": "candidate_goals, instance-mask bottom centre"}
+    assert rep.selection_summary("to other")["accuracy"] == 0.0
+    # the straight line ends at the goal pixel: the target's candidate_goal in tasks 0-2; in tasks 3-4 the
+    # nearer of the two mask bottom centres decides, computed here
+    want = [1.0] * 3 + [float(np.linalg.norm(split[i]["goal_px"] - [5.0, 8.5])
+                              < np.linalg.norm(split[i]["goal_px"] - [32.0, 33.5])) for i in (3, 4)]
+    sel = rep.selection_summary(tables.STRAIGHT)
+    assert sel["predictions"] == 5 * 4 and sel["accuracy"] == pytest.approx(100 * np.mean(want))
+    assert np.isnan(rep.selected[tables.STRAIGHT][5]).all()  # one candidate: not counted
+    # per tier: the mean calibrated score over the scored pairs of that tier's tasks
+    sc = rep.scores(tables.STRAIGHT)
+    tier = np.array(["side" if i % 2 else "untagged" for i in range(6)])
+    for t in ("side", "untagged"):
+        v = sc[(tier == t)[:, None] & rep.has_gt]
+        assert rep.tier_scores(tables.STRAIGHT)[t] == pytest.approx(v[np.isfinite(v)].mean())
+    table = rep.table
+    assert table["extra_columns"] == [tables.SELECTION, "Tier: side", "Tier: untagged"]
+    row = next(r for r in table["rows"] if r["method"] == tables.STRAIGHT)
+    assert row["extra"][tables.SELECTION] == pytest.approx(sel["accuracy"])
+    # the first table reads as before; the extras are a second table after it
+    plain = tables.build_table(rep.rows, official=rep.rows_official, normaliser=rep.calibration_info())
+    assert plain["columns"] == table["columns"] and tables.to_markdown(plain) == tables.to_markdown(table)
+    md, js = tables.write_table(table, tmp_path / "t")
+    text = md.read_text()
+    assert text.startswith(tables.to_markdown(plain)) and tables.extra_markdown(table) in text
+    back_table = tables.table_from_json(js.read_text())
+    assert back_table["extra_columns"] == table["extra_columns"]
+    # and the report keeps it through its JSON file
+    back = report_mod.load(rep.save(tmp_path / "report.json"))
+    assert back.tiers == rep.tiers and back.selection_info() == info
+    for m in rep.methods:
+        np.testing.assert_array_equal(back.selected[m], rep.selected[m])
+    assert back.table["rows"][2]["extra"] == table["rows"][2]["extra"]
+
+
+def test_no_candidates_no_tiers_no_extra_output(tmp_path):
+    rep = bm.evaluate(fake_split(3, 22), grid_gt=False, progress=False)
+    assert rep.tiers is None and not rep.selected and "extra_columns" not in rep.table
+    md, _ = tables.write_table(rep.table, tmp_path)
+    assert md.read_text() == tables.to_markdown(rep.table)
+    assert not {"tiers", "selected", "n_candidates"} & set(rep.to_dict())

@@ -19,5 +19,11 @@
   ``BenchmarkReport``) and its runner ``evaluate_methods(split, methods)``, the model rows
   (``load_model_methods``), ``score_navitrace`` and ``aggregate_reports``.
 
+* ``ctjax.eval.selection``: object selection (does a trace end nearest the described object's goal point
+  among the candidates'; ``candidate_goals`` or the v1 instance-mask fallback) and description tiers.
+* ``ctjax.eval.data_stats``: ``ctjax data stats`` (issue 31): how much of the benchmark's phenomenon a
+  dataset holds (straight-line, constant, agnostic and ceiling scores, label deviation and spread, target
+  coverage, usable labels, object selection), overall and per layout, category and tier.
+
 The command line (``ctjax.commands.eval``) only parses arguments and calls ``ctjax.eval.benchmark``.
 """

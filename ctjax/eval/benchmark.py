@@ -51,7 +51,7 @@ from ctjax.conventions import NO_TRACE_STATUS, xy_to_px
 from ctjax.deploy import export, inference
 from ctjax.embodiments import EMBODIMENTS, embodiment_id, navitrace_name
 from ctjax.errors import UserError
-from ctjax.eval import closed_loop, figures, navitrace, stats, tables
+from ctjax.eval import closed_loop, figures, navitrace, selection, stats, tables
 from ctjax.eval import report as report_mod
 from ctjax.eval.baselines import (BUILTIN_METHODS, N_POINTS, BatchMethod, constant_trace, planner_reference,
                                   reference_methods, straight_line, train_mean_traces, vertical_line)
@@ -251,7 +251,10 @@ def evaluate_methods(
 
     Returns a ``BenchmarkReport`` (``ctjax.eval.report``): ``raw[method]`` float64 ``[S, E]``, ``has_gt``,
     ``normaliser``, ``table`` (calibrated columns plus the official total), ``rows``, ``predictions``,
-    ``sample_ids``, ``skipped``, ``cost_differs``.
+    ``sample_ids``, ``skipped``, ``cost_differs``, and per sample its description tier (``tiers``), its
+    number of candidate goal points (``n_candidates``) and, per method, whether each (sample, embodiment)
+    prediction ends nearest the target's goal point (``selected``, ``ctjax.eval.selection``; NaN where it
+    cannot be told: no candidates on the sample, or a non-finite end).
     """
     emb = [embodiment_id(e) for e in embodiments]
     if not emb:
@@ -274,6 +277,10 @@ def evaluate_methods(
     cats_all: list[tuple[str, ...]] = []
     has_gt: list[np.ndarray] = []
     differs: list[np.ndarray | None] = []
+    tiers: list[str] = []
+    n_cands: list[int] = []
+    sources: set[str] = set()
+    selected: dict[str, list[np.ndarray]] = {m: [] for m in methods}
     sw = sh = None
     bar = tqdm(total=n, desc="benchmark", unit="sample", disable=not progress)
     for lo in range(0, n, batch_size):
@@ -306,6 +313,14 @@ def evaluate_methods(
             ids.append(_sample_id(s, lo + b))
             differs.append(cost_differs(s.get("cost_maps")))
             cats_all.append(tuple(navitrace.canonical_category(c) for c in (s.get("categories") or ())))
+            tiers.append(selection.tier_of(s))
+            gp = selection.goal_points(s)
+            n_cands.append(0 if gp is None else len(gp[0]))
+            if gp is not None:
+                sources.add(gp[2])
+            for m in methods:  # object selection: NaN where it cannot be told (module ctjax.eval.selection)
+                selected[m].append(np.full(len(emb), np.nan) if gp is None
+                                   else selection.correct(out[m][b, emb, -1], gp[0], gp[1]))
             mask = np.asarray(s["seg"])
             if (sw, sh) != (w, h):
                 rows_ = ((np.arange(sh) + 0.5) * h / sh).astype(np.int64)
@@ -335,11 +350,16 @@ def evaluate_methods(
     else:
         norm, calibration = float(normaliser), {"kind": "fixed", "score_resolution": [sw, sh]}
     differs_all = np.stack(differs) if differs and all(d is not None for d in differs) else None
+    if not sources and all(t == selection.UNTAGGED for t in tiers):  # nothing to add: the report of before
+        tiers, selected, n_cands = None, {}, None
     return BenchmarkReport(
         methods=list(methods), sample_ids=ids, embodiments=[navitrace_name(e) for e in emb], categories=cats_all,
         raw={m: raw_arr[m] for m in methods}, has_gt=has, normaliser=norm, calibration=calibration,
         meta={"samples": n, **(dict(meta) if meta else {})},
-        predictions={m: np.concatenate(v) for m, v in preds.items()}, cost_differs=differs_all)
+        predictions={m: np.concatenate(v) for m, v in preds.items()}, cost_differs=differs_all,
+        tiers=tiers, selected={m: np.stack(v) for m, v in selected.items()},
+        n_candidates=None if n_cands is None else np.asarray(n_cands),
+        selection_source=", ".join(sorted(sources)))
 
 
 def _table_order(names: Iterable[str]) -> list[str]:
@@ -605,6 +625,8 @@ def run_benchmark(
                                         title=f"{m}: {first.get('instruction', '')}"[:80])
         res.files.append(out / f"four_embodiments_{safe}.png")
     res.text.append(tables.to_markdown(result.table))
+    if tables.extra_markdown(result.table):
+        res.text.append(tables.extra_markdown(result.table))
     res.text.append(f"{len(result.sample_ids)} samples, {result.skipped} (sample, embodiment) pairs without ground "
                     "truth skipped")
     if intervals:

@@ -277,24 +277,10 @@ def compute(data: str | os.PathLike, *, split: str | None = None, train_split: s
                              batch_size=batch_size, progress=progress)
     geo = label_geometry(arr["ref_traces"], arr["label_status"], arr["start_px"], arr["goal_px"], r)
     geo["coverage"] = target_coverage(arr["instance"], [(m.get("target") or {}).get("inst") for m in meta])
-    # object selection of every scored row
-    sel: dict[str, np.ndarray] = {}
-    multi = np.zeros(len(idx), bool)
-    sources = set()
-    points = []
-    for j in range(len(idx)):
-        smp = {**meta[j], "instance": arr["instance"][j]}
-        gp = selection.goal_points(smp)
-        points.append(gp)
-        if gp is not None:
-            sources.add(gp[2])
-            multi[j] = len(gp[0]) >= 2
-    for m, p in rep.predictions.items():
-        s = np.full(p.shape[:2], np.nan)
-        for j, gp in enumerate(points):
-            if gp is not None:
-                s[j] = selection.correct(p[j, :, -1], gp[0], gp[1])
-        sel[m] = s
+    # object selection of every scored row: the benchmark's (ctjax.eval.selection), counted on tasks with
+    # >= 2 candidate goal points
+    multi = rep.n_candidates >= 2
+    sel = {m: np.where(multi[:, None], a, np.nan) for m, a in rep.selected.items()}
     scores = {m: rep.scores(m) for m in rep.methods}
     groups: dict[str, dict[str, np.ndarray]] = {"layout": {}, "category": {}, "tier": {}}
     layouts = [str(m.get("layout", "?")) for m in meta]
@@ -305,7 +291,7 @@ def compute(data: str | os.PathLike, *, split: str | None = None, train_split: s
         members = np.array([j for j, cs in enumerate(cats) if c in cs], np.int64)
         if members.size:
             groups["category"][c] = members
-    tiers = [selection.tier_of(m) for m in meta]
+    tiers = rep.tiers
     for t in selection.tier_order(tiers):
         groups["tier"][t] = np.array([j for j, x in enumerate(tiers) if x == t], np.int64)
     everything = np.arange(len(idx))
@@ -315,7 +301,8 @@ def compute(data: str | os.PathLike, *, split: str | None = None, train_split: s
         "generator": _generator(ds, meta),
         "score_resolution": score_resolution or r, "normaliser": rep.calibration_info(),
         "rows": list(rep.methods),
-        "selection_source": ", ".join(sorted(sources)) or "none",
+        "selection_source": rep.selection_source or "none",
+        "selection_counted": rep.selection_info(),
         "skipped_pairs": rep.skipped,
         "agnostic_fallback": int(np.sum(~usable_mask(arr["agnostic_traces"][:, None], arr["agnostic_status"][:, None]))),
         "thresholds": {"deviation_pct": DEVIATION_THRESHOLD, "differ_pct": DIFFER_THRESHOLD,

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from ctjax.eval import navitrace, tables
+from ctjax.eval import navitrace, selection, tables
 
 SCHEMA = "ctjax.eval.report/1"
 
@@ -53,6 +53,16 @@ class BenchmarkReport:
       meta          free-form provenance (split, data directory, train split of the constant trace, ...).
       predictions   ``{method: [S, E, N, 2]}`` pixel traces at the render resolution (not saved).
       cost_differs  bool ``[S, E, E]`` (cost maps of embodiments i, j differ), None if unknown (not saved).
+      tiers         ``[S]`` description tier of each sample's task (``ctjax.eval.selection.tier_of``:
+                    ``target.tier``, "untagged" on v1 data), or None (a report of an older version).
+      selected      ``{method: float64 [S, E]}`` object selection (``ctjax.eval.selection.correct``): 1.0 where
+                    the prediction ends strictly nearest the target's goal point, 0.0 where another
+                    candidate's is as near or nearer, NaN where it cannot be told. Empty if not computed.
+      n_candidates  int ``[S]`` candidate goal points of each sample (0: unknown), or None.
+      selection_source  where the goal points came from (``candidate_goals`` or the v1 mask fallback).
+
+    Object selection is counted over the (sample, embodiment) predictions of samples with >= 2 candidates
+    (a task with one candidate has nothing to choose between: left out, and its number reported).
     """
 
     methods: list[str]
@@ -66,6 +76,10 @@ class BenchmarkReport:
     meta: dict = dataclasses.field(default_factory=dict)
     predictions: dict[str, np.ndarray] = dataclasses.field(default_factory=dict, repr=False)
     cost_differs: np.ndarray | None = dataclasses.field(default=None, repr=False)
+    tiers: list[str] | None = None
+    selected: dict[str, np.ndarray] = dataclasses.field(default_factory=dict, repr=False)
+    n_candidates: np.ndarray | None = None
+    selection_source: str = ""
 
     def __post_init__(self):
         s, e = len(self.sample_ids), len(self.embodiments)
@@ -81,6 +95,19 @@ class BenchmarkReport:
                 raise ValueError(f"raw[{m!r}]: shape {a.shape}; expected [S={s}, E={e}]")
             raw[m] = a
         self.raw = raw
+        if self.tiers is not None:
+            if len(self.tiers) != s:
+                raise ValueError(f"tiers: {len(self.tiers)} entries for {s} samples; expected one per sample")
+            self.tiers = [str(t) for t in self.tiers]
+        sel = {}
+        for m, a in self.selected.items():
+            a = np.asarray(a, dtype=np.float64)
+            if a.shape != (s, e):
+                raise ValueError(f"selected[{m!r}]: shape {a.shape}; expected [S={s}, E={e}]")
+            sel[m] = a
+        self.selected = sel
+        if self.n_candidates is not None:
+            self.n_candidates = np.asarray(self.n_candidates, dtype=np.int64).reshape(s)
         try:
             norm = float(self.normaliser)
         except (TypeError, ValueError):
@@ -126,11 +153,56 @@ class BenchmarkReport:
     def calibration_info(self) -> dict:
         return {"value": self.normaliser, "official": navitrace.MAX_RAW, **self.calibration}
 
+    def tier_scores(self, method: str) -> dict[str, float]:
+        """``{tier: mean calibrated score}`` over the scored pairs of each tier's samples (NaN rows left
+        out, as every mean of ``summarize``), tiers in ``selection.tier_order``; empty without tiers."""
+        if self.tiers is None:
+            return {}
+        sc = self.scores(method)
+        tiers = np.asarray(self.tiers, dtype=object)
+        out = {}
+        for t in selection.tier_order(self.tiers):
+            v = sc[(tiers == t)[:, None] & self.has_gt]
+            v = v[np.isfinite(v)]
+            out[t] = float(v.mean()) if v.size else math.nan
+        return out
+
+    def selection_summary(self, method: str) -> dict:
+        """Object selection of ``method``: ``{"accuracy"`` (% of the counted predictions), ``"correct"``,
+        ``"predictions"`` (counted: finite ends on samples with >= 2 candidates), ``"per_tier"``
+        ``{tier: %}``}``; accuracy NaN when nothing is counted (or not computed)."""
+        a = self.selected.get(method)
+        if a is None:
+            return {"accuracy": math.nan, "correct": 0, "predictions": 0, "per_tier": {}}
+        multi = (self.n_candidates >= 2) if self.n_candidates is not None else np.ones(len(a), bool)
+        counted = np.isfinite(a) & multi[:, None]
+        pct = lambda m: float(100.0 * a[m].mean()) if m.any() else math.nan  # noqa: E731
+        per_tier = {}
+        if self.tiers is not None:
+            tiers = np.asarray(self.tiers, dtype=object)
+            per_tier = {t: pct(counted & (tiers == t)[:, None]) for t in selection.tier_order(self.tiers)}
+        return {"accuracy": pct(counted), "correct": int(a[counted].sum()), "predictions": int(counted.sum()),
+                "per_tier": per_tier}
+
+    def selection_info(self) -> dict:
+        """How object selection was counted: tasks with >= 2 candidates (counted), with 1 (left out), with
+        none known, and where the goal points came from."""
+        n = self.n_candidates if self.n_candidates is not None else np.zeros(len(self.sample_ids), np.int64)
+        return {"multi_candidate_tasks": int((n >= 2).sum()), "single_candidate_tasks": int((n == 1).sum()),
+                "unknown_tasks": int((n == 0).sum()), "source": self.selection_source or "none"}
+
     @cached_property
     def table(self) -> dict:
         """``tables.build_table`` of the calibrated rows with the official-normaliser total as a second
-        column and the normaliser stored under ``"normaliser"``. Cached: callers may add keys."""
-        return tables.build_table(self.rows, official=self.rows_official, normaliser=self.calibration_info())
+        column and the normaliser stored under ``"normaliser"``; with object selection or tiers known, the
+        extra columns (``tables.add_extra_columns``: object selection %, one calibrated score per
+        description tier) under ``"extra_columns"`` and each row's ``"extra"``. Cached: callers may add
+        keys."""
+        table = tables.build_table(self.rows, official=self.rows_official, normaliser=self.calibration_info())
+        if self.selected or self.tiers is not None:
+            tables.add_extra_columns(table, {m: self.selection_summary(m) for m in self.methods if m in self.selected},
+                                     {m: self.tier_scores(m) for m in self.methods}, self.selection_info())
+        return table
 
     def subset(self, methods: Sequence[str]) -> BenchmarkReport:
         """The same report restricted to ``methods`` (in that order)."""
@@ -138,13 +210,14 @@ class BenchmarkReport:
         if missing:
             raise KeyError(f"methods {missing}: not in the report (has {self.methods})")
         return dataclasses.replace(self, methods=list(methods), raw={m: self.raw[m] for m in methods},
-                                   predictions={m: p for m, p in self.predictions.items() if m in methods})
+                                   predictions={m: p for m, p in self.predictions.items() if m in methods},
+                                   selected={m: a for m, a in self.selected.items() if m in methods})
 
     # ------------------------------------------------------------ files
 
     def to_dict(self) -> dict:
         nan_to_none = lambda a: [[None if not math.isfinite(v) else v for v in row] for row in a.tolist()]  # noqa: E731
-        return {
+        d = {
             "schema": SCHEMA,
             "methods": list(self.methods),
             "sample_ids": list(self.sample_ids),
@@ -156,6 +229,14 @@ class BenchmarkReport:
             "meta": tables.json_safe(self.meta),
             "raw": {m: nan_to_none(self.raw[m]) for m in self.methods},
         }
+        if self.tiers is not None:
+            d["tiers"] = list(self.tiers)
+        if self.selected:
+            d["selected"] = {m: nan_to_none(self.selected[m]) for m in self.methods if m in self.selected}
+        if self.n_candidates is not None:
+            d["n_candidates"] = self.n_candidates.tolist()
+            d["selection_source"] = self.selection_source
+        return d
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the report as strict JSON (written to a temporary file, then renamed: never partial)."""
@@ -183,10 +264,17 @@ class BenchmarkReport:
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"{source}: raw / has_gt are not [S={shape[0]}, E={shape[1]}] arrays for every "
                              f"method ({type(e).__name__}: {e})") from None
+        try:
+            selected = {m: np.array([[math.nan if v is None else float(v) for v in row] for row in a],
+                                    dtype=np.float64).reshape(shape) for m, a in (d.get("selected") or {}).items()}
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{source}: selected is not an [S={shape[0]}, E={shape[1]}] array per method "
+                             f"({type(e).__name__}: {e})") from None
         return cls(methods=list(d["methods"]), sample_ids=[str(s) for s in d["sample_ids"]],
                    embodiments=list(d["embodiments"]), categories=[tuple(c) for c in d["categories"]],
                    raw=raw, has_gt=has_gt, normaliser=d["normaliser"], calibration=dict(d.get("calibration") or {}),
-                   meta=dict(d.get("meta") or {}))
+                   meta=dict(d.get("meta") or {}), tiers=d.get("tiers"), selected=selected,
+                   n_candidates=d.get("n_candidates"), selection_source=str(d.get("selection_source") or ""))
 
 
 def load(path: str | os.PathLike) -> BenchmarkReport:

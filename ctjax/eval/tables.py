@@ -66,6 +66,55 @@ def build_table(results: Mapping[str, Iterable[ScoredRow]], *,
     return table
 
 
+SELECTION = "Object selection (%)"
+TIER_PREFIX = "Tier: "
+
+
+def add_extra_columns(table: dict, selection: Mapping[str, Mapping], tier_scores: Mapping[str, Mapping[str, float]],
+                      info: Mapping) -> dict:
+    """Add the columns that follow the paper's table (issues 27 and 31) to ``table`` in place:
+    ``"extra_columns"`` = [``SELECTION``, ``"Tier: <tier>"``...] and each row's ``"extra"`` ``{column:
+    value}``, plus ``row["selection"]`` (the method's ``BenchmarkReport.selection_summary``) and
+    ``table["selection"]`` (``info``: counted tasks and the goal points' source). ``columns`` and
+    ``values`` stay as they were, so the first table reads the same. Returns ``table``."""
+    tiers = list(dict.fromkeys(t for v in tier_scores.values() for t in v))
+    cols = [SELECTION, *(TIER_PREFIX + t for t in tiers)]
+    for r in table["rows"]:
+        m = r["method"]
+        sel = selection.get(m)
+        extra = {SELECTION: math.nan if sel is None else float(sel["accuracy"])}
+        extra.update({TIER_PREFIX + t: float(tier_scores.get(m, {}).get(t, math.nan)) for t in tiers})
+        r["extra"] = extra
+        if sel is not None:
+            r["selection"] = dict(sel)
+    table["extra_columns"] = cols
+    table["selection"] = dict(info)
+    return table
+
+
+def extra_markdown(table: Mapping, *, digits: int = 2) -> str:
+    """The second table: the rows of the first with ``table["extra_columns"]`` (object selection, calibrated
+    score per description tier) and a line saying how selection was counted; "" without extra columns."""
+    cols = list(table.get("extra_columns") or [])
+    if not cols:
+        return ""
+    head = ["Method", *cols, "Selection predictions"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|"]
+    for r in table["rows"]:
+        ex = r.get("extra", {})
+        n = r.get("selection", {}).get("predictions")
+        lines.append("| " + " | ".join([r["method"], *(_fmt(ex.get(c), digits) for c in cols),
+                                        "-" if n is None else str(n)]) + " |")
+    info = table.get("selection") or {}
+    lines += ["", f"Object selection: % of predictions whose end is strictly nearer the target's goal point than "
+                  f"any other candidate's (goal points: {info.get('source', '?')}), over the (sample, embodiment) "
+                  f"predictions of the {info.get('multi_candidate_tasks', '?')} tasks with >= 2 candidates; "
+                  f"{info.get('single_candidate_tasks', '?')} single-candidate and {info.get('unknown_tasks', '?')} "
+                  f"tasks without candidates are left out. Tier columns: calibrated Total over each description "
+                  f"tier's tasks ('untagged': no target.tier, v1 data)."]
+    return "\n".join(lines) + "\n"
+
+
 def normaliser_note(norm: Mapping) -> str:
     """One line saying how the scores are normalised (under a table)."""
     value = norm.get("value")
@@ -122,15 +171,19 @@ def table_from_json(text: str) -> dict:
     t = json.loads(text)
     for r in t["rows"]:
         r["values"] = {k: (math.nan if v is None else float(v)) for k, v in r["values"].items()}
+        if "extra" in r:
+            r["extra"] = {k: (math.nan if v is None else float(v)) for k, v in r["extra"].items()}
     return t
 
 
 def write_table(table: Mapping, out_dir: str | os.PathLike, *, stem: str = "table") -> tuple[Path, Path]:
-    """Write ``<stem>.md`` and ``<stem>.json`` into ``out_dir``; returns both paths."""
+    """Write ``<stem>.md`` (the table, then ``extra_markdown``'s second table if it has extra columns) and
+    ``<stem>.json`` into ``out_dir``; returns both paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     md, js = out / f"{stem}.md", out / f"{stem}.json"
-    md.write_text(to_markdown(table), encoding="utf-8")
+    extra = extra_markdown(table)
+    md.write_text(to_markdown(table) + (f"\n{extra}" if extra else ""), encoding="utf-8")
     js.write_text(to_json(table) + "\n", encoding="utf-8")
     return md, js
 
