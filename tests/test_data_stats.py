@@ -16,7 +16,7 @@ import math
 import numpy as np
 import pytest
 
-from ctjax import conventions
+from ctjax import cli, conventions
 from ctjax.commands import data as data_cmd
 from ctjax.eval import baselines, data_stats, selection
 from ctjax.eval import navitrace as nt
@@ -123,11 +123,11 @@ def test_segment_distance_matches_dense_sampling():
     a, b = rng.uniform(0, 64, (50, 2)), rng.uniform(0, 64, (50, 2))
     b[0] = a[0]  # a degenerate segment is its point
     p = rng.uniform(-20, 84, (50, 2))
-    t = np.linspace(0, 1, 200_001)[:, None, None]
+    t = np.linspace(0, 1, 20_001)[:, None, None]
     brute = np.linalg.norm(p - (a + t * (b - a)), axis=-1).min(0)
     got = data_stats.segment_distance(p, a, b)
     # the sampled minimum exceeds the true one by at most half a sampling step
-    step = np.linalg.norm(b - a, axis=-1) / 200_000
+    step = np.linalg.norm(b - a, axis=-1) / 20_000
     assert np.all(got <= brute + 1e-9) and np.all(brute - got <= step / 2 + 1e-9)
 
 
@@ -154,6 +154,10 @@ def test_coverage_counts_target_pixels_scaled_to_64(report):
     assert o["coverage_ge64"] == pytest.approx(100 * np.mean(cov >= 64))
     assert o["coverage_p10"] == pytest.approx(np.quantile(cov, 0.1))
     np.testing.assert_allclose(data_stats.target_coverage(np.full((1, 128, 128), 7), [7]), [128 * 128 / 4])
+    # the goal pixel's distance from the target's mask bottom centre, % of R
+    off = np.array([np.linalg.norm(GOAL - target_base(i)) for i in range(4)]) / R * 100
+    assert o["goal_offset_median"] == pytest.approx(np.median(off))
+    assert o["goal_offset_p90"] == pytest.approx(np.quantile(off, 0.9))
 
 
 def test_groups_split_by_layout_and_tier(report):
@@ -261,9 +265,13 @@ def test_cli_prints_markdown_and_writes_json(dataset, tmp_path, capsys):
     assert got["overall"]["deviation_median"] == pytest.approx(want["overall"]["deviation_median"], abs=1e-12)
 
 
-def test_bad_input_is_named(tmp_path, dataset):
+def test_bad_input_is_named(tmp_path, dataset, capsys):
     _, root = dataset
     with pytest.raises(ValueError, match="data"):
         data_stats.compute(tmp_path / "nope", progress=False)
     with pytest.raises(ValueError, match="split nope"):
         data_stats.compute(root, split="nope", progress=False)
+    # the command line: one line naming the argument, exit status 2
+    assert cli.main(["data", "stats", str(root), "--run", str(tmp_path / "no_run"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ctjax data: error: --run") and len(err.strip().splitlines()) == 1

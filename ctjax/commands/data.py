@@ -6,8 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from ctjax.errors import positive_int
-from ctjax.eval import data_stats
+from ctjax.errors import UserError, positive_int
+from ctjax.eval import benchmark, data_stats
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -21,14 +21,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--train-split", default="train", help="split whose mean labels make the constant trace")
     s.add_argument("--score-resolution", type=positive_int, default=1024,
                    help="score in an S x S frame (default 1024, ~NaviTrace's image scale)")
+    s.add_argument("--run", type=Path, default=None,
+                   help="also score and rate the object selection of this trained run's model rows")
     s.add_argument("--max-samples", type=positive_int, default=None, help="only the first N samples")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args) -> int:
+    methods = None
+    if args.run is not None:
+        try:
+            methods = benchmark.load_model_methods(args.run)
+        except (FileNotFoundError, ValueError) as e:
+            raise UserError(f"--run: {e}") from e
     rep = data_stats.compute(args.data, split=args.split, train_split=args.train_split,
                              score_resolution=args.score_resolution, max_samples=args.max_samples,
-                             progress=not args.no_progress)
+                             methods=methods, progress=not args.no_progress)
     print(data_stats.to_markdown(rep), end="")
     if args.json is not None:
         path = data_stats.write_json(rep, args.json)

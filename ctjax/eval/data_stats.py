@@ -30,6 +30,9 @@ categories) and per description tier (``target.tier``; ``"untagged"`` on v1 data
 * ``coverage_ge64``: share of tasks whose target covers >= 64 px of the 64 x 64 model input, counted as
   the target's instance pixels at the render resolution R times (64 / R)^2 (not on a downsampled map);
   ``coverage_p10``: the 10th percentile of that count.
+* ``goal_offset_median`` / ``goal_offset_p90`` (% of the image side): distance of the goal pixel from the
+  target's visible instance-mask bottom centre (``ctjax.eval.selection.mask_bottom_centre``), the point a
+  trace to "the right object's base" would end at.
 * ``usable``: share of (task, embodiment) labels with a usable status (``label_status`` not 1 "no path"
   or 5 "no free space", trace finite); ``usable_tasks``: share of tasks usable for every embodiment.
 
@@ -73,6 +76,8 @@ FIGURES: tuple[tuple[str, str, str], ...] = (
     ("human_legged_differ", "tasks whose human and legged labels differ (> 2 % of the image)", "%"),
     ("coverage_ge64", "targets covering >= 64 px in the 64x64 model input", "%"),
     ("coverage_p10", "p10 of the target's pixels in the 64x64 input", "px"),
+    ("goal_offset_median", "median distance of the goal pixel from the target's mask bottom centre", "%"),
+    ("goal_offset_p90", "p90 of that distance", "%"),
     ("usable", "(task, embodiment) labels usable", "%"),
     ("usable_tasks", "tasks usable for every embodiment", "%"),
     ("agnostic", "perfect agnostic proposer, calibrated Total", ""),
@@ -150,6 +155,17 @@ def label_geometry(ref_traces: np.ndarray, status: np.ndarray | None, start_px: 
     return {"deviation": dev, "pair_distance": pd, "human_legged": hl, "usable": ok}
 
 
+def goal_offset(instance: np.ndarray, target_inst: Sequence[int | None], goal_px: np.ndarray) -> np.ndarray:
+    """Distance ``[S]`` (pixels at the render resolution) of each goal pixel from its target's visible
+    instance-mask bottom centre; NaN without a target id or a visible target pixel."""
+    out = np.full(len(goal_px), np.nan)
+    for i, t in enumerate(target_inst):
+        base = None if t is None else selection.mask_bottom_centre(instance[i], int(t))
+        if base is not None:
+            out[i] = float(np.linalg.norm(np.asarray(goal_px[i], np.float64) - base))
+    return out
+
+
 def target_coverage(instance: np.ndarray, target_inst: Sequence[int | None]) -> np.ndarray:
     """Target pixels in the 64 x 64 model input per task: the count of ``instance == target`` at the render
     resolution times ``(64 / R)^2`` (float ``[S]``; NaN for a task without a target id)."""
@@ -216,6 +232,8 @@ def _figures(idx: np.ndarray, per: Mapping[str, np.ndarray], scores: Mapping[str
     out["human_legged_differ"] = _share(per["human_legged"], idx, DIFFER_THRESHOLD)
     out["coverage_ge64"] = _share(per["coverage"], idx, COVERAGE_PX, ge=True)
     out["coverage_p10"] = _quantile(per["coverage"], idx, 0.1)
+    out["goal_offset_median"] = _quantile(per["goal_offset"], idx, 0.5)
+    out["goal_offset_p90"] = _quantile(per["goal_offset"], idx, 0.9)
     us = per["usable"][idx]
     out["usable"] = float(100.0 * us.mean()) if us.size else math.nan
     out["usable_tasks"] = float(100.0 * us.all(axis=1).mean()) if us.size else math.nan
@@ -276,7 +294,9 @@ def compute(data: str | os.PathLike, *, split: str | None = None, train_split: s
     rep = benchmark.evaluate(view, rows, train_split=train, score_resolution=score_resolution,
                              batch_size=batch_size, progress=progress)
     geo = label_geometry(arr["ref_traces"], arr["label_status"], arr["start_px"], arr["goal_px"], r)
-    geo["coverage"] = target_coverage(arr["instance"], [(m.get("target") or {}).get("inst") for m in meta])
+    target_ids = [(m.get("target") or {}).get("inst") for m in meta]
+    geo["coverage"] = target_coverage(arr["instance"], target_ids)
+    geo["goal_offset"] = goal_offset(arr["instance"], target_ids, arr["goal_px"]) * (100.0 / r)
     # object selection of every scored row: the benchmark's (ctjax.eval.selection), counted on tasks with
     # >= 2 candidate goal points
     multi = rep.n_candidates >= 2
@@ -304,7 +324,8 @@ def compute(data: str | os.PathLike, *, split: str | None = None, train_split: s
         "selection_source": rep.selection_source or "none",
         "selection_counted": rep.selection_info(),
         "skipped_pairs": rep.skipped,
-        "agnostic_fallback": int(np.sum(~usable_mask(arr["agnostic_traces"][:, None], arr["agnostic_status"][:, None]))),
+        "agnostic_fallback": int(np.sum(~usable_mask(arr["agnostic_traces"][:, None],
+                                                     arr["agnostic_status"][:, None]))),
         "thresholds": {"deviation_pct": DEVIATION_THRESHOLD, "differ_pct": DIFFER_THRESHOLD,
                        "coverage_px": COVERAGE_PX, "model_input": MODEL_INPUT,
                        "coverage_counted": f"instance pixels at {r} px x (64/{r})^2"},
@@ -330,7 +351,14 @@ def _fmt(v, unit: str = "") -> str:
         return "n/a"
     if isinstance(v, (int, np.integer)) and not isinstance(v, bool):
         return str(int(v))
-    return f"{v:.1f}" if unit in ("%", "px") else f"{v:.2f}"
+    v = float(v) + 0.0  # no "-0.00"
+    text = f"{v:.1f}" if unit in ("%", "px") else f"{v:.2f}"
+    return text[1:] if text.startswith("-") and float(text) == 0 else text
+
+
+def _unit(key: str) -> str:
+    """The unit of a per-group column: % for shares and % of the image, px for the coverage p10."""
+    return "%" if "%" in dict(GROUP_COLUMNS)[key] else ("px" if key == "coverage_p10" else "")
 
 
 def to_markdown(rep: Mapping) -> str:
@@ -341,7 +369,8 @@ def to_markdown(rep: Mapping) -> str:
              f"generator {rep['generator']})", "",
              "| figure | value |", "|---|---:|"]
     for key, label, unit in FIGURES:
-        lines.append(f"| {label} | {_fmt(o.get(key), unit)}{' ' + unit if unit and _fmt(o.get(key), unit) != 'n/a' else ''} |")
+        text = _fmt(o.get(key), unit)
+        lines.append(f"| {label} | {text}{' ' + unit if unit and text != 'n/a' else ''} |")
     lines += ["", "| row | calibrated Total | object selection % |", "|---|---:|---:|"]
     for m in rep["rows"]:
         lines.append(f"| {m} | {_fmt(o.get(f'score:{m}'))} | {_fmt(o['selection'].get(m), '%')} |")
@@ -352,10 +381,9 @@ def to_markdown(rep: Mapping) -> str:
         lines += ["", f"### Per {title}", "", "| " + title + " | " + " | ".join(c for _, c in GROUP_COLUMNS) + " |",
                   "|---|" + "|".join(["---:"] * len(GROUP_COLUMNS)) + "|"]
         for name, f in d.items():
-            unit = lambda k: "%" if ("%" in dict(GROUP_COLUMNS)[k]) else ("px" if k == "coverage_p10" else "")  # noqa: E731
-            lines.append(f"| {name} | " + " | ".join(_fmt(f.get(k), unit(k)) for k, _ in GROUP_COLUMNS) + " |")
+            lines.append(f"| {name} | " + " | ".join(_fmt(f.get(k), _unit(k)) for k, _ in GROUP_COLUMNS) + " |")
     norm = rep["normaliser"]
-    lines += ["", tables.normaliser_note(norm).strip(),
+    lines += ["", tables.normaliser_note(norm).split(" '")[0],
               f"Scored at {rep['score_resolution']} px; object selection over tasks with >= 2 candidates "
               f"({o['multi_candidate_tasks']} of {o['samples']}), goal points from {rep['selection_source']}. "
               f"Coverage: {rep['thresholds']['coverage_counted']}. Percentages of the image side or of the tasks "
