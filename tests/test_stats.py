@@ -142,6 +142,22 @@ def test_aggregate_seeds_mean_std_and_range_by_hand():
     assert agg2["rows"][0]["mean"][tables.TOTAL] == pytest.approx(60.0) and agg2["rows"][0]["std"]["Human"] == 0.0
 
 
+def test_aggregate_seeds_carries_the_extra_columns(tmp_path):
+    def table(total, sel):
+        return {"columns": [tables.TOTAL], "extra_columns": [tables.SELECTION],
+                "rows": [{"method": "A", "values": {tables.TOTAL: total}, "extra": {tables.SELECTION: sel}}]}
+
+    agg = stats.aggregate_seeds([table(1.0, 50.0), table(3.0, 70.0), table(2.0, None)])
+    assert agg["columns"] == [tables.TOTAL] and agg["extra_columns"] == [tables.SELECTION]
+    row = agg["rows"][0]
+    assert row["mean"][tables.SELECTION] == pytest.approx(60.0) and row["n"][tables.SELECTION] == 2
+    assert row["std"][tables.SELECTION] == pytest.approx(math.sqrt(200.0))
+    assert tables.seeds_markdown(agg).splitlines()[0] == "| Method | Total Score | Seeds |"  # the first as before
+    md = tables.write_seed_tables(agg, None, tmp_path)[0].read_text()
+    assert "### Object selection and description tiers" in md and "60.00 ± 14.14" in md
+    assert "extra_columns" not in stats.aggregate_seeds([{"columns": [tables.TOTAL], "rows": []}])
+
+
 def test_interval_table_and_seed_files(tmp_path):
     iv = {"estimate": 5.6, "lo": 1.25, "hi": 9.0, "samples": 40, "pairs": 160}
     neg = {"estimate": -0.5, "lo": -2.0, "hi": 1.0, "samples": 40, "pairs": 160}

@@ -737,6 +737,8 @@ def aggregate_reports(reports: Sequence[str | os.PathLike], *, out: str | os.Pat
             intervals[str(lab)] = stats.compare(r, n_boot=bootstrap, seed=bootstrap_seed)
     md, js = tables.write_seed_tables(agg, intervals, out)
     text = [tables.seeds_markdown(agg)]
+    if agg.get("extra_columns"):
+        text.append(tables.seeds_markdown(agg, columns=agg["extra_columns"]))
     if intervals:
         text.append(tables.intervals_markdown(intervals))
     text.append(f"wrote {md}, {js}")

@@ -140,7 +140,9 @@ def aggregate_seeds(reports: Sequence, *, labels: Sequence | None = None) -> dic
     "values"}], "normaliser": [per seed]}``; each of mean/std/min/max/n is ``{column: value}``, ``values``
     ``{column: [per seed]}``. Rows are matched by method name (first report's order, then new ones); a
     seed where a row or cell is missing or NaN is left out of that cell (``n`` counts the others). ``std``
-    is the sample standard deviation (ddof 1), NaN below two seeds.
+    is the sample standard deviation (ddof 1), NaN below two seeds. Tables with ``"extra_columns"``
+    (object selection, description tiers: ``tables.add_extra_columns``) have them aggregated too, listed
+    under ``"extra_columns"`` (absent when no table has any).
     """
     tabs = [_table_of(r) for r in reports]
     if not tabs:
@@ -149,17 +151,20 @@ def aggregate_seeds(reports: Sequence, *, labels: Sequence | None = None) -> dic
     if len(labels) != len(tabs):
         raise ValueError(f"labels: {len(labels)} for {len(tabs)} reports; expected one per report")
     columns: list[str] = []
+    extra: list[str] = []
     methods: list[str] = []
     for t in tabs:
         columns += [c for c in t["columns"] if c not in columns]
+        extra += [c for c in t.get("extra_columns", ()) if c not in extra and c not in columns]
         methods += [r["method"] for r in t["rows"] if r["method"] not in methods]
     rows = []
     for m in methods:
-        per = {c: [] for c in columns}
+        per = {c: [] for c in columns + extra}
         for t in tabs:
             row = next((r for r in t["rows"] if r["method"] == m), None)
-            for c in columns:
-                v = math.nan if row is None else row["values"].get(c, math.nan)
+            for c in columns + extra:
+                cells = {} if row is None else (row["values"] if c in columns else row.get("extra", {}))
+                v = cells.get(c, math.nan)
                 per[c].append(math.nan if v is None else float(v))
         out = {"method": m, "mean": {}, "std": {}, "min": {}, "max": {}, "n": {}, "values": per}
         for c, vals in per.items():
@@ -172,4 +177,7 @@ def aggregate_seeds(reports: Sequence, *, labels: Sequence | None = None) -> dic
             out["max"][c] = float(v.max()) if v.size else math.nan
         rows.append(out)
     norms = [t.get("normaliser", {}).get("value") if isinstance(t.get("normaliser"), Mapping) else None for t in tabs]
-    return {"seeds": labels, "columns": columns, "rows": rows, "normaliser": norms}
+    out = {"seeds": labels, "columns": columns, "rows": rows, "normaliser": norms}
+    if extra:  # the tables' second table (object selection, description tiers), aggregated the same way
+        out["extra_columns"] = extra
+    return out

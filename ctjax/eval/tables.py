@@ -309,6 +309,8 @@ def write_seed_tables(agg: Mapping, intervals: Mapping | Sequence | None, out_di
     out.mkdir(parents=True, exist_ok=True)
     md = ["## Benchmark over seeds", "", seeds_markdown(agg), "### Spread [min..max]", "",
           seeds_markdown(agg, show_range=True)]
+    if agg.get("extra_columns"):
+        md += ["### Object selection and description tiers", "", seeds_markdown(agg, columns=agg["extra_columns"])]
     if intervals:
         md += ["### Paired bootstrap intervals", "", intervals_markdown(intervals)]
     paths = [out / f"{stem}.md", out / f"{stem}.json"]
