@@ -191,7 +191,7 @@ class Builder(S.Builder):
         f = g["feature"]
         if f in ("step", "step_people"):
             hs = self.rng.uniform(0.12, 0.18)
-            self.box_stuff("step", "Curb", (a + b) / 2, y0 - 0.1, hs / 2, (b - a) / 2 + 0.05, 0.25, hs / 2)
+            self.box_stuff("stairs", "Curb", (a + b) / 2, y0 - 0.1, hs / 2, (b - a) / 2 + 0.05, 0.25, hs / 2)
         if f == "snow":  # a path under snow: wheels cannot (NaviTrace: snow 800 for them), feet can
             self.rect(a, b, y0 - 0.5, y1 + 0.5, "Snow")
         if f == "ramp":
