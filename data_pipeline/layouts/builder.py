@@ -118,9 +118,6 @@ class Builder(S.Builder):
         return self.add("cabinet", "cabinet", "Barrier", [(S.BOX, (x, y, hz), (hx, 0.3, hz), 0.0)],
                         colour=c, xy=(x, y), radius=hx * 1.2, target=True, **kw)
 
-    def big_person(self, x, y, **kw):
-        return self.person(x, y, **kw)
-
     def sofa(self, x, y, **kw):
         c = kw.pop("colour", None) or self.colour()
         return self.bench(x, y, 0.0, noun="sofa", colour=c, **kw)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from data_pipeline import scenes as S
 from data_pipeline.layouts.builder import PALETTE, Builder
 from data_pipeline.layouts.outdoor import FEATURES_IN, band_scene, dress
 
@@ -14,7 +15,7 @@ def indoor(b: Builder):
     b.fill("Pedestrian Area")
     floor = b.colour(["grey", "white"])
     from_palette = np.asarray(PALETTE[floor]) * rng.uniform(0.75, 0.9)
-    b.class_rgb[11] = np.clip(from_palette * rng.uniform(0.9, 1.1, 3), 0, 1)  # Pedestrian Area: the floor
+    b.class_rgb[S.L["Pedestrian Area"]] = np.clip(from_palette * rng.uniform(0.9, 1.1, 3), 0, 1)  # the floor
     yb = rng.uniform(12.0, 16.0)
     hw_room = b.half_width(yb) + 0.5
     wl, wr = hw_room * rng.uniform(0.9, 1.2), hw_room * rng.uniform(0.9, 1.2)

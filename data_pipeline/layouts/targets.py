@@ -9,8 +9,6 @@ and describes the target in that tier when the render allows, else in another.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from data_pipeline import scenes as S
@@ -126,7 +124,3 @@ def _twin_spot(b: Builder, x_t, y_t, y_min, y_max, how):
     if how == "away":
         return float(s * rng.uniform(0.4, 0.6) * hw), float(y)
     return float(s * rng.uniform(0.25, 0.6) * hw), float(y)  # "any": elsewhere
-
-
-def clear_spot(b: Builder, x: float, y: float, r: float) -> bool:
-    return b.clear(x, y, r) and math.isfinite(x)
