@@ -25,7 +25,7 @@ def _fake_dataset(root, shards=(3, 2)):
     for k, n in enumerate(shards):
         rng = np.random.default_rng([42, k])
         seg = np.full((n, R, R), cm.CLASS_ID["Sidewalk"], np.uint8)
-        seg[:, :, 70:] = cm.CLASS_ID["Road"]
+        seg[:, :, 70:] = cm.CLASS_ID["Bike Lane"]  # soft for all but the bicycle (Road is an obstacle on foot)
         for i in range(n):
             r0, c0 = rng.integers(20, 90, 2)
             seg[i, r0:r0 + 20, c0:c0 + 15] = cm.CLASS_ID["Car"]
@@ -177,7 +177,8 @@ def test_equal_cost_maps_get_equal_labels_and_different_maps_can_differ():
     their reference traces are identical, and any difference between a sample's labels comes from the maps."""
     n = 3
     seg = np.full((n, R, R), cm.CLASS_ID["Sidewalk"], np.uint8)
-    seg[:, 40:90, 55:75] = cm.CLASS_ID["Sand"]  # a patch the embodiments price differently
+    # a patch the bicycle prices differently (free) from the others (0.5), who share one map
+    seg[:, 40:90, 55:75] = cm.CLASS_ID["Bike Lane"]
     start = np.tile([R / 2, R - 0.5], (n, 1)).astype(np.float32)
     goal = np.array([[64.0, 10.0], [30.0, 20.0], [100.0, 15.0]], np.float32)
     out = lab.label_samples(seg, start, goal, np.arange(n), rrt_config=CFG, cost_config=cm.load_cost_config(), seed=5)
