@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import itertools
+import json
 import math
 
 import numpy as np
 import pytest
 
+from data_pipeline import dataset as D
 from data_pipeline import generate as G
 from data_pipeline import layouts as LY
 from data_pipeline import scenes as S
@@ -126,3 +128,18 @@ def test_describe_tiers_on_hand_made_candidates():
     assert TK2.describe("distance", t, [t, d, a], cx, 64, rng) == "the nearest mailbox"
     assert TK2.describe("relation", t, [t, d, a], cx, 64, rng) == "the mailbox next to the tree"
     assert TK2.describe("noun", t, [t, a], cx, 64, rng) == "the mailbox"
+
+
+def test_old_manifest_without_generator_field_resumes_as_v1(tmp_path):
+    """A dataset made before the generator field (scene_config without generator / tier_shares) is a v1
+    dataset: resuming it with generator v1 works, with v2 (the default) is refused naming the setting."""
+    root = tmp_path / "d"
+    v1 = S.SceneConfig(generator="v1")
+    G.generate(root, 1, seed=0, resolution=48, shard_size=1, train_resolution=16, cfg=v1, progress=False)
+    m = D.read_manifest(root)
+    for k in ("generator", "tier_shares"):
+        del m["generator"]["scene_config"][k]
+    (root / D.MANIFEST).write_text(json.dumps(m))
+    G.generate(root, 1, seed=0, resolution=48, shard_size=1, train_resolution=16, cfg=v1, progress=False)
+    with pytest.raises(ValueError, match="scene_config"):
+        G.generate(root, 1, seed=0, resolution=48, shard_size=1, train_resolution=16, cfg=CFG, progress=False)
