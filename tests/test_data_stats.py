@@ -148,6 +148,19 @@ def test_label_figures_follow_the_bends(report):
     assert o["usable"] == pytest.approx(100 * 14 / 16) and o["usable_tasks"] == pytest.approx(50.0)
 
 
+def test_per_embodiment_figures(report):
+    emb = report["embodiments"]
+    assert list(emb) == ["Human", "Legged Robot", "Wheeled Robot", "Bicycle"]
+    # the agnostic trace is the human label (task 3: none): the wheeled label leaves it by |8 - 0| * 6/8 px
+    # in task 0, 0 in task 1, |0 - 2| * 6/8 in task 2 (task 3: the wheeled label is unusable)
+    want = np.mean([8 * 6 / 8, 0.0, 2 * 6 / 8]) / R * 100
+    assert emb["Wheeled Robot"]["label_to_agnostic"] == pytest.approx(want, abs=1e-4)
+    assert emb["Human"]["label_to_agnostic"] == pytest.approx(0.0, abs=1e-4)
+    assert emb["Bicycle"]["usable"] == pytest.approx(75.0)
+    assert emb["Wheeled Robot"]["deviation_median"] == pytest.approx(np.median([8, 4, 0]) / R * 100, abs=1e-4)
+    assert emb["Human"]["refiner_headroom"] == pytest.approx(100 - emb["Human"]["agnostic"])
+
+
 def test_coverage_counts_target_pixels_scaled_to_64(report):
     cov = np.array(AREAS) * (64 / R) ** 2
     o = report["overall"]

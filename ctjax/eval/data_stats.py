@@ -33,6 +33,10 @@ categories) and per description tier (``target.tier``; ``"untagged"`` on v1 data
 * ``goal_offset_median`` / ``goal_offset_p90`` (% of the image side): distance of the goal pixel from the
   target's visible instance-mask bottom centre (``ctjax.eval.selection.mask_bottom_centre``), the point a
   trace to "the right object's base" would end at.
+* per embodiment (``embodiments``): the straight line's and the agnostic proposer's score, the headroom
+  100 - agnostic, the deviation figures, ``label_to_agnostic`` (mean waypoint distance of the label from
+  the agnostic trace, % of the image side: how far this embodiment's labels leave the agnostic trace) and
+  the usable share.
 * ``usable``: share of (task, embodiment) labels with a usable status (``label_status`` not 1 "no path"
   or 5 "no free space", trace finite); ``usable_tasks``: share of tasks usable for every embodiment.
 
@@ -334,7 +338,31 @@ def compute(data: str | os.PathLike, *, split: str | None = None, train_split: s
         "overall": _named(_figures(everything, geo, scores, rep.has_gt, sel, multi)),
         "groups": {g: {k: _named(_figures(v, geo, scores, rep.has_gt, sel, multi)) for k, v in d.items()}
                    for g, d in groups.items()},
+        "embodiments": _per_embodiment(rep, geo, arr, r),
     }
+    return out
+
+
+def _per_embodiment(rep, geo: Mapping[str, np.ndarray], arr: Mapping[str, np.ndarray], r: int) -> dict:
+    """Per embodiment (NaviTrace names): the straight line's and the agnostic proposer's calibrated score,
+    the refiner headroom (100 - agnostic), the label deviation figures, the mean waypoint distance of the
+    label from the agnostic trace (% of R, tasks where both exist: how far this embodiment's labels leave
+    the agnostic trace) and the usable share."""
+    ag = xy_to_px(np.asarray(arr["agnostic_traces"], np.float64), r, r)
+    ag_ok = usable_mask(arr["agnostic_traces"][:, None], arr["agnostic_status"][:, None])[:, 0]
+    ref = xy_to_px(np.asarray(arr["ref_traces"], np.float64), r, r)
+    out = {}
+    for j, name in enumerate(rep.embodiments):
+        ok = geo["usable"][:, j]
+        mean = lambda m: _group_mean(np.where(rep.has_gt[:, j], rep.scores(m)[:, j], np.nan), slice(None))  # noqa: E731
+        dev = geo["deviation"][:, j]
+        dist = np.where(ok & ag_ok, mean_waypoint_distance(ref[:, j], ag) * 100.0 / r, np.nan)
+        f = {"straight": mean(benchmark.STRAIGHT), "agnostic": mean(AGNOSTIC)}
+        f["refiner_headroom"] = 100.0 - f["agnostic"]
+        f.update(deviation_median=_quantile(dev, slice(None), 0.5),
+                 deviation_gt5=_share(dev, slice(None), DEVIATION_THRESHOLD),
+                 label_to_agnostic=_group_mean(dist, slice(None)), usable=float(100.0 * ok.mean()))
+        out[name] = f
     return out
 
 
@@ -374,6 +402,15 @@ def to_markdown(rep: Mapping) -> str:
     lines += ["", "| row | calibrated Total | object selection % |", "|---|---:|---:|"]
     for m in rep["rows"]:
         lines.append(f"| {m} | {_fmt(o.get(f'score:{m}'))} | {_fmt(o['selection'].get(m), '%')} |")
+    emb = rep.get("embodiments") or {}
+    if emb:
+        cols = (("straight", "straight", ""), ("agnostic", "agnostic", ""), ("refiner_headroom", "headroom", ""),
+                ("deviation_median", "dev med %", "%"), ("deviation_gt5", "dev>5 %", "%"),
+                ("label_to_agnostic", "label-agnostic %", "%"), ("usable", "usable %", "%"))
+        lines += ["", "### Per embodiment", "", "| embodiment | " + " | ".join(c for _, c, _ in cols) + " |",
+                  "|---|" + "|".join(["---:"] * len(cols)) + "|"]
+        for name, f in emb.items():
+            lines.append(f"| {name} | " + " | ".join(_fmt(f.get(k), u) for k, _, u in cols) + " |")
     for g, title in (("layout", "layout"), ("category", "NaviTrace category"), ("tier", "description tier")):
         d = rep["groups"].get(g, {})
         if not d:
