@@ -273,6 +273,9 @@ def test_cli_prints_markdown_and_writes_json(dataset, tmp_path, capsys):
     got = json.loads((tmp_path / "s.json").read_text())
     assert got["split"] == "test" and got["samples"] == 3 and got["score_resolution"] == 1024
     assert "| straight line to the goal pixel, calibrated Total |" in md and "### Per description tier" in md
+    # the test split is tasks 1-3: their labels and targets only
+    assert got["overall"]["usable"] == pytest.approx(100 * 10 / 12)
+    assert got["overall"]["coverage_ge64"] == pytest.approx(100 * 2 / 3)
     want = data_stats.compute(root, split="test", progress=False)
     assert got["overall"]["straight"] == pytest.approx(want["overall"]["straight"], abs=1e-12)
     assert got["overall"]["deviation_median"] == pytest.approx(want["overall"]["deviation_median"], abs=1e-12)

@@ -278,14 +278,15 @@ def compute(data: str | os.PathLike, *, split: str | None = None, train_split: s
         idx = idx[:max_samples]
     if len(idx) == 0:
         raise UserError(f"data {data}: no samples{'' if split is None else f' in split {split}'}")
-    fields = set(ds.manifest["shards"][0].get("layers", []))
-    if "labels" not in fields:
-        raise UserError(f"data {data}: no labels layer; run `ctjax label --data {data}` first")
+    unlabelled = [s["name"] for s in ds.manifest["shards"] if "labels" not in s.get("layers", [])]
+    if unlabelled:
+        raise UserError(f"data {data}: shard(s) {unlabelled[:3]} have no labels layer; run `ctjax label --data "
+                        f"{data}` first")
     r = ds.resolution
     view = D.SplitView(ds, idx)
     arr = ds.arrays(["ref_traces", "label_status", "start_px", "goal_px", "instance", "agnostic_traces",
-                     "agnostic_status"])
-    arr = {k: v[idx] for k, v in arr.items()}
+                     "agnostic_status"], split)  # rows in increasing global index, as idx
+    arr = {k: v[: len(idx)] for k, v in arr.items()}
     all_meta = ds.meta()
     meta = [all_meta[int(i)] for i in idx]
     notes = []
