@@ -28,6 +28,7 @@ START = np.array([R / 2, R - 0.5])
 GOAL = np.array([R / 2, 30.5])
 TARGET_X = (32, 20, 44, 32)
 AREAS = (100, 256, 36, 400)
+V2_OTHER_GOAL = np.array([33.0, 33.0])  # task 2's other candidate's goal point (v2 field)
 OTHER_BASE = np.array([26.0, 37.5])  # bottom centre of the other candidate: row 37, columns 24..27
 
 
@@ -72,11 +73,14 @@ def make_samples():
         target = {"inst": 3, "noun": "box"}
         if tier:
             target["tier"] = tier
+        extra = {}
+        if i == 2:  # a v2 task: goal points given (the target's is the goal pixel), not the mask fallback
+            extra = {"candidate_goals": [GOAL.tolist(), V2_OTHER_GOAL.tolist()], "generator": "v2"}
         out.append({
             "rgb": np.zeros((R, R, 3), np.uint8), "seg": seg, "seg64": seg, "instance": inst,
             "start_px": START.astype(np.float32), "goal_px": goal.astype(np.float32),
             "meta": {"layout": layout, "instruction": "Go to the box.", "categories": ["Visibility"],
-                     "target": target, "candidates": [3, 4], "split": "train" if i == 0 else "test"},
+                     "target": target, "candidates": [3, 4], "split": "train" if i == 0 else "test", **extra},
             "ref_traces": conventions.px_to_xy(refs, R, R).astype(np.float32),
             "label_status": np.asarray(status, np.int8),
             "agnostic_traces": conventions.px_to_xy(refs[0], R, R).astype(np.float32),
@@ -226,11 +230,13 @@ def test_selection_of_the_straight_line(report):
     o = report["overall"]
     assert o["multi_candidate_tasks"] == 4
     for name, end in (("straight line to goal (oracle goal)", GOAL), ("vertical centre line", np.array([32.0, 32.0]))):
-        want = [np.linalg.norm(end - target_base(i)) < np.linalg.norm(end - OTHER_BASE) for i in range(4)]
+        points = [(target_base(i), OTHER_BASE) if i != 2 else (GOAL, V2_OTHER_GOAL) for i in range(4)]
+        want = [np.linalg.norm(end - t) < np.linalg.norm(end - o) for t, o in points]
         assert 0 < np.mean(want) < 1  # the fixture has right and wrong selections
         assert o["selection"][name] == pytest.approx(100 * np.mean(want))
     assert o["selection_straight"] == o["selection"]["straight line to goal (oracle goal)"]
-    assert "instance-mask bottom centre" in report["selection_source"]
+    assert report["selection_source"] == "candidate_goals, instance-mask bottom centre"
+    assert report["generator"] == "v1, v2"
 
 
 # ---------------------------------------------------------------- selection module
