@@ -39,6 +39,7 @@ import numpy as np
 from safetensors.numpy import load
 from safetensors.numpy import save as st_save
 
+from ctjax import safeio
 from ctjax.pytree import flatten_params, path_to_key
 
 FORMAT = "ctjax-checkpoint"
@@ -47,6 +48,8 @@ ENV_FALLBACK = "CTJAX_CHECKPOINT_FALLBACK"
 ENV_ALLOW_UNVERIFIED = "CTJAX_ALLOW_UNVERIFIED"
 _STEP_RE = re.compile(r"step_(\d{8})\.json$")
 _HEX64 = re.compile(r"[0-9a-f]{64}")
+#: the most bytes read from a weight file whose manifest states no size (legacy, unverified loads)
+MAX_UNSIZED_WEIGHT_BYTES = 16 << 30
 
 
 class IntegrityError(ValueError):
@@ -93,11 +96,16 @@ def file_entry(name: str, data: bytes) -> dict:
     return {"file": name, "bytes": len(data), "sha256": sha256_bytes(data)}
 
 
-def _read_bytes(path: Path, what: str, advice: str) -> bytes:
+def _read_bytes(path: Path, what: str, advice: str, max_bytes: int = safeio.MAX_MANIFEST_BYTES) -> bytes:
+    """The bytes of ``path`` through ``safeio.read_bytes``: a regular file inside its folder (no special
+    file, no symlink out of it), at most ``max_bytes``; IntegrityError naming the file otherwise."""
+    path = Path(path)
     try:
-        return path.read_bytes()
+        return safeio.read_bytes(path, max_bytes=max_bytes, root=path.parent, what=what)
     except FileNotFoundError:
         raise IntegrityError(path, f"missing ({what})", advice) from None
+    except safeio.UnsafeFileError as e:
+        raise IntegrityError(path, e.problem, advice) from None
     except OSError as e:
         raise IntegrityError(path, f"cannot be read ({what}: {e.strerror or e})", advice) from None
 
@@ -128,10 +136,17 @@ def check_sealed(path: Path, meta: dict, what: str, advice: str = "") -> bool:
 def read_verified(path: Path, entry, what: str, advice: str = "", *, verify: bool = True) -> bytes:
     """The bytes of ``path``, checked against ``entry`` ({"bytes", "sha256"}) unless ``verify`` is False;
     IntegrityError naming the file when it is missing, unreadable, of the wrong size or checksum."""
-    data = _read_bytes(path, what, advice)
+    want_n, want_sha = entry.get("bytes"), entry.get("sha256")
+    bound = want_n if verify and isinstance(want_n, int) and not isinstance(want_n, bool) and want_n >= 0 else None
+    try:
+        data = _read_bytes(path, what, advice, MAX_UNSIZED_WEIGHT_BYTES if bound is None else bound)
+    except IntegrityError as e:
+        if bound is not None and e.problem.endswith("allowed"):  # a regular file larger than the manifest says
+            raise IntegrityError(path, f"sha256 and size do not match the manifest: more than {want_n} bytes, "
+                                 f"expected {want_n} ({what} extended)", advice) from None
+        raise
     if not verify:
         return data
-    want_n, want_sha = entry.get("bytes"), entry.get("sha256")
     if want_n is not None and len(data) != want_n:
         raise IntegrityError(path, f"sha256 and size do not match the manifest: {len(data)} bytes, expected {want_n} "
                              f"({what} truncated or extended)", advice)
@@ -159,13 +174,19 @@ def _to_numpy_tree(tree):
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file, fsync and rename (never a partial file)."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """Write ``data`` to ``path`` through a temporary file, fsync and rename (never a partial file; only
+    over a regular file or nothing: ``safeio.atomic_write_bytes``)."""
+    safeio.atomic_write_bytes(path, data, what="output file")
+
+
+def remove_stale_temps(directory: Path) -> list[Path]:
+    """Temporary files of an interrupted save in ``directory``: ``.NAME.PID.tmp`` of a dead process, and
+    ``NAME.tmp`` written before temporary names carried the PID."""
+    gone = safeio.remove_stale_temps(directory)
+    for f in Path(directory).glob("step_*.tmp"):
+        f.unlink(missing_ok=True)
+        gone.append(f)
+    return gone
 
 
 # ---------------------------------------------------------------------------------------- save / list
@@ -177,6 +198,7 @@ def save(directory: str | Path, step: int, tree, *, metadata: dict | None = None
     """Save ``tree`` (a pytree of arrays; PRNG keys are stored as their key data) as step ``step``."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(directory)
     flat = flatten_params(_to_numpy_tree(tree))
     st_name, json_name = _names(step)
     data = st_save({k: np.ascontiguousarray(v) for k, v in flat.items()})
@@ -315,11 +337,12 @@ def restore(directory: str | Path, template, step: int | None = None, *, fallbac
     want = {}
     for path, leaf in leaves:
         want[path_to_key(path)] = leaf
+    st_path = directory / _names(step)[0]
     missing = sorted(set(want) - set(flat))
     extra = sorted(set(flat) - set(want))
     if missing or extra:
-        raise ValueError(f"checkpoint {directory}/step_{step:08d}: missing keys {missing}, unexpected keys {extra}")
-    out = []
+        raise IntegrityError(st_path, f"missing keys {missing}, unexpected keys {extra}")
+    out, wrong = [], []
     for key, leaf in want.items():
         arr = flat[key]
         if hasattr(leaf, "dtype") and jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key):
@@ -328,6 +351,18 @@ def restore(directory: str | Path, template, step: int | None = None, *, fallbac
         if np.shape(leaf) == () and arr.shape == (1,):  # safetensors stores 0-d arrays as [1]
             arr = arr.reshape(())
         if tuple(arr.shape) != tuple(np.shape(leaf)):
-            raise ValueError(f"checkpoint key {key}: expected shape {tuple(np.shape(leaf))}, got {tuple(arr.shape)}")
-        out.append(jnp.asarray(arr, dtype=leaf.dtype))
+            raise IntegrityError(st_path, f"key {key}: expected shape {tuple(np.shape(leaf))}, got {tuple(arr.shape)}")
+        want_dtype = np.dtype(getattr(leaf, "dtype", np.asarray(leaf).dtype))
+        if arr.dtype != want_dtype:  # exact: a float16 or int32 copy of float32 weights is not restored by a cast
+            wrong.append(f"{key}: expected {want_dtype.name}, got {arr.dtype.name}")
+        out.append(arr)
+    if wrong:
+        raise IntegrityError(st_path, f"wrong dtypes ({len(wrong)} tensors): {'; '.join(wrong[:5])}"
+                             + (" ..." if len(wrong) > 5 else ""))
+    if "step" in flat and np.asarray(flat["step"]).size == 1 and np.issubdtype(flat["step"].dtype, np.integer):
+        got = int(np.asarray(flat["step"]).reshape(()))
+        if got != meta.get("step", got):
+            raise IntegrityError(st_path, f"the step tensor says {got}, the manifest step {meta.get('step')} "
+                                 "(the files do not belong together)")
+    out = [x if isinstance(x, jax.Array) else jnp.asarray(x) for x in out]
     return jax.tree_util.tree_unflatten(treedef, out), meta

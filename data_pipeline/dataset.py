@@ -36,6 +36,8 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from ctjax import safeio
+
 SCHEMA = 1
 MANIFEST = "manifest.json"
 SPLITS = ("train", "val", "test")
@@ -47,6 +49,11 @@ BASE_FIELDS = ("rgb", "depth", "seg", "instance", "rgb64", "seg64", "start_px", 
 META_FIELDS = ("index", "seed", "attempt", "scene_seed", "split", "layout", "instruction", "categories", "target",
                "candidates", "objects", "flags", "camera")
 _LAYER_RE = re.compile(r"^[a-z][a-z0-9_]{0,63}$")
+#: dtype kinds of the base arrays (checked on the first read of a shard, with "no NaN" for the float ones):
+#: an int64 or float copy of the images, or NaN coordinates, re-sealed with matching checksums is refused
+BASE_KINDS = {"rgb": "u1", "rgb64": "u1", "topdown": "u1", "seg": "iu", "seg64": "iu", "instance": "iu",
+              "index": "iu", "scene_seed": "iu", "layout_id": "iu", "depth": "f", "start_px": "f", "goal_px": "f",
+              "cam_K": "f", "cam_T_world": "f", "topdown_height": "f", "topdown_origin": "f", "topdown_cell": "f"}
 
 
 class DatasetError(ValueError):
@@ -172,9 +179,11 @@ def read_manifest(root: Path) -> dict:
     if not p.is_file():
         raise DatasetError(f"{root}: no {MANIFEST}; not a ctjax dataset (run `ctjax generate --out {root}`)")
     try:
-        m = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DatasetError(f"{p}: corrupt JSON ({e})") from e
+        m = json.loads(safeio.read_bytes(p, max_bytes=safeio.MAX_MANIFEST_BYTES, root=root, what=MANIFEST))
+    except safeio.UnsafeFileError as e:
+        raise DatasetError(str(e)) from None
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
+        raise DatasetError(f"{p}: corrupt JSON ({str(e)[:200]})") from None
     if not isinstance(m, dict):
         raise DatasetError(f"{p}: expected a JSON object, got {type(m).__name__}")
     if m.get("schema") != SCHEMA:
@@ -256,10 +265,30 @@ def validate_manifest(root: Path, m: dict, *, complete: bool = True) -> None:
             seen[i] = name
 
 
+def manifest_digest(m: dict) -> str:
+    """sha256 of the manifest without its ``manifest_sha256`` field (sorted keys, no spaces): it covers the
+    splits, the settings and every shard file's size and checksum, so any edit of them is caught."""
+    body = {k: v for k, v in m.items() if k != "manifest_sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def check_manifest_seal(root: Path, m: dict) -> None:
+    """DatasetError when the manifest's ``manifest_sha256`` does not match its content (an edited split,
+    count or checksum). A manifest written before datasets carried it has none and is accepted; the next
+    write (``write_manifest``: label, merge, a resumed generate) adds it."""
+    if "manifest_sha256" in m and m["manifest_sha256"] != manifest_digest(m):
+        raise DatasetError(f"{Path(root) / MANIFEST}: manifest_sha256 does not match its content (splits, shard "
+                           "records or settings edited or damaged); restore the dataset from a copy or regenerate it")
+
+
 def write_manifest(root: Path, manifest: dict):
-    """Replace the manifest atomically (callers that read-modify-write hold `locked(root)`)."""
+    """Replace the manifest atomically, sealed with ``manifest_sha256`` (callers that read-modify-write hold
+    `locked(root)`); only over a regular file or nothing."""
     root = Path(root)
+    manifest.pop("manifest_sha256", None)
+    manifest["manifest_sha256"] = manifest_digest(manifest)
     tmp = root / f".{MANIFEST}.{os.getpid()}.tmp"
+    safeio.check_target(root / MANIFEST, MANIFEST)
     _write_json(tmp, manifest)
     os.replace(tmp, root / MANIFEST)
     _fsync_dir(root)
@@ -338,6 +367,9 @@ def write_layer(root, shard, name: str, arrays: dict[str, np.ndarray], attrs: di
     if clash:
         raise ValueError(f"write_layer: {name} keys {clash} clash with base fields or other layers")
     d = root / sname
+    safeio.check_inside(d, root, f"shard {sname}")  # a shard folder linked out of the dataset is not written
+    safeio.check_target(d / f"{name}.npz", f"shard {sname}: {name}.npz")
+    safeio.remove_stale_temps(d)  # of killed labelers (their PID is gone)
     tmp = d / f".{name}.npz.{os.getpid()}.tmp"
     _write_npz(tmp, arrays)
     sha = sha256(tmp)
@@ -374,6 +406,7 @@ class Dataset:
         self.root = Path(root)
         self.manifest = read_manifest(self.root)
         validate_manifest(self.root, self.manifest)
+        check_manifest_seal(self.root, self.manifest)
         self.verify_on_read = verify
         self._verified: set[str] = set()
         self._cache: dict[str, dict] = {}
@@ -385,15 +418,20 @@ class Dataset:
             d = self.root / s["name"]
             if not d.is_dir():
                 raise DatasetError(f"{self.root}: shard {s['name']} is missing (listed in the manifest)")
-            for f, size in s["bytes"].items():
-                if not check_layers and f not in ("base.npz", "meta.json"):
-                    continue  # the labeler reads no layer and redoes a damaged one
-                p = d / f
-                if not p.exists():
-                    raise DatasetError(f"{self.root}: shard {s['name']}: file {f} is missing")
-                if os.path.getsize(p) != size:
-                    raise DatasetError(f"{self.root}: shard {s['name']}: file {f} has {os.path.getsize(p)} bytes, "
-                                       f"the manifest says {size} (partial or corrupt shard)")
+            try:  # every file a regular file inside the dataset folder (no device, FIFO, link out of it)
+                safeio.check_inside(d, self.root, f"shard {s['name']}")
+                for f, size in s["bytes"].items():
+                    if not check_layers and f not in ("base.npz", "meta.json"):
+                        continue  # the labeler reads no layer and redoes a damaged one
+                    p = d / f
+                    if not p.exists():
+                        raise DatasetError(f"{self.root}: shard {s['name']}: file {f} is missing")
+                    got = safeio.check_file(p, root=self.root, what=f"shard {s['name']}: file {f}")
+                    if got != size:
+                        raise DatasetError(f"{self.root}: shard {s['name']}: file {f} has {got} bytes, "
+                                           f"the manifest says {size} (partial or corrupt shard)")
+            except safeio.UnsafeFileError as e:
+                raise DatasetError(str(e)) from None
         self._n = n
         self._starts_arr = np.asarray(self._starts + [n])
 
@@ -419,6 +457,11 @@ class Dataset:
             raise DatasetError(f"{self.root}: shard {s['name']}: no recorded file {filename!r} "
                                f"(has {sorted(s['sha256'])})")
         p = self.root / s["name"] / filename
+        if p.exists():
+            try:
+                safeio.check_file(p, root=self.root, what=f"shard {s['name']}: file {filename}")
+            except safeio.UnsafeFileError as e:
+                raise DatasetError(str(e)) from None
         if not p.is_file() or os.path.getsize(p) != s["bytes"][filename]:
             got = f"{os.path.getsize(p)} bytes" if p.is_file() else "missing"
             raise DatasetError(f"{self.root}: shard {s['name']}: file {filename} is {got}, the manifest says "
@@ -430,7 +473,44 @@ class Dataset:
             if a.shape[:1] != (s["num"],):
                 raise DatasetError(f"{self.root}: shard {s['name']}: {filename} array {key!r} has "
                                    f"{a.shape[0] if a.ndim else 'no'} rows, the manifest says {s['num']} samples")
+        self._check_kinds(s["name"], filename, arrays)
         return arrays
+
+    def shard_meta(self, k: int) -> list[dict]:
+        """meta.json of shard position k (read with its manifest size as the bound): a list of the
+        manifest's number of sample objects, each with an integer ``index`` and a known ``split``."""
+        s = self.manifest["shards"][int(k)]
+        p = self.root / s["name"] / "meta.json"
+        try:
+            meta = json.loads(safeio.read_bytes(p, max_bytes=s["bytes"]["meta.json"], root=self.root,
+                                                what=f"shard {s['name']}: meta.json"))
+        except safeio.UnsafeFileError as e:
+            raise DatasetError(str(e)) from None
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
+            raise DatasetError(f"{self.root}: shard {s['name']}: meta.json is corrupt ({str(e)[:200]})") from None
+        if not isinstance(meta, list) or len(meta) != s["num"] or not all(isinstance(x, dict) for x in meta):
+            got = f"{len(meta)} entries" if isinstance(meta, list) else type(meta).__name__
+            raise DatasetError(f"{self.root}: shard {s['name']}: meta.json has {got}, expected a list of "
+                               f"{s['num']} sample objects")
+        lo = sum(x["num"] for x in self.manifest["shards"][:int(k)])
+        for j, x in enumerate(meta):
+            if "index" in x and x["index"] != lo + j:
+                raise DatasetError(f"{self.root}: shard {s['name']}: meta.json entry {j} has index {x['index']!r}, "
+                                   f"expected {lo + j}")
+        return meta
+
+    def _check_kinds(self, name: str, filename: str, arrays: dict) -> None:
+        for key, a in arrays.items():
+            want = BASE_KINDS.get(key)
+            if want is None:
+                continue
+            ok = a.dtype == np.uint8 if want == "u1" else a.dtype.kind in want
+            if not ok:
+                raise DatasetError(f"{self.root}: shard {name}: {filename} array {key!r} has dtype {a.dtype}, "
+                                   f"expected {'uint8' if want == 'u1' else 'an integer' if want == 'iu' else 'a float'} "
+                                   "array")
+            if want == "f" and a.size and np.isnan(a).any():
+                raise DatasetError(f"{self.root}: shard {name}: {filename} array {key!r} contains NaN")
 
     def shard_arrays(self, k: int) -> dict[str, np.ndarray]:
         """Every array (base and layers, memory-mapped, read-only) of shard position k, checked as `ds[i]`."""
@@ -461,10 +541,7 @@ class Dataset:
             arrays = load_npz_mmap(d / "base.npz")
             for lay in s["layers"]:
                 arrays.update(load_npz_mmap(d / f"{lay}.npz"))
-            try:
-                meta = json.loads((d / "meta.json").read_text())
-            except json.JSONDecodeError as e:
-                raise DatasetError(f"{self.root}: shard {s['name']}: meta.json is corrupt ({e})") from e
+            meta = self.shard_meta(k)
             if not isinstance(meta, list) or len(meta) != s["num"] or not all(isinstance(x, dict) for x in meta):
                 got = f"{len(meta)} entries" if isinstance(meta, list) else type(meta).__name__
                 raise DatasetError(f"{self.root}: shard {s['name']}: meta.json has {got}, expected a list of "
@@ -473,6 +550,7 @@ class Dataset:
                 if a.shape[:1] != (s["num"],):
                     raise DatasetError(f"{self.root}: shard {s['name']}: array {key!r} has {a.shape[0] if a.ndim else 'no'} rows, "
                                        f"the manifest says {s['num']} samples")
+            self._check_kinds(s["name"], "base.npz", arrays)
             self._cache[s["name"]] = {"arrays": arrays, "meta": meta}
         return self._cache[s["name"]]
 

@@ -37,6 +37,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from ctjax import safeio
 from data_pipeline import dataset as D
 from data_pipeline import merge as MG
 from data_pipeline import render as RD
@@ -45,6 +46,9 @@ from data_pipeline import tasks as TK
 from data_pipeline import worker_lifecycle as WL
 
 MAX_ATTEMPTS = 12
+#: upper bounds of `ctjax generate` (documented in docs/integrity.md): checked before anything is written
+MAX_SAMPLES = 10_000_000
+MAX_RESOLUTION = 2048
 TRAIN_RESOLUTION = 64
 
 
@@ -387,6 +391,10 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
                         ("workers", workers, 0)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
             raise ValueError(f"generate: {name} must be an int >= {lo}, got {v!r}")
+    for name, v, hi in (("num", num, MAX_SAMPLES), ("resolution", resolution, MAX_RESOLUTION),
+                        ("train_resolution", train_resolution, resolution), ("workers", workers, 256)):
+        if v > hi:
+            raise ValueError(f"generate: {name} must be <= {hi}, got {v!r}")
     if chunk is not None and (not isinstance(chunk, int) or chunk < 1):
         raise ValueError(f"generate: chunk must be an int >= 1, got {chunk!r}")
     n_shards = (num + shard_size - 1) // shard_size
@@ -401,6 +409,14 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
     chunk = min(RD.default_chunk(resolution), PIECE) if chunk is None else chunk
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
+    part = None if shards is None else f"generate-{shards[0]}-{shards[1]}"
+    with safeio.writer_lock(root, "this dataset", part=part):  # one generator per dataset (or per --shards part)
+        return _generate_locked(root, num, seed, resolution, chunk, shard_size, train_resolution, cfg, progress,
+                                shards, workers)
+
+
+def _generate_locked(root: Path, num, seed, resolution, chunk, shard_size, train_resolution, cfg, progress, shards,
+                     workers) -> Path:
     gen = generator_config(num, seed, resolution, shard_size, train_resolution, cfg)
     mpath = root / D.MANIFEST
     if mpath.exists():

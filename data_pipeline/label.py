@@ -44,6 +44,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from ctjax import safeio
 from ctjax.embodiments import EMBODIMENTS
 from ctjax.errors import UserError
 from data_pipeline import costmap as cm
@@ -56,6 +57,8 @@ from data_pipeline.grid_planner import grid_plan
 LAYER = "labels"
 TRAIN_RES = 64
 AGNOSTIC_SLOT = len(EMBODIMENTS)
+#: the most RRT* iterations per plan (the paper uses 10,000; memory grows with iterations x batch)
+MAX_ITERATIONS = 1_000_000
 LABEL_KEYS = ("cost_maps", "ref_traces", "label_status", "ref_cost", "agnostic_traces", "agnostic_status",
               "grid_traces", "grid_status", "grid_cost")
 
@@ -187,8 +190,19 @@ def label_dataset(
 ) -> dict[str, Any]:
     """Label every shard that lacks a complete labels layer; returns a summary (shards, samples, seconds).
 
-    ``shards = (start, stop)``: only those shard indices, one part of several (data_pipeline/merge.py)."""
+    ``shards = (start, stop)``: only those shard indices, one part of several (data_pipeline/merge.py).
+    One labeler per dataset (``safeio.writer_lock``; parts on disjoint ``shards`` share it): a second one
+    exits with an error naming the first one's PID."""
     root = Path(root)
+    if not root.is_dir():
+        D.read_manifest(root)  # the reader's own message for a missing or wrong --data
+    part = None if shards is None else f"label-{shards[0]}-{shards[1]}"
+    with safeio.writer_lock(root, "this dataset", part=part):
+        return _label_locked(root, rrt_config=rrt_config, costs_path=costs_path, workers=workers, batch=batch,
+                             chunk=chunk, seed=seed, force=force, progress=progress, shards=shards)
+
+
+def _label_locked(root: Path, *, rrt_config, costs_path, workers, batch, chunk, seed, force, progress, shards):
     cc = cm.load_cost_config(costs_path)
     rrt_config = rs.config_from_costs(cc) if rrt_config is None else rrt_config
     if (rrt_config.c_obs, rrt_config.c_max) != (cc.params.c_obs, cc.params.clip[1]):
@@ -209,6 +223,7 @@ def label_dataset(
                                                "costs": dataclasses.asdict(cc)})
     for k in todo_k:
         _load_base(ds, k)  # checksum and rows of base.npz, once, before any work is handed out
+        ds.shard_meta(k)  # and a readable meta.json of the shard's samples
     todo = [m["shards"][k] for k in todo_k]
     skipped = len(m["shards"]) - len(todo)
     units = [(str(root), k, lo, min(lo + chunk, m["shards"][k]["num"]), rrt_config,
@@ -253,6 +268,9 @@ def planner_config(preset: str = "paper", *, iterations: int | None = None, earl
         raise UserError(f"--preset: expected one of {sorted(rs.PRESETS)}, got {preset!r}")
     over = {}
     if iterations is not None:
+        if not isinstance(iterations, int) or not 1 <= iterations <= MAX_ITERATIONS:
+            raise UserError(f"--iterations: expected an integer in 1..{MAX_ITERATIONS} (the paper uses 10000), "
+                            f"got {iterations!r}")
         over["iterations"] = iterations
     if early_stop is not None:
         over["early_stop"] = early_stop

@@ -38,7 +38,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
 import subprocess
 import sys
 import tomllib
@@ -50,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 from safetensors.numpy import save as st_save
 
-from ctjax import checkpoint, pytree
+from ctjax import checkpoint, pytree, safeio
 from ctjax import config as config_mod
 from ctjax import embodiments as emb_table
 from ctjax.config import ExperimentConfig
@@ -157,6 +156,7 @@ def save_model(model_dir, cfg: ExperimentConfig, adapter_params, tracer_train_pa
         warnings.warn(
             f"save_model: proposer.kind is {cfg.proposer.kind!r} but no VL-Tracer params were given; the model "
             "will propose straight lines (bottom centre -> goal pixel) at inference", stacklevel=2)
+        cfg = config_mod.replace(cfg, **{"proposer.kind": "straight"})  # model.json's config says what it holds
     if proposer == "vl_tracer":
         spec = cfg.tracer.backbone if backbone is None else str(backbone)
         if spec != "minilm" and not spec.startswith("random:"):
@@ -234,6 +234,24 @@ def _load_tree(model_dir: Path, entry, template, what: str, verify: bool):
     return check_tree(flat, template, str(path))
 
 
+def check_meaning(mj: Path, meta: dict, cfg: ExperimentConfig, proposer: str) -> None:
+    """model.json's own fields must say what its stored config says (issue 30: a re-sealed model.json with
+    the embodiment list reversed, the proposer switched or the adapter flag flipped is refused)."""
+    names = list(cfg.data.embodiments)
+    if meta["embodiments"] != names:
+        raise checkpoint.IntegrityError(mj, f"embodiments {meta['embodiments']} differ from the stored config's "
+                                        f"data.embodiments {names} (the row order of the embodiment table)", _REDO)
+    if "use_adapter" in meta and meta["use_adapter"] is not bool(cfg.use_adapter):
+        raise checkpoint.IntegrityError(mj, f"use_adapter {meta['use_adapter']!r} differs from the stored config's "
+                                        f"use_adapter = {str(bool(cfg.use_adapter)).lower()}", _REDO)
+    files = meta.get("files") or {}
+    if (proposer == "vl_tracer") != (cfg.proposer.kind == "vl_tracer") and (proposer == "vl_tracer" or "tracer" in files):
+        raise checkpoint.IntegrityError(mj, f"proposer.kind {proposer!r} differs from the stored config's "
+                                        f"proposer.kind = {cfg.proposer.kind!r}", _REDO)
+    if proposer == "straight" and "tracer" in files:
+        raise checkpoint.IntegrityError(mj, "proposer.kind 'straight', but files lists VL-Tracer weights", _REDO)
+
+
 def load_model(model_dir, *, verify: bool = True) -> Model:
     """Load a model directory (or ``RUN/model``): every file verified (``verify=False`` skips only the
     weight files' checksums), weights only from safetensors, checked by name."""
@@ -258,11 +276,12 @@ def load_model(model_dir, *, verify: bool = True) -> Model:
         raise checkpoint.IntegrityError(mj, "embodiments: expected a list of names", _REDO)
     try:
         cfg = config_mod.from_dict(tomllib.loads(meta["config_toml"]), str(mj))
-    except (tomllib.TOMLDecodeError, ValueError, TypeError, KeyError) as e:
+    except (tomllib.TOMLDecodeError, ValueError, TypeError, KeyError, RecursionError) as e:
         raise checkpoint.IntegrityError(mj, f"config_toml: not a valid ctjax config ({str(e)[:200]})", _REDO) from None
     proposer = meta["proposer"].get("kind")
     if proposer not in PROPOSERS:
         raise checkpoint.IntegrityError(mj, f"proposer.kind must be one of {PROPOSERS}, got {proposer!r}")
+    check_meaning(mj, meta, cfg, proposer)
     files = meta["files"]
     if "adapter" not in files or (proposer == "vl_tracer" and "tracer" not in files):
         raise checkpoint.IntegrityError(mj, f"files: expected entries {['adapter', 'tracer'] if proposer == 'vl_tracer' else ['adapter']}, "
@@ -397,7 +416,7 @@ def load_stablehlo(path, *, verify: bool = True):
             raise checkpoint.IntegrityError(p, "not listed in crosstracer.json", _REEXPORT)
         data = blobs[p.name]
     else:
-        data = p.read_bytes()
+        data = safeio.read_bytes(p, max_bytes=checkpoint.MAX_UNSIZED_WEIGHT_BYTES, root=p.parent, what="StableHLO export")
     try:
         return jax.export.deserialize(bytearray(data))
     except Exception as e:  # noqa: BLE001 - a flatbuffer that verifies but does not deserialise
@@ -437,13 +456,23 @@ def export_model(run, out, fmt: str, *, adapter_only: bool = False):
         raise ValueError(f"format: expected one of {list(EXPORT_FORMATS)}, got {fmt!r}")
     src = resolve_model_dir(run)
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out {out}: exists and is not a folder; expected an output directory")
+    with safeio.writer_lock(out, "this export directory"):  # one exporter per output directory
+        safeio.remove_stale_temps(out)
+        return _export_locked(src, out, fmt, adapter_only)
+
+
+def _export_locked(src: Path, out: Path, fmt: str, adapter_only: bool):
     if fmt == "safetensors":
         model = load_model(src)  # verifies every tree before copying
         out.mkdir(parents=True, exist_ok=True)
         if out.resolve() != src.resolve():
-            for entry in model.meta["files"].values():
-                shutil.copyfile(src / entry["file"], out / entry["file"])
-            shutil.copyfile(src / "model.json", out / "model.json")
+            for entry in model.meta["files"].values():  # the checked bytes, bounded; only over regular files
+                data = checkpoint.read_verified(src / entry["file"], entry, "weights listed in model.json", _REDO)
+                _atomic_bytes(out / entry["file"], data)
+            _atomic_bytes(out / "model.json", safeio.read_bytes(src / "model.json", max_bytes=safeio.MAX_MANIFEST_BYTES,
+                                                                root=src, what="model description"))
         if model.meta.get("version") != VERSION:  # an older format: the copy gets sizes and a sealed model.json
             meta = dict(model.meta, version=VERSION)
             meta["files"] = {k: {**e, "bytes": (out / e["file"]).stat().st_size} for k, e in meta["files"].items()}

@@ -14,13 +14,16 @@ y = row) and the pixel trace in the original image frame; ``--json`` writes the 
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from ctjax import safeio
 from ctjax.deploy import export, inference
+
+#: the largest image file read (a bound before decoding; /dev/zero or a FIFO is refused as not a file)
+MAX_IMAGE_BYTES = 256 << 20
 
 
 def read_image(path) -> np.ndarray:
@@ -28,9 +31,10 @@ def read_image(path) -> np.ndarray:
     p = Path(path)
     if p.is_dir():
         raise IsADirectoryError(f"--image: {p} is a folder; expected an image file (PNG/JPEG)")
-    if not p.is_file():
+    if not p.exists():
         raise FileNotFoundError(f"--image: {p} does not exist; expected an image file (PNG/JPEG)")
-    bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    data = safeio.read_bytes(p, max_bytes=MAX_IMAGE_BYTES, what="--image")
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     if bgr is None:
         raise ValueError(f"--image: {p} is not a readable image (PNG/JPEG expected)")
     return np.ascontiguousarray(bgr[..., ::-1])
@@ -52,10 +56,12 @@ def result_to_json(res: dict, image_paths) -> dict:
 
 
 def check_json_path(path) -> Path:
-    """The --json output path: its folder must exist and it must not be a folder itself."""
+    """The --json output path: its folder must exist and it must be a regular file or new (not a folder,
+    device, FIFO or socket: ``safeio.check_target``)."""
     p = Path(path)
     if p.is_dir():
         raise IsADirectoryError(f"--json: {p} is a folder; expected a file name (e.g. {p / 'traces.json'})")
+    safeio.check_target(p, "--json")
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
         raise FileNotFoundError(f"--json: folder {parent} does not exist (create it first, or pick another path)")
@@ -94,9 +100,7 @@ def format_predictions(doc: dict, proposer: str) -> str:
 
 
 def write_json(path, doc: dict) -> Path:
-    """Write ``doc`` to ``path`` atomically (no half-written file under the final name)."""
+    """Write ``doc`` to ``path`` atomically (no half-written file under the final name; only over a regular
+    file or nothing)."""
     p = check_json_path(path)
-    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    os.replace(tmp, p)
-    return p
+    return safeio.atomic_write_bytes(p, (json.dumps(doc, indent=1) + "\n").encode(), what="--json")

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax import checkpoint, conventions
+from ctjax import checkpoint, conventions, safeio
 from ctjax.config import ExperimentConfig, check_data, to_toml
 from ctjax.deploy import export
 from ctjax.models import tracer
@@ -433,9 +433,14 @@ def run_stage2(cfg: ExperimentConfig, data_dir, run_dir, *, stage1_dir=None, res
 
 def train_from_config(cfg: ExperimentConfig, data_dir, run_dir, stage: int = 2, resume: bool = True,
                       stage1_dir=None, progress: bool = True) -> dict:
-    """Train one stage of one experiment; returns its final (validation) metrics."""
-    if stage == 1:
-        return run_stage1(cfg, data_dir, run_dir, resume=resume, progress=progress)
-    if stage == 2:
+    """Train one stage of one experiment; returns its final (validation) metrics. One trainer per run
+    directory (``safeio.writer_lock``, held by the writing process 0): a second one on the same ``run_dir``
+    raises LockedError naming the first one's PID."""
+    if stage not in (1, 2):
+        raise ValueError(f"--stage: expected 1 or 2, got {stage}")
+    if Path(run_dir).exists() and not Path(run_dir).is_dir():
+        raise NotADirectoryError(f"--out {run_dir}: exists and is not a folder; expected a run directory")
+    with safeio.writer_lock(run_dir, "this run directory", enabled=jax.process_index() == 0):
+        if stage == 1:
+            return run_stage1(cfg, data_dir, run_dir, resume=resume, progress=progress)
         return run_stage2(cfg, data_dir, run_dir, stage1_dir=stage1_dir, resume=resume, progress=progress)
-    raise ValueError(f"--stage: expected 1 or 2, got {stage}")
