@@ -7,7 +7,9 @@ turns the progress bars off in every verb that shows one.
 
 One error boundary for every verb: a user error (`ctjax.errors.is_user_error`: a ValueError such as
 UserError, ConfigError or DatasetError, or an OSError about a named path) ends the command with exit
-status 2 and one line `ctjax VERB: error: MESSAGE` on stderr, no traceback. `--debug` (anywhere on the
+status 2 and one line `ctjax VERB: error: MESSAGE` on stderr, no traceback; an environment failure
+(`ctjax.errors.is_environment_error`: disk full, read-only file system, port in use) the same way with
+exit status 1. `--debug` (anywhere on the
 command line) or the environment variable CTJAX_DEBUG=1 lets the exception through with its traceback.
 Other exceptions are bugs and keep their traceback. Ctrl-C exits with 130.
 """
@@ -88,10 +90,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ctjax {args.verb}: interrupted", file=sys.stderr)
         return 130
     except Exception as e:  # noqa: BLE001 - the one error boundary of the command line
-        if debug or not errors.is_user_error(e):
+        env = errors.is_environment_error(e)  # disk full, read-only, port in use: exit 1
+        if debug or not (env or errors.is_user_error(e)):
             raise
         print(f"ctjax {args.verb}: error: {errors.one_line(e)}", file=sys.stderr)
-        return 2
+        return 1 if env else 2
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
+from ctjax import safeio
 from ctjax.embodiments import EMBODIMENTS
 
 
@@ -271,6 +272,12 @@ def _merge(base: dict, over: dict) -> dict:
     return out
 
 
+#: upper bounds of sizes (issue 30; docs/integrity.md): a bigger value is refused by name before anything runs
+UPPER_BOUNDS = {"train.steps": 10_000_000, "tracer.steps": 10_000_000, "train.batch_size": 65536,
+                "tracer.batch_size": 65536, "data.num_waypoints": 1024, "data.image_size": 1024,
+                "data.render_resolution": 2048}
+
+
 def _load_raw(path: Path, seen: tuple[Path, ...] = ()) -> dict:
     path = path.resolve()
     if path in seen:
@@ -278,9 +285,15 @@ def _load_raw(path: Path, seen: tuple[Path, ...] = ()) -> dict:
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
     try:
-        raw = tomllib.loads(path.read_text())
+        raw = tomllib.loads(safeio.read_text(path, max_bytes=safeio.MAX_CONFIG_BYTES, what="config file"))
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: invalid TOML: {e}") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: invalid TOML: nested too deeply") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start}); expected a TOML file") from None
+    except safeio.UnsafeFileError as e:
+        raise ConfigError(str(e)) from None
     base = raw.pop("base", None)
     _validate_table(raw, ExperimentConfig, "", str(path))
     if base is None:
@@ -366,6 +379,11 @@ def _check_semantics(cfg: ExperimentConfig, source: str) -> None:
     for key in ("batch_size", "steps"):
         if getattr(cfg.tracer, key) <= 0:
             bad(f"tracer.{key}", f"must be an integer > 0, got {getattr(cfg.tracer, key)}")
+    for key, hi in UPPER_BOUNDS.items():  # sizes that would otherwise run forever or abort XLA
+        head, _, field = key.partition(".")
+        v = getattr(getattr(cfg, head), field)
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and v > hi:
+            bad(key, f"must be <= {hi}, got {v}")
     for key, v in (("optim.lr", cfg.optim.lr), ("tracer.lr", cfg.tracer.lr)):
         if not (math.isfinite(v) and v > 0):
             bad(key, f"must be a finite number > 0, got {v!r}")

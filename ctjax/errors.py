@@ -10,7 +10,11 @@ stderr with exit status 2 and no traceback (`--debug` or CTJAX_DEBUG=1 shows the
 - ValueError and its subclasses (UserError, ConfigError, DatasetError, json/TOML/Unicode decode errors):
   a value that is not of the expected form;
 - the OSErrors about a path the user named: FileNotFoundError, FileExistsError, IsADirectoryError,
-  NotADirectoryError, PermissionError.
+  NotADirectoryError, PermissionError; and socket.gaierror (a host name that does not resolve).
+
+Environment failures (``is_environment_error``: an OSError whose errno says the machine, not the input,
+is the problem: disk full, file too large, read-only file system, quota, port in use or not available,
+too many open files, I/O error) are printed the same way with exit status 1.
 
 Everything else (TypeError, KeyError, RuntimeError, AssertionError, ...) is a bug or an internal failure
 and keeps its traceback.
@@ -19,10 +23,14 @@ and keeps its traceback.
 from __future__ import annotations
 
 import argparse
+import errno
 import math
+import socket
 
 USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, FileNotFoundError, FileExistsError, IsADirectoryError,
-                                                 NotADirectoryError, PermissionError)
+                                                 NotADirectoryError, PermissionError, socket.gaierror)
+ENVIRONMENT_ERRNOS = frozenset({errno.ENOSPC, errno.EFBIG, errno.EROFS, errno.EDQUOT, errno.EADDRINUSE,
+                                errno.EADDRNOTAVAIL, errno.EMFILE, errno.ENFILE, errno.EIO, errno.ENOMEM})
 
 
 class UserError(ValueError):
@@ -33,9 +41,16 @@ def is_user_error(e: BaseException) -> bool:
     return isinstance(e, USER_ERRORS)
 
 
+def is_environment_error(e: BaseException) -> bool:
+    """An OSError of the machine (disk full, read-only, port in use, ...): exit 1, one line."""
+    return isinstance(e, OSError) and not isinstance(e, socket.gaierror) and e.errno in ENVIRONMENT_ERRNOS
+
+
 def one_line(e: BaseException) -> str:
     """The message of `e` on one line (OSErrors keep their path; an empty message gives the type's name)."""
-    if isinstance(e, OSError) and e.filename is not None and e.strerror:
+    if isinstance(e, socket.gaierror):
+        msg = f"host name does not resolve ({e.strerror or e}); expected an IP address or a known host name"
+    elif isinstance(e, OSError) and e.filename is not None and e.strerror:
         msg = f"{e.filename}: {e.strerror}"
     else:
         msg = str(e)
@@ -62,6 +77,26 @@ def _int_at_least(text: str, lo: int) -> int:
     if v < lo:
         raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {v}")
     return v
+
+
+def int_in(lo: int, hi: int):
+    """argparse type: an integer in lo..hi (the bound of a size, named in the message)."""
+    def parse(text: str) -> int:
+        v = _int_at_least(text, lo)
+        if v > hi:
+            raise argparse.ArgumentTypeError(f"expected an integer in {lo}..{hi}, got {v}")
+        return v
+    parse.__name__ = f"integer {lo}..{hi}"
+    return parse
+
+
+def utf8_text(text: str) -> str:
+    """argparse type: text that is valid UTF-8 (a non-UTF-8 argument arrives as lone surrogates)."""
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        raise argparse.ArgumentTypeError("expected UTF-8 text (the argument holds bytes that are not UTF-8)") from None
+    return text
 
 
 def positive_float(text: str) -> float:

@@ -392,7 +392,7 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
             raise ValueError(f"generate: {name} must be an int >= {lo}, got {v!r}")
     for name, v, hi in (("num", num, MAX_SAMPLES), ("resolution", resolution, MAX_RESOLUTION),
-                        ("train_resolution", train_resolution, resolution), ("workers", workers, 256)):
+                        ("train_resolution", train_resolution, MAX_RESOLUTION), ("workers", workers, 256)):
         if v > hi:
             raise ValueError(f"generate: {name} must be <= {hi}, got {v!r}")
     if chunk is not None and (not isinstance(chunk, int) or chunk < 1):

@@ -5,18 +5,19 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ctjax.errors import non_negative_int, positive_int
+from ctjax.errors import int_in, non_negative_int
 from data_pipeline import generate as G
 from data_pipeline import scenes as S
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--num", type=positive_int, required=True, help="number of samples")
+    p.add_argument("--num", type=int_in(1, G.MAX_SAMPLES), required=True, help="number of samples")
     p.add_argument("--out", type=Path, required=True, help="dataset directory (created or resumed)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="global seed; sample i is a function of (seed, i)")
-    p.add_argument("--resolution", type=int, default=256, help="render resolution R (square), default 256")
-    p.add_argument("--chunk", type=positive_int, default=None, help="scenes per vmapped render chunk (default by R)")
-    p.add_argument("--shard-size", type=positive_int, default=256, help="samples per shard")
+    p.add_argument("--resolution", type=int_in(8, G.MAX_RESOLUTION), default=256,
+                   help="render resolution R (square), default 256")
+    p.add_argument("--chunk", type=int_in(1, 4096), default=None, help="scenes per vmapped render chunk (default by R)")
+    p.add_argument("--shard-size", type=int_in(1, 100_000), default=256, help="samples per shard")
     p.add_argument("--train-resolution", type=int, default=G.TRAIN_RESOLUTION, help="size of rgb64/seg64 copies")
     p.add_argument("--layouts", type=str, default=",".join(S.LAYOUTS),
                    help=f"comma-separated subset of {','.join(S.LAYOUTS)}")

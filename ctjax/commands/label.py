@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from ctjax.commands.generate import parse_shards
-from ctjax.errors import non_negative_int, positive_int
+from ctjax.errors import int_in, non_negative_int
 from data_pipeline import label as L
 from data_pipeline import rrt_star as rs
 
@@ -17,12 +17,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, type=Path, help="dataset directory (with manifest.json)")
     p.add_argument("--preset", choices=sorted(rs.PRESETS), default="paper",
                    help="planner preset: 'paper' (10,000 iterations) or 'fast' (reduced, for demos)")
-    p.add_argument("--iterations", type=positive_int, default=None, help="override the preset's RRT* iterations")
+    p.add_argument("--iterations", type=int_in(1, L.MAX_ITERATIONS), default=None, help="override the preset's RRT* iterations")
     p.add_argument("--early-stop", type=non_negative_int, default=None, help="override early stopping patience (0 = off)")
     p.add_argument("--costs", type=Path, default=None, help="cost config TOML (default: data_pipeline/costs.toml)")
-    p.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1, help="worker processes")
-    p.add_argument("--batch", type=positive_int, default=128, help="plans advanced in lockstep per NumPy batch")
-    p.add_argument("--chunk", type=positive_int, default=24, help="samples per work unit (x5 plans: 4 embodiments + agnostic)")
+    p.add_argument("--workers", type=int_in(1, 256), default=min(os.cpu_count() or 1, 256), help="worker processes")
+    p.add_argument("--batch", type=int_in(1, 4096), default=128, help="plans advanced in lockstep per NumPy batch")
+    p.add_argument("--chunk", type=int_in(1, 100_000), default=24, help="samples per work unit (x5 plans: 4 embodiments + agnostic)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="global planner seed")
     p.add_argument("--force", action="store_true", help="relabel shards that already have a labels layer")
     p.add_argument("--shards", type=str, default=None, metavar="START:STOP",

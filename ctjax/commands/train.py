@@ -7,8 +7,8 @@ import argparse
 import json
 import sys
 
-from ctjax.config import load_config, replace
-from ctjax.errors import positive_int
+from ctjax.config import UPPER_BOUNDS, load_config, replace
+from ctjax.errors import int_in
 from ctjax.training import distributed, stages
 
 
@@ -18,7 +18,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="labeled dataset directory (ctjax generate + ctjax label)")
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--stage1", default=None, help="stage-1 run directory (for stage 2 with the VL-Tracer proposer)")
-    p.add_argument("--steps", type=positive_int, default=None,
+    p.add_argument("--steps", type=int_in(1, UPPER_BOUNDS["train.steps"]), default=None,
                    help="override train.steps (stage 2) / tracer.steps (stage 1)")
     p.add_argument("--no-resume", action="store_true", help="start from scratch even if checkpoints exist")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

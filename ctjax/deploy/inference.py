@@ -283,6 +283,12 @@ def tokenize(model, instructions: Sequence[str | None]) -> tuple[np.ndarray, np.
     for t in instructions:
         if t is not None and not isinstance(t, str):
             raise ValueError(f"instruction: expected a string or null, got {type(t).__name__}")
+        if t is not None:
+            try:
+                t.encode("utf-8")
+            except UnicodeEncodeError:  # a lone surrogate (e.g. a non-UTF-8 command-line argument)
+                raise ValueError("instruction: not valid UTF-8 text (a lone surrogate or undecodable bytes); "
+                                 "expected UTF-8 text") from None
     if model.proposer == "vl_tracer" and has.any():
         texts = [t for t, h in zip(instructions, has) if h]
         with _TOK_LOCK:  # the tokenizers object is configured per call; keep calls apart

@@ -91,6 +91,11 @@ JSON_FIELDS = ("image", "instruction", "goal_px", "embodiments")
 MAX_INSTRUCTION_CHARS = 2000
 MAX_EMBODIMENTS = 64  # entries in one request's list (duplicates included)
 MAX_INT_DIGITS = 18  # JSON integers longer than this are refused (no 4,300-digit conversions)
+#: upper bounds of the server's settings (``ctjax serve`` flags; docs/serving.md)
+MAX_IMAGE_SIDE = 16384
+MAX_BATCH = 1024
+MAX_CONNECTIONS = 4096
+MAX_BODY_MB = 1024
 
 
 class RequestError(Exception):
@@ -340,6 +345,10 @@ class TraceService:
                  buckets=None, request_timeout_s: float = 60.0, max_decodes: int = 4):
         if int(max_decodes) < 1:
             raise ValueError(f"max_decodes: expected a positive count, got {max_decodes!r}")
+        if isinstance(max_image_side, bool) or not 1 <= int(max_image_side) <= MAX_IMAGE_SIDE:
+            raise ValueError(f"max_image_side: expected an integer in 1..{MAX_IMAGE_SIDE}, got {max_image_side!r}")
+        if isinstance(max_batch, bool) or not 1 <= int(max_batch) <= MAX_BATCH:
+            raise ValueError(f"max_batch: expected an integer in 1..{MAX_BATCH}, got {max_batch!r}")
         self.model = model
         self.batcher = MicroBatcher(model, max_batch=max_batch, max_wait_ms=max_wait_ms, buckets=buckets)
         self.max_image_side = int(max_image_side)
@@ -544,12 +553,19 @@ class Limits:
     write_timeout_s: float = 10.0  # a client that does not read its answer
     max_connections: int = 32  # open connections; the next one gets 503 and is closed
     max_decodes: int = 4  # concurrent request decodes; a request waits (within its deadline) for a slot
+    max_connections_per_client: int = 16  # open connections from one peer address; its next one gets 503
+    reserved_connections: int = 4  # of max_connections (at most an eighth of them), kept for peers holding none
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0):
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 and math.isfinite(v)):
                 raise ValueError(f"{f.name}: expected a positive number, got {v!r}")
+
+    @property
+    def reserve(self) -> int:
+        """Connections kept for new peers: ``reserved_connections``, at most ``max_connections // 8``."""
+        return min(self.reserved_connections, self.max_connections // 8)
 
 
 _TOKEN = re.compile(rb"[!#$%&'*+\-.^_`|~0-9A-Za-z]+")
@@ -569,6 +585,7 @@ class _Connection:
     def __init__(self, sock: socket.socket, service: TraceService, limits: Limits, verbose: bool, peer):
         self.sock, self.service, self.limits, self.verbose, self.peer = sock, service, limits, verbose, peer
         self.buf = bytearray()
+        self.waiting = True  # for (the headers of) a request: the server may reclaim this slot
 
     # ------------------------------------------------------------------------------------ reading
     def _recv(self, deadline: float, what: str) -> None:
@@ -589,6 +606,7 @@ class _Connection:
     def _read_head(self, first: bool) -> tuple[bytes, float]:
         """The head of the next request (without its final CRLF CRLF) and its start time."""
         lim = self.limits
+        self.waiting = True
         start = time.monotonic()
         idle_deadline = start + (lim.header_timeout_s if first else lim.idle_timeout_s)
         while not self.buf:  # nothing of this request yet
@@ -607,6 +625,7 @@ class _Connection:
             if end >= 0:
                 head = bytes(self.buf[:end])
                 del self.buf[: end + 4]
+                self.waiting = False
                 return head, start
             if _BARE_LF.search(self.buf):
                 raise RequestError(400, "request: lines must end in CRLF (bare LF found)")
@@ -795,8 +814,15 @@ class _Connection:
 
 
 class _HTTPServer(socketserver.ThreadingTCPServer):
-    """Accepts connections (at most ``limits.max_connections`` open; the next gets 503 and is closed) and
-    serves each in its own daemon thread with ``_Connection``."""
+    """Accepts connections and serves each in its own daemon thread with ``_Connection``, fairly:
+
+    * at most ``limits.max_connections`` open; ``reserved_connections`` of them only for a peer address
+      that holds none yet, so new clients get in while one client holds many;
+    * at most ``max_connections_per_client`` from one peer address;
+    * when every slot is taken and a new peer arrives, the connection that has waited longest for its
+      request's headers (or kept-alive idle), of the peer holding the most, is closed to make room: a
+      stalled request gives its slot back at once, not only on its header deadline.
+    Refused connections get 503 with ``Retry-After: 1`` and are closed."""
 
     daemon_threads = True
     allow_reuse_address = True
@@ -805,47 +831,97 @@ class _HTTPServer(socketserver.ThreadingTCPServer):
 
     def __init__(self, address, service: TraceService, limits: Limits, verbose: bool):
         self.service, self.limits, self.verbose = service, limits, verbose
-        self.slots = threading.BoundedSemaphore(limits.max_connections)
-        self.active: set[socket.socket] = set()
+        self.active: dict[socket.socket, tuple[str, float, _Connection | None]] = {}
+        self.per_peer: dict[str, int] = {}
         self.active_lock = threading.Lock()
-        self.stats = {"connections": 0, "refused_busy": 0, "errors": 0}
+        self.stats = {"connections": 0, "refused_busy": 0, "refused_per_client": 0, "reclaimed": 0, "errors": 0}
         super().__init__(address, socketserver.BaseRequestHandler)
 
-    def process_request(self, request, client_address):
-        if not self.slots.acquire(blocking=False):
-            self.stats["refused_busy"] += 1
-            body = json.dumps({"error": f"server busy: {self.limits.max_connections} connections open; retry later",
-                               "status": 503}).encode()
+    def _refuse(self, request, why: str) -> None:
+        body = json.dumps({"error": why, "status": 503}).encode()
+        try:
+            request.settimeout(0.2)
+            request.sendall(b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
+                            b"Retry-After: 1\r\nConnection: close\r\nContent-Length: "
+                            + str(len(body)).encode() + b"\r\n\r\n" + body)
+        except OSError:
+            pass
+        self.shutdown_request(request)
+
+    def _admit(self, request, peer: str) -> str | None:
+        """Register ``request`` (None) or say why it is refused; under ``active_lock``."""
+        lim = self.limits
+        mine, total = self.per_peer.get(peer, 0), len(self.active)
+        if mine >= lim.max_connections_per_client:
+            self.stats["refused_per_client"] += 1
+            return (f"server busy: {lim.max_connections_per_client} connections open from {peer}; close one or "
+                    "retry later")
+        if total >= lim.max_connections - lim.reserve and (mine > 0 or total >= lim.max_connections):
+            victim = self._reclaimable() if mine == 0 else None
+            if victim is None:
+                self.stats["refused_busy"] += 1
+                return f"server busy: {total} connections open; retry later"
+            self.stats["reclaimed"] += 1
             try:
-                request.settimeout(1.0)
-                request.sendall(b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
-                                b"Retry-After: 1\r\nConnection: close\r\nContent-Length: "
-                                + str(len(body)).encode() + b"\r\n\r\n" + body)
+                victim.shutdown(socket.SHUT_RDWR)  # its thread ends and gives the slot back
             except OSError:
                 pass
-            self.shutdown_request(request)
+            v_peer, _, v_conn = self.active.pop(victim)
+            self.per_peer[v_peer] -= 1
+            if v_conn is not None:
+                v_conn.waiting = False
+        self.active[request] = (peer, time.monotonic(), None)
+        self.per_peer[peer] = mine + 1
+        return None
+
+    def _reclaimable(self) -> socket.socket | None:
+        """The longest-waiting connection (no request in progress) of the peer holding the most, if any."""
+        best, key = None, None
+        for sock, (peer, since, conn) in self.active.items():
+            if conn is None or not conn.waiting:
+                continue
+            k = (self.per_peer.get(peer, 0), -since)
+            if key is None or k > key:
+                best, key = sock, k
+        return best if key is not None and key[0] > 1 else None
+
+    def process_request(self, request, client_address):
+        peer = str(client_address[0]) if client_address else "?"
+        with self.active_lock:
+            why = self._admit(request, peer)
+        if why is not None:
+            self._refuse(request, why)
             return
         self.stats["connections"] += 1
         try:
             super().process_request(request, client_address)
         except Exception:
-            self.slots.release()
+            self._forget(request)
             raise
 
-    def process_request_thread(self, request, client_address):
+    def _forget(self, request) -> None:
         with self.active_lock:
-            self.active.add(request)
+            entry = self.active.pop(request, None)
+            if entry is not None:
+                self.per_peer[entry[0]] -= 1
+                if not self.per_peer[entry[0]]:
+                    del self.per_peer[entry[0]]
+
+    def process_request_thread(self, request, client_address):
         try:
             request.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # no Nagle/delayed-ACK stall
-            _Connection(request, self.service, self.limits, self.verbose, client_address).serve()
+            conn = _Connection(request, self.service, self.limits, self.verbose, client_address)
+            with self.active_lock:
+                if request in self.active:
+                    peer, since, _ = self.active[request]
+                    self.active[request] = (peer, since, conn)
+            conn.serve()
         except Exception as e:  # noqa: BLE001 - one connection never takes the server down
             self.stats["errors"] += 1
             sys.stderr.write(f"ctjax serve: connection {client_address}: {type(e).__name__}: {e}\n")
         finally:
+            self._forget(request)  # before lingering: a connection that has answered holds no slot
             _linger_close(request)
-            with self.active_lock:
-                self.active.discard(request)
-            self.slots.release()
 
     def close_connections(self) -> None:
         with self.active_lock:
