@@ -35,8 +35,10 @@ request not complete in time; 411 no Content-Length / chunked body; 413 body ove
 from Content-Length, before it is read); 414 request line over 8 KiB; 415 content type; 417 an Expect
 other than 100-continue; 422 image of the wrong size; 431 more than 64 header fields or 32 KiB of
 headers. 5xx means the server's side: 503 when ``--max-connections`` connections are open (the next
-is answered 503 and closed at once) or no decode slot frees up within the request's time, 500 only for
-a bug (answered, logged, the server stays up). HTTP/1.0 and 1.1 only; no chunked bodies.
+is answered 503 and closed at once), when one peer address holds ``--max-connections-per-client`` of
+them, or no decode slot frees up within the request's time, 500 only for a bug (answered, logged, the
+server stays up). HTTP/1.0 and 1.1 only; no chunked bodies. Fairness between clients (a reserve of
+slots for new peers, stalled connections reclaimed for them): ``_HTTPServer`` and docs/serving.md.
 
 Limits (``Limits``; CLI flags above). Time: a request's headers must arrive within
 ``header_timeout_s`` of its first byte and its body within ``request_timeout_s`` of it (every read waits
