@@ -449,14 +449,19 @@ def _generate_locked(root: Path, num, seed, resolution, chunk, shard_size, train
         if name not in recorded and (root / name).is_dir():
             want = min(shard_size, num - k * shard_size)
             try:
-                meta = json.loads((root / name / "meta.json").read_text())
-                ok = len(meta) == want and (root / name / "base.npz").exists()
-            except (OSError, json.JSONDecodeError):
+                safeio.check_inside(root / name, root, name)
+                meta = json.loads(safeio.read_bytes(root / name / "meta.json", max_bytes=safeio.MAX_MANIFEST_BYTES,
+                                                    root=root, what=f"{name}/meta.json"))
+                ok = (isinstance(meta, list) and len(meta) == want
+                      and safeio.check_file(root / name / "base.npz", root=root) >= 0)
+            except (OSError, ValueError):  # unreadable, not JSON, a special file or a link out: redo the shard
                 ok = False
             if ok:
                 sha, size = D.file_record(root / name, ["base.npz", "meta.json"])
                 D.add_shard_to_manifest(root, {"name": name, "num": want, "sha256": sha, "bytes": size, "layers": []})
                 recorded.add(name)
+            elif (root / name).is_symlink():  # a link (out of the dataset): the link goes, never its target
+                (root / name).unlink()
             else:
                 shutil.rmtree(root / name)
     lo_k, hi_k = (0, n_shards) if shards is None else shards

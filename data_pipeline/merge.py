@@ -27,6 +27,7 @@ import sys
 import time
 from pathlib import Path
 
+from ctjax import safeio
 from data_pipeline import dataset as D
 
 PARTS_DIR = "parts"
@@ -55,8 +56,9 @@ def read_parts(root, step: str) -> dict[str, dict]:
     out = {}
     for p in sorted(d.glob(f"{step}-*.json")) if d.is_dir() else []:
         try:
-            out[p.stem] = json.loads(p.read_text())
-        except json.JSONDecodeError as e:
+            out[p.stem] = json.loads(safeio.read_bytes(p, max_bytes=safeio.MAX_MANIFEST_BYTES, root=d,
+                                                       what="part record"))
+        except (json.JSONDecodeError, UnicodeDecodeError, safeio.UnsafeFileError) as e:
             raise MergeError(f"{p}: corrupt part record ({e})") from e
     return out
 

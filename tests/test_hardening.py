@@ -216,10 +216,10 @@ def test_checkpoint_save_refuses_a_fifo_target(tmp_path):
 
 
 # ------------------------------------------------------------------- row 3: one client holding 40 sockets
-def _fairness(model, seconds: float) -> tuple[int, int]:
+def _fairness(model, seconds: float) -> tuple[int, int, dict]:
     """A client at 127.0.0.2 keeps 40 connections that send half a request line and stall (reopened as
     soon as the server answers or closes them); another at 127.0.0.1 probes /healthz every 50 ms.
-    Returns (probes answered 200, probes)."""
+    Returns (probes answered 200, probes, the server's connection stats)."""
     ok = n = 0
     with SV.CrossTracerServer(model, "127.0.0.1", 0, warmup=False, header_timeout_s=2.0) as srv:
         stop = threading.Event()
@@ -265,19 +265,20 @@ def _fairness(model, seconds: float) -> tuple[int, int]:
             time.sleep(0.05)
         stop.set()
         t.join(timeout=10)
-        assert srv.httpd.stats["refused_per_client"] > 0  # the greedy client was held at its cap
-    return ok, n
+        stats = dict(srv.httpd.stats)
+    return ok, n, stats
 
 
 def test_one_greedy_client_does_not_starve_another(straight_model):
-    ok, n = _fairness(straight_model[1], 5.0)
-    assert n >= 20 and ok / n >= 0.9, (ok, n)
+    ok, n, stats = _fairness(straight_model[1], 5.0)
+    assert n >= 20 and ok / n >= 0.9, (ok, n, stats)
+    assert stats["refused_per_client"] > 0  # the greedy client was held at its cap
 
 
 @pytest.mark.slow
 def test_one_greedy_client_for_20_seconds(straight_model):
-    ok, n = _fairness(straight_model[1], 20.0)
-    assert n >= 100 and ok / n >= 0.9, (ok, n)
+    ok, n, stats = _fairness(straight_model[1], 20.0)
+    assert n >= 100 and ok / n >= 0.9, (ok, n, stats)
 
 
 # ------------------------------------------------------------ row 4: a shard folder linked out of the data

@@ -27,8 +27,10 @@ LAB = ["--preset", "fast", "--iterations", "150", "--workers", "1", "--chunk", "
 
 
 def _files(root: Path) -> dict[str, bytes]:
-    """Every file of a dataset folder by relative path (the flock file excluded: it is empty and not data)."""
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file() and p.name != ".lock"}
+    """Every file of a dataset folder by relative path (the flock files excluded: `.lock` of the manifest and
+    the writer locks `.ctjax*.lock`, which hold their last holder's PID; none of them is data)."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and not p.name.endswith(".lock")}
 
 
 def _cli(*args, env=None):

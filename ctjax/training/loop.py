@@ -36,7 +36,7 @@ import numpy as np
 import rerun as rr
 from tqdm import tqdm
 
-from ctjax import checkpoint
+from ctjax import checkpoint, safeio
 
 
 class NonFiniteLoss(RuntimeError):
@@ -91,10 +91,15 @@ def _record_step(line: str) -> float:
         return math.inf
 
 
+def _read_metrics(metrics_path: Path) -> str:
+    """``metrics.jsonl`` of a run: a regular file inside the run directory, at most 1 GiB (``safeio``)."""
+    return safeio.read_text(metrics_path, max_bytes=1 << 30, root=metrics_path.parent, what="metrics.jsonl")
+
+
 def truncate_metrics(metrics_path: Path, step: int) -> None:
     """Drop the records of ``metrics.jsonl`` after ``step`` (and a partly written last line): a run killed
     after its last checkpoint logged steps that the resumed run will redo."""
-    keep = [ln for ln in metrics_path.read_text().splitlines() if _record_step(ln) <= step]
+    keep = [ln for ln in _read_metrics(metrics_path).splitlines() if _record_step(ln) <= step]
     metrics_path.write_text("".join(ln + "\n" for ln in keep))
 
 
@@ -178,7 +183,7 @@ def fit_loop(stage: Stage, state, run_dir: str | Path, *, resume: bool = True, p
     rlog = RerunLog(rr_path if main else None, stage.name)
     stopper = EarlyStopping(stage.early_stop_patience if evaluate is not None else 0, stage.early_stop_min_delta,
                             f"val_{stage.early_stop_metric}")
-    history = [json.loads(ln) for ln in metrics_path.read_text().splitlines()] if main and metrics_path.exists() else []
+    history = [json.loads(ln) for ln in _read_metrics(metrics_path).splitlines()] if main and metrics_path.exists() else []
     if broadcast is not None:
         history = broadcast(history)
     for rec in history:  # a resumed run: replay the history into the recording and the early stopping

@@ -162,7 +162,8 @@ def trained_on(stage1_dir) -> np.ndarray | None:
     path = Path(stage1_dir) / "proposer.json"
     if not path.is_file():
         return None
-    return np.asarray(json.loads(path.read_text())["trained_on"], np.int64)
+    text = safeio.read_text(path, max_bytes=safeio.MAX_MANIFEST_BYTES, root=path.parent, what="proposer.json")
+    return np.asarray(json.loads(text)["trained_on"], np.int64)
 
 
 # ------------------------------------------------------------------------------------------ proposers
