@@ -183,7 +183,7 @@ def remove_stale_temps(directory: Path) -> list[Path]:
     """Temporary files of an interrupted save in ``directory``: ``.NAME.PID.tmp`` of a dead process, and
     ``NAME.tmp`` written before temporary names carried the PID."""
     gone = safeio.remove_stale_temps(directory)
-    for f in Path(directory).glob("step_*.tmp"):
+    for f in Path(directory).glob("step_*.tmp") if Path(directory).is_dir() else []:
         f.unlink(missing_ok=True)
         gone.append(f)
     return gone

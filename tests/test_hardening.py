@@ -275,6 +275,32 @@ def test_one_greedy_client_does_not_starve_another(straight_model):
     assert stats["refused_per_client"] > 0  # the greedy client was held at its cap
 
 
+def test_a_stalled_connection_gives_its_slot_to_a_new_client(straight_model):
+    """Every slot held by one peer's stalled requests (max_connections = 4, no reserve at that size): a new
+    peer's request is served at once, the greedy peer's longest-stalled connection is closed for it."""
+    with SV.CrossTracerServer(straight_model[1], "127.0.0.1", 0, warmup=False, header_timeout_s=10.0,
+                              max_connections=4) as srv:
+        held = []
+        try:
+            for _ in range(4):
+                s = socket.socket()
+                s.settimeout(5.0)
+                s.bind(("127.0.0.2", 0))
+                s.connect(("127.0.0.1", srv.port))
+                s.sendall(b"GET /healthz HTTP/1.1\r\n")
+                held.append(s)
+                time.sleep(0.05)
+            time.sleep(0.3)
+            t0 = time.monotonic()
+            assert CrossTracerClient(srv.url, timeout=5.0).health()["status"] == "ok"
+            assert time.monotonic() - t0 < 3.0  # not after the 10 s header deadline
+            assert srv.httpd.stats["reclaimed"] == 1
+            assert held[0].recv(65536) == b""  # the longest-stalled one was closed, unanswered
+        finally:
+            for s in held:
+                s.close()
+
+
 @pytest.mark.slow
 def test_one_greedy_client_for_20_seconds(straight_model):
     ok, n, stats = _fairness(straight_model[1], 20.0)
@@ -476,5 +502,8 @@ def test_stale_temp_files_are_removed_by_the_next_writer(tmp_path, capsys):
     root = _write_dataset(tmp_path / "d")
     stale = root / "shard-00000" / ".labels.npz.4194305.tmp"
     stale.write_bytes(b"partial")
+    stale_manifest = root / ".manifest.json.4194305.tmp"
+    stale_manifest.write_bytes(b"{")
     rc, _ = _run(["label", "--data", root, *LABEL], capsys)
     assert rc == 0 and not stale.exists() and (root / "shard-00000" / "labels.npz").is_file()
+    assert not stale_manifest.exists()

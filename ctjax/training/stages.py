@@ -442,6 +442,8 @@ def train_from_config(cfg: ExperimentConfig, data_dir, run_dir, stage: int = 2, 
     if Path(run_dir).exists() and not Path(run_dir).is_dir():
         raise NotADirectoryError(f"--out {run_dir}: exists and is not a folder; expected a run directory")
     with safeio.writer_lock(run_dir, "this run directory", enabled=jax.process_index() == 0):
+        for sub in ("ckpt", "best", "model"):  # temporary files of a killed or failed earlier run
+            checkpoint.remove_stale_temps(Path(run_dir) / sub)
         if stage == 1:
             return run_stage1(cfg, data_dir, run_dir, resume=resume, progress=progress)
         return run_stage2(cfg, data_dir, run_dir, stage1_dir=stage1_dir, resume=resume, progress=progress)
