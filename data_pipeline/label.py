@@ -280,6 +280,6 @@ def planner_config(preset: str = "paper", *, iterations: int | None = None, earl
                         f"(like data_pipeline/costs.toml)")
     try:
         cc = cm.load_cost_config(costs)
-    except ValueError as e:  # TOML syntax (tomllib names no file) or a bad value
-        raise UserError(f"--costs {costs or cm.DEFAULT_COSTS_TOML}: {e}") from e
+    except (ValueError, RecursionError) as e:  # TOML syntax (tomllib names no file), nesting or a bad value
+        raise UserError(f"--costs {costs or cm.DEFAULT_COSTS_TOML}: {str(e)[:300] or 'nested too deeply'}") from e
     return rs.config_from_costs(cc, base=dataclasses.replace(rs.PRESETS[preset], **over))

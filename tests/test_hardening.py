@@ -215,6 +215,15 @@ def test_checkpoint_save_refuses_a_fifo_target(tmp_path):
     assert stat.S_ISFIFO(os.stat(tmp_path / "step_00000001.json").st_mode)
 
 
+def test_a_fifo_in_a_run_directory_is_refused_not_opened(tmp_path, capsys):
+    """RUN/metrics.jsonl as a FIFO (opening it to append would block for ever): one line, exit 2, first."""
+    run = tmp_path / "run"
+    run.mkdir()
+    os.mkfifo(run / "metrics.jsonl")
+    rc, line = _run(["train", PAPER, "--data", tmp_path / "nowhere", "--out", run], capsys)
+    assert rc == 2 and "metrics.jsonl" in line and "FIFO" in line, (rc, line)
+
+
 # ------------------------------------------------------------------- row 3: one client holding 40 sockets
 def _fairness(model, seconds: float) -> tuple[int, int, dict]:
     """A client at 127.0.0.2 keeps 40 connections that send half a request line and stall (reopened as

@@ -432,6 +432,10 @@ def run_stage2(cfg: ExperimentConfig, data_dir, run_dir, *, stage1_dir=None, res
     return final
 
 
+#: the files a run directory holds beside ckpt/, best/ and model/ (each a regular file or absent)
+RUN_FILES = ("config.toml", "final_metrics.json", "proposer.json", "metrics.jsonl", "run.rrd")
+
+
 def train_from_config(cfg: ExperimentConfig, data_dir, run_dir, stage: int = 2, resume: bool = True,
                       stage1_dir=None, progress: bool = True) -> dict:
     """Train one stage of one experiment; returns its final (validation) metrics. One trainer per run
@@ -444,6 +448,8 @@ def train_from_config(cfg: ExperimentConfig, data_dir, run_dir, stage: int = 2, 
     with safeio.writer_lock(run_dir, "this run directory", enabled=jax.process_index() == 0):
         for sub in ("ckpt", "best", "model"):  # temporary files of a killed or failed earlier run
             checkpoint.remove_stale_temps(Path(run_dir) / sub)
+        for name in RUN_FILES:  # a device, FIFO or folder in place of an output: one line, not a hang
+            safeio.check_target(Path(run_dir) / name, f"run file {name}")
         if stage == 1:
             return run_stage1(cfg, data_dir, run_dir, resume=resume, progress=progress)
         return run_stage2(cfg, data_dir, run_dir, stage1_dir=stage1_dir, resume=resume, progress=progress)
