@@ -379,6 +379,37 @@ def test_second_writer_exits_2_naming_the_first(verb, straight_model, tmp_path, 
         assert rc == 0
 
 
+@pytest.mark.slow
+def test_two_real_trainers_on_one_out(tmp_path):
+    """The issue's case without stubs: two `ctjax train --out R` started together; one exits 2 naming the
+    other's PID, the other trains to the end, and metrics.jsonl holds every record once."""
+    from test_cli_errors import _write_dataset as write_labeled
+
+    data = write_labeled(tmp_path / "data")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'base = "{PAPER}"\n[proposer]\nkind = "straight"\n[train]\nlog_every = 1\nchunk_steps = 2\n')
+    run = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
+    args = [sys.executable, "-c", "import sys; from ctjax.cli import main; sys.exit(main())", "train", str(cfg),
+            "--data", str(data), "--out", str(run), "--steps", "4", "--no-progress"]
+    procs = [subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    try:
+        outs = [p.communicate(timeout=540) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    codes = sorted(p.returncode for p in procs)
+    assert codes == [0, 2], (codes, [o[1][-1500:] for o in outs])
+    loser = next(i for i, p in enumerate(procs) if p.returncode == 2)
+    winner = procs[1 - loser]
+    assert f"PID {winner.pid}" in outs[loser][1].strip().splitlines()[-1]
+    steps = [json.loads(ln).get("step") for ln in (run / "metrics.jsonl").read_text().splitlines()]
+    train_steps = [json.loads(ln)["step"] for ln in (run / "metrics.jsonl").read_text().splitlines()
+                   if not any(k.startswith("val_") for k in json.loads(ln))]
+    assert steps and len(train_steps) == len(set(train_steps)), steps
+
+
 # ------------------------------------------------------------------ row 6: restore checks dtype and step
 def test_restore_refuses_other_dtypes_and_a_step_tensor_that_disagrees(tmp_path):
     template = {"w": np.zeros((3, 2), np.float32), "step": np.int32(0)}
