@@ -439,7 +439,8 @@ def _generate_locked(root: Path, num, seed, resolution, chunk, shard_size, train
         if D.read_manifest(root)["generator"] != gen:
             raise ValueError(f"generate: {root} holds a dataset made with different settings; use another --out")
         m = D.read_manifest(root)
-    safeio.remove_stale_temps(root)  # .manifest.json.PID.tmp of a killed process
+    with D.locked(root):  # .manifest.json.PID.tmp of a killed process (every live writer writes under this lock)
+        safeio.remove_stale_temps(root)
     for tmp in root.glob(".tmp-shard-*"):  # leftovers of an interrupted run (not of a live process)
         if not _pid_alive(tmp.name.rsplit("-", 1)[-1]):
             shutil.rmtree(tmp, ignore_errors=True)

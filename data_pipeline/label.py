@@ -211,7 +211,8 @@ def _label_locked(root: Path, *, rrt_config, costs_path, workers, batch, chunk, 
     for name, v in (("workers", workers), ("batch", batch), ("chunk", chunk)):
         if not isinstance(v, int) or v < 1:
             raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
-    safeio.remove_stale_temps(root)  # .manifest.json.PID.tmp of a killed process
+    with D.locked(root):  # .manifest.json.PID.tmp of a killed process (every live writer writes under this lock)
+        safeio.remove_stale_temps(root)
     ds = D.open(root, check_layers=False)  # a damaged labels layer is redone, not a reason to stop
     m = ds.manifest
     todo_k = [k for k in range(len(m["shards"])) if force or not shard_done(ds, k)]
