@@ -456,6 +456,10 @@ def test_file_too_large_during_a_save_is_one_line_exit_1(straight_model, tmp_pat
 def test_non_utf8_instruction_and_deep_toml_are_one_line(vl_model, png, tmp_path, capsys):
     rc, line = _run(["predict", vl_model[0], "--image", png, "--instruction", "go \udcff there"], capsys)
     assert rc == 2 and "instruction" in line and "UTF-8" in line, (rc, line)
+    from ctjax.deploy import predict as P
+
+    with pytest.raises(ValueError, match="instruction: not valid UTF-8"):  # the library refuses it too
+        P.predict_files(vl_model[0], [png], "go \ud800 there", None)
     deep = tmp_path / "deep.toml"
     deep.write_text("x = " + "[" * 5000 + "]" * 5000 + "\n")
     rc, line = _run(["train", deep, "--data", tmp_path, "--out", tmp_path / "r"], capsys)

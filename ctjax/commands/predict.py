@@ -10,12 +10,13 @@ from __future__ import annotations
 import argparse
 
 from ctjax.deploy import predict as P
+from ctjax.errors import utf8_text
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("run", help="a run directory (with model/) or a model directory")
     p.add_argument("--image", action="append", required=True, help="image file (repeat for several)")
-    p.add_argument("--instruction", default=None, help="language instruction (for every image)")
+    p.add_argument("--instruction", type=utf8_text, default=None, help="language instruction (for every image)")
     p.add_argument("--goal", nargs=2, type=float, metavar=("X", "Y"), default=None,
                    help="goal pixel [x = column, y = row] of the image(s)")
     p.add_argument("--embodiment", nargs="+", default=None,
