@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax import checkpoint, conventions
+from ctjax import checkpoint, conventions, safeio
 from ctjax.config import ExperimentConfig, check_data, to_toml
 from ctjax.deploy import export
 from ctjax.models import tracer
@@ -162,7 +162,8 @@ def trained_on(stage1_dir) -> np.ndarray | None:
     path = Path(stage1_dir) / "proposer.json"
     if not path.is_file():
         return None
-    return np.asarray(json.loads(path.read_text())["trained_on"], np.int64)
+    text = safeio.read_text(path, max_bytes=safeio.MAX_MANIFEST_BYTES, root=path.parent, what="proposer.json")
+    return np.asarray(json.loads(text)["trained_on"], np.int64)
 
 
 # ------------------------------------------------------------------------------------------ proposers
@@ -431,11 +432,24 @@ def run_stage2(cfg: ExperimentConfig, data_dir, run_dir, *, stage1_dir=None, res
     return final
 
 
+#: the files a run directory holds beside ckpt/, best/ and model/ (each a regular file or absent)
+RUN_FILES = ("config.toml", "final_metrics.json", "proposer.json", "metrics.jsonl", "run.rrd")
+
+
 def train_from_config(cfg: ExperimentConfig, data_dir, run_dir, stage: int = 2, resume: bool = True,
                       stage1_dir=None, progress: bool = True) -> dict:
-    """Train one stage of one experiment; returns its final (validation) metrics."""
-    if stage == 1:
-        return run_stage1(cfg, data_dir, run_dir, resume=resume, progress=progress)
-    if stage == 2:
+    """Train one stage of one experiment; returns its final (validation) metrics. One trainer per run
+    directory (``safeio.writer_lock``, held by the writing process 0): a second one on the same ``run_dir``
+    raises LockedError naming the first one's PID."""
+    if stage not in (1, 2):
+        raise ValueError(f"--stage: expected 1 or 2, got {stage}")
+    if Path(run_dir).exists() and not Path(run_dir).is_dir():
+        raise NotADirectoryError(f"--out {run_dir}: exists and is not a folder; expected a run directory")
+    with safeio.writer_lock(run_dir, "this run directory", enabled=jax.process_index() == 0):
+        for sub in ("ckpt", "best", "model"):  # temporary files of a killed or failed earlier run
+            checkpoint.remove_stale_temps(Path(run_dir) / sub)
+        for name in RUN_FILES:  # a device, FIFO or folder in place of an output: one line, not a hang
+            safeio.check_target(Path(run_dir) / name, f"run file {name}")
+        if stage == 1:
+            return run_stage1(cfg, data_dir, run_dir, resume=resume, progress=progress)
         return run_stage2(cfg, data_dir, run_dir, stage1_dir=stage1_dir, resume=resume, progress=progress)
-    raise ValueError(f"--stage: expected 1 or 2, got {stage}")
