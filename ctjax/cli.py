@@ -2,8 +2,9 @@
 
 Each verb lives in its own module of `ctjax.commands` exposing `add_arguments(parser)` and `run(args) -> int`,
 which parse arguments and call the library; the module is imported only when its verb runs, so `ctjax
---help` stays fast and optional parts stay optional. `ctjax --version` prints the version; `--no-progress`
-turns the progress bars off in every verb that shows one.
+--help` stays fast and optional parts stay optional. `ctjax --version` prints the version. Every verb that shows
+progress draws bars on a terminal and one line per 10 % when stderr is not one; `--progress` forces the bars,
+`--no-progress` turns progress off (ctjax.console).
 
 One error boundary for every verb: a user error (`ctjax.errors.is_user_error`: a ValueError such as
 UserError, ConfigError or DatasetError, or an OSError about a named path) ends the command with exit
@@ -20,7 +21,7 @@ import os
 import sys
 
 import ctjax
-from ctjax import errors
+from ctjax import console, errors
 
 VERBS: dict[str, tuple[str, str]] = {
     "generate": ("ctjax.commands.generate", "render a synthetic dataset (scenes, labels, tasks)"),
@@ -65,6 +66,7 @@ def debug_requested(argv: list[str]) -> tuple[bool, list[str]]:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     debug, argv = debug_requested(argv)
+    console.set_debug(debug)  # before any verb module is imported: --debug shows optional-backend messages
     sys_argv = sys.argv
     sys.argv = [sys_argv[0], *argv]
     try:
@@ -79,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "verb", None):
         parser.print_help()
         return 2
+    console.configure_from_args(args)  # --progress: bars even when stderr is not a terminal
     try:
         module = importlib.import_module(args._module)
         return int(module.run(args) or 0)

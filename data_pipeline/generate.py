@@ -35,8 +35,8 @@ from typing import Any, Callable
 import cv2
 import jax
 import numpy as np
-from tqdm import tqdm
 
+from ctjax import console
 from data_pipeline import dataset as D
 from data_pipeline import merge as MG
 from data_pipeline import render as RD
@@ -451,7 +451,8 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
         MG.begin_part(root, "generate", lo_k, hi_k, gen)
     span = sum(min(shard_size, num - k * shard_size) for k in range(lo_k, hi_k))
     done_samples = span - sum(min(shard_size, num - k * shard_size) for k in todo)
-    bar = tqdm(total=span, initial=done_samples, desc=f"generate {root.name}", unit="scene", disable=not progress)
+    bar = console.bar(total=span, initial=done_samples, desc=f"generate {root.name}", unit="scene",
+                      enabled=progress)
     t0 = time.time()
     if workers > 0 and todo:
         fit = workers_that_fit(workers, resolution, shm_free_bytes())

@@ -42,8 +42,8 @@ from typing import Any
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
+from ctjax import console
 from ctjax.embodiments import EMBODIMENTS
 from ctjax.errors import UserError
 from data_pipeline import costmap as cm
@@ -217,7 +217,7 @@ def label_dataset(
     parts: dict[str, dict[int, dict]] = {s["name"]: {} for s in todo}
     nchunks = {s["name"]: -(-s["num"] // chunk) for s in todo}
     t0 = time.perf_counter()
-    bar = tqdm(total=sum(s["num"] for s in todo), unit="sample", desc="ctjax label", disable=not progress)
+    bar = console.bar(total=sum(s["num"] for s in todo), unit="sample", desc="ctjax label", enabled=progress)
 
     def collect(shard: str, lo: int, arr: dict) -> None:
         parts[shard][lo] = arr

@@ -26,9 +26,12 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
+from ctjax import console
 from data_pipeline import scenes as S
+
+with console.quiet_optional_backends():  # mjx prints "Failed to import warp" (an optional backend we never use)
+    from mujoco import mjx
 
 _BIG = 1e30
 

@@ -18,7 +18,7 @@ PACKAGES = ("ctjax", "data_pipeline")
 
 #: layer of each folder (lower imports nothing above it); docs/architecture.md draws the same table
 LAYERS = {
-    "core": 0,  # ctjax/{__init__, config, embodiments, errors, conventions, pytree, checkpoint}
+    "core": 0,  # ctjax/{__init__, config, embodiments, errors, conventions, pytree, checkpoint, console}
     "data_pipeline": 1,
     "models": 2,
     "deploy": 3,
@@ -37,7 +37,7 @@ def layer_of(module: str) -> str:
     if parts[0] == "data_pipeline":
         return "data_pipeline"
     if len(parts) == 1 or parts[1] in ("__init__", "config", "embodiments", "errors", "conventions", "pytree",
-                                       "checkpoint"):
+                                       "checkpoint", "console"):
         return "core"
     if parts[1] in ("models", "deploy", "training", "eval", "commands"):
         return "top" if parts[1] == "commands" else parts[1]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ctjax import console
 from ctjax.training import ablate as AB
 
 
@@ -17,7 +18,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--only", nargs="*", default=None, help="run only these file stems")
     p.add_argument("--no-baseline", action="store_true", help="do not run the common base config")
     p.add_argument("--no-resume", action="store_true", help="run every config afresh (default: resume from out/)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    console.add_progress_flags(p)  # --progress / --no-progress
 
 
 def run(args) -> int:

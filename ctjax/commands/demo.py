@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ctjax import demo
+from ctjax import console, demo
 from ctjax.errors import non_negative_int, positive_int
 
 
@@ -15,7 +15,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num", type=positive_int, default=None, help="override the number of scenes")
     p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the scenes, labels and training (default 0)")
     p.add_argument("--workers", type=positive_int, default=None, help="labeler processes (default: CPU count)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    console.add_progress_flags(p)  # --progress / --no-progress
 
 
 def run(args) -> int:

@@ -13,6 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from ctjax import console
 from ctjax.errors import UserError, non_negative_int, positive_int
 from ctjax.eval import benchmark
 
@@ -54,7 +55,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--navitrace-predictions",
                    help="score a NaviTrace prediction TSV instead of the synthetic benchmark")
     p.add_argument("--navitrace-data", help="NaviTrace parquet file or directory (with --navitrace-predictions)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    console.add_progress_flags(p)  # --progress / --no-progress
 
 
 #: the library's argument names (``ctjax.eval.benchmark``) and this command's spelling of them

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ctjax import console
 from ctjax.errors import non_negative_int, positive_int
 from data_pipeline import generate as G
 from data_pipeline import scenes as S
@@ -26,7 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="host worker processes (scenes, tasks, shard writing) beside the rendering process: "
                         f"an integer (0 = all in this process) or auto (0 below {G.AUTO_WORKERS_MIN_SAMPLES} "
                         "samples, else one per CPU core, at most 16). Same dataset either way")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    console.add_progress_flags(p)  # --progress / --no-progress
 
 
 def parse_shards(text: str | None) -> tuple[int, int] | None:

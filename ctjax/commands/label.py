@@ -7,6 +7,7 @@ import os
 import sys
 from pathlib import Path
 
+from ctjax import console
 from ctjax.commands.generate import parse_shards
 from ctjax.errors import non_negative_int, positive_int
 from data_pipeline import label as L
@@ -27,7 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="relabel shards that already have a labels layer")
     p.add_argument("--shards", type=str, default=None, metavar="START:STOP",
                    help="only these shard indices (processes or hosts on disjoint ranges, docs/scaling.md)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    console.add_progress_flags(p)  # --progress / --no-progress
 
 
 def run(args) -> int:

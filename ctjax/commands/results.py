@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ctjax import results
+from ctjax import console, results
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -23,7 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-only", action="store_true", help="skip training (the runs must exist)")
     p.add_argument("--stage1-seed", type=int, default=None,
                    help="share this seed's stage 1 with every seed's stage 2 (default: one stage 1 per seed)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    console.add_progress_flags(p)  # --progress / --no-progress
 
 
 def run(args) -> int:

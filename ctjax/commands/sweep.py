@@ -7,6 +7,7 @@ from pathlib import Path
 
 import jax
 
+from ctjax import console
 from ctjax.config import load_config
 from ctjax.training import distributed
 from ctjax.training import sweep as SW
@@ -23,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--group", type=int, default=0,
                    help="vmap groups of this many runs, looped in the same program (0: all K at once)")
     p.add_argument("--no-resume", action="store_true", help="start every run afresh (default: resume from out/)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    console.add_progress_flags(p)  # --progress / --no-progress
 
 
 def run(args) -> int:

@@ -7,6 +7,7 @@ import argparse
 import json
 import sys
 
+from ctjax import console
 from ctjax.config import load_config, replace
 from ctjax.errors import positive_int
 from ctjax.training import distributed, stages
@@ -21,7 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=positive_int, default=None,
                    help="override train.steps (stage 2) / tracer.steps (stage 1)")
     p.add_argument("--no-resume", action="store_true", help="start from scratch even if checkpoints exist")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    console.add_progress_flags(p)  # --progress / --no-progress
     p.add_argument("--quiet", action="store_true", help=argparse.SUPPRESS)  # the former spelling of --no-progress
 
 

@@ -44,8 +44,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
+from ctjax import console
 from ctjax.config import load_config
 from ctjax.conventions import NO_TRACE_STATUS, xy_to_px
 from ctjax.deploy import export, inference
@@ -275,7 +275,7 @@ def evaluate_methods(
     has_gt: list[np.ndarray] = []
     differs: list[np.ndarray | None] = []
     sw = sh = None
-    bar = tqdm(total=n, desc="benchmark", unit="sample", disable=not progress)
+    bar = console.bar(total=n, desc="benchmark", unit="sample", enabled=progress)
     for lo in range(0, n, batch_size):
         samples = [dict(dataset_split[i]) for i in range(lo, min(n, lo + batch_size))]
         for s in samples:

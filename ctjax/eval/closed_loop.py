@@ -47,8 +47,8 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
-from tqdm import tqdm
 
+from ctjax import console
 from ctjax.embodiments import EMBODIMENTS, embodiment_id, navitrace_name
 from ctjax.eval.navitrace import load_penalty_table
 from data_pipeline.costmap import class_tables
@@ -514,7 +514,7 @@ def evaluate_closed_loop(
             raise ValueError(f"traces_px[{method!r}]: shape {tr.shape}; expected [S={len(scenes)}, E, N, 2] pixels")
         per_e: dict[int, list[Trial]] = {e: [] for e in emb}
         jobs = [(s, e) for s in range(len(scenes)) for e in emb]
-        for s, e in tqdm(jobs, desc=f"closed loop: {method}", disable=not progress):
+        for s, e in console.bar(jobs, desc=f"closed loop: {method}", enabled=progress):
             per_e[e] += run_trials(tr[s, e], scenes[s], e, n_trials=n_trials, seed=seed + s, config=config,
                                    convention=convention)
         out[method] = {navitrace_name(e): metrics(v) for e, v in per_e.items()}

@@ -50,8 +50,8 @@ from PIL import Image
 from scipy.spatial import cKDTree
 from skimage.draw import line as _sk_line
 from skimage.draw import line_aa as _sk_line_aa
-from tqdm import tqdm
 
+from ctjax import console
 from ctjax.embodiments import NAVITRACE_NAMES, embodiment_id, navitrace_name
 from data_pipeline.costmap import NAVITRACE_TSV
 
@@ -657,7 +657,7 @@ def score_predictions(
     preds = list(predictions)
     mask_cache: dict[str, np.ndarray] = {}
     out = []
-    for p in tqdm(preds, desc="NaviTrace scoring", disable=not progress):
+    for p in console.bar(preds, desc="NaviTrace scoring", enabled=progress):
         if p.sample_id not in samples:
             raise KeyError(f"prediction for sample_id {p.sample_id!r}: no such sample in the dataset")
         s = samples[p.sample_id]

@@ -34,9 +34,8 @@ from typing import Any
 import jax
 import numpy as np
 import rerun as rr
-from tqdm import tqdm
 
-from ctjax import checkpoint
+from ctjax import checkpoint, console
 
 
 class NonFiniteLoss(RuntimeError):
@@ -187,8 +186,8 @@ def fit_loop(stage: Stage, state, run_dir: str | Path, *, resume: bool = True, p
             stopper.update(rec["step"], rec[stopper.key])
     every = [stage.chunk_steps, stage.ckpt_every] + ([stage.eval_every] if evaluate is not None and stage.eval_every else [])
     last_good = step
-    bar = tqdm(total=total, initial=step, desc=stage.desc, unit="step", disable=not (progress and main),
-               dynamic_ncols=True)
+    bar = console.bar(total=total, initial=step, desc=stage.desc, unit="step", enabled=progress and main,
+                      dynamic_ncols=True)
     t0 = time.perf_counter()
     mf = open(metrics_path, "a") if main else None
     try:

@@ -44,9 +44,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jax.sharding import PartitionSpec as P
-from tqdm import tqdm
 
-from ctjax import checkpoint
+from ctjax import checkpoint, console
 from ctjax.config import ExperimentConfig, from_dict, load_config, replace, to_dict, to_toml
 from ctjax.errors import UserError
 from ctjax.training import distributed, loop, stages
@@ -299,8 +298,8 @@ def run_sweep(cfg: ExperimentConfig, data: train.TrainData, out_dir: str | Path,
         metrics_path.unlink()
     diverged: dict[int, str] = {}
     final_loss = np.full(k, np.nan)
-    bar = tqdm(total=total, initial=step, desc=f"sweep {cfg.name} (K={k})", unit="step", disable=not progress,
-               dynamic_ncols=True)
+    bar = console.bar(total=total, initial=step, desc=f"sweep {cfg.name} (K={k})", unit="step", enabled=progress,
+                      dynamic_ncols=True)
     t0 = time.perf_counter()
     with (open(metrics_path, "a") if main else open(os.devnull, "w")) as mf:
         while step < total:
@@ -315,7 +314,7 @@ def run_sweep(cfg: ExperimentConfig, data: train.TrainData, out_dir: str | Path,
                     loop.check_finite({name: v[r] for name, v in host.items()}, step)
                 except loop.NonFiniteLoss as e:
                     diverged[r] = str(e)
-                    tqdm.write(f"sweep run {r} ({runs[r]}): {e}")
+                    console.write(f"sweep run {r} ({runs[r]}): {e}")
             for i in range(n):
                 s = step + i + 1
                 if s % cfg.train.log_every == 0 or s == total:
