@@ -11,7 +11,8 @@ For each seed s (``train.seed = s``: model init, data order and modality dropout
 
 and then ``RESULTS/results.md`` / ``results.json``: every row's mean +- std (and min..max) over seeds, the
 paired bootstrap 95 % intervals (CrossTracer - VL-Tracer, w/ goal pose - language only, total and per
-embodiment) per seed, and the closed-loop SR per embodiment per seed. Rows: the vertical centre line
+embodiment) per seed, and the closed-loop SR per embodiment per seed; ``results_bars.png`` (means with the
+seed std as error bars) and ``results_intervals.png`` (the paired intervals). Rows: the vertical centre line
 (calibration zero), the constant trace (mean of the training labels), the straight line to the goal
 pixel, VL-Tracer without words (the same proposer with language and pose masked: what it gets from the
 image alone), VL-Tracer, CrossTracer, both w/ goal pose, the planner reference.
@@ -31,7 +32,7 @@ import numpy as np
 
 from ctjax.config import load_config, replace
 from ctjax.eval import benchmark as ev
-from ctjax.eval import closed_loop, stats, tables
+from ctjax.eval import closed_loop, figures, stats, tables
 from ctjax.eval import report as report_mod
 from ctjax.training import stages
 
@@ -125,6 +126,9 @@ def run_protocol(config, goal_config, data_dir, out, seeds, *, split: str = "tes
     agg = stats.aggregate_seeds([per_seed[s]["report"] for s in seeds], labels=list(seeds))
     intervals = {s: per_seed[s]["intervals"] for s in seeds}
     md, js = tables.write_seed_tables(agg, intervals, out, stem="results")
+    figures.seeds_bar_chart(agg, out / "results_bars.png")  # the figure of docs/results.md
+    if any(intervals.values()):
+        figures.intervals_chart(intervals, out / "results_intervals.png")
     closed = {s: per_seed[s]["closed_loop"] for s in seeds if per_seed[s]["closed_loop"] is not None}
     if closed:
         with open(md, "a", encoding="utf-8") as f:

@@ -73,37 +73,7 @@ def test_closed_loop_markdown_layout():
 # ---------------------------------------------------------------- figures
 
 
-def _colour_rows(img, x, colour):
-    col = img[:, x]
-    return np.nonzero((col == colour).all(axis=1))[0]
-
-
-def test_bar_chart_heights_proportional_to_values(tmp_path):
-    t = tables.build_table({"A": _rows([50.0]), "B": _rows([25.0]), "C": _rows([-25.0])})
-    p = figures.bar_chart(t, tmp_path / "bars.png", columns=["Total Score"], group_width=90)
-    img = cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)
-    bar_w = (90 - 16) // 3
-    heights = []
-    for k in range(3):
-        x = 60 + 8 + k * bar_w + bar_w // 2
-        rows = _colour_rows(img, x, figures.PALETTE[k])
-        rows = rows[rows < img.shape[0] - 100]  # the bar, not the legend swatch
-        heights.append((rows.min(), rows.max()))
-    h = [b - a for a, b in heights]
-    assert h[0] == pytest.approx(2 * h[1], abs=2) and h[2] == pytest.approx(h[1], abs=2)
-    assert heights[2][0] >= heights[1][1] - 1  # the negative bar starts at the zero line and goes down
-
-
-def test_four_embodiments_figure_draws_each_trace_in_its_colour(tmp_path):
-    img = np.zeros((40, 40, 3), np.uint8)
-    traces = np.array([[[4.5, 5.5 + 8 * e], [36.5, 5.5 + 8 * e]] for e in range(4)])  # horizontal lines
-    p = figures.four_embodiments_figure(img, traces, tmp_path / "four.png", upscale=2, thickness=2)
-    out = cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)
-    for e in range(4):
-        row = int(round((5.5 + 8 * e) * 2 - 0.5))
-        assert (out[row, 40] == figures.PALETTE[e]).all()
-    with pytest.raises(ValueError, match="traces_px"):
-        figures.four_embodiments_figure(img, np.zeros((5, 8, 2)), tmp_path / "x.png")
+# bar charts and the four-embodiment figure: tests/test_figures.py
 
 
 def test_write_rerun_recording(tmp_path):

@@ -593,17 +593,7 @@ def run_benchmark(
         (out / "intervals.json").write_text(json.dumps(tables.json_safe(intervals), indent=2, allow_nan=False) + "\n",
                                             encoding="utf-8")
         res.files += [out / "intervals.md", out / "intervals.json"]
-    figures.bar_chart(result.table, out / "bars_embodiments.png", columns=tables.COLUMNS[:5],
-                      title="NaviTrace score (calibrated): total and per embodiment")
-    figures.bar_chart(result.table, out / "bars_categories.png", columns=tables.COLUMNS[5:],
-                      title="NaviTrace score (calibrated) per category")
-    res.files += [out / "bars_embodiments.png", out / "bars_categories.png"]
-    first = test[0]
-    for m, p in result.predictions.items():
-        safe = "".join(ch if ch.isalnum() else "_" for ch in m)
-        figures.four_embodiments_figure(np.asarray(first["rgb"]), p[0], out / f"four_embodiments_{safe}.png",
-                                        title=f"{m}: {first.get('instruction', '')}"[:80])
-        res.files.append(out / f"four_embodiments_{safe}.png")
+    res.files += _write_figures(result, test[0], intervals, out, bootstrap=bootstrap, bootstrap_seed=bootstrap_seed)
     res.text.append(tables.to_markdown(result.table))
     res.text.append(f"{len(result.sample_ids)} samples, {result.skipped} (sample, embodiment) pairs without ground "
                     "truth skipped")
@@ -635,6 +625,33 @@ def run_benchmark(
         res.text.append(tables.closed_loop_markdown(cl))
     res.text.append(f"wrote {md}, {js}, {rep_path.name} and figures into {out}")
     return res
+
+
+def _write_figures(result: BenchmarkReport, first: Mapping, intervals: list, out: Path, *, bootstrap: int,
+                   bootstrap_seed: int) -> list[Path]:
+    """The PNGs of ``run_benchmark``: score bars (total and embodiments; categories) with each method's
+    bootstrap interval as error bars, the paired intervals, object selection when the table has it, and
+    one four-embodiment figure per method on the first sample."""
+    n_boot = min(bootstrap, 2_000)
+    err = stats.method_intervals(result, n_boot=n_boot, seed=bootstrap_seed) if n_boot > 0 else None
+    note = (f"Error bars: 95 % bootstrap interval of the mean over the {len(result.sample_ids)} test samples "
+            f"({n_boot} replicates)." if err else "No error bars (bootstrap 0).")
+    cap = f"Calibrated score: the vertical centre line scores 0 on average, a ground-truth trace 100. {note}"
+    files = [figures.bar_chart(result.table, out / "bars_embodiments.png", columns=tables.COLUMNS[:5], intervals=err,
+                               title="NaviTrace score (calibrated): total and per embodiment", caption=cap),
+             figures.bar_chart(result.table, out / "bars_categories.png", columns=tables.COLUMNS[5:], intervals=err,
+                               title="NaviTrace score (calibrated) per scenario category", caption=cap, max_panels=4)]
+    if intervals:
+        files.append(figures.intervals_chart(intervals, out / "intervals.png"))
+    sel = figures.object_selection_chart(result.table, out / "object_selection.png", max_panels=4)
+    if sel is not None:
+        files.append(sel)
+    for m, p in result.predictions.items():
+        safe = "".join(ch if ch.isalnum() else "_" for ch in m)
+        files.append(figures.four_embodiments_figure(
+            np.asarray(first["rgb"]), p[0], out / f"four_embodiments_{safe}.png", title=m,
+            instruction=first.get("instruction") or None, goal_px=first.get("goal_px")))
+    return files
 
 
 # ---------------------------------------------------------------- real NaviTrace predictions, seed aggregates
@@ -692,7 +709,8 @@ def score_navitrace(predictions: str | os.PathLike, data: str | os.PathLike, *, 
 def aggregate_reports(reports: Sequence[str | os.PathLike], *, out: str | os.PathLike = "eval",
                       bootstrap: int = 10_000, bootstrap_seed: int = 0) -> BenchmarkRun:
     """Aggregate the ``report.json`` of several seeds' runs into ``OUT/seeds.md`` / ``.json`` (mean ± std,
-    min..max per cell; paired intervals per seed unless ``bootstrap`` is 0). ``BenchmarkRun.aggregate`` is
+    min..max per cell; paired intervals per seed unless ``bootstrap`` is 0) and ``seeds_bars.png`` /
+    ``seeds_intervals.png``. ``BenchmarkRun.aggregate`` is
     ``stats.aggregate_seeds``' result, ``intervals`` ``{seed label: [...]}``."""
     if not reports:
         raise UserError("reports: empty; expected the report.json of one or more `ctjax eval` runs")
@@ -714,8 +732,11 @@ def aggregate_reports(reports: Sequence[str | os.PathLike], *, out: str | os.Pat
         for lab, r in zip(labels, loaded):
             intervals[str(lab)] = stats.compare(r, n_boot=bootstrap, seed=bootstrap_seed)
     md, js = tables.write_seed_tables(agg, intervals, out)
+    files = [md, js, figures.seeds_bar_chart(agg, out / "seeds_bars.png")]
+    if any(intervals.values()):
+        files.append(figures.intervals_chart(intervals, out / "seeds_intervals.png"))
     text = [tables.seeds_markdown(agg)]
     if intervals:
         text.append(tables.intervals_markdown(intervals))
     text.append(f"wrote {md}, {js}")
-    return BenchmarkRun(out=out, intervals=intervals, aggregate=agg, files=[md, js], text=text)
+    return BenchmarkRun(out=out, intervals=intervals, aggregate=agg, files=files, text=text)

@@ -3,6 +3,8 @@
 * ``paired_bootstrap(report, a, b)``: 95 % percentile interval of ``score(a) - score(b)``, total and per
   embodiment, resampling test *samples* with replacement (a sample's embodiments stay together, so the
   total's interval accounts for their correlation). Seeded, reproducible.
+* ``method_intervals(report)``: the same bootstrap interval of each method's mean score per column (the
+  error bars of the figures).
 * ``compare(report)``: the issue's comparisons (CrossTracer - VL-Tracer, w/ goal pose - language only)
   for the methods a report has.
 * ``aggregate_seeds(reports)``: mean, sample std (ddof 1) and min..max per row and column over several
@@ -118,6 +120,30 @@ def paired_bootstrap(report, a: str, b: str, *, n_boot: int = 10_000, seed: int 
 def compare(report, pairs: Iterable[tuple[str, str]] = DEFAULT_COMPARISONS, **kwargs) -> list[dict]:
     """``paired_bootstrap`` for each (a, b) of ``pairs`` whose two methods are in the report."""
     return [paired_bootstrap(report, a, b, **kwargs) for a, b in pairs if a in report.raw and b in report.raw]
+
+
+def method_intervals(report, *, n_boot: int = 2_000, seed: int = 0, level: float = 0.95,
+                     official: bool = False) -> dict[str, dict[str, tuple[float, float]]]:
+    """Bootstrap interval of each method's mean score, per table column: ``{method: {column: (lo, hi)}}``
+    for Total Score, each embodiment and each category (the error bars of the benchmark's figures).
+
+    The same clustered bootstrap as ``paired_bootstrap`` on one method's scores instead of a difference:
+    test samples are resampled with replacement, the statistic is the table's mean over the drawn samples'
+    valid (sample, embodiment) pairs. A category column uses the samples tagged with it, a pair counted
+    as often as its sample lists the category (as ``navitrace.summarize`` does).
+    """
+    out: dict[str, dict[str, tuple[float, float]]] = {}
+    cats = sorted({c for cs in report.categories for c in cs})
+    for m in report.methods:
+        sc = np.where(report.has_gt, report.scores(m, official=official), np.nan)
+        cols = {tables.TOTAL: sc, **{e: sc[:, j] for j, e in enumerate(report.embodiments)}}
+        for c in cats:
+            count = np.array([cs.count(c) for cs in report.categories])
+            cols[c] = np.concatenate([np.where((count >= k)[:, None], sc, np.nan) for k in range(1, count.max() + 1)],
+                                     axis=1)
+        res = {name: bootstrap_interval(d, n_boot=n_boot, seed=seed, level=level) for name, d in cols.items()}
+        out[m] = {name: (r["lo"], r["hi"]) for name, r in res.items() if math.isfinite(r["lo"])}
+    return out
 
 
 # ---------------------------------------------------------------- seeds
