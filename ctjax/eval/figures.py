@@ -355,14 +355,19 @@ def intervals_chart(
     path: str | os.PathLike,
     *,
     columns: Sequence[str] | None = None,
+    comparisons: Sequence[str] | None = None,
     title: str = "Paired differences of the calibrated score",
     caption: str | None = None,
     **kwargs,
 ) -> Path:
     """Paired bootstrap results (``stats.paired_bootstrap``; ``{seed: [result, ...]}`` or a list) as bars at
-    the estimate with the interval as error bars, one row per (comparison, seed), coloured by comparison."""
+    the estimate with the interval as error bars, one row per (comparison, seed), coloured by comparison;
+    ``comparisons``: only these (``"a - b"`` names), in that order."""
     items = ([(str(seed), res) for seed, lst in intervals.items() for res in lst] if isinstance(intervals, Mapping)
              else [("-", res) for res in intervals])
+    if comparisons is not None:
+        items = [it for it in items if it[1]["comparison"] in comparisons]
+        items.sort(key=lambda it: list(comparisons).index(it[1]["comparison"]))
     if not items:
         raise ValueError("intervals: empty; expected paired bootstrap results (stats.compare)")
     cols = list(columns or [tables.TOTAL, *tables.TABLE_EMBODIMENTS])
