@@ -155,16 +155,18 @@ def _frame(body: np.ndarray, *, title: str | None, caption: str | None, subtitle
 
 
 def nice_ticks(lo: float, hi: float, width_px: int, *, max_ticks: int = 6) -> np.ndarray:
-    """Round tick values inside [lo, hi] (a step of 1, 2, 2.5 or 5 times a power of ten, always 0 when 0 is
-    inside): the smallest step that gives at most ``max_ticks`` ticks whose labels, ``width_px`` pixels of
-    axis for the range, stay at least 10 px apart."""
+    """Round tick values inside [lo, hi] (a step of 1, 2, 2.5 or 5 times a power of ten; 0 is one when it
+    is inside): the smallest step giving 2 to ``max_ticks`` ticks whose labels, on ``width_px`` pixels for
+    the range, stay at least 6 px apart; 0 alone (or ``lo``) if no step does."""
     span = max(hi - lo, 1e-9)
     mag = 10.0 ** math.floor(math.log10(span / max_ticks))
     for step in (m * mag * f for f in (1, 10, 100) for m in (1, 2, 2.5, 5)):
         t = np.arange(math.ceil(lo / step - 1e-9), math.floor(hi / step + 1e-9) + 1) * step
+        if len(t) < 2:
+            break
         digits = 0 if float(step).is_integer() else 1
-        label_w = max(text_size(_fmt(v, digits))[0] for v in t) if len(t) else 0
-        if len(t) <= max_ticks and (len(t) < 2 or step / span * width_px >= label_w + 10):
+        label_w = max(text_size(_fmt(v, digits))[0] for v in t)
+        if len(t) <= max_ticks and step / span * width_px >= label_w + 6:
             return t
     return np.array([0.0]) if lo <= 0 <= hi else np.array([lo])
 
@@ -186,7 +188,7 @@ def panel_chart(
     caption: str | None = None,
     colors: Sequence[tuple[int, int, int]] | None = None,
     digits: int = 1,
-    panel_width: int = 150,
+    panel_width: int = 170,
     max_panels: int = 5,
     max_label_width: int = 300,
 ) -> Path:
@@ -194,7 +196,7 @@ def panel_chart(
     0 to ``values[r, p]`` in ``colors[r]`` (default ``PALETTE[r % 8]``), the value printed to its right;
     with ``lo`` / ``hi`` (``[R, P]``, NaN: none) a black error bar from ``lo`` to ``hi`` with end caps
     across the bar's centre row. Every panel shares one axis (round ticks, light grid, zero line) so bars
-    compare across panels. NaN values leave the cell empty. Returns the PNG path."""
+    compare across panels. A NaN value shows "n/a" in grey. Returns the PNG path."""
     vals = np.asarray(values, dtype=np.float64).reshape(len(labels), len(panels))
     lo = np.full_like(vals, np.nan) if lo is None else np.asarray(lo, dtype=np.float64).reshape(vals.shape)
     hi = np.full_like(vals, np.nan) if hi is None else np.asarray(hi, dtype=np.float64).reshape(vals.shape)
@@ -246,9 +248,10 @@ def _panel_block(label_lines, label_w, heads, vals, lo, hi, colors, axis, ticks,
             put_text(img, ln, x0 + (panel_width - text_size(ln)[0]) // 2, th + 2 + i * line_height())
         for r in range(vals.shape[0]):
             v = vals[r, p]
-            if not math.isfinite(v):
-                continue
             yc = int(y_rows[r] + row_h[r] // 2)
+            if not math.isfinite(v):  # no valid sample in this cell
+                put_text(img, "n/a", to_x(0.0) + 4, yc + th // 2, color=(150, 150, 150))
+                continue
             xa, xb = sorted((to_x(0.0), to_x(v)))
             cv2.rectangle(img, (xa, yc - BAR_H // 2), (xb, yc - BAR_H // 2 + BAR_H - 1), colors[r], -1)
             end = max(to_x(0.0), to_x(v))
