@@ -8,10 +8,12 @@
   and JSON; the closed-loop table; the seeds table (mean ± std, min..max) and the paired-interval table.
 * ``ctjax.eval.report``: ``BenchmarkReport``, per-sample raw errors of every method with the calibrated
   normaliser (JSON ``report.json``, ``load``).
-* ``ctjax.eval.stats``: paired bootstrap intervals over test samples, aggregation over seeds.
+* ``ctjax.eval.stats``: paired bootstrap intervals over test samples (and of each method's mean, the
+  figures' error bars), aggregation over seeds.
 * ``ctjax.eval.closed_loop``: lifting pixel traces to the ground, a per-embodiment unicycle controller,
   the optimal-planner reference (``data_pipeline.grid_planner``) and the paper's SR, SPL and STT.
-* ``ctjax.eval.figures``: bar charts and the four-embodiment figure (OpenCV), ``write_rerun``.
+* ``ctjax.eval.figures``: bar charts with the value on each bar and error bars (benchmark table, seeds,
+  paired intervals, object selection) and the four-embodiment grid (OpenCV), ``write_rerun``.
 * ``ctjax.eval.baselines``: the reference rows that need no model (vertical centre line, constant trace,
   straight line to the goal, planner reference).
 * ``ctjax.eval.benchmark``: the library entry points: ``run_benchmark(data, run=..., out=...)`` (what
