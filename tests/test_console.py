@@ -88,26 +88,41 @@ def test_line_mode_iteration_and_silence():
     assert quiet.getvalue() == ""
 
 
-def test_bar_follows_the_mode(capsys, monkeypatch):
+class _Stream(io.StringIO):
+    def __init__(self, tty: bool):
+        super().__init__()
+        self.tty = tty
+
+    def isatty(self) -> bool:
+        return self.tty
+
+
+def test_bar_follows_the_mode(monkeypatch):
     monkeypatch.delenv("CTJAX_PROGRESS", raising=False)
-    # pytest's captured stderr is not a terminal: lines, never a bar
+    err = _Stream(tty=False)  # a log file or a pipe: lines, never a bar
+    monkeypatch.setattr(sys, "stderr", err)
     b = console.bar(total=100, desc="auto", unit="step")
     assert isinstance(b, console.LineProgress) and b.enabled
     for _ in range(100):
         b.update()
     b.close()
-    err = capsys.readouterr().err
-    assert "\r" not in err and len(err.splitlines()) == 10
+    assert "\r" not in err.getvalue() and len(err.getvalue().splitlines()) == 10
     off = console.bar(total=100, desc="off", enabled=False)
     off.update(100)
     off.close()
-    assert capsys.readouterr().err == ""
-    console.configure("bars")  # --progress
-    b = console.bar(total=10, desc="forced", file=sys.stderr)
+    assert len(err.getvalue().splitlines()) == 10  # nothing more
+    tty = _Stream(tty=True)  # a terminal: a tqdm bar
+    monkeypatch.setattr(sys, "stderr", tty)
+    b = console.bar(total=10, desc="terminal", file=tty)
+    assert isinstance(b, tqdm)
+    b.close()
+    monkeypatch.setattr(sys, "stderr", err)
+    console.configure("bars")  # --progress: a bar in the log too
+    b = console.bar(total=10, desc="forced", file=err)
     assert isinstance(b, tqdm)
     b.update(10)
     b.close()
-    assert "\r" in capsys.readouterr().err
+    assert "\r" in err.getvalue()
     console.configure(None)
     monkeypatch.setenv("CTJAX_PROGRESS", "off")
     assert console.mode() == "off"
