@@ -398,3 +398,18 @@ def test_no_candidates_no_tiers_no_extra_output(tmp_path):
     md, _ = tables.write_table(rep.table, tmp_path)
     assert md.read_text() == tables.to_markdown(rep.table)
     assert not {"tiers", "selected", "n_candidates"} & set(rep.to_dict())
+
+
+def test_ground_truths_skip_a_planner_that_found_no_path():
+    """A failed grid plan is stored as zeros with grid_status NO_PATH: it is no ground truth (before, it
+    counted as a trace through the image centre, which a centre-ish prediction matched)."""
+    cv, ground_truths_px = conventions, bm.ground_truths_px
+    ref = np.full((2, 8, 2), 0.5)
+    sample = {"ref_traces": ref, "label_status": np.array([cv.OK, cv.NO_PATH]),
+              "grid_traces": np.zeros((2, 8, 2)), "grid_status": np.array([cv.NO_PATH, cv.OK])}
+    gts0 = ground_truths_px(sample, 0, 100, 100)
+    assert len(gts0) == 1 and np.array_equal(gts0[0], np.full((8, 2), 75.0))  # (0.5 + 1) / 2 * 100
+    gts1 = ground_truths_px(sample, 1, 100, 100)  # the labeler failed, the grid planner did not
+    assert len(gts1) == 1 and np.array_equal(gts1[0], np.full((8, 2), 50.0))
+    del sample["grid_status"]  # data without the status layer: every finite trace counts, as before
+    assert len(ground_truths_px(sample, 0, 100, 100)) == 2

@@ -185,15 +185,11 @@ def grid_reference_traces(
 def ground_truths_px(sample: Mapping, e: int, width: int, height: int) -> list[np.ndarray]:
     """The GT pixel traces of one (sample, embodiment), labeler first, grid planner second."""
     gts = []
-    ref = sample.get("ref_traces")
-    status = sample.get("label_status")
-    if ref is not None and (status is None or int(np.asarray(status)[e]) not in NO_TRACE_STATUS):
-        t = np.asarray(ref[e], dtype=np.float64)
-        if np.isfinite(t).all():
-            gts.append(xy_to_px(t, width, height))
-    grid = sample.get("grid_traces")
-    if grid is not None and e < len(grid):
-        t = np.asarray(grid[e], dtype=np.float64)
+    for traces, status in (("ref_traces", "label_status"), ("grid_traces", "grid_status")):
+        tr, st = sample.get(traces), sample.get(status)
+        if tr is None or e >= len(tr) or (st is not None and int(np.asarray(st)[e]) in NO_TRACE_STATUS):
+            continue  # a planner that found no path writes zeros there: no ground truth, not the image centre
+        t = np.asarray(tr[e], dtype=np.float64)
         if np.isfinite(t).all():
             gts.append(xy_to_px(t, width, height))
     return gts
