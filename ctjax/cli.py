@@ -2,12 +2,15 @@
 
 Each verb lives in its own module of `ctjax.commands` exposing `add_arguments(parser)` and `run(args) -> int`,
 which parse arguments and call the library; the module is imported only when its verb runs, so `ctjax
---help` stays fast and optional parts stay optional. `ctjax --version` prints the version; `--no-progress`
-turns the progress bars off in every verb that shows one.
+--help` stays fast and optional parts stay optional. `ctjax --version` prints the version. Every verb that shows
+progress draws bars on a terminal and one line per 10 % when stderr is not one; `--progress` forces the bars,
+`--no-progress` turns progress off (ctjax.console).
 
 One error boundary for every verb: a user error (`ctjax.errors.is_user_error`: a ValueError such as
 UserError, ConfigError or DatasetError, or an OSError about a named path) ends the command with exit
-status 2 and one line `ctjax VERB: error: MESSAGE` on stderr, no traceback. `--debug` (anywhere on the
+status 2 and one line `ctjax VERB: error: MESSAGE` on stderr, no traceback; an environment failure
+(`ctjax.errors.is_environment_error`: disk full, read-only file system, port in use) the same way with
+exit status 1. `--debug` (anywhere on the
 command line) or the environment variable CTJAX_DEBUG=1 lets the exception through with its traceback.
 Other exceptions are bugs and keep their traceback. Ctrl-C exits with 130.
 """
@@ -20,7 +23,7 @@ import os
 import sys
 
 import ctjax
-from ctjax import errors
+from ctjax import console, errors
 
 VERBS: dict[str, tuple[str, str]] = {
     "generate": ("ctjax.commands.generate", "render a synthetic dataset (scenes, labels, tasks)"),
@@ -66,6 +69,7 @@ def debug_requested(argv: list[str]) -> tuple[bool, list[str]]:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     debug, argv = debug_requested(argv)
+    console.set_debug(debug)  # before any verb module is imported: --debug shows optional-backend messages
     sys_argv = sys.argv
     sys.argv = [sys_argv[0], *argv]
     try:
@@ -80,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "verb", None):
         parser.print_help()
         return 2
+    console.configure_from_args(args)  # --progress: bars even when stderr is not a terminal
     try:
         module = importlib.import_module(args._module)
         return int(module.run(args) or 0)
@@ -89,10 +94,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ctjax {args.verb}: interrupted", file=sys.stderr)
         return 130
     except Exception as e:  # noqa: BLE001 - the one error boundary of the command line
-        if debug or not errors.is_user_error(e):
+        env = errors.is_environment_error(e)  # disk full, read-only, port in use: exit 1
+        if debug or not (env or errors.is_user_error(e)):
             raise
         print(f"ctjax {args.verb}: error: {errors.one_line(e)}", file=sys.stderr)
-        return 2
+        return 1 if env else 2
 
 
 if __name__ == "__main__":

@@ -35,8 +35,8 @@ from typing import Any, Callable
 import cv2
 import jax
 import numpy as np
-from tqdm import tqdm
 
+from ctjax import console, safeio
 from data_pipeline import dataset as D
 from data_pipeline import layouts as LY
 from data_pipeline import merge as MG
@@ -47,6 +47,9 @@ from data_pipeline import tasks2 as TK2
 from data_pipeline import worker_lifecycle as WL
 
 MAX_ATTEMPTS = 12
+#: upper bounds of `ctjax generate` (documented in docs/integrity.md): checked before anything is written
+MAX_SAMPLES = 10_000_000
+MAX_RESOLUTION = 2048
 TRAIN_RESOLUTION = 64
 
 
@@ -402,6 +405,10 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
                         ("workers", workers, 0)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
             raise ValueError(f"generate: {name} must be an int >= {lo}, got {v!r}")
+    for name, v, hi in (("num", num, MAX_SAMPLES), ("resolution", resolution, MAX_RESOLUTION),
+                        ("train_resolution", train_resolution, MAX_RESOLUTION), ("workers", workers, 256)):
+        if v > hi:
+            raise ValueError(f"generate: {name} must be <= {hi}, got {v!r}")
     if chunk is not None and (not isinstance(chunk, int) or chunk < 1):
         raise ValueError(f"generate: chunk must be an int >= 1, got {chunk!r}")
     n_shards = (num + shard_size - 1) // shard_size
@@ -416,6 +423,14 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
     chunk = min(RD.default_chunk(resolution), PIECE) if chunk is None else chunk
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
+    part = None if shards is None else f"generate-{shards[0]}-{shards[1]}"
+    with safeio.writer_lock(root, "this dataset", part=part):  # one generator per dataset (or per --shards part)
+        return _generate_locked(root, num, seed, resolution, chunk, shard_size, train_resolution, cfg, progress,
+                                shards, workers)
+
+
+def _generate_locked(root: Path, num, seed, resolution, chunk, shard_size, train_resolution, cfg, progress, shards,
+                     workers) -> Path:
     gen = generator_config(num, seed, resolution, shard_size, train_resolution, cfg)
     mpath = root / D.MANIFEST
     if mpath.exists():
@@ -443,6 +458,8 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
         if D.read_manifest(root)["generator"] != gen:
             raise ValueError(f"generate: {root} holds a dataset made with different settings; use another --out")
         m = D.read_manifest(root)
+    with D.locked(root):  # .manifest.json.PID.tmp of a killed process (every live writer writes under this lock)
+        safeio.remove_stale_temps(root)
     for tmp in root.glob(".tmp-shard-*"):  # leftovers of an interrupted run (not of a live process)
         if not _pid_alive(tmp.name.rsplit("-", 1)[-1]):
             shutil.rmtree(tmp, ignore_errors=True)
@@ -453,14 +470,19 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
         if name not in recorded and (root / name).is_dir():
             want = min(shard_size, num - k * shard_size)
             try:
-                meta = json.loads((root / name / "meta.json").read_text())
-                ok = len(meta) == want and (root / name / "base.npz").exists()
-            except (OSError, json.JSONDecodeError):
+                safeio.check_inside(root / name, root, name)
+                meta = json.loads(safeio.read_bytes(root / name / "meta.json", max_bytes=safeio.MAX_MANIFEST_BYTES,
+                                                    root=root, what=f"{name}/meta.json"))
+                ok = (isinstance(meta, list) and len(meta) == want
+                      and safeio.check_file(root / name / "base.npz", root=root) >= 0)
+            except (OSError, ValueError):  # unreadable, not JSON, a special file or a link out: redo the shard
                 ok = False
             if ok:
                 sha, size = D.file_record(root / name, ["base.npz", "meta.json"])
                 D.add_shard_to_manifest(root, {"name": name, "num": want, "sha256": sha, "bytes": size, "layers": []})
                 recorded.add(name)
+            elif (root / name).is_symlink():  # a link (out of the dataset): the link goes, never its target
+                (root / name).unlink()
             else:
                 shutil.rmtree(root / name)
     lo_k, hi_k = (0, n_shards) if shards is None else shards
@@ -471,7 +493,8 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
         MG.begin_part(root, "generate", lo_k, hi_k, gen)
     span = sum(min(shard_size, num - k * shard_size) for k in range(lo_k, hi_k))
     done_samples = span - sum(min(shard_size, num - k * shard_size) for k in todo)
-    bar = tqdm(total=span, initial=done_samples, desc=f"generate {root.name}", unit="scene", disable=not progress)
+    bar = console.bar(total=span, initial=done_samples, desc=f"generate {root.name}", unit="scene",
+                      enabled=progress)
     t0 = time.time()
     if workers > 0 and todo:
         fit = workers_that_fit(workers, resolution, shm_free_bytes())

@@ -42,8 +42,8 @@ from typing import Any
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
+from ctjax import console, safeio
 from ctjax.embodiments import EMBODIMENTS
 from ctjax.errors import UserError
 from data_pipeline import costmap as cm
@@ -56,6 +56,8 @@ from data_pipeline.grid_planner import grid_plan
 LAYER = "labels"
 TRAIN_RES = 64
 AGNOSTIC_SLOT = len(EMBODIMENTS)
+#: the most RRT* iterations per plan (the paper uses 10,000; memory grows with iterations x batch)
+MAX_ITERATIONS = 1_000_000
 LABEL_KEYS = ("cost_maps", "ref_traces", "label_status", "ref_cost", "agnostic_traces", "agnostic_status",
               "grid_traces", "grid_status", "grid_cost")
 
@@ -187,8 +189,19 @@ def label_dataset(
 ) -> dict[str, Any]:
     """Label every shard that lacks a complete labels layer; returns a summary (shards, samples, seconds).
 
-    ``shards = (start, stop)``: only those shard indices, one part of several (data_pipeline/merge.py)."""
+    ``shards = (start, stop)``: only those shard indices, one part of several (data_pipeline/merge.py).
+    One labeler per dataset (``safeio.writer_lock``; parts on disjoint ``shards`` share it): a second one
+    exits with an error naming the first one's PID."""
     root = Path(root)
+    if not root.is_dir():
+        D.read_manifest(root)  # the reader's own message for a missing or wrong --data
+    part = None if shards is None else f"label-{shards[0]}-{shards[1]}"
+    with safeio.writer_lock(root, "this dataset", part=part):
+        return _label_locked(root, rrt_config=rrt_config, costs_path=costs_path, workers=workers, batch=batch,
+                             chunk=chunk, seed=seed, force=force, progress=progress, shards=shards)
+
+
+def _label_locked(root: Path, *, rrt_config, costs_path, workers, batch, chunk, seed, force, progress, shards):
     cc = cm.load_cost_config(costs_path)
     rrt_config = rs.config_from_costs(cc) if rrt_config is None else rrt_config
     if (rrt_config.c_obs, rrt_config.c_max) != (cc.params.c_obs, cc.params.clip[1]):
@@ -197,6 +210,8 @@ def label_dataset(
     for name, v in (("workers", workers), ("batch", batch), ("chunk", chunk)):
         if not isinstance(v, int) or v < 1:
             raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+    with D.locked(root):  # .manifest.json.PID.tmp of a killed process (every live writer writes under this lock)
+        safeio.remove_stale_temps(root)
     ds = D.open(root, check_layers=False)  # a damaged labels layer is redone, not a reason to stop
     m = ds.manifest
     todo_k = [k for k in range(len(m["shards"])) if force or not shard_done(ds, k)]
@@ -209,6 +224,7 @@ def label_dataset(
                                                "costs": dataclasses.asdict(cc)})
     for k in todo_k:
         _load_base(ds, k)  # checksum and rows of base.npz, once, before any work is handed out
+        ds.shard_meta(k)  # and a readable meta.json of the shard's samples
     todo = [m["shards"][k] for k in todo_k]
     skipped = len(m["shards"]) - len(todo)
     units = [(str(root), k, lo, min(lo + chunk, m["shards"][k]["num"]), rrt_config,
@@ -217,7 +233,7 @@ def label_dataset(
     parts: dict[str, dict[int, dict]] = {s["name"]: {} for s in todo}
     nchunks = {s["name"]: -(-s["num"] // chunk) for s in todo}
     t0 = time.perf_counter()
-    bar = tqdm(total=sum(s["num"] for s in todo), unit="sample", desc="ctjax label", disable=not progress)
+    bar = console.bar(total=sum(s["num"] for s in todo), unit="sample", desc="ctjax label", enabled=progress)
 
     def collect(shard: str, lo: int, arr: dict) -> None:
         parts[shard][lo] = arr
@@ -253,6 +269,9 @@ def planner_config(preset: str = "paper", *, iterations: int | None = None, earl
         raise UserError(f"--preset: expected one of {sorted(rs.PRESETS)}, got {preset!r}")
     over = {}
     if iterations is not None:
+        if not isinstance(iterations, int) or not 1 <= iterations <= MAX_ITERATIONS:
+            raise UserError(f"--iterations: expected an integer in 1..{MAX_ITERATIONS} (the paper uses 10000), "
+                            f"got {iterations!r}")
         over["iterations"] = iterations
     if early_stop is not None:
         over["early_stop"] = early_stop
@@ -261,6 +280,6 @@ def planner_config(preset: str = "paper", *, iterations: int | None = None, earl
                         f"(like data_pipeline/costs.toml)")
     try:
         cc = cm.load_cost_config(costs)
-    except ValueError as e:  # TOML syntax (tomllib names no file) or a bad value
-        raise UserError(f"--costs {costs or cm.DEFAULT_COSTS_TOML}: {e}") from e
+    except (ValueError, RecursionError) as e:  # TOML syntax (tomllib names no file), nesting or a bad value
+        raise UserError(f"--costs {costs or cm.DEFAULT_COSTS_TOML}: {str(e)[:300] or 'nested too deeply'}") from e
     return rs.config_from_costs(cc, base=dataclasses.replace(rs.PRESETS[preset], **over))

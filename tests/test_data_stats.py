@@ -28,6 +28,7 @@ START = np.array([R / 2, R - 0.5])
 GOAL = np.array([R / 2, 30.5])
 TARGET_X = (32, 20, 44, 32)
 AREAS = (100, 256, 36, 400)
+V2_OTHER_GOAL = np.array([33.0, 33.0])  # task 2's other candidate's goal point (v2 field)
 OTHER_BASE = np.array([26.0, 37.5])  # bottom centre of the other candidate: row 37, columns 24..27
 
 
@@ -72,11 +73,14 @@ def make_samples():
         target = {"inst": 3, "noun": "box"}
         if tier:
             target["tier"] = tier
+        extra = {}
+        if i == 2:  # a v2 task: goal points given (the target's is the goal pixel), not the mask fallback
+            extra = {"candidate_goals": [GOAL.tolist(), V2_OTHER_GOAL.tolist()], "generator": "v2"}
         out.append({
             "rgb": np.zeros((R, R, 3), np.uint8), "seg": seg, "seg64": seg, "instance": inst,
             "start_px": START.astype(np.float32), "goal_px": goal.astype(np.float32),
             "meta": {"layout": layout, "instruction": "Go to the box.", "categories": ["Visibility"],
-                     "target": target, "candidates": [3, 4], "split": "train" if i == 0 else "test"},
+                     "target": target, "candidates": [3, 4], "split": "train" if i == 0 else "test", **extra},
             "ref_traces": conventions.px_to_xy(refs, R, R).astype(np.float32),
             "label_status": np.asarray(status, np.int8),
             "agnostic_traces": conventions.px_to_xy(refs[0], R, R).astype(np.float32),
@@ -148,6 +152,19 @@ def test_label_figures_follow_the_bends(report):
     assert o["usable"] == pytest.approx(100 * 14 / 16) and o["usable_tasks"] == pytest.approx(50.0)
 
 
+def test_per_embodiment_figures(report):
+    emb = report["embodiments"]
+    assert list(emb) == ["Human", "Legged Robot", "Wheeled Robot", "Bicycle"]
+    # the agnostic trace is the human label (task 3: none): the wheeled label leaves it by |8 - 0| * 6/8 px
+    # in task 0, 0 in task 1, |0 - 2| * 6/8 in task 2 (task 3: the wheeled label is unusable)
+    want = np.mean([8 * 6 / 8, 0.0, 2 * 6 / 8]) / R * 100
+    assert emb["Wheeled Robot"]["label_to_agnostic"] == pytest.approx(want, abs=1e-4)
+    assert emb["Human"]["label_to_agnostic"] == pytest.approx(0.0, abs=1e-4)
+    assert emb["Bicycle"]["usable"] == pytest.approx(75.0)
+    assert emb["Wheeled Robot"]["deviation_median"] == pytest.approx(np.median([8, 4, 0]) / R * 100, abs=1e-4)
+    assert emb["Human"]["refiner_headroom"] == pytest.approx(100 - emb["Human"]["agnostic"])
+
+
 def test_coverage_counts_target_pixels_scaled_to_64(report):
     cov = np.array(AREAS) * (64 / R) ** 2
     o = report["overall"]
@@ -213,11 +230,13 @@ def test_selection_of_the_straight_line(report):
     o = report["overall"]
     assert o["multi_candidate_tasks"] == 4
     for name, end in (("straight line to goal (oracle goal)", GOAL), ("vertical centre line", np.array([32.0, 32.0]))):
-        want = [np.linalg.norm(end - target_base(i)) < np.linalg.norm(end - OTHER_BASE) for i in range(4)]
+        points = [(target_base(i), OTHER_BASE) if i != 2 else (GOAL, V2_OTHER_GOAL) for i in range(4)]
+        want = [np.linalg.norm(end - t) < np.linalg.norm(end - o) for t, o in points]
         assert 0 < np.mean(want) < 1  # the fixture has right and wrong selections
         assert o["selection"][name] == pytest.approx(100 * np.mean(want))
     assert o["selection_straight"] == o["selection"]["straight line to goal (oracle goal)"]
-    assert "instance-mask bottom centre" in report["selection_source"]
+    assert report["selection_source"] == "candidate_goals, instance-mask bottom centre"
+    assert report["generator"] == "v1, v2"
 
 
 # ---------------------------------------------------------------- selection module
@@ -260,6 +279,9 @@ def test_cli_prints_markdown_and_writes_json(dataset, tmp_path, capsys):
     got = json.loads((tmp_path / "s.json").read_text())
     assert got["split"] == "test" and got["samples"] == 3 and got["score_resolution"] == 1024
     assert "| straight line to the goal pixel, calibrated Total |" in md and "### Per description tier" in md
+    # the test split is tasks 1-3: their labels and targets only
+    assert got["overall"]["usable"] == pytest.approx(100 * 10 / 12)
+    assert got["overall"]["coverage_ge64"] == pytest.approx(100 * 2 / 3)
     want = data_stats.compute(root, split="test", progress=False)
     assert got["overall"]["straight"] == pytest.approx(want["overall"]["straight"], abs=1e-12)
     assert got["overall"]["deviation_median"] == pytest.approx(want["overall"]["deviation_median"], abs=1e-12)

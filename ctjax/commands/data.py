@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from ctjax import console
 from ctjax.errors import UserError, positive_int
 from ctjax.eval import benchmark, data_stats
 
@@ -24,7 +25,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--run", type=Path, default=None,
                    help="also score and rate the object selection of this trained run's model rows")
     s.add_argument("--max-samples", type=positive_int, default=None, help="only the first N samples")
-    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    console.add_progress_flags(s)  # --progress / --no-progress
 
 
 def run(args) -> int:
