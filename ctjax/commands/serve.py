@@ -1,9 +1,11 @@
-"""`ctjax serve`: the HTTP inference server (``ctjax.deploy.serve.serve``; endpoints and limits there)."""
+"""`ctjax serve`: the HTTP inference server (``ctjax.deploy.serve.serve``: endpoints there; HTTP limits in
+``ctjax.deploy.httpio.Limits``)."""
 
 from __future__ import annotations
 
 import argparse
 
+from ctjax.deploy import httpio
 from ctjax.deploy import serve as SV
 from ctjax.errors import int_in, positive_float
 
@@ -17,27 +19,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-body-mb", type=positive_float, default=16.0, help="largest request body accepted")
     p.add_argument("--max-image-side", type=int_in(1, SV.MAX_IMAGE_SIDE), default=4096, help="largest image width/height accepted")
     p.add_argument("--strict-size", action="store_true", help="accept only images of exactly the model size")
-    p.add_argument("--max-connections", type=int_in(1, SV.MAX_CONNECTIONS), default=SV.Limits.max_connections,
+    p.add_argument("--max-connections", type=int_in(1, httpio.MAX_CONNECTIONS), default=httpio.Limits.max_connections,
                    help="open connections at most (the next gets 503)")
-    p.add_argument("--max-decodes", type=int_in(1, 256), default=SV.Limits.max_decodes,
+    p.add_argument("--max-decodes", type=int_in(1, 256), default=httpio.Limits.max_decodes,
                    help="requests parsed and decoded at once (bounds memory, see docs/benchmarks_serve.md)")
-    p.add_argument("--max-connections-per-client", type=int_in(1, SV.MAX_CONNECTIONS),
-                   default=SV.Limits.max_connections_per_client,
+    p.add_argument("--max-connections-per-client", type=int_in(1, httpio.MAX_CONNECTIONS),
+                   default=httpio.Limits.max_connections_per_client,
                    help="open connections from one client address at most (its next gets 503)")
-    p.add_argument("--header-timeout-s", type=positive_float, default=SV.Limits.header_timeout_s,
+    p.add_argument("--header-timeout-s", type=positive_float, default=httpio.Limits.header_timeout_s,
                    help="seconds from a request's first byte to the end of its headers (408 beyond)")
-    p.add_argument("--request-timeout-s", type=positive_float, default=SV.Limits.request_timeout_s,
+    p.add_argument("--request-timeout-s", type=positive_float, default=httpio.Limits.request_timeout_s,
                    help="seconds from a request's first byte to the end of its body (408 beyond)")
-    p.add_argument("--idle-timeout-s", type=positive_float, default=SV.Limits.idle_timeout_s,
+    p.add_argument("--idle-timeout-s", type=positive_float, default=httpio.Limits.idle_timeout_s,
                    help="seconds a kept-alive connection may wait for its next request")
     p.add_argument("--no-warmup", action="store_true", help="do not compile the batch buckets at start")
     p.add_argument("--verbose", action="store_true", help="log every request to stderr")
 
 
 def run(args) -> int:
-    if args.max_body_mb > SV.MAX_BODY_MB:
-        raise ValueError(f"--max-body-mb: expected a number in (0, {SV.MAX_BODY_MB}], got {args.max_body_mb}")
-    limits = SV.Limits(max_body_bytes=int(args.max_body_mb * (1 << 20)), max_connections=args.max_connections,
+    if args.max_body_mb > httpio.MAX_BODY_MB:
+        raise ValueError(f"--max-body-mb: expected a number in (0, {httpio.MAX_BODY_MB}], got {args.max_body_mb}")
+    limits = httpio.Limits(max_body_bytes=int(args.max_body_mb * (1 << 20)), max_connections=args.max_connections,
                        max_connections_per_client=args.max_connections_per_client,
                        max_decodes=args.max_decodes, header_timeout_s=args.header_timeout_s,
                        request_timeout_s=args.request_timeout_s, idle_timeout_s=args.idle_timeout_s)
