@@ -9,6 +9,7 @@ imported, so a violation is found even in a module that no test imports.
 from __future__ import annotations
 
 import ast
+import sys
 from pathlib import Path
 
 import pytest
@@ -220,3 +221,38 @@ def test_checker_finds_what_it_should(tmp_path):
     assert a[0] == ["ctjax.models.b"] and a[1] == [(4, "json")] and a[3] == [(5, "ctjax.models.b._x")]
     assert b[0] == ["ctjax.models.a", "ctjax.models.a"] and b[2] == [4]
     assert layer_of("ctjax.config") == "core" and layer_of(c[0][0]) == "models"
+
+
+#: folders already split at their seams (issue 28, ../shared/STYLE.md habit 22); more join as they are split
+SIZE_CHECKED = ("ctjax/deploy",)
+MAX_MODULE_LINES, MAX_FUNCTION_LINES = 700, 120
+
+
+def test_split_folders_stay_under_the_size_limits():
+    """No module of a split folder over 700 lines, no function (or method) over 120, counted from the AST."""
+    bad = []
+    for m, path in MODULES.items():
+        rel = path.relative_to(ROOT).as_posix()
+        if not rel.startswith(SIZE_CHECKED):
+            continue
+        text = path.read_text()
+        if len(text.splitlines()) > MAX_MODULE_LINES:
+            bad.append(f"{rel}: {len(text.splitlines())} lines")
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_FUNCTION_LINES:
+                    bad.append(f"{rel}:{node.lineno} {node.name}: {n} lines")
+    assert not bad, "too large:\n" + "\n".join(bad)
+
+
+def test_server_http_side_is_standard_library_and_blind_to_the_service():
+    """The server's three parts (docs/serving.md): ``deploy.httpio`` (HTTP reading and every HTTP limit)
+    imports only the standard library, so it cannot reach into the service or the model; the batcher
+    imports nothing of the service; only ``deploy.serve`` puts them together."""
+    stdlib = set(sys.stdlib_module_names)
+    tree = ast.parse(MODULES["ctjax.deploy.httpio"].read_text())
+    roots = [_top_level(n) for n in tree.body if isinstance(n, (ast.Import, ast.ImportFrom))]
+    assert roots and all(r in stdlib or r == "__future__" for r in roots), roots
+    assert "ctjax.deploy.serve" not in SCANS["ctjax.deploy.batcher"][0]
+    assert {"ctjax.deploy.httpio", "ctjax.deploy.batcher"} <= set(SCANS["ctjax.deploy.serve"][0])
