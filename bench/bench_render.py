@@ -35,9 +35,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def _scenes(n, cfg):
-    from data_pipeline import scenes as S
+    from data_pipeline import layouts_v1 as LY1
 
-    return [S.sample_scene(0, i, cfg) for i in range(n)]
+    return [LY1.sample_scene(0, i, cfg) for i in range(n)]
 
 
 def _gl_worker(backend: str, res: int, n: int, repeats: int) -> dict:

@@ -1,10 +1,10 @@
 """`ctjax generate`: render a synthetic dataset (scenes, tasks, camera, top-down maps) to disk.
 
-Sample i of a dataset with seed S is a pure function of (S, i): its scene is `scenes.sample_scene(S, i,
-attempt=a)` where a is the first attempt whose rendering yields a valid task (a visible candidate with
-a visible ground contact); its split is a function of its scene seed. Shards are generated one after
-another with a progress bar; a shard is complete only after its directory is renamed into place and
-recorded in the manifest, so an interrupted run resumes at the first missing shard.
+Sample i of a dataset with seed S is a pure function of (S, i): its scene is `sample_scene(S, i, attempt=a)`
+(`layouts_v1` or `layouts` by `SceneConfig.generator`) where a is the first attempt whose rendering yields a
+valid task (a visible candidate with a visible ground contact); its split is a function of its scene seed.
+Shards are generated one after another with a progress bar; a shard is complete only after its directory is
+renamed into place and recorded in the manifest, so an interrupted run resumes at the first missing shard.
 
 With `workers > 0` the host-side work (scene sampling, tasks, top-down maps, the 64x64 copies, shard
 writing and checksums: most of the time per sample) runs in that many spawned worker processes, one
@@ -39,6 +39,7 @@ import numpy as np
 from ctjax import console, safeio
 from data_pipeline import dataset as D
 from data_pipeline import layouts as LY
+from data_pipeline import layouts_v1 as LY1
 from data_pipeline import merge as MG
 from data_pipeline import render as RD
 from data_pipeline import scenes as S
@@ -77,8 +78,8 @@ def resize_train(rgb: np.ndarray, seg: np.ndarray, size: int = TRAIN_RESOLUTION)
 
 
 def sample_scene(seed: int, index: int, cfg: S.SceneConfig, attempt: int = 0) -> S.Scene:
-    """The scene of (seed, index, attempt) by the generator `cfg.generator` ("v1": scenes, "v2": layouts)."""
-    fn = LY.sample_scene if cfg.generator == "v2" else S.sample_scene
+    """The scene of (seed, index, attempt) by the generator `cfg.generator` ("v1": layouts_v1, "v2": layouts)."""
+    fn = LY.sample_scene if cfg.generator == "v2" else LY1.sample_scene
     return fn(seed, index, cfg, attempt=attempt)
 
 

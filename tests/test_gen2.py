@@ -12,6 +12,7 @@ import pytest
 from data_pipeline import dataset as D
 from data_pipeline import generate as G
 from data_pipeline import layouts as LY
+from data_pipeline import layouts_v1 as LY1
 from data_pipeline import scenes as S
 from data_pipeline import tasks2 as TK2
 from data_pipeline.layouts import builder as LB
@@ -24,7 +25,7 @@ def test_v2_is_default_and_v1_stays_selectable():
     gen = G.generator_config(10, 0, 64, 8, 64, CFG)
     assert gen["scene_config"]["generator"] == "v2"
     v1 = S.SceneConfig(generator="v1")
-    a, b = G.sample_scene(4, 2, v1), S.sample_scene(4, 2, v1)  # v1 through the dispatcher = scenes.sample_scene
+    a, b = G.sample_scene(4, 2, v1), LY1.sample_scene(4, 2, v1)  # v1 through the dispatcher = layouts_v1's
     np.testing.assert_array_equal(a.geom_pos, b.geom_pos)
     with pytest.raises(ValueError, match="generator"):
         S.SceneConfig(generator="v3")

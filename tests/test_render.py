@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from data_pipeline import render as RD
+from data_pipeline import layouts_v1 as LY1
 from data_pipeline import scenes as S
 
 CFG = S.SceneConfig()
@@ -16,7 +17,7 @@ RES = 32
 
 
 def _scenes():
-    return [S.sample_scene(7, i, CFG, layout=S.LAYOUTS[i % 4]) for i in range(8)]
+    return [LY1.sample_scene(7, i, CFG, layout=S.LAYOUTS[i % 4]) for i in range(8)]
 
 
 @pytest.fixture(scope="module")
@@ -146,7 +147,7 @@ def _assert_renders_agree(a, b):
 
 def test_sphere_depth_closed_form():
     """A lone sphere straight ahead: per-pixel silhouette and z-depth from the closed-form ray-sphere hit."""
-    scene = S.sample_scene(0, 0, CFG, layout="park")
+    scene = LY1.sample_scene(0, 0, CFG, layout="park")
     scene.geom_visible[1:] = False
     g = CFG.slot_types().index(S.SPHERE)
     scene.geom_visible[g] = True

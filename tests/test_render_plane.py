@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from data_pipeline import render as RD
+from data_pipeline import layouts_v1 as LY1
 from data_pipeline import scenes as S
 
 CFG = S.SceneConfig()
@@ -21,7 +22,7 @@ P0 = np.array([0.3, 2.0, 0.45])  # a point of the plane, 0.45 m above the templa
 
 
 def _scene():
-    sc = S.sample_scene(3, 0, CFG, layout="park")
+    sc = LY1.sample_scene(3, 0, CFG, layout="park")
     sc.geom_visible[1:] = False  # the plane alone: every hit is the plane
     sc.geom_pos[0] = P0
     sc.geom_quat[0] = (math.cos(TILT / 2), *(math.sin(TILT / 2) * K))

@@ -10,6 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from data_pipeline import layouts_v1 as LY1
 from data_pipeline import scenes as S
 from data_pipeline import tasks as TK
 
@@ -24,28 +25,28 @@ def test_label_ids_are_mapillary_vistas_ids():
     for n, i in S.L.items():
         assert names[i] == n
     for i in range(40):
-        sc = S.sample_scene(3, i, CFG)
+        sc = LY1.sample_scene(3, i, CFG)
         used = set(sc.geom_label[sc.geom_visible][1:].tolist()) | set(np.unique(sc.ground).tolist())
         assert used <= set(names), used - set(names)
         assert set(np.unique(sc.ground).tolist()) <= set(S.GROUND_LABELS)
 
 
 def test_scene_is_a_function_of_seed_index_attempt():
-    a, b = S.sample_scene(5, 11, CFG), S.sample_scene(5, 11, CFG)
+    a, b = LY1.sample_scene(5, 11, CFG), LY1.sample_scene(5, 11, CFG)
     for f in ("geom_pos", "geom_quat", "geom_size", "geom_rgb", "geom_label", "ground", "class_rgb"):
         np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
     assert a.objects == b.objects and a.cam_pitch == b.cam_pitch
-    c = S.sample_scene(5, 12, CFG)
-    d = S.sample_scene(5, 11, CFG, attempt=1)
+    c = LY1.sample_scene(5, 12, CFG)
+    d = LY1.sample_scene(5, 11, CFG, attempt=1)
     assert not np.array_equal(a.geom_pos, c.geom_pos) and not np.array_equal(a.geom_pos, d.geom_pos)
     assert a.scene_seed == d.scene_seed != c.scene_seed  # split is stable across attempts
 
 
 def test_bad_arguments_raise_named_errors():
     with pytest.raises(ValueError, match="index"):
-        S.sample_scene(0, -1, CFG)
+        LY1.sample_scene(0, -1, CFG)
     with pytest.raises(ValueError, match="layout"):
-        S.sample_scene(0, 0, CFG, layout="beach")
+        LY1.sample_scene(0, 0, CFG, layout="beach")
     with pytest.raises(ValueError, match="n_box"):
         S.SceneConfig(n_box=0)
     with pytest.raises(ValueError, match="layouts"):
@@ -62,7 +63,7 @@ def test_layouts_contain_what_forces_embodiment_choices():
     seen = {lay: {"ground": set(), "kinds": set()} for lay in S.LAYOUTS}
     for i in range(48):
         lay = S.LAYOUTS[i % 4]
-        sc = S.sample_scene(9, i, CFG, layout=lay)
+        sc = LY1.sample_scene(9, i, CFG, layout=lay)
         seen[lay]["ground"] |= _ground_names(sc)
         seen[lay]["kinds"] |= {o["kind"] for o in sc.objects}
         assert sum(o["target"] for o in sc.objects) >= 2, "several candidate targets per scene"
@@ -75,7 +76,7 @@ def test_layouts_contain_what_forces_embodiment_choices():
 
 def test_camera_pose_and_intrinsics_match_mujoco_camera():
     """Our OpenCV camera (cam_T_world, K) and the MJCF `ego` camera MuJoCo builds are the same camera."""
-    sc = S.sample_scene(2, 4, CFG)
+    sc = LY1.sample_scene(2, 4, CFG)
     m = mujoco.MjModel.from_xml_string(S.scene_xml(sc, CFG))
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
@@ -95,7 +96,7 @@ def test_topdown_matches_mujoco_rays_from_above():
     agree = total = 0
     poles = 0
     for i in range(8):
-        sc = S.sample_scene(4, i, CFG, layout=S.LAYOUTS[i % 4])
+        sc = LY1.sample_scene(4, i, CFG, layout=S.LAYOUTS[i % 4])
         keep = sc.geom_visible.copy()
         for o in sc.objects:  # overhangs (ceiling, tree crowns) are left out of the map by design
             if o["kind"] in ("ceiling", "tree", "dog"):
@@ -133,7 +134,7 @@ def test_topdown_matches_mujoco_rays_from_above():
 def test_topdown_never_loses_thin_poles_and_curbs():
     n = 0
     for i in range(24):
-        sc = S.sample_scene(8, i, CFG, layout="street" if i % 2 else "plaza")
+        sc = LY1.sample_scene(8, i, CFG, layout="street" if i % 2 else "plaza")
         td, _ = S.topdown_maps(sc, CFG)
         for o in sc.objects:
             if o["kind"] in ("pole", "street_light", "curb"):
@@ -151,7 +152,7 @@ def test_tasks_goal_on_visible_ground_and_words_pick_the_target():
     referring expression's words match the target and no other visible candidate."""
     from data_pipeline import render as RD
 
-    sc = [S.sample_scene(7, i, CFG, layout=S.LAYOUTS[i % 4]) for i in range(8)]
+    sc = [LY1.sample_scene(7, i, CFG, layout=S.LAYOUTS[i % 4]) for i in range(8)]
     out = RD.render(S.stack(sc), 32, CFG, chunk=8)
     n_ok = 0
     for k, scene in enumerate(sc):
@@ -190,7 +191,7 @@ def test_occlusion_estimate_against_rendering_the_object_alone():
     from data_pipeline import render as RD
 
     res = 32
-    sc = [S.sample_scene(11, i, CFG, layout=S.LAYOUTS[i % 4]) for i in range(8)]
+    sc = [LY1.sample_scene(11, i, CFG, layout=S.LAYOUTS[i % 4]) for i in range(8)]
     full = RD.render(S.stack(sc), res, CFG, chunk=8)
     alone, keys = [], []
     for k, scene in enumerate(sc):

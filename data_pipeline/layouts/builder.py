@@ -1,4 +1,4 @@
-"""The v2 scene builder: the v1 slot filler (`scenes.Builder`) plus what every v2 layout shares.
+"""The v2 scene builder: the v1 slot filler (`layouts_v1.builder.Builder`) plus what every v2 layout shares.
 
 * the camera's view on the ground (`half_width`, `hidden_to`), so obstacles, gaps and targets are placed
   in what the image shows;
@@ -19,6 +19,7 @@ import math
 import numpy as np
 
 from data_pipeline import scenes as S
+from data_pipeline.layouts_v1 import builder as B1
 
 #: Colour words of the v2 generator and their albedo. Every pair is >= MIN_PALETTE_DISTANCE apart in
 #: albedo after the builder's per-channel jitter (x 0.9-1.1); light multiplies both colours of a scene alike.
@@ -28,7 +29,7 @@ PALETTE: dict[str, tuple[float, float, float]] = {
     "grey": (0.48, 0.48, 0.48),
 }
 MIN_PALETTE_DISTANCE = 0.45
-JITTER = (0.9, 1.1)  # per-channel albedo jitter of scenes.Builder.add
+JITTER = (0.9, 1.1)  # per-channel albedo jitter of layouts_v1.builder.Builder.add
 
 
 def palette_distance(a, b, jitter=JITTER) -> float:
@@ -48,8 +49,8 @@ def min_palette_distance() -> float:
 GAP_FEATURES = ("plain", "step", "snow", "people", "step_people", "ramp")
 
 
-class Builder(S.Builder):
-    """scenes.Builder with the camera known (height, pitch, fovy) and the v2 palette."""
+class Builder(B1.Builder):
+    """The v1 Builder with the camera known (height, pitch, fovy) and the v2 palette."""
 
     def __init__(self, cfg: S.SceneConfig, rng: np.random.Generator, height: float, pitch: float, fovy: float):
         super().__init__(cfg, rng)
