@@ -198,6 +198,24 @@ def test_import_hygiene(kind):
     assert not bad, f"{len(bad)} {kind}:\n" + "\n".join(bad)
 
 
+def _package_of(module: str, package: str) -> bool:
+    return module == package or module.startswith(package + ".")
+
+
+def test_scene_model_below_its_generators():
+    """data_pipeline.scenes (the scene model) imports neither generator; v1 (layouts_v1) imports nothing of
+    v2 (layouts), which builds on v1's slot filler (docs/architecture.md)."""
+    deps = {m: {d for d in SCANS[m][0] if d in MODULES} for m in MODULES}
+    bad = [f"data_pipeline.scenes imports {d}" for d in deps["data_pipeline.scenes"]
+           if _package_of(d, "data_pipeline.layouts") or _package_of(d, "data_pipeline.layouts_v1")]
+    bad += [f"{m} imports {d}" for m in MODULES if _package_of(m, "data_pipeline.layouts_v1")
+            for d in deps[m] if _package_of(d, "data_pipeline.layouts")]
+    assert not bad, "\n".join(bad)
+    # the scan sees the edges this rule is about: v2's builder on v1's, both on the model
+    assert "data_pipeline.layouts_v1.builder" in deps["data_pipeline.layouts.builder"]
+    assert "data_pipeline.scenes" in deps["data_pipeline.layouts_v1.builder"]
+
+
 def test_checker_finds_what_it_should(tmp_path):
     """The scanner against a hand-made package with one of each violation."""
     pkg = tmp_path / "ctjax"
@@ -220,21 +238,3 @@ def test_checker_finds_what_it_should(tmp_path):
     assert a[0] == ["ctjax.models.b"] and a[1] == [(4, "json")] and a[3] == [(5, "ctjax.models.b._x")]
     assert b[0] == ["ctjax.models.a", "ctjax.models.a"] and b[2] == [4]
     assert layer_of("ctjax.config") == "core" and layer_of(c[0][0]) == "models"
-
-
-def _package_of(module: str, package: str) -> bool:
-    return module == package or module.startswith(package + ".")
-
-
-def test_scene_model_below_its_generators():
-    """data_pipeline.scenes (the scene model) imports neither generator; v1 (layouts_v1) imports nothing of
-    v2 (layouts), which builds on v1's slot filler (docs/architecture.md)."""
-    deps = {m: {d for d in SCANS[m][0] if d in MODULES} for m in MODULES}
-    bad = [f"data_pipeline.scenes imports {d}" for d in deps["data_pipeline.scenes"]
-           if _package_of(d, "data_pipeline.layouts") or _package_of(d, "data_pipeline.layouts_v1")]
-    bad += [f"{m} imports {d}" for m in MODULES if _package_of(m, "data_pipeline.layouts_v1")
-            for d in deps[m] if _package_of(d, "data_pipeline.layouts")]
-    assert not bad, "\n".join(bad)
-    # the scan sees the edges this rule is about: v2's builder on v1's, both on the model
-    assert "data_pipeline.layouts_v1.builder" in deps["data_pipeline.layouts.builder"]
-    assert "data_pipeline.scenes" in deps["data_pipeline.layouts_v1.builder"]
