@@ -2,10 +2,9 @@
 
 Oracle: the pre-split generator itself, `data_pipeline/scenes.py` of commit 3088fc3 (v1 builder, layouts and
 `sample_scene` in one file), read from git history and loaded under another module name; its scenes are
-compared field by field with the split package's on a few dozen (seed, index, attempt) per layout. Where
-the checkout has no git history, a SHA-256 of the same scenes' fields, computed from that pre-split module,
-stands in for it (recorded on x86-64 Linux, numpy 2.4.6; the draws are platform-independent, the float
-arithmetic is IEEE double, so it only moves if a libm rounds a cos/sin differently).
+compared field by field with the split package's on a few dozen (seed, index, attempt) per layout. Both run
+on the same machine, so the comparison is exact on any CPU (a digest recorded on one machine would move where
+numpy's SIMD sin/cos round differently). Without git history (a source archive) the test is skipped.
 """
 
 from __future__ import annotations
@@ -26,8 +25,6 @@ from data_pipeline import scenes as S
 
 ROOT = Path(__file__).resolve().parents[1]
 PRE_SPLIT = "3088fc3"  # the last commit with the whole v1 generator in data_pipeline/scenes.py
-#: SHA-256 of `_digest(CASES)` computed with the pre-split module of PRE_SPLIT
-PRE_SPLIT_DIGEST = "6e1b55ad913360a4a8ac82c3f0dde2a76aba986dc1c0d562dded8f6e0c154f74"
 
 CFG = S.SceneConfig(generator="v1")
 #: (seed, index, attempt, layout): 24 per layout forced, 24 with the layout drawn from the seed
@@ -84,7 +81,7 @@ def split_scenes():
 def test_split_v1_equals_pre_split_source(split_scenes):
     old = _pre_split_module()
     if old is None:
-        pytest.skip(f"no git history with commit {PRE_SPLIT} (the recorded digest test still runs)")
+        pytest.skip(f"no git history with commit {PRE_SPLIT}")
     try:
         ref = _scenes(old.sample_scene, CASES)
     finally:
@@ -99,11 +96,6 @@ def test_split_v1_equals_pre_split_source(split_scenes):
                 assert np.array_equal(fa[name], fb[name]), (case, name)
             else:
                 assert fa[name] == fb[name], (case, name)
-    assert _digest(ref) == PRE_SPLIT_DIGEST  # the recorded digest is the pre-split module's
-
-
-def test_split_v1_matches_recorded_digest(split_scenes):
-    assert _digest(split_scenes) == PRE_SPLIT_DIGEST
 
 
 def test_dispatcher_picks_the_split_v1():
