@@ -242,7 +242,7 @@ def test_checker_finds_what_it_should(tmp_path):
 
 
 #: folders already split at their seams (issue 28, ../shared/STYLE.md habit 22); more join as they are split
-SIZE_CHECKED = ("ctjax/deploy",)
+SIZE_CHECKED = ("ctjax/deploy", "data_pipeline/scenes.py", "data_pipeline/layouts")  # "layouts" covers layouts_v1
 MAX_MODULE_LINES, MAX_FUNCTION_LINES = 700, 120
 
 
