@@ -35,6 +35,11 @@ class DataConfig:
     # stage-2 targets T_e*: "rrt" = the CE-RRT* traces (ref_traces, label_status; the paper), "grid" = the
     # exact 8-connected grid optimum on the same cost map (grid_traces, grid_status; ours, docs/dataset.md)
     label_source: str = "rrt"
+    # ours (learning curve, issue 27): train both stages on this fraction of the train split's scenes, a
+    # subset fixed by ``train_subset_seed`` (nested: the 25 % subset lies inside the 50 % one); val / test
+    # unchanged. 1.0 = every training scene (the paper)
+    train_fraction: float = 1.0
+    train_subset_seed: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +64,12 @@ class AdapterConfig:
     norm: str = "group"  # encoder norm: "group" (GroupNorm) | "frozen_bn" (per-channel affine, BN folded in)
     stem_kernel: int = 3  # 7 for torchvision ResNet weights
     padding: str = "same"  # conv padding: "same" (XLA SAME) | "torch" (symmetric k//2, as torchvision)
+    # ours (issue 27): the receptive field of the trace queries along the trace: before each cross-attention
+    # block the N waypoint queries attend to each other (the paper's queries each see only their own
+    # waypoint and the image, so a detour that moves several waypoints together has to be found by each
+    # query alone). More / finer visual tokens: fewer stage_channels or stem_stride = 1 (S / (stem_stride *
+    # 2**(stages-1)) tokens a side)
+    trace_self_attention: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,6 +135,17 @@ class TracerConfig:
     batch_size: int = 64
     steps: int = 5000
     use_goal_pose: bool = False  # inference default: language only (goal pose is the "w/ goal pose" row)
+    # ours (issue 27): the side of VL-Tracer's own input image (0 = data.image_size, the paper's 64x64). A
+    # multiple of data.image_size, at most the dataset's render resolution: stage 1 reads the rendered
+    # image (or its cv2.INTER_AREA copy at this size), and the model's input image is at this size (the
+    # adapter's data.image_size copy is made from it inside the inference function, as the dataset made its
+    # training copies: ``ctjax.models.nn.area_downsample_u8``)
+    image_size: int = 0
+    # ours (issue 27): "straight": where the goal pose is given, the trace is the straight line from the
+    # start to the goal plus a residual, Moebius-added in the head's tanh space, (S + r) / (1 + S r) with
+    # S the straight line and r = tanh(head) the former output; in (-1, 1) by construction, exactly S at
+    # r = 0 and exactly the former output r where there is no pose (S = 0). "none": the paper's head
+    goal_prior: str = "none"
     # ours: visual pathway: "patch" (a patch_size x patch_size linear patch embedding, trained from scratch)
     # or "conv" (a stem of 3x3 stride-2 convolutions with these widths + GELU; S / 2**len tokens a side, each
     # seeing a 2**(len+1)-1 pixel receptive field, so a 30-pixel object at 256 px is a few tokens wide)
@@ -325,6 +347,8 @@ def _check_semantics(cfg: ExperimentConfig, source: str) -> None:
         bad("data.num_waypoints", "must be >= 3 (L_smooth uses second differences)")
     if cfg.optim.schedule not in ("constant", "cosine"):
         bad("optim.schedule", "expected 'constant' or 'cosine'")
+    if not 0.0 < cfg.data.train_fraction <= 1.0:
+        bad("data.train_fraction", f"must be in (0, 1], got {cfg.data.train_fraction}")
     if cfg.tracer.schedule not in ("constant", "cosine"):
         bad("tracer.schedule", f"expected 'constant' or 'cosine', got {cfg.tracer.schedule!r}")
     if cfg.tracer.warmup_steps < 0:
@@ -340,10 +364,16 @@ def _check_semantics(cfg: ExperimentConfig, source: str) -> None:
     t = cfg.tracer
     if t.visual not in ("patch", "conv"):
         bad("tracer.visual", f"expected 'patch' or 'conv', got {t.visual!r}")
+    ts = t.image_size or cfg.data.image_size  # the tracer's input side
     if t.visual == "conv" and (not t.conv_channels or any(c <= 0 for c in t.conv_channels)
-                               or cfg.data.image_size % 2 ** len(t.conv_channels)):
+                               or ts % 2 ** len(t.conv_channels)):  # (ts <= 0: refused below)
         bad("tracer.conv_channels", f"needs positive widths, and 2**len = {2 ** len(t.conv_channels)} must divide "
-            f"data.image_size = {cfg.data.image_size}")
+            f"the tracer's input size = {ts} (tracer.image_size, 0 = data.image_size)")
+    if t.image_size < 0 or (cfg.data.image_size > 0 and t.image_size % cfg.data.image_size):
+        bad("tracer.image_size", f"expected 0 (= data.image_size) or a multiple of data.image_size = "
+            f"{cfg.data.image_size}, got {t.image_size}")
+    if t.goal_prior not in ("none", "straight"):
+        bad("tracer.goal_prior", f"expected 'none' or 'straight', got {t.goal_prior!r}")
     if not 0.0 <= t.pose_rate <= 1.0:
         bad("tracer.pose_rate", f"must be in [0, 1], got {t.pose_rate}")
     if t.eval_every < 0 or t.early_stop_patience < 0:

@@ -16,6 +16,9 @@ embodiment) per seed, and the closed-loop SR per embodiment per seed. Rows: the 
 pixel, VL-Tracer without words (the same proposer with language and pose masked: what it gets from the
 image alone), VL-Tracer, CrossTracer, both w/ goal pose, the planner reference.
 
+``learning_curve``: the language-only VL-Tracer at fractions of the training scenes (``data.train_fraction``,
+nested subsets), one seed: its val error and, through a hook, its object-selection accuracy.
+
 Every step resumes (stages from their checkpoints, an evaluation whose report exists is read back).
 Choose settings on the validation split (``final_metrics.json`` of each stage); the evaluation split is
 ``--split`` (default ``test``).
@@ -29,11 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ctjax import conventions
 from ctjax.config import load_config, replace
 from ctjax.eval import benchmark as ev
 from ctjax.eval import closed_loop, stats, tables
 from ctjax.eval import report as report_mod
-from ctjax.training import stages
+from ctjax.training import stage1, stages
+from data_pipeline import dataset
 
 NO_WORDS = "VL-Tracer w/o words"
 #: rows whose closed loop is run
@@ -143,3 +148,67 @@ def run_protocol(config, goal_config, data_dir, out, seeds, *, split: str = "tes
         (out / "timings.json").write_text(json.dumps(timings, indent=1))
     print(md.read_text())
     return {"aggregate": agg, "intervals": intervals, "closed_loop": closed, "validation": val, "timings": timings}
+
+
+def learning_curve(config, data_dir, out, fractions=(0.25, 0.5, 1.0), *, seed: int = 0, progress: bool = True,
+                   selection_fn=None) -> dict:
+    """Stage 1 (the deployed proposer only: ``proposer.oof = "none"``, no fold proposers) at each fraction of
+    the training scenes (``data.train_fraction``; one ``data.train_subset_seed``, so the subsets are nested),
+    at one seed, into ``OUT/frac{f}/``; returns and writes ``OUT/learning_curve.json`` / ``.md``: per fraction
+    the training scenes, steps, best step, the language-only and goal-pose val trace MSE, and the
+    object-selection accuracy of the language-only val traces where ``selection_fn(samples, traces_px) ->
+    {"accuracy": float, ...}`` is given (samples: the val ``SplitView``, traces_px [M, N, 2] render-resolution
+    pixels; the benchmark's object selection is meant to plug in here). Validation only: the test split is
+    not read."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    base = load_config(config)
+    fractions = [float(f) for f in fractions]
+    if not fractions or any(not 0.0 < f <= 1.0 for f in fractions) or len(set(fractions)) != len(fractions):
+        raise ValueError(f"learning curve: fractions must be distinct numbers in (0, 1], got {fractions}")
+    val = dataset.open_split(data_dir, "val") if selection_fn is not None else None
+    rows = []
+    for f in sorted(fractions):
+        cfg = replace(base, **{"data.train_fraction": f, "train.seed": int(seed), "proposer.oof": "none"})
+        run = out / f"frac{f:g}"
+        t0 = time.perf_counter()
+        final = stages.run_stage1(cfg, data_dir, run / "stage1", progress=progress)
+        row = {"fraction": f, "train_scenes": final.get("train_scenes"), "trained_on": final.get("trained_on"),
+               "steps": final.get("steps"), "best_step": final.get("best_step"),
+               "val_trace_mse": final.get("val_trace_mse"), "val_trace_mse_goal_pose": final.get("val_trace_mse_goal_pose"),
+               "seconds": time.perf_counter() - t0, "object_selection": None}
+        if selection_fn is not None:
+            row["object_selection"] = selection_fn(val, _val_traces_px(cfg, data_dir, run / "stage1"))
+        rows.append(row)
+    rep = {"config": str(config), "data": str(data_dir), "seed": int(seed), "rows": rows,
+           "object_selection": "computed" if selection_fn is not None else
+           "not computed (no selection_fn: pass the benchmark's object-selection accuracy)"}
+    (out / "learning_curve.json").write_text(json.dumps(tables.json_safe(rep), indent=1) + "\n")
+    (out / "learning_curve.md").write_text(learning_curve_markdown(rep), encoding="utf-8")
+    return rep
+
+
+def _val_traces_px(cfg, data_dir, stage1_dir) -> np.ndarray:
+    """The language-only val traces of a stage-1 run in render-resolution pixels [M, N, 2]."""
+    ds = dataset.open(data_dir)
+    params = stages.load_stage1(cfg, stage1_dir)
+    texts = [m["instruction"] for m in ds.meta("val")]
+    ids, mask = stage1.tokenize_instructions(cfg, texts)
+    data = {"rgb64": stages.tracer_images(cfg, ds, "val"), "input_ids": ids, "text_mask": mask}
+    t = stage1.predict_tinit(params, cfg, data, has_text=True, has_pose=False)
+    r = int(ds.resolution)
+    return conventions.xy_to_px(t, r, r)
+
+
+def learning_curve_markdown(rep: dict) -> str:
+    lines = [f"Learning curve of the language-only VL-Tracer (seed {rep['seed']}, validation split)", "",
+             "| train fraction | training scenes | steps (best) | val trace MSE | val MSE w/ goal pose | object selection |",
+             "|---:|---:|---:|---:|---:|---:|"]
+    num = lambda v, fmt: "n/a" if v is None else format(v, fmt)  # noqa: E731
+    for r in rep["rows"]:
+        sel = r["object_selection"]
+        acc = sel.get("accuracy") if isinstance(sel, dict) else sel
+        lines.append(f"| {r['fraction']:g} | {r['train_scenes']} | {r['steps']} ({num(r['best_step'], 'd')}) | "
+                     f"{num(r['val_trace_mse'], '.4f')} | {num(r['val_trace_mse_goal_pose'], '.4f')} | "
+                     f"{num(acc, '.3f')} |")
+    return "\n".join(lines) + "\n"

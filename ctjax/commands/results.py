@@ -23,6 +23,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-only", action="store_true", help="skip training (the runs must exist)")
     p.add_argument("--stage1-seed", type=int, default=None,
                    help="share this seed's stage 1 with every seed's stage 2 (default: one stage 1 per seed)")
+    p.add_argument("--learning-curve", default=None, metavar="FRACTIONS",
+                   help="instead of the protocol: the language-only VL-Tracer's learning curve at these fractions "
+                        "of the training scenes (e.g. 0.25,0.5,1), stage 1 only, at the first of --seeds, val "
+                        "split only; writes OUT/learning_curve.json and .md")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -36,6 +40,19 @@ def run(args) -> int:
     for name in ("score_resolution", "bootstrap", "trials"):
         if getattr(args, name) < (1 if name != "bootstrap" else 0):
             raise ValueError(f"--{name.replace('_', '-')}: expected a positive integer, got {getattr(args, name)}")
+    if args.learning_curve is not None:
+        try:
+            fractions = [float(f) for f in args.learning_curve.split(",") if f.strip()]
+        except ValueError:
+            raise ValueError(f"--learning-curve {args.learning_curve!r}: expected comma-separated fractions in "
+                             "(0, 1], e.g. 0.25,0.5,1") from None
+        if not fractions or any(not 0.0 < f <= 1.0 for f in fractions) or len(set(fractions)) != len(fractions):
+            raise ValueError(f"--learning-curve {args.learning_curve!r}: expected distinct fractions in (0, 1], "
+                             "e.g. 0.25,0.5,1")
+        rep = results.learning_curve(args.config, args.data, args.out, fractions, seed=seeds[0],
+                                     progress=not args.no_progress)
+        print(results.learning_curve_markdown(rep))
+        return 0
     if args.closed_loop_samples < 0:
         raise ValueError(f"--closed-loop-samples: expected >= 0, got {args.closed_loop_samples}")
     results.run_protocol(args.config, args.goal_pose_config, args.data, args.out, seeds, split=args.split,

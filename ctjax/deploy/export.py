@@ -122,11 +122,15 @@ def backbone_template(cfg: ExperimentConfig):
     return bert.param_shapes(tracer.backbone_config(cfg))
 
 
-def input_conventions(cfg: ExperimentConfig) -> dict:
-    s, n = cfg.data.image_size, cfg.data.num_waypoints
+def input_conventions(cfg: ExperimentConfig, proposer: str = "vl_tracer") -> dict:
+    s = tracer.input_size(cfg) if proposer == "vl_tracer" else cfg.data.image_size  # inference.image_size
+    n = cfg.data.num_waypoints
+    image = {"layout": "HWC", "dtype": "float32", "range": [0.0, 1.0], "channels": "RGB", "size": [s, s],
+             "resize": "cv2.INTER_AREA from any size (host side)"}
+    if s != cfg.data.image_size:  # tracer.image_size: the adapter reads an in-graph copy
+        image["adapter_size"] = [cfg.data.image_size] * 2
     return {
-        "image": {"layout": "HWC", "dtype": "float32", "range": [0.0, 1.0], "channels": "RGB", "size": [s, s],
-                  "resize": "cv2.INTER_AREA from any size (host side)"},
+        "image": image,
         "trace": {"shape": [n, 2], "range": [-1.0, 1.0], "x": "column", "y": "row",
                   "to_pixels": "u = (x + 1) / 2 * W, v = (y + 1) / 2 * H",
                   "pixel_centres": "half-integers: pixel (row r, col c) has centre u = c + 0.5, v = r + 0.5"},
@@ -196,7 +200,7 @@ def save_model(model_dir, cfg: ExperimentConfig, adapter_params, tracer_train_pa
         "navitrace_names": [emb_table.navitrace_name(n) if n in emb_table.EMBODIMENTS else n for n in names],
         "proposer": prop,
         "use_adapter": bool(cfg.use_adapter),
-        "inputs": input_conventions(cfg),
+        "inputs": input_conventions(cfg, proposer),
         "files": files,
     }
     meta = checkpoint.seal(meta)
@@ -340,7 +344,7 @@ def export_stablehlo(model: Model, out_dir) -> dict[str, Path]:
         "output_tree": "dict with keys " + ", ".join(sorted(inference.OUTPUT_NAMES)),
         "embodiments": list(model.embodiments),
         "proposer": model.proposer,
-        "conventions": input_conventions(model.cfg),
+        "conventions": input_conventions(model.cfg, model.proposer),
         "meaning": {
             "images": "RGB HWC float32 in [0, 1] at the model size",
             "input_ids": "backbone token ids, zeros where has_text is false",

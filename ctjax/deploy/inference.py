@@ -19,6 +19,12 @@ The host side (``prepare_rows``, ``predict``) resizes uint8 images of any size t
 ``x = 2u/W - 1, y = 2v/H - 1``, and traces come back as ``u = (x+1)/2*W, v = (y+1)/2*H`` in the frame of
 the original image (docs/architecture.md, "Conventions").
 
+Model size (``image_size(model)``): the images go in at VL-Tracer's input size (``tracer.image_size``, 0 =
+``data.image_size``; ``data.image_size`` for the straight-line proposer). Where that is larger than
+``data.image_size``, CE-Adapter reads the ``cv2.INTER_AREA`` copy at ``data.image_size`` that
+``nn.area_downsample_u8`` makes inside the function, the uint8 values of the dataset's training copy of a rendered
+image (``rgb64``).
+
 Straight-line proposer (``proposer = "straight"``, for models trained without VL-Tracer): T_init is the
 N evenly spaced points from the start pixel (bottom centre, ``u = W/2, v = H - 1/2``) to the goal pixel,
 both included. Without a goal (``has_pose`` false) it aims at the image centre (0, 0); the host-side
@@ -39,7 +45,7 @@ import numpy as np
 
 from ctjax import conventions
 from ctjax import embodiments as emb_table
-from ctjax.models import adapter, bert, tracer
+from ctjax.models import adapter, bert, nn, tracer
 
 INPUT_NAMES = ("images", "input_ids", "text_mask", "goal_xy", "has_text", "has_pose", "embodiments")
 OUTPUT_NAMES = ("trace", "t_init")
@@ -50,9 +56,10 @@ def check_inputs(model, images, input_ids, text_mask, goal_xy, has_text, has_pos
     """Shapes and dtypes (always) and values (where concrete) of the inference inputs; ValueError names
     the field and the expected form."""
     cfg = model.cfg
-    s, lt = cfg.data.image_size, text_len(model)
+    s, lt = image_size(model), text_len(model)
     if images.ndim != 4 or tuple(images.shape[1:]) != (s, s, 3):
-        raise ValueError(f"images: expected float32 [B, {s}, {s}, 3] (HWC, in [0, 1]), got shape {tuple(images.shape)}")
+        raise ValueError(f"images: expected float32 [B, {s}, {s}, 3] (HWC, in [0, 1], the model size), got shape "
+                         f"{tuple(images.shape)}")
     if not jnp.issubdtype(images.dtype, jnp.floating):
         raise ValueError(f"images: expected float in [0, 1], got dtype {images.dtype} (divide uint8 by 255)")
     b = images.shape[0]
@@ -90,6 +97,19 @@ def _concrete(x):
 
 def text_len(model) -> int:
     return model.cfg.tracer.max_text_len
+
+
+def image_size(model) -> int:
+    """The side of the model's input images: VL-Tracer's input size (``tracer.image_size``, 0 =
+    ``data.image_size``), ``data.image_size`` for the straight-line proposer."""
+    return tracer.input_size(model.cfg) if model.proposer == "vl_tracer" else model.cfg.data.image_size
+
+
+def adapter_images(model, images):
+    """CE-Adapter's input at ``data.image_size`` from images at the model size (the same array where the
+    sizes agree; else the training copy's INTER_AREA resampling, ``nn.area_downsample_u8``)."""
+    s = model.cfg.data.image_size
+    return images if images.shape[1] == s else nn.area_downsample_u8(images, s)
 
 
 def adapter_rows(model, images, t_init, embodiments, *, gather_free: bool = False) -> dict:
@@ -132,7 +152,8 @@ def refine(model, images, t_init, embodiments, *, gather_free: bool = False):
     """T_e [B, N, 2]: CE-Adapter on (image, T_init, embodiment) rows (T_init itself without the adapter)."""
     if not model.cfg.use_adapter:  # ablation "without CE-Adapter": the proposer's trace is the output
         return jnp.asarray(t_init, jnp.float32)
-    return adapter_rows(model, jnp.asarray(images, jnp.float32), t_init, embodiments, gather_free=gather_free)["trace"]
+    images = adapter_images(model, jnp.asarray(images, jnp.float32))
+    return adapter_rows(model, images, t_init, embodiments, gather_free=gather_free)["trace"]
 
 
 def infer_core(model, images, input_ids, text_mask, goal_xy, has_text, has_pose, embodiments, *,
@@ -223,7 +244,7 @@ def cached_infer_fn(model) -> Callable[..., dict]:
 
 def input_specs(model, batch) -> list[jax.ShapeDtypeStruct]:
     """ShapeDtypeStructs of the inference inputs for a batch size (an int or a symbolic dimension)."""
-    s, lt = model.cfg.data.image_size, text_len(model)
+    s, lt = image_size(model), text_len(model)
     f32, i32, b_ = jnp.float32, jnp.int32, jnp.bool_
     return [
         jax.ShapeDtypeStruct((batch, s, s, 3), f32),
@@ -308,7 +329,7 @@ def prepare_rows(model, images_uint8, instructions, goal_px, embodiments) -> tup
     paired with every embodiment (rows image-major).
 
     Returns (the seven inference inputs for B*K rows, info with sizes and embodiment ids)."""
-    s = model.cfg.data.image_size
+    s = image_size(model)
     if isinstance(images_uint8, np.ndarray) and images_uint8.ndim in (2, 3):
         images_uint8 = [images_uint8]
     images = list(images_uint8)

@@ -202,7 +202,7 @@ class MicroBatcher:
         raise ValueError(f"{n} rows exceed the largest bucket {self.buckets[-1]}")
 
     def dummy_rows(self, n: int) -> list[np.ndarray]:
-        s, lt = self.model.cfg.data.image_size, inference.text_len(self.model)
+        s, lt = inference.image_size(self.model), inference.text_len(self.model)
         return [np.zeros((n, s, s, 3), np.float32), np.zeros((n, lt), np.int32), np.zeros((n, lt), bool),
                 np.zeros((n, 2), np.float32), np.zeros((n,), bool), np.ones((n,), bool), np.zeros((n,), np.int32)]
 
@@ -343,7 +343,7 @@ class TraceService:
         self.model = model
         self.batcher = MicroBatcher(model, max_batch=max_batch, max_wait_ms=max_wait_ms, buckets=buckets)
         self.max_image_side = int(max_image_side)
-        self.strict_size = model.cfg.data.image_size if strict_size else None
+        self.strict_size = inference.image_size(model) if strict_size else None
         self.request_timeout_s = request_timeout_s
         self.max_decodes = int(max_decodes)
         self.decode_slots = threading.BoundedSemaphore(self.max_decodes)
@@ -353,7 +353,7 @@ class TraceService:
 
     def model_info(self) -> dict:
         cfg = self.model.cfg
-        return {"name": cfg.name, "image_size": cfg.data.image_size, "num_waypoints": cfg.data.num_waypoints,
+        return {"name": cfg.name, "image_size": inference.image_size(self.model), "num_waypoints": cfg.data.num_waypoints,
                 "embodiments": list(self.model.embodiments), "proposer": self.model.proposer,
                 "max_text_len": inference.text_len(self.model)}
 
@@ -516,7 +516,7 @@ class TraceService:
         t_end = time.perf_counter()
         return {
             "image_size": [w, h],
-            "model": {"image_size": self.model.cfg.data.image_size, "proposer": self.model.proposer},
+            "model": {"image_size": inference.image_size(self.model), "proposer": self.model.proposer},
             "t_init": t_init[0].tolist(),
             "t_init_px": conventions.xy_to_px(t_init[0], w, h).astype(np.float32).tolist(),
             "traces": traces,

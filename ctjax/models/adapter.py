@@ -8,6 +8,9 @@ Given an RGB observation I, an initial trace T_init and an embodiment id e, CE-A
     X_vis^e              = Transformer(X_0^e)
     Q_trace              = MLP_trace(T_init) + E_trace                         (trace queries)
     Z_trace              = CrossAttn(Q_trace, X_vis^e)                         (trace-to-visual)
+                           (``adapter.trace_self_attention``, ours: each cross-attention block is
+                           preceded by a transformer block over the N queries, so every waypoint's
+                           residual sees the whole trace)
     Delta T_e            = delta_max * tanh(MLP_res(Z_trace))                  (residual head)
     T_e                  = T_init + Delta T_e
     C_hat_e              = Decoder_trav(X_vis^e, {F_i^e})                      (feasibility head)
@@ -84,6 +87,8 @@ def param_spec(cfg: ExperimentConfig) -> nn.Spec:
     spec.update(nn.prefixed("trace.mlp", nn.mlp_spec((2, d, d))))
     spec["trace.pos"] = ((n, d), 0.02, "normal")
     for i in range(a.num_cross_layers):
+        if a.trace_self_attention:
+            spec.update(nn.prefixed(f"trace.self{i}", nn.transformer_block_spec(d, mlp_ratio=a.mlp_ratio)))
         spec.update(nn.prefixed(f"trace.cross{i}", nn.cross_attention_block_spec(d, mlp_ratio=a.mlp_ratio)))
     spec.update(nn.prefixed("trace.ln", nn.layer_norm_spec(d)))
     # small last layer: Delta starts near 0, so T_e starts at T_init
@@ -207,6 +212,8 @@ def apply_one(params: Params, cfg: ExperimentConfig, image_HxWx3, t_init_Nx2, em
     tr = params["trace"]
     q = nn.mlp(tr["mlp"], t_init_Nx2.astype(cd)) + tr["pos"]
     for i in range(a.num_cross_layers):
+        if a.trace_self_attention:
+            q = nn.transformer_block(tr[f"self{i}"], q, num_heads=a.num_heads)
         q = nn.cross_attention_block(tr[f"cross{i}"], q, x, num_heads=a.num_heads)
     q = nn.layer_norm(tr["ln"], q)
     # Output heads in float32 (a no-op at full precision): tanh, the residual sum and softplus.

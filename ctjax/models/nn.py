@@ -148,6 +148,25 @@ def conv_transpose2d_init(key, c_in: int, c_out: int, k: int) -> Params:
     return conv2d_init(key, c_in, c_out, k)
 
 
+def area_downsample_u8(x_BxHxWxC: Array, size: int) -> Array:
+    """``cv2.resize(u8, (size, size), interpolation=cv2.INTER_AREA) / 255`` for images given as float
+    ``u8 / 255`` [B, H, W, C] whose side is an integer multiple ``f`` of ``size``: the mean of each f x f
+    block on the uint8 grid, rounded as OpenCV rounds it (half up for f = 2, its fast path; half to even
+    otherwise), so a model's in-graph copy holds the uint8 values of the dataset's stored training copy
+    (as a float within one ulp of u8 / 255). Inputs off the 1/255 grid are first rounded to it (the uint8
+    image they stand for)."""
+    b, h, w, c = x_BxHxWxC.shape
+    if h != w or h % size:
+        raise ValueError(f"area_downsample_u8: expected a square image whose side is a multiple of {size}, got {h}x{w}")
+    f = h // size
+    if f == 1:
+        return x_BxHxWxC
+    u = jnp.round(x_BxHxWxC.astype(jnp.float32) * 255.0)
+    s = u.reshape(b, size, f, size, f, c).sum(axis=(2, 4))  # integers < 2**24: exact in float32
+    q = jnp.floor((s + 2.0) / 4.0) if f == 2 else jnp.round(s / float(f * f))
+    return (q / 255.0).astype(x_BxHxWxC.dtype)
+
+
 def upsample2x(x_BxHxWxC: Array) -> Array:
     """Nearest-neighbour 2x upsampling."""
     return jnp.repeat(jnp.repeat(x_BxHxWxC, 2, axis=-3), 2, axis=-2)

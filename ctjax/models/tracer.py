@@ -7,6 +7,16 @@
     h   = Backbone([X_V || X_L || X_P || Q]; modality mask m)     frozen BERT + LoRA
     w_t = tanh(MLP_head(h_t)),  t = 1..N                           T_init [B, N, 2] in [-1,1]
 
+With ``tracer.goal_prior = "straight"`` (ours, issue 27) the head's output r_t = tanh(MLP_head(h_t)) is a
+residual on the straight line S_t from the start to the given goal pixel, added in tanh space:
+
+    w_t = (S_t + r_t) / (1 + S_t r_t)  = tanh(atanh(S_t) + atanh(r_t))       (S_t = 0 without the pose)
+
+so w_t lies in (-1, 1) by construction for |S_t| < 1 (the start and every goal pixel centre are inside
+the image), equals S_t exactly at r_t = 0 and equals r_t exactly where the pose is absent (the paper's
+head). ``tracer.image_size`` (ours) sets the side of the image the visual pathway reads (default
+``data.image_size``).
+
 The backbone adds its position embeddings and embedding LayerNorm to every token, as for text; the
 instruction keeps its pretrained positions 0..L-1 and the other tokens follow (``position_ids``). The modality mask is a key mask: absent language (or padding) and absent pose
 tokens are never attended to, so they cannot influence the prediction tokens at all (a masked pose value,
@@ -33,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax import pytree
+from ctjax import conventions, pytree
 from ctjax.models import bert, lora, nn
 from ctjax.config import ExperimentConfig
 
@@ -84,10 +94,15 @@ def load_backbone(key, cfg: ExperimentConfig) -> dict:
     return params
 
 
+def input_size(cfg: ExperimentConfig) -> int:
+    """The side of VL-Tracer's input image: ``tracer.image_size``, or ``data.image_size`` where it is 0."""
+    return cfg.tracer.image_size or cfg.data.image_size
+
+
 def num_visual_tokens(cfg: ExperimentConfig) -> int:
     if cfg.tracer.visual == "conv":
-        return (cfg.data.image_size // 2 ** len(cfg.tracer.conv_channels)) ** 2
-    return (cfg.data.image_size // cfg.tracer.patch_size) ** 2
+        return (input_size(cfg) // 2 ** len(cfg.tracer.conv_channels)) ** 2
+    return (input_size(cfg) // cfg.tracer.patch_size) ** 2
 
 
 def sequence_layout(cfg: ExperimentConfig) -> dict[str, slice]:
@@ -121,8 +136,9 @@ def position_ids(cfg: ExperimentConfig) -> np.ndarray:
 def check_config(cfg: ExperimentConfig, bcfg: bert.BertConfig | None = None) -> bert.BertConfig:
     t = cfg.tracer
     bcfg = backbone_config(cfg) if bcfg is None else bcfg
-    if t.visual == "patch" and (t.patch_size <= 0 or cfg.data.image_size % t.patch_size):
-        raise ValueError(f"tracer.patch_size: {t.patch_size} must divide data.image_size={cfg.data.image_size}")
+    if t.visual == "patch" and (t.patch_size <= 0 or input_size(cfg) % t.patch_size):
+        raise ValueError(f"tracer.patch_size: {t.patch_size} must divide the tracer's input size {input_size(cfg)} "
+                         "(tracer.image_size, 0 = data.image_size)")
     if t.max_text_len < 2:
         raise ValueError(f"tracer.max_text_len: must be >= 2 ([CLS] and [SEP]), got {t.max_text_len}")
     if not 0.0 <= t.p_drop <= 1.0:
@@ -208,10 +224,11 @@ def check_inputs(cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, has_
     """The checks of ``apply`` on its already filled-in arguments (the form ``forward`` takes): shapes
     and dtypes always, values where the arrays are concrete; ``image`` None skips the image. Raises
     ValueError naming the field."""
-    s, lt = cfg.data.image_size, cfg.tracer.max_text_len
+    s, lt = input_size(cfg), cfg.tracer.max_text_len
     if image is not None:
         if image.ndim != 4 or tuple(image.shape[1:]) != (s, s, 3):
-            raise ValueError(f"tracer.apply: image must be [B, {s}, {s}, 3] (HWC, data.image_size={s}), got {tuple(image.shape)}")
+            raise ValueError(f"tracer.apply: image must be [B, {s}, {s}, 3] (HWC, the tracer's input size: "
+                             f"tracer.image_size, 0 = data.image_size), got {tuple(image.shape)}")
         if not jnp.issubdtype(image.dtype, jnp.floating):
             raise ValueError(f"tracer.apply: image must be float in [0, 1], got dtype {image.dtype} (divide uint8 by 255)")
     b = image.shape[0] if image is not None else input_ids.shape[0]
@@ -287,7 +304,7 @@ def apply(
     bcfg = check_config(cfg)
     image = jnp.asarray(image)
     if image.ndim != 4:
-        s = cfg.data.image_size
+        s = input_size(cfg)
         raise ValueError(f"tracer.apply: image must be [B, {s}, {s}, 3] (HWC, float in [0, 1]), got shape {tuple(image.shape)}")
     b, lt = image.shape[0], cfg.tracer.max_text_len
     if input_ids is None:
@@ -334,7 +351,29 @@ def forward(params, cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, h
         lora_scale=lora.scale(cfg.tracer.lora_rank, cfg.tracer.lora_alpha),
     )
     h_pred = h[:, sequence_layout(cfg)["pred"]]
-    return jnp.tanh(nn.mlp(tp["head"], h_pred))
+    r = jnp.tanh(nn.mlp(tp["head"], h_pred))
+    if cfg.tracer.goal_prior == "straight":
+        return add_to_prior(goal_prior(cfg, goal_xy, has_pose), r)
+    return r
+
+
+def goal_prior(cfg: ExperimentConfig, goal_xy: Array, has_pose: Array) -> Array:
+    """S [B, N, 2] of ``tracer.goal_prior = "straight"``: the straight line (``conventions.straight_line``)
+    from the start (bottom centre pixel of the tracer's input image) to the goal where ``has_pose``, 0
+    elsewhere. A goal on the image border (|x| = 1, which the API admits) aims at the outermost pixel
+    centre (|x| = 1 - 1/S) instead, so |S| < 1 and the residual can move every waypoint."""
+    edge = 1.0 - 1.0 / input_size(cfg)
+    safe_goal = jnp.clip(jnp.where(has_pose[:, None], goal_xy, 0.0), -edge, edge)
+    line = conventions.straight_line(safe_goal, cfg.data.num_waypoints, input_size(cfg))
+    return jnp.where(has_pose[:, None, None], line, 0.0)
+
+
+def add_to_prior(prior: Array, r: Array) -> Array:
+    """``S + r (1 - S^2) / (1 + S r)`` = ``(S + r) / (1 + S r)`` = ``tanh(atanh(S) + atanh(r))``: the
+    residual r added to the prior S in tanh space. For |S| < 1 and |r| <= 1 the denominator is > 0 and
+    the value lies in [-1, 1] in exact arithmetic; it is exactly S at r = 0 and exactly r at S = 0. The
+    final clip can act only on float rounding next to +-1 (one ulp), never on a trace out of range."""
+    return jnp.clip(prior + r * (1.0 - prior * prior) / (1.0 + prior * r), -1.0, 1.0)
 
 
 # ``forward`` jitted (cfg and bcfg static): eager calls of ``apply`` run one compiled program per input

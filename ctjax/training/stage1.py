@@ -8,7 +8,8 @@ tokens, head) is differentiated and updated; the frozen backbone enters as an ar
 ``lax.stop_gradient`` and is returned untouched by construction.
 
 Stage-1 data (a dict of arrays, M samples):
-    rgb64      u8  [M, S, S, 3]            egocentric image (S = data.image_size)
+    rgb64      u8  [M, S, S, 3]            egocentric image at the tracer's input size (S = tracer.image_size,
+                                           0 = data.image_size; the key keeps its name at any S)
     input_ids  i32 [M, tracer.max_text_len] from ``tokenize_instructions``
     text_mask  bool[M, tracer.max_text_len]
     goal_xy    f32 [M, 2]                  goal pixel normalised to [-1, 1] (x = col, y = row)
@@ -101,7 +102,7 @@ def prepare_data(cfg: ExperimentConfig, data: dict, *, check_values: bool = True
     unknown = sorted(set(data) - set(REQUIRED_KEYS) - {"has_text", "has_pose"})
     if unknown:
         raise ValueError(f"stage-1 data: unexpected keys {unknown}")
-    s, lt, n = cfg.data.image_size, cfg.tracer.max_text_len, cfg.data.num_waypoints
+    s, lt, n = tracer.input_size(cfg), cfg.tracer.max_text_len, cfg.data.num_waypoints
     m = _n(data)
     if m == 0:
         raise ValueError("stage-1 data: no samples (rgb64 has M = 0)")
@@ -116,7 +117,7 @@ def prepare_data(cfg: ExperimentConfig, data: dict, *, check_values: bool = True
     }
     for k, shape in want.items():
         if k in data and tuple(data[k].shape) != shape:
-            raise ValueError(f"stage-1 data: {k} must have shape {shape} (M={m}, S=data.image_size, "
+            raise ValueError(f"stage-1 data: {k} must have shape {shape} (M={m}, S=the tracer's input size, "
                              f"L=tracer.max_text_len, N=data.num_waypoints), got {tuple(data[k].shape)}")
     if data["rgb64"].dtype != np.uint8:
         raise ValueError(f"stage-1 data: rgb64 must be uint8 [M, S, S, 3], got dtype {data['rgb64'].dtype}")
@@ -334,7 +335,7 @@ def predict_tinit(params: dict, cfg: ExperimentConfig, data: dict, batch_size: i
         raise ValueError(f"predict_tinit: batch_size must be > 0, got {batch_size}")
     bcfg = tracer.check_config(cfg)
     m, lt = _n(data), cfg.tracer.max_text_len
-    s = cfg.data.image_size
+    s = tracer.input_size(cfg)
     rgb = np.asarray(data["rgb64"])
     if rgb.dtype != np.uint8 or rgb.shape[1:] != (s, s, 3):
         raise ValueError(f"predict_tinit: rgb64 must be uint8 [M, {s}, {s}, 3], got {rgb.dtype} {rgb.shape}")

@@ -17,6 +17,7 @@ import copy
 import json
 from pathlib import Path
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -47,10 +48,44 @@ def _require_labels(ds, data_dir):
         raise ValueError(f"--data {data_dir}: the dataset is not labeled; run `ctjax label --data {data_dir}` first")
 
 
+def train_indices(cfg: ExperimentConfig, ds) -> np.ndarray:
+    """The training scenes both stages use (sorted dataset indices): the train split, or with
+    ``data.train_fraction`` < 1 the first round(fraction * n) (at least one) of a ``data.train_subset_seed``
+    permutation of it, so the subsets of one seed are nested (25 % inside 50 % inside 100 %)."""
+    idx = np.sort(np.asarray(ds.split_indices("train")))
+    f = cfg.data.train_fraction
+    if f >= 1.0 or not len(idx):
+        return idx
+    perm = np.random.default_rng(cfg.data.train_subset_seed).permutation(idx)
+    return np.sort(perm[:max(1, int(round(f * len(idx))))])
+
+
+def tracer_images(cfg: ExperimentConfig, ds, split: str | None = None) -> np.ndarray:
+    """VL-Tracer's input images of a split (all samples for None), uint8 [M, S, S, 3] at
+    ``tracer.input_size(cfg)``: the dataset's training copies (``rgb64``) at data.image_size, the rendered
+    images (``rgb``) at the render resolution, else their ``cv2.INTER_AREA`` copies (the resampling of the
+    training copies and of ``ctjax.deploy.inference.preprocess_image``). Raises ValueError for a size above
+    the render resolution."""
+    s = tracer.input_size(cfg)
+    if s == cfg.data.image_size:
+        return ds.arrays(["rgb64"], split)["rgb64"]
+    r = int(ds.resolution)
+    if s > r:
+        raise ValueError(f"tracer.image_size = {s} exceeds the render resolution {r} of the dataset "
+                         f"{getattr(ds, 'root', '')} (regenerate with --resolution {s} or lower tracer.image_size)")
+    rgb = ds.arrays(["rgb"], split)["rgb"]
+    if s == r:
+        return rgb
+    return np.stack([cv2.resize(im, (s, s), interpolation=cv2.INTER_AREA) for im in rgb]) if len(rgb) else \
+        np.zeros((0, s, s, 3), np.uint8)
+
+
 def stage1_arrays(cfg: ExperimentConfig, ds, split: str, keep=None) -> dict:
-    """Stage-1 data of a split: images, tokenized instructions, goal pixels and agnostic traces, and
-    ``index`` (the dataset indices of the rows). ``keep``: only these dataset indices of the split."""
-    a = ds.arrays(["rgb64", "agnostic_traces", "agnostic_status"], split)
+    """Stage-1 data of a split: images (``tracer_images``), tokenized instructions, goal pixels and
+    agnostic traces, and ``index`` (the dataset indices of the rows). ``keep``: only these dataset indices
+    of the split."""
+    a = ds.arrays(["agnostic_traces", "agnostic_status"], split)
+    a["rgb64"] = tracer_images(cfg, ds, split)
     index = np.asarray(ds.split_indices(split))
     texts = [m["instruction"] for m in ds.meta(split)]
     ids, mask = stage1.tokenize_instructions(cfg, texts)
@@ -82,7 +117,7 @@ def stage1_plan(cfg: ExperimentConfig, ds) -> dict[str, np.ndarray]:
     """The proposers a stage-1 run trains: ``{subdir: dataset indices it trains on}``. "" is the proposer
     used for val / test (and, with "split", for the adapter's part); "fold_k" proposers (crossfit) make the
     T_init of train part k and never see it."""
-    train_idx = np.asarray(ds.split_indices("train"))
+    train_idx = train_indices(cfg, ds)
     parts = proposer_parts(cfg, train_idx)
     if cfg.proposer.oof == "split":
         return {"": parts[0]}
@@ -119,11 +154,14 @@ def _run_one_proposer(cfg: ExperimentConfig, ds, run_dir: Path, keep, val_np, *,
     (run_dir / "config.toml").write_text(to_toml(cfg))
     train_np = stage1_arrays(cfg, ds, "train", keep=keep)
     trained_on = train_np.pop("index")
-    (run_dir / "proposer.json").write_text(json.dumps({"oof": cfg.proposer.oof, "trained_on": trained_on.tolist()}))
+    (run_dir / "proposer.json").write_text(json.dumps({"oof": cfg.proposer.oof, "trained_on": trained_on.tolist(),
+                                                       "train_fraction": cfg.data.train_fraction,
+                                                       "train_subset_seed": cfg.data.train_subset_seed}))
     val = None if val_np is None or not len(val_np["rgb64"]) else {k: v for k, v in val_np.items() if k != "index"}
-    last, stopper, steps = stage1.fit(cfg, train_np, run_dir, val_np=val, pad_to=len(ds.split_indices("train")),
+    last, stopper, steps = stage1.fit(cfg, train_np, run_dir, val_np=val, pad_to=len(train_indices(cfg, ds)),
                                resume=resume, progress=progress, mesh=distributed.training_mesh(), label=label)
-    final = {"stage": 1, "steps": steps, "trained_on": int(len(trained_on))}
+    final = {"stage": 1, "steps": steps, "trained_on": int(len(trained_on)),
+             "train_fraction": cfg.data.train_fraction, "train_scenes": int(len(train_indices(cfg, ds)))}
     proposer = _proposer_params(cfg, run_dir, last["frozen"], distributed.to_host(last["train"]))
     if stopper.best_step is not None and stopper.patience > 0:
         final["best_step"] = stopper.best_step
@@ -196,7 +234,7 @@ def compute_t_init(cfg: ExperimentConfig, ds, *, stage1_dir=None, tracer_params=
     params = tracer_params if tracer_params is not None else load_stage1(cfg, stage1_dir)
     texts = [m["instruction"] for m in ds.meta(None)]
     ids, mask = stage1.tokenize_instructions(cfg, texts)
-    data = {"rgb64": ds.arrays(["rgb64"], None)["rgb64"], "input_ids": ids, "text_mask": mask, "goal_xy": gxy}
+    data = {"rgb64": tracer_images(cfg, ds, None), "input_ids": ids, "text_mask": mask, "goal_xy": gxy}
     pose = cfg.tracer.use_goal_pose
     source = np.full((len(ds),), SOURCE_MAIN, np.int64)
     if cfg.proposer.oof != "crossfit":
@@ -205,11 +243,12 @@ def compute_t_init(cfg: ExperimentConfig, ds, *, stage1_dir=None, tracer_params=
         raise ValueError("proposer.oof = 'crossfit' needs the stage-1 run directory (its fold_k proposers), "
                          "not only the proposer's params")
     t = np.zeros((len(ds), cfg.data.num_waypoints, 2), np.float32)
-    rest = np.setdiff1d(np.arange(len(ds)), ds.split_indices("train"))  # val / test: the deployed proposer
+    train_idx = train_indices(cfg, ds)
+    rest = np.setdiff1d(np.arange(len(ds)), train_idx)  # val / test (and unused train scenes): the deployed one
     if len(rest):
         t[rest] = stage1.predict_tinit(params, cfg, {key: v[rest] for key, v in data.items()}, has_text=True,
                                              has_pose=pose)
-    for k, part in enumerate(proposer_parts(cfg, ds.split_indices("train"))):  # the fold proposer that never saw it
+    for k, part in enumerate(proposer_parts(cfg, train_idx)):  # the fold proposer that never saw it
         fold_dir = Path(stage1_dir) / f"fold_{k}"
         if checkpoint.latest_step(fold_dir / "ckpt") is None:
             raise FileNotFoundError(
@@ -248,8 +287,9 @@ STAGE2_TARGETS = {"rrt": ("ref_traces", "label_status"), "grid": ("grid_traces",
 
 
 def stage2_train_rows(cfg: ExperimentConfig, ds) -> np.ndarray:
-    """Dataset indices stage 2 trains on: the train split, less the proposer's part under "split"."""
-    idx = np.asarray(ds.split_indices("train"))
+    """Dataset indices stage 2 trains on: the training scenes (``train_indices``), less the proposer's part
+    under "split"."""
+    idx = train_indices(cfg, ds)
     if cfg.proposer.oof == "split" and cfg.proposer.kind == "vl_tracer":
         return proposer_parts(cfg, idx)[1]
     return idx
@@ -411,11 +451,12 @@ def run_stage2(cfg: ExperimentConfig, data_dir, run_dir, *, stage1_dir=None, res
             params, hp = distributed.put_replicated((params, hp), mesh)
     else:  # ablation "w/o CE-Adapter": the model is VL-Tracer alone (adapter weights kept for the format)
         (run_dir / "config.toml").write_text(to_toml(cfg))
-        params = stage2.init_state(cfg, jax.random.key(cfg.stage2.seed)).params
+        params = stage2.init_state(cfg, jax.random.key(cfg.train.seed)).params
     if jax.process_index() == 0:
         export.save_model(run_dir / "model", cfg, distributed.to_host(params),
                           tracer_params if cfg.proposer.kind == "vl_tracer" else None)
-    final = {"stage": 2, "name": cfg.name}
+    final = {"stage": 2, "name": cfg.name, "train_fraction": cfg.data.train_fraction,
+             "train_scenes": int(len(stage2_train_rows(cfg, ds)))}
     if best_step is not None:
         final["best_step"] = best_step
     if val is not None:
