@@ -90,6 +90,21 @@ def evaluate_seed(run_dir, goal_run_dir, data_dir, out, *, split: str = "test", 
     return {"report": rep, "intervals": intervals, "closed_loop": cl}
 
 
+def check_shared_stage1(base, goal_base, config="--config", goal_config="--goal-pose-config") -> None:
+    """Both row pairs use one stage 1 (trained with ``base``): refuse a goal-pose config whose [tracer],
+    [data] or [proposer] settings differ from ``base``'s other than ``tracer.use_goal_pose`` (its proposer
+    would not be the one it is evaluated as, e.g. a ``tracer.goal_prior`` set in one file only)."""
+    diff = []
+    for table in ("tracer", "data", "proposer"):
+        a, b = getattr(base, table), getattr(goal_base, table)
+        for k in a.__dataclass_fields__:
+            if k != "use_goal_pose" and getattr(a, k) != getattr(b, k):
+                diff.append(f"{table}.{k} = {getattr(b, k)!r} (--config: {getattr(a, k)!r})")
+    if diff:
+        raise ValueError(f"--goal-pose-config {goal_config}: {'; '.join(diff)}; both row pairs share the stage 1 "
+                         f"of --config {config}, so these must agree (set them in both files)")
+
+
 def run_protocol(config, goal_config, data_dir, out, seeds, *, split: str = "test", score_resolution: int = 1024,
                  bootstrap: int = 10_000, closed_loop_samples: int = 48, trials: int = 2, progress: bool = True,
                  eval_only: bool = False, stage1_seed: int | None = None) -> dict:
@@ -100,6 +115,7 @@ def run_protocol(config, goal_config, data_dir, out, seeds, *, split: str = "tes
     base, goal_base = load_config(config), load_config(goal_config)
     if not goal_base.tracer.use_goal_pose:
         raise ValueError(f"--goal-pose-config {goal_config}: tracer.use_goal_pose must be true")
+    check_shared_stage1(base, goal_base, config, goal_config)
     timings, per_seed = {}, {}
     for s in seeds:
         sd = out / f"seed{s}"
@@ -158,15 +174,16 @@ def learning_curve(config, data_dir, out, fractions=(0.25, 0.5, 1.0), *, seed: i
     the training scenes, steps, best step, the language-only and goal-pose val trace MSE, and the
     object-selection accuracy of the language-only val traces where ``selection_fn(samples, traces_px) ->
     {"accuracy": float, ...}`` is given (samples: the val ``SplitView``, traces_px [M, N, 2] render-resolution
-    pixels; the benchmark's object selection is meant to plug in here). Validation only: the test split is
-    not read."""
+    pixels; the benchmark's object selection is meant to plug in here; ``data_dir`` may be an open dataset,
+    which is then passed as the samples). Validation only: the test split is not read."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     base = load_config(config)
     fractions = [float(f) for f in fractions]
     if not fractions or any(not 0.0 < f <= 1.0 for f in fractions) or len(set(fractions)) != len(fractions):
         raise ValueError(f"learning curve: fractions must be distinct numbers in (0, 1], got {fractions}")
-    val = dataset.open_split(data_dir, "val") if selection_fn is not None else None
+    is_path = isinstance(data_dir, (str, Path))
+    val = None if selection_fn is None else dataset.open_split(data_dir, "val") if is_path else data_dir
     rows = []
     for f in sorted(fractions):
         cfg = replace(base, **{"data.train_fraction": f, "train.seed": int(seed), "proposer.oof": "none"})
@@ -180,7 +197,7 @@ def learning_curve(config, data_dir, out, fractions=(0.25, 0.5, 1.0), *, seed: i
         if selection_fn is not None:
             row["object_selection"] = selection_fn(val, _val_traces_px(cfg, data_dir, run / "stage1"))
         rows.append(row)
-    rep = {"config": str(config), "data": str(data_dir), "seed": int(seed), "rows": rows,
+    rep = {"config": str(config), "data": str(data_dir) if is_path else "<in memory>", "seed": int(seed), "rows": rows,
            "object_selection": "computed" if selection_fn is not None else
            "not computed (no selection_fn: pass the benchmark's object-selection accuracy)"}
     (out / "learning_curve.json").write_text(json.dumps(tables.json_safe(rep), indent=1) + "\n")
@@ -190,7 +207,7 @@ def learning_curve(config, data_dir, out, fractions=(0.25, 0.5, 1.0), *, seed: i
 
 def _val_traces_px(cfg, data_dir, stage1_dir) -> np.ndarray:
     """The language-only val traces of a stage-1 run in render-resolution pixels [M, N, 2]."""
-    ds = dataset.open(data_dir)
+    ds = dataset.open(data_dir) if isinstance(data_dir, (str, Path)) else data_dir
     params = stages.load_stage1(cfg, stage1_dir)
     texts = [m["instruction"] for m in ds.meta("val")]
     ids, mask = stage1.tokenize_instructions(cfg, texts)

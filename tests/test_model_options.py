@@ -14,6 +14,7 @@
 """
 
 import json
+from pathlib import Path
 
 import cv2
 import jax
@@ -22,11 +23,11 @@ import numpy as np
 import pytest
 from conftest import make_tiny_cfg
 
-from ctjax import conventions
-from ctjax.config import ConfigError, replace, validate
+from ctjax import conventions, results
+from ctjax.config import ConfigError, load_config, replace, to_toml, validate
 from ctjax.deploy import export, inference
 from ctjax.models import adapter, nn, tracer
-from ctjax.training import reach, stages
+from ctjax.training import reach, stage1, stages
 from data_pipeline import rrt_star
 
 BACKBONE = "random:vocab_size=30522,hidden=32,layers=1,heads=2,intermediate=64,max_position=128"
@@ -334,3 +335,56 @@ def test_reach_shares_and_quantiles_match_a_brute_force_loop():
     assert s["needed_max"] == pytest.approx(max(vals), abs=1e-12)
     assert s["needed_q50"] == pytest.approx(float(np.median(vals)), abs=1e-12)
     assert reach.summarize(need, np.zeros_like(valid), dm) == {"pairs": 0}
+
+
+# --------------------------------------------------------------------------------- experiment configs
+def test_v2_configs_load_and_each_pair_shares_its_stage1():
+    root = Path(__file__).resolve().parents[1] / "experiments" / "results"
+    v2 = load_config(root / "crosstracer_cpu_v2.toml")
+    assert (v2.tracer.image_size, v2.tracer.goal_prior, v2.adapter.trace_self_attention) == (128, "straight", True)
+    assert tracer.num_visual_tokens(v2) == 64
+    off = {"128px": ("tracer", "image_size", 0), "prior": ("tracer", "goal_prior", "none"),
+           "reach": ("adapter", "trace_self_attention", False)}
+    for name, (table, key, value) in off.items():
+        cfg = load_config(root / f"crosstracer_cpu_v2_no_{name}.toml")
+        assert getattr(getattr(cfg, table), key) == value
+        results.check_shared_stage1(cfg, load_config(root / f"crosstracer_cpu_v2_no_{name}_goal_pose.toml"))
+    results.check_shared_stage1(v2, load_config(root / "crosstracer_cpu_v2_goal_pose.toml"))
+    paper = load_config(root / "paper_literal.toml")  # the literal setting keeps the paper's model
+    assert (paper.tracer.image_size, paper.tracer.goal_prior, paper.adapter.trace_self_attention,
+            paper.adapter.delta_max, paper.data.train_fraction) == (0, "none", False, 0.5, 1.0)
+    with pytest.raises(ValueError, match="tracer.goal_prior = 'none'.*share the stage 1"):
+        results.check_shared_stage1(v2, replace(v2, **{"tracer.goal_prior": "none", "tracer.use_goal_pose": True}))
+
+
+def test_learning_curve_trains_each_fraction_and_hands_the_val_traces_to_the_selection_hook(tmp_path):
+    cfg = _cfg(**{"tracer.eval_every": 1})
+    ds = _Dataset(cfg)
+    (tmp_path / "c.toml").write_text(to_toml(cfg))
+    seen = {}
+
+    def selection(samples, traces_px):
+        seen[len(seen)] = np.asarray(traces_px)
+        return {"accuracy": float(np.mean(traces_px[:, -1, 0] < ds.resolution / 2))}
+
+    rep = results.learning_curve(tmp_path / "c.toml", ds, tmp_path / "lc", (1.0, 0.5), progress=False,
+                                 selection_fn=selection)
+    assert [r["fraction"] for r in rep["rows"]] == [0.5, 1.0] and [r["train_scenes"] for r in rep["rows"]] == [8, 16]
+    for k, r in enumerate(rep["rows"]):
+        run = tmp_path / "lc" / f"frac{r['fraction']:g}" / "stage1"
+        final = json.loads((run / "final_metrics.json").read_text())
+        assert r["val_trace_mse"] == final["val_trace_mse"] and final["train_fraction"] == r["fraction"]
+        assert not (run / "fold_0").exists()  # the deployed proposer only
+        # the hook got the val traces of that run's proposer, in render-resolution pixels
+        sub = replace(cfg, **{"data.train_fraction": r["fraction"], "proposer.oof": "none"})
+        t = stage1_predict(sub, ds, run)
+        np.testing.assert_allclose(seen[k], (t + 1.0) / 2.0 * ds.resolution, atol=1e-4)
+        assert r["object_selection"]["accuracy"] == pytest.approx(np.mean(seen[k][:, -1, 0] < ds.resolution / 2))
+    assert "| 0.5 | 8 |" in (tmp_path / "lc" / "learning_curve.md").read_text()
+
+
+def stage1_predict(cfg, ds, run):
+    params = stages.load_stage1(cfg, run)
+    ids, mask = stage1.tokenize_instructions(cfg, [m["instruction"] for m in ds.meta("val")])
+    data = {"rgb64": stages.tracer_images(cfg, ds, "val"), "input_ids": ids, "text_mask": mask}
+    return stage1.predict_tinit(params, cfg, data, has_text=True, has_pose=False)
