@@ -307,6 +307,13 @@ def test_saved_model_with_the_new_options_predicts_what_its_parts_give(tmp_path)
     assert rows[0].shape == (1, 64, 64, 3)
     with pytest.raises(ValueError, match=r"images: expected float32 \[B, 64, 64, 3\]"):
         inference.make_infer_fn(model, jit=False)(im32, *rows[1:])
+    # StableHLO with a symbolic batch: the in-graph adapter copy exports too, and gives the live numbers
+    paths = export.export_stablehlo(model, tmp_path / "hlo")
+    exp = jax.export.deserialize(bytearray(paths["stablehlo"].read_bytes()))
+    rows2, _ = inference.prepare_rows(model, [image, image[::-1]], ["go to the red car", None], [goal_px, None],
+                                      ["wheeled"])
+    got, live = exp.call(*rows2), inference.cached_infer_fn(model)(*rows2)
+    np.testing.assert_allclose(np.asarray(got["trace"]), np.asarray(live["trace"]), atol=1e-6)
 
 
 # ------------------------------------------------------------------------------------------- reach
