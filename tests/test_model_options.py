@@ -395,3 +395,23 @@ def stage1_predict(cfg, ds, run):
     ids, mask = stage1.tokenize_instructions(cfg, [m["instruction"] for m in ds.meta("val")])
     data = {"rgb64": stages.tracer_images(cfg, ds, "val"), "input_ids": ids, "text_mask": mask}
     return stage1.predict_tinit(params, cfg, data, has_text=True, has_pose=False)
+
+
+def test_reach_of_a_run_counts_the_stage2_training_rows_per_embodiment(tmp_path):
+    cfg = _cfg(**{"data.train_fraction": 0.5})
+    ds = _Dataset(cfg)
+    rng = np.random.default_rng(1)
+    t_init = rng.uniform(-0.9, 0.9, (len(ds), 8, 2)).astype(np.float32)
+    np.savez(tmp_path / "t_init.npz", t_init=t_init)
+    (tmp_path / "config.toml").write_text(to_toml(cfg))
+    ds.layers["label_status"][ds.split_indices("train")[0], 2] = conventions.NO_PATH  # one unlabeled pair
+    rep = reach.reach(tmp_path, ds, splits=("train", "val"))
+    rows = stages.stage2_train_rows(cfg, ds)  # the 50 % subset
+    for split, idx in (("train", rows), ("val", ds.split_indices("val"))):
+        for e, name in enumerate(cfg.data.embodiments):
+            ok = [i for i in idx if ds.layers["label_status"][i, e] == conventions.OK]
+            need = [np.abs(ds.layers["ref_traces"][i, e] - t_init[i]).max(-1) for i in ok]
+            got = rep["splits"][split][name]
+            assert got["pairs"] == len(ok)
+            assert got["traces_beyond"] == pytest.approx(np.mean([n.max() > 0.5 for n in need]), abs=1e-12)
+            assert got["waypoints_beyond"] == pytest.approx(np.mean(np.concatenate(need) > 0.5), abs=1e-12)

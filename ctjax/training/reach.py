@@ -67,7 +67,7 @@ def reach(run_dir, data_dir, *, splits=("train", "val"), delta_max=None) -> dict
         if not p.is_file():
             raise FileNotFoundError(f"{run_dir}: no {p.name} ({what}); give a stage-2 run directory (ctjax train --stage 2)")
     cfg = load_config(cfg_path)
-    ds = dataset.open(data_dir)
+    ds = dataset.open(data_dir) if isinstance(data_dir, (str, Path)) else data_dir  # or an open dataset
     with np.load(tinit_path, allow_pickle=False) as z:
         t_init = np.asarray(z["t_init"], np.float32)
     if t_init.shape != (len(ds), cfg.data.num_waypoints, 2):
@@ -76,7 +76,7 @@ def reach(run_dir, data_dir, *, splits=("train", "val"), delta_max=None) -> dict
     values = [cfg.adapter.delta_max] if delta_max is None else list(np.atleast_1d(delta_max))
     traces_key, status_key = stages.STAGE2_TARGETS[cfg.data.label_source]
     names = list(cfg.data.embodiments)
-    out = {"run": str(run_dir), "data": str(data_dir), "label_source": cfg.data.label_source,
+    out = {"run": str(run_dir), "data": str(getattr(ds, "root", data_dir)), "label_source": cfg.data.label_source,
            "config_delta_max": cfg.adapter.delta_max, "splits": {}}
     for split in splits:
         idx = np.asarray(ds.split_indices(split))
