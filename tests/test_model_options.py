@@ -349,14 +349,17 @@ def test_v2_configs_load_and_each_pair_shares_its_stage1():
     root = Path(__file__).resolve().parents[1] / "experiments" / "results"
     v2 = load_config(root / "crosstracer_cpu_v2.toml")
     assert (v2.tracer.image_size, v2.tracer.goal_prior, v2.adapter.trace_self_attention) == (128, "straight", True)
-    assert tracer.num_visual_tokens(v2) == 64
+    assert tracer.num_visual_tokens(v2) == 16  # 5 convs on 128 px: the sequence of crosstracer_cpu.toml
+    assert tracer.num_visual_tokens(load_config(root / "crosstracer_cpu_v2_8x8.toml")) == 64
+    assert tracer.num_visual_tokens(load_config(root / "crosstracer_cpu_v2_no_128px.toml")) == 16
     off = {"128px": ("tracer", "image_size", 0), "prior": ("tracer", "goal_prior", "none"),
            "reach": ("adapter", "trace_self_attention", False)}
     for name, (table, key, value) in off.items():
         cfg = load_config(root / f"crosstracer_cpu_v2_no_{name}.toml")
         assert getattr(getattr(cfg, table), key) == value
         results.check_shared_stage1(cfg, load_config(root / f"crosstracer_cpu_v2_no_{name}_goal_pose.toml"))
-    results.check_shared_stage1(v2, load_config(root / "crosstracer_cpu_v2_goal_pose.toml"))
+    for stem in ("crosstracer_cpu_v2", "crosstracer_cpu_v2_8x8", "crosstracer_v2"):
+        results.check_shared_stage1(load_config(root / f"{stem}.toml"), load_config(root / f"{stem}_goal_pose.toml"))
     paper = load_config(root / "paper_literal.toml")  # the literal setting keeps the paper's model
     assert (paper.tracer.image_size, paper.tracer.goal_prior, paper.adapter.trace_self_attention,
             paper.adapter.delta_max, paper.data.train_fraction) == (0, "none", False, 0.5, 1.0)
