@@ -70,7 +70,7 @@ class MicroBatcher:
         raise ValueError(f"{n} rows exceed the largest bucket {self.buckets[-1]}")
 
     def dummy_rows(self, n: int) -> list[np.ndarray]:
-        s, lt = self.model.cfg.data.image_size, inference.text_len(self.model)
+        s, lt = inference.image_size(self.model), inference.text_len(self.model)
         return [np.zeros((n, s, s, 3), np.float32), np.zeros((n, lt), np.int32), np.zeros((n, lt), bool),
                 np.zeros((n, 2), np.float32), np.zeros((n,), bool), np.ones((n,), bool), np.zeros((n,), np.int32)]
 
