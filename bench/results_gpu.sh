@@ -9,6 +9,10 @@
 # DRY=1 NUM=24 RES=64 CFG=smoke: a CPU rehearsal here (no wheels, the smoke configs, a tiny dataset).
 TOTAL_S=${1:-560}
 NUM=${NUM:-2400}; RES=${RES:-128}; CFG=${CFG:-crosstracer}; CL=${CL:-32}
+# GEN_SEED: the generator seed of the dataset. Issue 27 asks for one that no development run has used:
+# 27031 (the demo uses 0, the data-stats checks 31031, 31032, 31337, 4242, the generator's tuning 100).
+# CFG=crosstracer_v2 runs issue 27's model options at the same scale (docs/model_options.md).
+GEN_SEED=${GEN_SEED:-27031}
 T0=$(date +%s)
 W=$PWD/.exp
 mkdir -p "$W" "$OUT"
@@ -29,7 +33,7 @@ done
 # the proposer before issue 22 (4x4 linear patches, all draws with the goal pose before p_drop), for the
 # validation comparison of the visual pathway (stage 1 only, one proposer)
 printf 'base = "%s"\n\n[tracer]\nvisual = "patch"\npose_rate = 1.0\n\n[proposer]\noof = "none"\n' "$W/cfg/$CFG.toml" > "$W/cfg/patch.toml"
-t=$(date +%s); timeout $(left) bash -c "$(declare -f ctjax); ctjax generate --num $NUM --out $W/data --resolution $RES --seed 0 --workers ${GW:-15} --no-progress" || exit 1
+t=$(date +%s); timeout $(left) bash -c "$(declare -f ctjax); ctjax generate --num $NUM --out $W/data --resolution $RES --seed $GEN_SEED --workers ${GW:-15} --no-progress" || exit 1
 echo "generate: $(( $(date +%s) - t )) s"
 t=$(date +%s); timeout $(left) bash -c "$(declare -f ctjax); ctjax label --data $W/data --preset fast --workers ${LW:-16} --no-progress" || exit 1
 echo "label: $(( $(date +%s) - t )) s"
