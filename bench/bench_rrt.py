@@ -16,7 +16,7 @@ Reports (medians over plans that both planners solved):
                distort it; ours' wall time is printed too. Ours: median over --repeat runs of the batch;
                OMPL: median over its problems
   touch        fraction of returned paths that meet an obstacle pixel: sampled every 0.02 px along each
-               edge, and (ours) exactly (data_pipeline.rrt_star._supercover_free)
+               edge, and (ours) exactly (data_pipeline.rrt_edges.supercover_free)
   baseline     --baseline FILE runs another version of data_pipeline/rrt_star.py (e.g. from
                `git show REV:data_pipeline/rrt_star.py > FILE`) on the same problems in the same run
 
@@ -39,6 +39,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from data_pipeline import costmap as cm  # noqa: E402
+from data_pipeline import rrt_edges as edges  # noqa: E402
 from data_pipeline import rrt_star as rs  # noqa: E402
 from data_pipeline.grid_planner import grid_plan  # noqa: E402
 
@@ -275,7 +276,7 @@ def _touch_frac(paths, maps, cfg, exact=False):
         if exact:
             p32 = np.asarray(p, np.float32)
             n = len(p32) - 1
-            f = rs._supercover_free(rs._cover_tables(blk[None]), c.shape[1], c.shape[0], np.zeros(n, np.int64),
+            f = edges.supercover_free(edges.cover_tables(blk[None]), c.shape[1], c.shape[0], np.zeros(n, np.int64),
                                     p32[:-1, 0], p32[:-1, 1], p32[1:, 0], p32[1:, 1])
             bad += not f.all()
         else:

@@ -220,3 +220,30 @@ def test_checker_finds_what_it_should(tmp_path):
     assert a[0] == ["ctjax.models.b"] and a[1] == [(4, "json")] and a[3] == [(5, "ctjax.models.b._x")]
     assert b[0] == ["ctjax.models.a", "ctjax.models.a"] and b[2] == [4]
     assert layer_of("ctjax.config") == "core" and layer_of(c[0][0]) == "models"
+
+
+#: folders already split at their seams (issue 28, ../shared/STYLE.md habit 22); more join as they are split
+#: (path prefixes: "data_pipeline/rrt_" is the CE-RRT* planner, rrt_star / rrt_steps / rrt_edges)
+SIZE_CHECKED = ("data_pipeline/rrt_",)
+MAX_MODULE_LINES, MAX_FUNCTION_LINES = 700, 120
+
+
+def test_split_folders_stay_under_the_size_limits():
+    """No module of a split folder over 700 lines, no function (or method) over 120, counted from the AST."""
+    bad = []
+    checked = 0
+    for m, path in MODULES.items():
+        rel = path.relative_to(ROOT).as_posix()
+        if not rel.startswith(SIZE_CHECKED):
+            continue
+        checked += 1
+        text = path.read_text()
+        if len(text.splitlines()) > MAX_MODULE_LINES:
+            bad.append(f"{rel}: {len(text.splitlines())} lines")
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_FUNCTION_LINES:
+                    bad.append(f"{rel}:{node.lineno} {node.name}: {n} lines")
+    assert checked >= len(SIZE_CHECKED), f"no module under {SIZE_CHECKED}"
+    assert not bad, "too large:\n" + "\n".join(bad)

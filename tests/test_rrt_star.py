@@ -8,7 +8,9 @@ import heapq
 import numpy as np
 import pytest
 
+from data_pipeline import rrt_edges as edges
 from data_pipeline import rrt_star as rs
+from data_pipeline import rrt_steps
 from data_pipeline.grid_planner import grid_plan
 
 CFG = dataclasses.replace(rs.PAPER, iterations=400, step=10.0, radius=20.0)
@@ -245,11 +247,11 @@ def test_random_cost_maps_paths_are_valid(max_parent_checks):
 
 
 def test_clearance_is_a_lower_bound_bruteforce():
-    """_clearance: no point of a pixel is closer than its clearance to any blocked pixel (as a square)."""
+    """rrt_edges.clearance: no point of a pixel is closer than its clearance to any blocked pixel (as a square)."""
     rng = np.random.default_rng([7, 1])
     blk = rng.random((2, 14, 17)) < 0.12
     blk[1] = False  # no obstacle at all
-    cl = rs._clearance(blk)
+    cl = edges.clearance(blk)
     assert (cl[1] >= 1e8).all()
     rows, cols = np.nonzero(blk[0])
     pts = rng.uniform(0, [17, 14], (4000, 2))
@@ -299,18 +301,18 @@ def _random_segments(rng, n, w, h, short_len=6.0):
 
 
 def test_supercover_equals_bruteforce_continuous_check():
-    """_supercover_free: blocked iff the exact segment meets a blocked pixel (brute force over every blocked square);
-    disagreements only where the segment passes within 1e-6 px of a blocked square (corners: conservative)."""
+    """rrt_edges.supercover_free: blocked iff the exact segment meets a blocked pixel (brute force over every blocked
+    square); disagreements only where the segment passes within 1e-6 px of a blocked square (corners: conservative)."""
     rng = np.random.default_rng([7, 5])
     b, h, w = 3, 23, 31
     blk = rng.random((b, h, w)) < 0.05
     blk[1, 5:15, 10:13] = True
     blk[2] = False
-    cover = rs._cover_tables(blk)
+    cover = edges.cover_tables(blk)
     n = 1500
     plan = rng.integers(0, b, n)
     x0, y0, x1, y1 = _random_segments(rng, n, w, h)
-    got = rs._supercover_free(cover, w, h, plan, x0, y0, x1, y1)
+    got = edges.supercover_free(cover, w, h, plan, x0, y0, x1, y1)
     want = np.ones(n, bool)
     near = np.zeros(n, bool)
     for p in range(b):
@@ -346,24 +348,24 @@ def test_supercover_corner_cases():
     """Diagonals through pixel corners and edges 1e-5 px beside them: a pixel counts iff the segment passes through it
     (a sampled check at any spacing sees the same samples for both offsets)."""
     h = w = 8
-    cover_of = lambda r, c: rs._cover_tables(np.pad(np.ones((1, 1), bool), ((r, h - r - 1), (c, w - c - 1)))[None])
+    cover_of = lambda r, c: edges.cover_tables(np.pad(np.ones((1, 1), bool), ((r, h - r - 1), (c, w - c - 1)))[None])
     up = (np.float32([2.5]), np.float32([2.50001]), np.float32([5.5]), np.float32([5.50001]))  # y > x: just below
     dn = (np.float32([2.50001]), np.float32([2.5]), np.float32([5.50001]), np.float32([5.5]))  # the diagonal's corners
     pl = np.zeros(1, np.int64)
     # pixel (3, 2) = [2, 3) x [3, 4): the segment with y = x + 1e-5 passes through it near the corner (3, 3)
-    assert not rs._supercover_free(cover_of(3, 2), w, h, pl, *up)[0]
-    assert rs._supercover_free(cover_of(2, 3), w, h, pl, *up)[0]
-    assert not rs._supercover_free(cover_of(2, 3), w, h, pl, *dn)[0]
-    assert rs._supercover_free(cover_of(3, 2), w, h, pl, *dn)[0]
+    assert not edges.supercover_free(cover_of(3, 2), w, h, pl, *up)[0]
+    assert edges.supercover_free(cover_of(2, 3), w, h, pl, *up)[0]
+    assert not edges.supercover_free(cover_of(2, 3), w, h, pl, *dn)[0]
+    assert edges.supercover_free(cover_of(3, 2), w, h, pl, *dn)[0]
     # exactly through the corners: the pixels beside them count (conservative)
     ex = (np.float32([2.5]), np.float32([2.5]), np.float32([5.5]), np.float32([5.5]))
-    assert not rs._supercover_free(cover_of(3, 2), w, h, pl, *ex)[0]
-    assert not rs._supercover_free(cover_of(2, 3), w, h, pl, *ex)[0]
-    assert rs._supercover_free(cover_of(1, 3), w, h, pl, *ex)[0]
+    assert not edges.supercover_free(cover_of(3, 2), w, h, pl, *ex)[0]
+    assert not edges.supercover_free(cover_of(2, 3), w, h, pl, *ex)[0]
+    assert edges.supercover_free(cover_of(1, 3), w, h, pl, *ex)[0]
     # end points and axis-parallel edges
-    assert not rs._supercover_free(cover_of(4, 4), w, h, pl, *(np.float32([v]) for v in (4.2, 1.5, 4.2, 4.0)))[0]
-    assert rs._supercover_free(cover_of(4, 4), w, h, pl, *(np.float32([v]) for v in (4.2, 1.5, 4.2, 3.999)))[0]
-    assert not rs._supercover_free(cover_of(4, 4), w, h, pl, *(np.float32([v]) for v in (4.7, 4.5, 4.2, 4.6)))[0]
+    assert not edges.supercover_free(cover_of(4, 4), w, h, pl, *(np.float32([v]) for v in (4.2, 1.5, 4.2, 4.0)))[0]
+    assert edges.supercover_free(cover_of(4, 4), w, h, pl, *(np.float32([v]) for v in (4.2, 1.5, 4.2, 3.999)))[0]
+    assert not edges.supercover_free(cover_of(4, 4), w, h, pl, *(np.float32([v]) for v in (4.7, 4.5, 4.2, 4.6)))[0]
 
 
 def test_edge_check_equals_supercover():
@@ -375,16 +377,16 @@ def test_edge_check_equals_supercover():
     blk = rng.random((b, h, w)) < 0.03
     blk[1, 10:30, 20:24] = True
     blk[2] = False
-    clear = rs._clearance(blk, pad=True).reshape(-1)
-    np.testing.assert_array_equal(clear, rs._pad(rs._clearance(blk)).reshape(-1))
+    clear = edges.clearance(blk, pad=True).reshape(-1)
+    np.testing.assert_array_equal(clear, edges.pad_last(edges.clearance(blk)).reshape(-1))
     rr, cc = np.minimum(np.arange(h + 1), h - 1), np.minimum(np.arange(w + 1), w - 1)
-    np.testing.assert_array_equal(rs._pad(blk), blk[:, rr[:, None], cc[None, :]])  # a[min(r, H-1), min(c, W-1)]
-    flatp = rs._pad(blk).reshape(-1)
-    cover = rs._cover_tables(blk)
+    np.testing.assert_array_equal(edges.pad_last(blk), blk[:, rr[:, None], cc[None, :]])  # a[min(r, H-1), min(c, W-1)]
+    flatp = edges.pad_last(blk).reshape(-1)
+    cover = edges.cover_tables(blk)
     n = 6000
     plan = rng.integers(0, b, n)
     x0, y0, x1, y1 = _random_segments(rng, n, w, h)
-    want = rs._supercover_free(cover, w, h, plan, x0, y0, x1, y1)
+    want = edges.supercover_free(cover, w, h, plan, x0, y0, x1, y1)
     near = np.zeros(n, bool)
     for p in range(b):
         s = plan == p
@@ -394,11 +396,11 @@ def test_edge_check_equals_supercover():
         tk = np.linspace(0.0, 1.0, k, dtype=np.float32)
         for cert in ("first", "after", "none"):
             for cv in (cover, None):
-                got = rs._edges_free(flatp, clear, w, h, pbase, x0, y0, x1, y1, tk, cert, cv)
+                got = edges.edges_free(flatp, clear, w, h, pbase, x0, y0, x1, y1, tk, cert, cv)
                 assert not (got & ~want).any()
                 assert ((~got & want) <= near).all() and (got == want).mean() > 0.999
             few = rng.random(n) < 0.002  # under the one-pass size
-            got = rs._edges_free(flatp, clear, w, h, pbase[few], x0[few], y0[few], x1[few], y1[few], tk, cert, cover)
+            got = edges.edges_free(flatp, clear, w, h, pbase[few], x0[few], y0[few], x1[few], y1[few], tk, cert, cover)
             np.testing.assert_array_equal(got, want[few])
     assert 0.05 < want.mean() < 0.95
 
@@ -414,9 +416,9 @@ def test_blocking_and_rounds_do_not_change_results(monkeypatch):
     unb = rs.plan_batch(maps, starts, goals, seeds=[1, 2], config=dataclasses.replace(cfg, max_parent_checks=10**6))
     for a, b in zip(ref, unb):
         np.testing.assert_array_equal(a.path, b.path)
-    monkeypatch.setattr(rs, "_BLOCK", 1)
-    monkeypatch.setattr(rs, "_ROUND0", 1)
-    monkeypatch.setattr(rs, "_ROUNDF", 2)
+    monkeypatch.setattr(rrt_steps, "_BLOCK", 1)
+    monkeypatch.setattr(rrt_steps, "_ROUND0", 1)
+    monkeypatch.setattr(rrt_steps, "_ROUNDF", 2)
     got = rs.plan_batch(maps, starts, goals, seeds=[1, 2], config=cfg)
     for a, b in zip(ref, got):
         np.testing.assert_array_equal(a.path, b.path)
@@ -432,7 +434,7 @@ def test_radius_mask_mode_does_not_change_results(monkeypatch, mask):
     goals = np.array([[10.5, 3.5], [3.0, 8.0]])
     cfg = dataclasses.replace(CFG, iterations=400, radius=20.0, step=8.0)  # radius well below the map size
     ref = rs.plan_batch(maps, starts, goals, seeds=[3, 4], config=cfg)
-    monkeypatch.setattr(rs, "_MASK_PASS", mask)
+    monkeypatch.setattr(rrt_steps, "_MASK_PASS", mask)
     got = rs.plan_batch(maps, starts, goals, seeds=[3, 4], config=cfg)
     for a, b in zip(ref, got):
         np.testing.assert_array_equal(a.path, b.path)
@@ -509,3 +511,41 @@ def test_plans_equal_the_planner_before_issue19_round2(bounded):
         np.testing.assert_array_equal(a.path, b.path)
         assert (a.cost == b.cost or (np.isinf(a.cost) and np.isinf(b.cost))) and a.status == b.status
         assert a.iterations == b.iterations
+
+
+_PRE_SPLIT_REV = "3088fc3"  # the planner before it was split at the steps of Algorithm 1 (issue 28)
+
+
+def _assert_same_plans(ref, got):
+    for a, b in zip(ref, got, strict=True):
+        np.testing.assert_array_equal(a.path, b.path)
+        assert (a.cost == b.cost or (np.isinf(a.cost) and np.isinf(b.cost))) and a.status == b.status
+        assert a.iterations == b.iterations and (a.trace is None) == (b.trace is None)
+        if a.trace is not None:
+            np.testing.assert_array_equal(a.trace, b.trace)
+        np.testing.assert_array_equal(a.start, b.start)
+        np.testing.assert_array_equal(a.goal, b.goal)
+
+
+@pytest.mark.parametrize("variant", ["paper", "bounded", "early_stop"])
+def test_plans_equal_the_planner_before_the_split(variant):
+    """The planner split into rrt_star (driver), rrt_steps (Algorithm 1's steps over a Tree) and rrt_edges (edge
+    checks) gives bitwise the plans of the one-module planner before (3088fc3, from git history): 24 tasks on
+    blocky 64 px maps (no radius mask in the node pass; many blocked cheapest parents; starts and goals in
+    obstacles, snapped) and 4 on 128 px maps (radius mask), exact, bounded and early-stopped choose-parent."""
+    old = _planner_at(_PRE_SPLIT_REV)
+    rng = np.random.default_rng([28, 5])
+    extra = {"paper": {}, "bounded": dict(max_parent_checks=8), "early_stop": dict(early_stop=60)}[variant]
+    snapped = 0
+    for size, num, iters, top in ((64, 24, 500, 1.4), (128, 4, 500, 1.15)):
+        maps = np.kron(rng.uniform(0.0, top, (num, 8, 8)), np.ones((size // 8, size // 8))).astype(np.float32)
+        starts = np.stack([rng.uniform(0, size, num), rng.uniform(size * 0.6, size, num)], 1)
+        goals = np.stack([rng.uniform(0, size, num), rng.uniform(0, size * 0.4, num)], 1)
+        cfg = dataclasses.replace(rs.PAPER, iterations=iters, **extra)
+        seeds = [[28, size, i] for i in range(num)]
+        got = rs.plan_batch(maps, starts, goals, seeds=seeds, config=cfg)
+        ref = old.plan_batch(maps, starts, goals, seeds=seeds, config=old.RRTConfig(**dataclasses.asdict(cfg)))
+        assert sum(r.ok for r in ref) >= num // 2
+        snapped += sum(r.start_snapped or r.goal_snapped for r in ref)
+        _assert_same_plans(ref, got)
+    assert snapped >= 1
