@@ -188,12 +188,16 @@ def nearest(tree: Tree, work: Work, maps: Maps, prm: Params, qx, qy, active, nm:
     ``work.cand``) and the rewire candidates {q : d w(q) + min cand < Cost(q)}, a superset of the exact rewire
     test (Cost(q_new) >= min cand; float32 rounding is monotone), returned as lists of (plan, node) arrays.
     Blocks of plans, each up to its own largest tree (the slots beyond are parked far away), keep temporaries
-    in cache."""
+    in cache. (One function with the block loop inside: it runs ~20 times per step on 256 px maps, where a
+    call per block cost measurable time.)"""
     B = len(qx)
     rb_ = max(1, min(B, _BLOCK // nm))  # plans per block
     w_q = np.float32(1.0) + prm.wscale * maps.cost_at(qx, qy)  # w(q_rand)
     rew_b, rew_j = [], []
-    work.outr[:] = False
+    X, Y, C, Wn, CB, n = tree.x, tree.y, tree.cost, tree.w, work.cand, tree.n
+    wa, wb, wm, near_i, near_d2, best, outr = work.wa, work.wb, work.wm, work.near, work.near_d2, work.best, work.outr
+    step, r2, masked = prm.step, prm.r2, prm.masked
+    outr[:] = False
     trim = not active.all()  # plans done (all samples used) or inactive: blocks leave out their end rows
     for a in range(0, B, rb_):
         e = min(B, a + rb_)
@@ -202,51 +206,46 @@ def nearest(tree: Tree, work: Work, maps: Maps, prm: Params, qx, qy, active, nm:
             if act.size == 0:
                 continue
             a, e = a + int(act[0]), a + int(act[-1]) + 1
-        f = _nearest_block(tree, work, prm, qx, qy, w_q, active, a, e)
-        if f is not None and f[0].size:
-            rew_b.append(f[0] + a)
-            rew_j.append(f[1])
+        k = e - a
+        nb = int(n[a:e].max())
+        ar = np.arange(k)
+        d2 = _sq_dist(X[a:e, :nb], Y[a:e, :nb], qx[a:e, None], qy[a:e, None],
+                      wa[: k * nb].reshape(k, nb), wb[: k * nb].reshape(k, nb))
+        ni = d2.argmin(1)
+        near_i[a:e] = ni
+        nd = d2[ar, ni]
+        near_d2[a:e] = nd
+        rch = np.sqrt(nd) <= step  # = reach in steer
+        if not rch.any():
+            continue
+        # small maps (the radius covers most of the tree): choose-parent argmin over all nodes, without the
+        # radius; where it lies inside the radius it is also the argmin over Q_near (same minimum, same first
+        # index); plans where it lies outside (`outr`) get the lazy choose-parent search, which applies the
+        # radius. Large maps: d = +inf outside the radius (d / 1 inside, d / 0 outside)
+        dn = np.sqrt(d2, out=wb[: k * nb].reshape(k, nb))
+        if masked:
+            np.divide(dn, np.less_equal(d2, r2, out=wm[: k * nb].reshape(k, nb)), out=dn)
+        cb = C[a:e, :nb]
+        cand = np.multiply(dn, w_q[a:e, None], out=CB[a:e, :nb])
+        cand += cb
+        bi = cand.argmin(1)
+        best[a:e] = bi
+        if not masked:
+            outr[a:e] = d2[ar, bi] > r2
+        cm = cand[ar, bi]
+        cm[~(rch & active[a:e])] = _INF32
+        # rewire superset: the exact test fl(fl(d w(q)) + Cost(q_new)) < Cost(q) (1 - 1e-6) implies
+        # fl(fl(d w(q)) + cm) < Cost(q), as Cost(q_new) >= cm and float32 rounding is monotone (nodes outside
+        # the radius may pass; the exact test drops them)
+        newc = np.multiply(dn, Wn[a:e, :nb], out=wa[: k * nb].reshape(k, nb))
+        newc += cm[:, None]
+        msk = np.less(newc, cb, out=wm[: k * nb].reshape(k, nb))
+        f = np.flatnonzero(msk)
+        if f.size:
+            fb, fj = np.divmod(f, nb)
+            rew_b.append(fb + a)
+            rew_j.append(fj)
     return rew_b, rew_j
-
-
-def _nearest_block(tree: Tree, work: Work, prm: Params, qx, qy, w_q, active, a: int, e: int):
-    """``nearest`` on the plans a..e-1: (plan - a, node) of their rewire candidates, or None."""
-    k = e - a
-    nb = int(tree.n[a:e].max())
-    ar = np.arange(k)
-    wa, wb, wm = (v[: k * nb].reshape(k, nb) for v in (work.wa, work.wb, work.wm))
-    d2 = _sq_dist(tree.x[a:e, :nb], tree.y[a:e, :nb], qx[a:e, None], qy[a:e, None], wa, wb)
-    ni = d2.argmin(1)
-    work.near[a:e] = ni
-    nd = d2[ar, ni]
-    work.near_d2[a:e] = nd
-    rch = np.sqrt(nd) <= prm.step  # = reach in steer
-    if not rch.any():
-        return None
-    # small maps (the radius covers most of the tree): choose-parent argmin over all nodes, without the radius;
-    # where it lies inside the radius it is also the argmin over Q_near (same minimum, same first index); plans
-    # where it lies outside (`outr`) get the lazy choose-parent search, which applies the radius. Large maps:
-    # d = +inf outside the radius (d / 1 inside, d / 0 outside)
-    dn = np.sqrt(d2, out=wb)
-    if prm.masked:
-        np.divide(dn, np.less_equal(d2, prm.r2, out=wm), out=dn)
-    cb = tree.cost[a:e, :nb]
-    cand = np.multiply(dn, w_q[a:e, None], out=work.cand[a:e, :nb])
-    cand += cb
-    bi = cand.argmin(1)
-    work.best[a:e] = bi
-    if not prm.masked:
-        work.outr[a:e] = d2[ar, bi] > prm.r2
-    cm = cand[ar, bi]
-    cm[~(rch & active[a:e])] = _INF32
-    # rewire superset: the exact test fl(fl(d w(q)) + Cost(q_new)) < Cost(q) (1 - 1e-6) implies
-    # fl(fl(d w(q)) + cm) < Cost(q), as Cost(q_new) >= cm and float32 rounding is monotone (nodes outside the
-    # radius may pass; the exact test drops them)
-    newc = np.multiply(dn, tree.w[a:e, :nb], out=wa)
-    newc += cm[:, None]
-    msk = np.less(newc, cb, out=wm)
-    f = np.flatnonzero(msk)
-    return np.divmod(f, nb) if f.size else None
 
 
 def steer(tree: Tree, work: Work, qx, qy, step: np.float32):
