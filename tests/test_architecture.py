@@ -242,17 +242,20 @@ def test_checker_finds_what_it_should(tmp_path):
 
 
 #: folders already split at their seams (issue 28, ../shared/STYLE.md habit 22); more join as they are split
-SIZE_CHECKED = ("ctjax/deploy", "data_pipeline/scenes.py", "data_pipeline/layouts")  # "layouts" covers layouts_v1
+#: (path prefixes: "data_pipeline/rrt_" is the CE-RRT* planner, rrt_star / rrt_steps / rrt_edges; "layouts" covers layouts_v1)
+SIZE_CHECKED = ("ctjax/deploy", "data_pipeline/scenes.py", "data_pipeline/layouts", "data_pipeline/rrt_")
 MAX_MODULE_LINES, MAX_FUNCTION_LINES = 700, 120
 
 
 def test_split_folders_stay_under_the_size_limits():
     """No module of a split folder over 700 lines, no function (or method) over 120, counted from the AST."""
     bad = []
+    checked = 0
     for m, path in MODULES.items():
         rel = path.relative_to(ROOT).as_posix()
         if not rel.startswith(SIZE_CHECKED):
             continue
+        checked += 1
         text = path.read_text()
         if len(text.splitlines()) > MAX_MODULE_LINES:
             bad.append(f"{rel}: {len(text.splitlines())} lines")
@@ -261,6 +264,7 @@ def test_split_folders_stay_under_the_size_limits():
                 n = node.end_lineno - node.lineno + 1
                 if n > MAX_FUNCTION_LINES:
                     bad.append(f"{rel}:{node.lineno} {node.name}: {n} lines")
+    assert checked >= len(SIZE_CHECKED), f"no module under {SIZE_CHECKED}"
     assert not bad, "too large:\n" + "\n".join(bad)
 
 
