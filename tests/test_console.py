@@ -21,7 +21,7 @@ import pytest
 from tqdm import tqdm
 
 from ctjax import cli, console
-from tests.test_cli_help import PROGRESS_VERBS, verb_parser
+from test_cli_help import PROGRESS_VERBS, verb_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 
