@@ -6,8 +6,9 @@ For each seed s (``train.seed = s``: model init, data order and modality dropout
                                            (``proposer.oof``), validation and early stopping on val
     RESULTS/seed{s}/crosstracer            stage 2 on the out-of-fold language-only T_init   (CONFIG)
     RESULTS/seed{s}/crosstracer_goal_pose  stage 2 on the out-of-fold goal-conditioned T_init (GOAL_CONFIG)
-    RESULTS/seed{s}/eval                   the benchmark on the evaluation split (read once per seed):
+    RESULTS/seed{s}/eval                   the benchmark on the test split (read once per seed):
                                            report.json, table.md, intervals.md, closed_loop.md
+    RESULTS/seed{s}/eval_val               the same on the validation split (``--split val``, while choosing)
 
 and then ``RESULTS/results.md`` / ``results.json``: every row's mean +- std (and min..max) over seeds, the
 paired bootstrap 95 % intervals (CrossTracer - VL-Tracer, w/ goal pose - language only, total and per
@@ -47,6 +48,12 @@ CLOSED_LOOP_ROWS = (tables.VL_TRACER, tables.CROSSTRACER, tables.VL_TRACER_GOAL,
                     tables.STRAIGHT)
 
 
+def eval_dir_name(split: str) -> str:
+    """The seed's evaluation directory: ``eval`` for the test split, ``eval_{split}`` for any other, so a
+    validation run made while choosing settings is never read back as the test report."""
+    return "eval" if split == "test" else f"eval_{split}"
+
+
 def evaluate_seed(run_dir, goal_run_dir, data_dir, out, *, split: str = "test", score_resolution: int = 1024,
                   bootstrap: int = 10_000, closed_loop_samples: int = 48, trials: int = 2, batch_size: int = 16,
                   progress: bool = True, seed: int = 0) -> dict:
@@ -57,6 +64,9 @@ def evaluate_seed(run_dir, goal_run_dir, data_dir, out, *, split: str = "test", 
     test = ev.open_split(data_dir, split)
     if rep_path.is_file():
         rep = report_mod.load(rep_path)
+        if rep.meta.get("split", split) != split:
+            raise ValueError(f"{rep_path}: a report of the {rep.meta['split']!r} split, asked for {split!r} "
+                             f"(evaluation directories are per split: {eval_dir_name(split)!r})")
     else:
         model = ev.load_model(run_dir)  # once: the model rows and the no-words row
         methods = ev.methods_from_model(model)
@@ -136,7 +146,8 @@ def run_protocol(config, goal_config, data_dir, out, seeds, *, split: str = "tes
             stages.run_stage2(gcfg, data_dir, sd / "crosstracer_goal_pose", stage1_dir=s1, progress=progress)
             t["stage2_goal_pose"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        per_seed[s] = evaluate_seed(sd / "crosstracer", sd / "crosstracer_goal_pose", data_dir, sd / "eval",
+        per_seed[s] = evaluate_seed(sd / "crosstracer", sd / "crosstracer_goal_pose", data_dir,
+                                    sd / eval_dir_name(split),
                                     split=split, score_resolution=score_resolution, bootstrap=bootstrap,
                                     closed_loop_samples=closed_loop_samples, trials=trials, progress=progress, seed=s)
         t["eval"] = time.perf_counter() - t0
@@ -146,10 +157,11 @@ def run_protocol(config, goal_config, data_dir, out, seeds, *, split: str = "tes
         print(f"seed {s}: " + ", ".join(f"{k} {v:.0f} s" for k, v in t.items()), flush=True)
     agg = stats.aggregate_seeds([per_seed[s]["report"] for s in seeds], labels=list(seeds))
     intervals = {s: per_seed[s]["intervals"] for s in seeds}
-    md, js = tables.write_seed_tables(agg, intervals, out, stem="results")
-    figures.seeds_bar_chart(agg, out / "results_bars.png")  # the figure of docs/results.md
+    stem = "results" if split == "test" else f"results_{split}"
+    md, js = tables.write_seed_tables(agg, intervals, out, stem=stem)
+    figures.seeds_bar_chart(agg, out / f"{stem}_bars.png")  # the figure of docs/results.md
     if any(intervals.values()):
-        figures.intervals_chart(intervals, out / "results_intervals.png")
+        figures.intervals_chart(intervals, out / f"{stem}_intervals.png")
     closed = {s: per_seed[s]["closed_loop"] for s in seeds if per_seed[s]["closed_loop"] is not None}
     if closed:
         with open(md, "a", encoding="utf-8") as f:

@@ -71,3 +71,21 @@ def test_rerun_resumes_without_retraining(results):
     protocol.run_protocol(CFG, GOAL, d / "data", d / "res", [0], bootstrap=50, closed_loop_samples=0,
                           progress=False)
     assert (d / "res" / "seed0" / "stage1" / "metrics.jsonl").read_text() == before
+
+
+@pytest.mark.slow
+def test_validation_run_never_read_back_as_the_test_report(results):
+    """Choosing settings with ``--split val`` and then reading the test split must evaluate both: the
+    reports live in per-split directories, and a report of one split is refused where another is asked."""
+    d, _ = results
+    sd = d / "res" / "seed0"
+    test_before = (sd / "eval" / "report.json").read_bytes()
+    protocol.run_protocol(CFG, GOAL, d / "data", d / "res", [0], split="val", bootstrap=50,
+                          closed_loop_samples=0, progress=False, eval_only=True)
+    assert (sd / "eval" / "report.json").read_bytes() == test_before
+    val = json.loads((sd / "eval_val" / "report.json").read_text())
+    assert val["meta"]["split"] == "val" and json.loads(test_before)["meta"]["split"] == "test"
+    assert (d / "res" / "results_val.md").is_file()
+    with pytest.raises(ValueError, match="'val' split"):
+        protocol.evaluate_seed(sd / "crosstracer", sd / "crosstracer_goal_pose", d / "data", sd / "eval_val",
+                               split="test", bootstrap=10, closed_loop_samples=0, progress=False)
