@@ -13,6 +13,10 @@ NUM=${NUM:-2400}; RES=${RES:-128}; CFG=${CFG:-crosstracer}; CL=${CL:-32}
 # 27031 (the demo uses 0, the data-stats checks 31031, 31032, 31337, 4242, the generator's tuning 100).
 # CFG=crosstracer_v2 runs issue 27's model options at the same scale (docs/model_options.md).
 GEN_SEED=${GEN_SEED:-27031}
+# SEEDS: the training seeds (space-separated), trained in parallel; PATCH=0 skips the patch-proposer comparison.
+# CFG=paper_literal NUM=1600: the literal paper rows of issue 27 on the CPU run's dataset (the same samples:
+# sample i is a function of (GEN_SEED, i)).
+SEEDS=${SEEDS:-0 1 2}; SEEDS_CSV=$(echo $SEEDS | tr ' ' ',')
 T0=$(date +%s)
 W=$PWD/.exp
 mkdir -p "$W" "$OUT"
@@ -49,20 +53,20 @@ print(f"instructions use {len(ids)} WordPiece ids; {len(miss)} outside the packe
 sys.exit(1 if miss else 0)
 PY
 t=$(date +%s)
-for s in 0 1 2; do
+for s in $SEEDS; do
   timeout $(( $(left) - 25 )) bash -c "$(declare -f ctjax); ctjax results --config $W/cfg/$CFG.toml \
     --goal-pose-config $W/cfg/${CFG}_goal_pose.toml --data $W/data --out $W/res --seeds $s --no-progress \
     --closed-loop-samples $CL" > "$W/seed$s.log" 2>&1 &
 done
-timeout $(( $(left) - 25 )) bash -c "$(declare -f ctjax); ctjax train $W/cfg/patch.toml --stage 1 --data $W/data \
+[ "${PATCH:-1}" = 0 ] || timeout $(( $(left) - 25 )) bash -c "$(declare -f ctjax); ctjax train $W/cfg/patch.toml --stage 1 --data $W/data \
   --out $W/patch_stage1 --no-progress" > "$W/patch.log" 2>&1 &
 wait
-echo "three seeds: $(( $(date +%s) - t )) s"; tail -n 5 "$W"/seed*.log
+echo "seeds $SEEDS: $(( $(date +%s) - t )) s"; tail -n 5 "$W"/seed*.log
 ctjax results --config "$W/cfg/$CFG.toml" --goal-pose-config "$W/cfg/${CFG}_goal_pose.toml" \
-  --data "$W/data" --out "$W/res" --seeds 0,1,2 --eval-only --no-progress --closed-loop-samples $CL > "$W/aggregate.log" 2>&1
+  --data "$W/data" --out "$W/res" --seeds $SEEDS_CSV --eval-only --no-progress --closed-loop-samples $CL > "$W/aggregate.log" 2>&1
 cp "$W/patch_stage1/final_metrics.json" "$OUT/patch_stage1_final.json" 2>/dev/null
 tail -n 60 "$W/aggregate.log"
 cp "$W"/res/results.md "$W"/res/results.json "$W"/res/validation.json "$OUT"/ 2>/dev/null
-tar czf "$OUT/evals.tgz" -C "$W" res/seed0/eval res/seed1/eval res/seed2/eval seed0.log seed1.log seed2.log patch.log \
+tar czf "$OUT/evals.tgz" -C "$W" $(cd "$W" && ls -d res/seed*/eval seed*.log patch.log 2>/dev/null) \
   $(cd "$W" && ls res/seed*/*/final_metrics.json res/seed*/stage1/fold_*/final_metrics.json res/seed*/*/metrics.jsonl res/seed*/stage1/fold_*/metrics.jsonl res/seed*/timings.json 2>/dev/null) 2>/dev/null
 ls -la "$OUT"
