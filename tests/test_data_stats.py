@@ -297,3 +297,35 @@ def test_bad_input_is_named(tmp_path, dataset, capsys):
     assert cli.main(["data", "stats", str(root), "--run", str(tmp_path / "no_run"), "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("ctjax data: error: --run") and len(err.strip().splitlines()) == 1
+
+
+def test_trace_accuracy_of_one_trace_per_sample_brute_force():
+    """``selection.trace_accuracy`` (the learning curve's hook) against a brute-force count: the end nearer
+    the target's goal than every other candidate's counts 1, a tie or a nearer other 0, a task with one
+    candidate is not counted, and the tiers are split."""
+    rng = np.random.default_rng(5)
+    samples, truth = [], []
+    for i in range(40):
+        k = int(rng.integers(1, 4))  # 1..3 candidates
+        goals = rng.uniform(0, 128, size=(k, 2))
+        tgt = int(rng.integers(0, k))
+        samples.append({"candidates": list(range(10, 10 + k)), "target": {"inst": 10 + tgt,
+                        "tier": ["noun", "side"][i % 2]}, "candidate_goals": goals.tolist()})
+    traces = rng.uniform(0, 128, size=(40, 8, 2))
+    traces[::7, -1] = [np.asarray(s["candidate_goals"])[s["target"]["inst"] - 10] for s in samples[::7]]
+    for s, t in zip(samples, traces):
+        g = np.asarray(s["candidate_goals"])
+        if len(g) < 2:
+            truth.append(None)
+            continue
+        d = [math.dist(t[-1], p) for p in g]
+        me = d[s["target"]["inst"] - 10]
+        truth.append(all(me < x for j, x in enumerate(d) if j != s["target"]["inst"] - 10))
+    rep = selection.trace_accuracy(samples, traces)
+    counted = [(t, s["target"]["tier"]) for t, s in zip(truth, samples) if t is not None]
+    assert rep["counted"] == len(counted) and rep["tasks"] == 40
+    assert rep["accuracy"] == pytest.approx(np.mean([t for t, _ in counted]), abs=1e-12)
+    for tier in ("noun", "side"):
+        assert rep["by_tier"][tier] == pytest.approx(np.mean([t for t, z in counted if z == tier]), abs=1e-12)
+    with pytest.raises(ValueError, match="traces_px"):
+        selection.trace_accuracy(samples[:3], traces)

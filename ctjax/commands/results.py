@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from ctjax import console, results
+from ctjax.eval import selection
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -50,7 +51,7 @@ def run(args) -> int:
             raise ValueError(f"--learning-curve {args.learning_curve!r}: expected distinct fractions in (0, 1], "
                              "e.g. 0.25,0.5,1")
         rep = results.learning_curve(args.config, args.data, args.out, fractions, seed=seeds[0],
-                                     progress=not args.no_progress)
+                                     progress=not args.no_progress, selection_fn=selection.trace_accuracy)
         print(results.learning_curve_markdown(rep))
         return 0
     if args.closed_loop_samples < 0:

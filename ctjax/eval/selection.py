@@ -106,3 +106,30 @@ def correct(ends_px: np.ndarray, points: np.ndarray, k: int) -> np.ndarray:
     ok = np.isfinite(ends).all(axis=-1)
     out[ok] = (d[..., k] < others)[ok].astype(np.float64)
     return out
+
+
+def trace_accuracy(samples, traces_px) -> dict:
+    """Object selection of one trace per sample (e.g. the language-only proposer's, embodiment-agnostic):
+    ``samples`` a sequence of samples (a split view), ``traces_px`` ``[M, N, 2]`` render-resolution pixels of
+    its first M samples. Returns ``{"accuracy": mean of ``correct`` over the counted tasks (NaN if none),
+    "counted": tasks with >= 2 candidate points, "tasks": M, "by_tier": {tier: accuracy}}`` (the hook of
+    ``ctjax.results.learning_curve``)."""
+    traces = np.asarray(traces_px, dtype=np.float64)
+    if traces.ndim != 3 or traces.shape[-1] != 2 or len(traces) > len(samples):
+        raise ValueError(f"traces_px: expected [M, N, 2] pixels for at most {len(samples)} samples, "
+                         f"got shape {traces.shape}")
+    hits, tiers = [], []
+    for i in range(len(traces)):
+        s = samples[i]
+        gp = goal_points(s)
+        hits.append(np.nan if gp is None else float(correct(traces[i, -1], gp[0], gp[1])))
+        tiers.append(tier_of(s))
+    hits = np.asarray(hits, dtype=np.float64)
+    counted = np.isfinite(hits)
+
+    def mean(mask):
+        return float(hits[mask & counted].mean()) if (mask & counted).any() else float("nan")
+
+    tiers = np.asarray(tiers, dtype=object)
+    return {"accuracy": mean(np.ones(len(hits), bool)), "counted": int(counted.sum()), "tasks": int(len(hits)),
+            "by_tier": {t: mean(tiers == t) for t in tier_order(set(tiers.tolist()))}}
