@@ -19,7 +19,7 @@ PACKAGES = ("ctjax", "data_pipeline")
 
 #: layer of each folder (lower imports nothing above it); docs/architecture.md draws the same table
 LAYERS = {
-    "core": 0,  # ctjax/{__init__, config, embodiments, errors, conventions, pytree, checkpoint, safeio, console}
+    "core": 0,  # ctjax/{__init__, config, embodiments, errors, conventions, pytree, checkpoint, safeio, console, rundir}
     "data_pipeline": 1,
     "models": 2,
     "deploy": 3,
@@ -38,7 +38,7 @@ def layer_of(module: str) -> str:
     if parts[0] == "data_pipeline":
         return "data_pipeline"
     if len(parts) == 1 or parts[1] in ("__init__", "config", "embodiments", "errors", "conventions", "pytree",
-                                       "checkpoint", "safeio", "console"):
+                                       "checkpoint", "safeio", "console", "rundir"):
         return "core"
     if parts[1] in ("models", "deploy", "training", "eval", "commands"):
         return "top" if parts[1] == "commands" else parts[1]

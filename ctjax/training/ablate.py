@@ -24,6 +24,7 @@ import jax.numpy as jnp
 from ctjax.training import losses, stages
 from ctjax.training import stage2 as train
 from ctjax.config import ExperimentConfig, load_config
+from ctjax.rundir import RunDir
 from ctjax.training.sweep import apply_overrides, synthetic_data, write_table
 
 METRICS = ("trace", "init_trace", "trav", "cost", "smooth")
@@ -83,7 +84,7 @@ def run_synthetic(cfg: ExperimentConfig, run_dir: Path, data, val, *, resume: bo
         state = train.fit(cfg, data, run_dir, val_data=val, resume=resume, progress=progress)
         ev = train.make_eval(cfg)(state.params, train.hparams_from_config(cfg), val)
     final = {"stage": 2, "name": cfg.name, **{f"val_{k}": float(v) for k, v in ev.items()}}
-    (run_dir / "final_metrics.json").write_text(json.dumps(final, indent=1))
+    RunDir.of(run_dir).write_final(final)
     return final
 
 

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ctjax import conventions
-from ctjax.config import load_config
+from ctjax.rundir import RunDir
 from ctjax.training import stages
 from data_pipeline import dataset
 
@@ -61,15 +61,14 @@ def reach(run_dir, data_dir, *, splits=("train", "val"), delta_max=None) -> dict
     """``{split: {"all": summary, embodiment: summary, ...}}`` for a stage-2 run (module docstring).
     ``delta_max``: a value or a list of values (default: the run's ``adapter.delta_max``); with several,
     each summary is a ``{str(value): summary}`` dict."""
-    run_dir = Path(run_dir)
-    cfg_path, tinit_path = run_dir / "config.toml", run_dir / "t_init.npz"
-    for p, what in ((cfg_path, "the run's config"), (tinit_path, "the stored T_init")):
+    run = RunDir.of(run_dir)
+    run_dir, tinit_path = run.path, run.t_init_path
+    for p, what in ((run.config_path, "the run's config"), (tinit_path, "the stored T_init")):
         if not p.is_file():
             raise FileNotFoundError(f"{run_dir}: no {p.name} ({what}); give a stage-2 run directory (ctjax train --stage 2)")
-    cfg = load_config(cfg_path)
+    cfg = run.read_config()
     ds = dataset.open(data_dir) if isinstance(data_dir, (str, Path)) else data_dir  # or an open dataset
-    with np.load(tinit_path, allow_pickle=False) as z:
-        t_init = np.asarray(z["t_init"], np.float32)
+    t_init = np.asarray(run.read_t_init()[0], np.float32)
     if t_init.shape != (len(ds), cfg.data.num_waypoints, 2):
         raise ValueError(f"{tinit_path}: t_init has shape {t_init.shape}, expected [{len(ds)}, "
                          f"{cfg.data.num_waypoints}, 2] for the dataset {data_dir} (another dataset's run?)")

@@ -23,6 +23,7 @@ import numpy as np
 from ctjax import checkpoint
 from ctjax.config import ExperimentConfig, to_toml
 from ctjax.models import adapter, nn, pretrained
+from ctjax.rundir import RunDir
 from ctjax.training import distributed, loop
 from ctjax.training import losses as L
 from ctjax.training.losses import LossWeights, ce_adapter_loss
@@ -240,7 +241,7 @@ def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data
     run_dir = Path(run_dir)
     if jax.process_index() == 0:
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.toml").write_text(to_toml(cfg))
+        RunDir.of(run_dir).write_config(cfg)
     hp = hparams_from_config(cfg) if hp is None else hp
     state = init_state(cfg, jax.random.key(cfg.train.seed))
     from_ckpt = lambda tree: tree  # noqa: E731 - a checkpoint holds the whole TrainState

@@ -14,7 +14,6 @@ latest checkpoint.
 from __future__ import annotations
 
 import copy
-import json
 from pathlib import Path
 
 import cv2
@@ -22,10 +21,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ctjax import checkpoint, conventions, safeio
-from ctjax.config import ExperimentConfig, check_data, to_toml
+from ctjax import checkpoint, conventions, rundir, safeio
+from ctjax.config import ExperimentConfig, check_data
 from ctjax.deploy import export
 from ctjax.models import tracer
+from ctjax.rundir import RunDir, read_t_init, write_t_init
 from ctjax.training import distributed, stage1, stage2
 from data_pipeline import dataset
 
@@ -144,19 +144,19 @@ def run_stage1(cfg: ExperimentConfig, data_dir, run_dir, *, resume: bool = True,
     final = dict(finals["main"])
     if len(plan) > 1:
         final["folds"] = {k: v for k, v in finals.items() if k != "main"}
-    (run_dir / "final_metrics.json").write_text(json.dumps(final, indent=1))
+    RunDir.of(run_dir).write_final(final)
     return final
 
 
 def _run_one_proposer(cfg: ExperimentConfig, ds, run_dir: Path, keep, val_np, *, resume: bool, progress: bool,
                       label: str) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.toml").write_text(to_toml(cfg))
+    RunDir.of(run_dir).write_config(cfg)
     train_np = stage1_arrays(cfg, ds, "train", keep=keep)
     trained_on = train_np.pop("index")
-    (run_dir / "proposer.json").write_text(json.dumps({"oof": cfg.proposer.oof, "trained_on": trained_on.tolist(),
-                                                       "train_fraction": cfg.data.train_fraction,
-                                                       "train_subset_seed": cfg.data.train_subset_seed}))
+    RunDir.of(run_dir).write_proposer({"oof": cfg.proposer.oof, "trained_on": trained_on.tolist(),
+                                       "train_fraction": cfg.data.train_fraction,
+                                       "train_subset_seed": cfg.data.train_subset_seed})
     val = None if val_np is None or not len(val_np["rgb64"]) else {k: v for k, v in val_np.items() if k != "index"}
     last, stopper, steps = stage1.fit(cfg, train_np, run_dir, val_np=val, pad_to=len(train_indices(cfg, ds)),
                                resume=resume, progress=progress, mesh=distributed.training_mesh(), label=label)
@@ -168,7 +168,7 @@ def _run_one_proposer(cfg: ExperimentConfig, ds, run_dir: Path, keep, val_np, *,
     if val is not None:
         final["val_trace_mse"] = stage1.val_mse(proposer, cfg, val, has_pose=False)
         final["val_trace_mse_goal_pose"] = stage1.val_mse(proposer, cfg, val, has_pose=True)
-    (run_dir / "final_metrics.json").write_text(json.dumps(final, indent=1))
+    RunDir.of(run_dir).write_final(final)
     return final
 
 
@@ -197,11 +197,8 @@ def load_stage1(cfg: ExperimentConfig, stage1_dir) -> dict:
 
 def trained_on(stage1_dir) -> np.ndarray | None:
     """The dataset indices a stage-1 run dir's proposer was trained on (None for runs before 2026-12-17)."""
-    path = Path(stage1_dir) / "proposer.json"
-    if not path.is_file():
-        return None
-    text = safeio.read_text(path, max_bytes=safeio.MAX_MANIFEST_BYTES, root=path.parent, what="proposer.json")
-    return np.asarray(json.loads(text)["trained_on"], np.int64)
+    record = RunDir.of(stage1_dir).read_proposer()
+    return None if record is None else np.asarray(record["trained_on"], np.int64)
 
 
 # ------------------------------------------------------------------------------------------ proposers
@@ -322,15 +319,12 @@ def load_stage2_data(cfg: ExperimentConfig, data_dir_or_ds, stage1_dir=None, *, 
     check_data(cfg, ds)  # data.image_size and data.embodiments against the dataset and its labels
     stage1_dir = stage1_dir or (cfg.proposer.path or None)
     if cache is not None and Path(cache).is_file():
-        with np.load(cache, allow_pickle=False) as z:
-            t_init = z["t_init"]
-            source = z["source"] if "source" in z.files else np.full((len(ds),), SOURCE_MAIN, np.int64)
+        t_init, source = read_t_init(cache)
+        source = np.full((len(ds),), SOURCE_MAIN, np.int64) if source is None else source
     else:
         t_init, source = compute_t_init(cfg, ds, stage1_dir=stage1_dir, tracer_params=tracer_params)
         if write_cache is not None:
-            tmp = Path(write_cache).with_suffix(".tmp.npz")
-            np.savez(tmp, t_init=t_init, source=source)
-            tmp.replace(write_cache)
+            write_t_init(write_cache, t_init, source)
     rows = stage2_train_rows(cfg, ds)
     check_out_of_fold(cfg, ds, stage1_dir, source, rows)
     data = _stage2_data(cfg, ds, "train", t_init, keep=rows)
@@ -360,18 +354,14 @@ def load_stage2_for_hosts(cfg, ds, mesh, stage1_dir=None, *, tracer_params=None,
     t_init, source = np.zeros((m, n, 2), np.float32), np.full((m,), -1, np.int64)
     if distributed.is_main_process():
         if cache is not None and Path(cache).is_file():
-            with np.load(cache, allow_pickle=False) as z:
-                t_init = np.asarray(z["t_init"], np.float32)
-                if "source" in z.files:
-                    source = np.asarray(z["source"], np.int64)
+            t_init, stored = read_t_init(cache)
+            t_init, source = np.asarray(t_init, np.float32), (source if stored is None else np.asarray(stored, np.int64))
         else:
             out = compute_t_init(cfg, ds, stage1_dir=stage1_dir, tracer_params=tracer_params)
             t_init, source = (out if isinstance(out, tuple) else (out, source))
             t_init, source = np.asarray(t_init, np.float32), np.asarray(source, np.int64)
             if write_cache is not None:
-                tmp = Path(write_cache).with_suffix(".tmp.npz")
-                np.savez(tmp, t_init=t_init, source=source)
-                tmp.replace(write_cache)
+                write_t_init(write_cache, t_init, source)
         if t_init.shape != (m, n, 2):
             raise ValueError(f"T_init: expected shape [{m}, {n}, 2], got {t_init.shape} (stale {cache}?)")
     t_init, source = distributed.broadcast_from_main((t_init, source))
@@ -451,7 +441,7 @@ def run_stage2(cfg: ExperimentConfig, data_dir, run_dir, *, stage1_dir=None, res
         if distributed.multi_process():  # process 0's model (RUN/best/ may exist on its host only)
             params, hp = distributed.put_replicated((params, hp), mesh)
     else:  # ablation "w/o CE-Adapter": the model is VL-Tracer alone (adapter weights kept for the format)
-        (run_dir / "config.toml").write_text(to_toml(cfg))
+        RunDir.of(run_dir).write_config(cfg)
         params = stage2.init_state(cfg, jax.random.key(cfg.train.seed)).params
     if jax.process_index() == 0:
         export.save_model(run_dir / "model", cfg, distributed.to_host(params),
@@ -469,12 +459,12 @@ def run_stage2(cfg: ExperimentConfig, data_dir, run_dir, *, stage1_dir=None, res
             ev = {"trace": float(np.mean(np.sum((t - r) ** 2, -1))), "init_trace": float(np.mean(np.sum((t - r) ** 2, -1)))}
         final.update({f"val_{k}": float(v) for k, v in ev.items()})
     if jax.process_index() == 0:
-        (run_dir / "final_metrics.json").write_text(json.dumps(final, indent=1))
+        RunDir.of(run_dir).write_final(final)
     return final
 
 
 #: the files a run directory holds beside ckpt/, best/ and model/ (each a regular file or absent)
-RUN_FILES = ("config.toml", "final_metrics.json", "proposer.json", "metrics.jsonl", "run.rrd")
+RUN_FILES = (rundir.CONFIG, rundir.FINAL_METRICS, rundir.PROPOSER, "metrics.jsonl", "run.rrd")
 
 
 def train_from_config(cfg: ExperimentConfig, data_dir, run_dir, stage: int = 2, resume: bool = True,

@@ -48,6 +48,7 @@ from jax.sharding import PartitionSpec as P
 from ctjax import checkpoint, console
 from ctjax.config import ExperimentConfig, from_dict, load_config, replace, to_dict, to_toml
 from ctjax.errors import UserError
+from ctjax.rundir import RunDir
 from ctjax.training import distributed, loop, stages
 from ctjax.training import stage2 as train
 
@@ -367,7 +368,7 @@ def run_sweep(cfg: ExperimentConfig, data: train.TrainData, out_dir: str | Path,
         checkpoint.save(out / "best", step, best_state,
                         metadata=train.checkpoint_metadata(best_cfg, sweep_run=best, hparams=runs[best],
                                                            results=results[0]), keep=1)
-        (out / "best" / "config.toml").write_text(to_toml(best_cfg))
+        RunDir.of(out / "best").write_config(best_cfg)
         (out / "results.json").write_text(json.dumps({"metric": key, "steps": step, "results": results}, indent=1))
         swept = sorted({kk for r in runs for kk in r})
         cols = ["run", *swept, "loss"] + [c for c in (prefix + m for m in ("trace", "trav", "cost", "smooth",
