@@ -106,6 +106,17 @@ def bar(iterable: Iterable | None = None, *, total: float | None = None, desc: s
                         unit_scale=bool(tqdm_kwargs.get("unit_scale")))
 
 
+def say(text: str, *, err: bool = False) -> None:
+    """A command's message, flushed: on stdout, or on stderr with ``err`` (a warning or a note). The
+    ``log`` a command passes to the library functions that have something to say (below ``ctjax.commands``
+    nothing prints: a function returns its text or takes ``log(text, err=False)``)."""
+    print(text, file=sys.stderr if err else sys.stdout, flush=True)
+
+
+def silent(text: str, *, err: bool = False) -> None:
+    """The ``log`` of a library caller that wants nothing said (the default of every ``log`` argument)."""
+
+
 def write(msg: str) -> None:
     """A message between progress updates (``tqdm.write``: keeps a bar on a terminal intact)."""
     tqdm.write(msg, file=sys.stderr)

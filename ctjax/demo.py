@@ -18,14 +18,13 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 from importlib import resources
 from pathlib import Path
 
-from ctjax.config import load_config, replace, to_toml
-from ctjax.eval import benchmark
-from ctjax.training import stages
+from ctjax import console, results
+from ctjax.config import load_config, replace
+from ctjax.rundir import RunDir
 from data_pipeline import costmap, dataset, label, rrt_star, viz
 from data_pipeline import generate as gen
 
@@ -44,15 +43,14 @@ def packaged_config(name: str) -> Path:
     return Path(str(resources.files("ctjax") / "configs" / name))
 
 
-def _banner(i: int, text: str) -> None:
-    print(f"\n== [{i}/6] {text}", flush=True)
-
-
 def run_demo(out="demo_out", *, scale: str = "small", num: int | None = None, seed: int = 0,
-             workers: int | None = None, progress: bool = True) -> dict:
+             workers: int | None = None, progress: bool = True, log=console.silent) -> dict:
     """The whole pipeline at ``scale`` into ``out`` (see the module docstring); returns the summary that
     ``OUT/summary.json`` holds. ``num`` overrides the scale's scene count, ``workers`` the labeler's
-    process count (default: the CPU count). Every step resumes from what ``out`` already holds."""
+    process count (default: the CPU count). Steps 4 to 6 are ``results.run_protocol`` at one seed in the
+    demo's layout (``results.DEMO``). ``log(text, err=False)`` gets the step banners, the tables and the
+    timings (``ctjax demo`` passes ``console.say``). Every step resumes from what ``out`` already holds.
+    The JAX compilation cache is the caller's to set (``ctjax demo`` sets ``OUT/.jax_cache``)."""
     scale_name, scale = scale, SCALES[scale]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -60,33 +58,35 @@ def run_demo(out="demo_out", *, scale: str = "small", num: int | None = None, se
     data_dir = out / "data"
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
-    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(out / ".jax_cache"))
+
+    def banner(i: int, text: str) -> None:
+        log(f"\n== [{i}/6] {text}")
 
     cfg = load_config(packaged_config(scale["config"]))
     over = dict(scale["overrides"])
     over["data.render_resolution"] = scale["resolution"]
     over["train.seed"] = seed
     cfg = replace(cfg, **over)
-    (out / "config.toml").write_text(to_toml(cfg))
+    RunDir.of(out).write_config(cfg)  # the demo's config, as a run's
 
     # 1. generate
-    _banner(1, f"generate {num} scenes at {scale['resolution']}x{scale['resolution']} -> {data_dir}")
+    banner(1, f"generate {num} scenes at {scale['resolution']}x{scale['resolution']} -> {data_dir}")
     t = time.perf_counter()
     gen.generate(data_dir, num=num, seed=seed, resolution=scale["resolution"], progress=progress,
-                 workers=gen.auto_workers(num))
+                 workers=gen.auto_workers(num), log=log)
     timings["generate"] = time.perf_counter() - t
 
     # 2. label
-    _banner(2, f"CE-RRT* labels for {len(cfg.data.embodiments)} embodiments + embodiment-agnostic traces "
-               f"(preset '{scale['preset']}')")
+    banner(2, f"CE-RRT* labels for {len(cfg.data.embodiments)} embodiments + embodiment-agnostic traces "
+              f"(preset '{scale['preset']}')")
     t = time.perf_counter()
     rrt_cfg = rrt_star.config_from_costs(costmap.load_cost_config(None), base=rrt_star.PRESETS[scale["preset"]])
     label.label_dataset(data_dir, rrt_config=rrt_cfg, workers=workers or max(1, os.cpu_count() or 1),
-                        progress=progress, seed=seed)
+                        progress=progress, seed=seed, log=log)
     timings["label"] = time.perf_counter() - t
 
     # 3. viz of the data
-    _banner(3, "contact sheets and a rerun recording of the data")
+    banner(3, "contact sheets and a rerun recording of the data")
     ds = dataset.open(data_dir)
     viz_dir = out / "data_viz"
     viz_dir.mkdir(exist_ok=True)
@@ -94,49 +94,36 @@ def run_demo(out="demo_out", *, scale: str = "small", num: int | None = None, se
     viz.contact_sheets(ds, sheet_idx, viz_dir)
     viz.recording(ds, sheet_idx, viz_dir / "dataset.rrd")
 
-    # 4. stage 1
-    _banner(4, f"stage 1: VL-Tracer ({cfg.tracer.backbone} + LoRA r={cfg.tracer.lora_rank}), {cfg.tracer.steps} steps")
-    t = time.perf_counter()
-    s1 = stages.train_from_config(cfg, data_dir, out / "runs" / "stage1", stage=1, progress=progress)
-    timings["stage1"] = time.perf_counter() - t
-
-    # 5. stage 2
-    _banner(5, f"stage 2: CE-Adapter on frozen VL-Tracer traces, {cfg.train.steps} steps")
-    t = time.perf_counter()
-    run_dir = out / "runs" / "crosstracer"
-    s2 = stages.train_from_config(cfg, data_dir, run_dir, stage=2, stage1_dir=out / "runs" / "stage1",
-                                     progress=progress)
-    timings["stage2"] = time.perf_counter() - t
-
-    # 5b. stage 2 for the "w/ goal pose" row: CE-Adapter trained on the traces VL-Tracer proposes when it is
-    # given the goal pixel too (tracer.use_goal_pose, as experiments/ablations/goal_pose.toml). The adapter
-    # trained on language-only proposals would see goal-conditioned ones only at test time.
-    _banner(5, "stage 2 (w/ goal pose): CE-Adapter on VL-Tracer traces given the instruction and the goal pixel")
-    t = time.perf_counter()
-    goal_dir = out / "runs" / "crosstracer_goal_pose"
-    s2g = stages.train_from_config(replace(cfg, **{"tracer.use_goal_pose": True}), data_dir, goal_dir, stage=2,
-                                      stage1_dir=out / "runs" / "stage1", progress=progress)
-    timings["stage2_goal_pose"] = time.perf_counter() - t
-
-    # 6. eval
-    _banner(6, "evaluation on the held-out test split")
-    t = time.perf_counter()
-    bench = benchmark.run_benchmark(data_dir, run=run_dir, goal_pose_run=goal_dir, out=out / "eval",
-                                    closed_loop_eval=True, closed_loop_samples=scale["closed_loop"],
-                                    trials=scale["trials"], rerun=8, score_resolution=1024, progress=progress)
+    # 4.-6. stage 1, stage 2, stage 2 for the "w/ goal pose" row, the evaluation: the protocol at one seed.
+    # The "w/ goal pose" CE-Adapter is trained on the traces VL-Tracer proposes when it is given the goal
+    # pixel too (tracer.use_goal_pose, as experiments/ablations/goal_pose.toml): the adapter trained on
+    # language-only proposals would see goal-conditioned ones only at test time.
+    steps = {"stage1": (4, f"stage 1: VL-Tracer ({cfg.tracer.backbone} + LoRA r={cfg.tracer.lora_rank}), "
+                           f"{cfg.tracer.steps} steps"),
+             "stage2": (5, f"stage 2: CE-Adapter on frozen VL-Tracer traces, {cfg.train.steps} steps"),
+             "stage2_goal_pose": (5, "stage 2 (w/ goal pose): CE-Adapter on VL-Tracer traces given the instruction "
+                                     "and the goal pixel"),
+             "eval": (6, "evaluation on the held-out test split")}
+    proto = results.run_protocol(cfg, replace(cfg, **{"tracer.use_goal_pose": True}), data_dir, out, [seed],
+                                 score_resolution=1024, closed_loop_samples=scale["closed_loop"],
+                                 trials=scale["trials"], progress=progress, layout=results.DEMO,
+                                 on_step=lambda name: banner(*steps[name]), log=log)
+    bench = proto["evaluations"][seed]["benchmark"]
     for note in bench.notes:
-        print(f"ctjax eval: warning: {note}", file=sys.stderr)
+        log(f"ctjax eval: warning: {note}", err=True)
     for chunk in bench.text:
-        print(chunk)
-    timings["eval"] = time.perf_counter() - t
+        log(chunk)
+    timings.update(proto["timings"][seed])
     timings["total"] = time.perf_counter() - t_start
-    summary = {"scale": scale_name, "scenes": num, "stage1": s1, "stage2": s2, "stage2_goal_pose": s2g,
-               "seconds": timings,
-               "outputs": {"data": str(data_dir), "data_viz": str(viz_dir), "stage1": str(out / "runs" / "stage1"),
-                           "crosstracer": str(run_dir), "crosstracer_goal_pose": str(goal_dir),
-                           "eval": str(out / "eval")}}
+    runs = out / results.DEMO.runs
+    finals = proto["finals"][seed]
+    summary = {"scale": scale_name, "scenes": num, "stage1": finals["stage1"], "stage2": finals["stage2"],
+               "stage2_goal_pose": finals["stage2_goal_pose"], "seconds": timings,
+               "outputs": {"data": str(data_dir), "data_viz": str(viz_dir), "stage1": str(runs / "stage1"),
+                           "crosstracer": str(runs / "crosstracer"),
+                           "crosstracer_goal_pose": str(runs / "crosstracer_goal_pose"), "eval": str(out / "eval")}}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    print(f"\ndemo finished in {timings['total']:.0f} s: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()
-                                                                   if k != "total"))
-    print(f"outputs in {out}/: eval/table.md, eval/*.png, eval/eval.rrd, data_viz/*.png, runs/")
+    log(f"\ndemo finished in {timings['total']:.0f} s: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()
+                                                                 if k != "total"))
+    log(f"outputs in {out}/: eval/table.md, eval/*.png, eval/eval.rrd, data_viz/*.png, runs/")
     return summary

@@ -31,21 +31,52 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
-from ctjax import conventions
-from ctjax.config import load_config, replace
+from ctjax import console, conventions
+from ctjax.config import ExperimentConfig, load_config, replace
 from ctjax.eval import benchmark as ev
-from ctjax.eval import closed_loop, figures, stats, tables
+from ctjax.eval import figures, stats, tables
 from ctjax.eval import report as report_mod
+from ctjax.rundir import RunDir
 from ctjax.training import stage1, stages
 from data_pipeline import dataset
 
-NO_WORDS = "VL-Tracer w/o words"
+NO_WORDS = tables.NO_WORDS
 #: rows whose closed loop is run
 CLOSED_LOOP_ROWS = (tables.VL_TRACER, tables.CROSSTRACER, tables.VL_TRACER_GOAL, tables.CROSSTRACER_GOAL,
                     tables.STRAIGHT)
+#: the paired intervals of a seed: the benchmark's, the goal-pose pair and what the words add
+PAIRS = tuple(stats.DEFAULT_COMPARISONS) + ((ev.CROSSTRACER_GOAL, ev.VL_TRACER_GOAL), (ev.VL_TRACER, NO_WORDS))
+#: the three runs of a seed, in training order, with their keys in ``run_protocol``'s result and timings
+RUNS = (("stage1", "stage1"), ("stage2", "crosstracer"), ("stage2_goal_pose", "crosstracer_goal_pose"))
+
+
+class Layout(NamedTuple):
+    """Where ``run_protocol`` puts a seed's runs and which evaluation it runs there.
+
+    seed_dir   the seed's folder under OUT (``str.format`` with ``seed``; "" is OUT itself, one seed only)
+    runs       the folder of its three run directories within the seed's folder
+    benchmark  evaluate as ``ctjax eval`` does (``benchmark.evaluate_run`` + ``write_outputs``: its rows,
+               closed-loop rows, bootstrap seed 0, figures, ``rerun`` samples in eval.rrd, recomputed on every
+               run) instead of the protocol's evaluation (``evaluate_seed``: the no-words row, CLOSED_LOOP_ROWS,
+               the training seed's bootstrap, a report read back when it exists)
+    aggregate  the seeds' tables and figures (results.md / .json, ...), validation.json, timings.json
+    """
+
+    seed_dir: str = "seed{seed}"
+    runs: str = ""
+    benchmark: bool = False
+    rerun: int = 0
+    aggregate: bool = True
+
+
+#: ``ctjax results``: OUT/seed{s}/{stage1, crosstracer, crosstracer_goal_pose, eval}, then the seeds' tables
+SEEDS = Layout()
+#: ``ctjax demo``: OUT/runs/{stage1, crosstracer, crosstracer_goal_pose}, OUT/eval as ``ctjax eval`` writes it
+DEMO = Layout(seed_dir="", runs="runs", benchmark=True, rerun=8, aggregate=False)
 
 
 def eval_dir_name(split: str) -> str:
@@ -56,8 +87,12 @@ def eval_dir_name(split: str) -> str:
 
 def evaluate_seed(run_dir, goal_run_dir, data_dir, out, *, split: str = "test", score_resolution: int = 1024,
                   bootstrap: int = 10_000, closed_loop_samples: int = 48, trials: int = 2, batch_size: int = 16,
-                  progress: bool = True, seed: int = 0) -> dict:
-    """Benchmark one seed's runs; returns ``{"report", "intervals", "closed_loop"}`` (and writes them)."""
+                  progress: bool = True, seed: int = 0, log=console.silent) -> dict:
+    """Benchmark one seed's runs (the benchmark's model rows, reference rows, scoring and closed loop, with
+    the row ``NO_WORDS``, the intervals of ``PAIRS`` and the closed loop of ``CLOSED_LOOP_ROWS``); returns
+    ``{"report", "intervals", "closed_loop"}`` and writes ``report.json``, ``table.md`` / ``.json``,
+    ``intervals.md`` and ``closed_loop.md`` / ``.json``. A report already in ``out`` is read back (its
+    closed loop then needs the predictions: skipped, said through ``log``, when the report has none)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rep_path = out / "report.json"
@@ -68,37 +103,37 @@ def evaluate_seed(run_dir, goal_run_dir, data_dir, out, *, split: str = "test", 
             raise ValueError(f"{rep_path}: a report of the {rep.meta['split']!r} split, asked for {split!r} "
                              f"(evaluation directories are per split: {eval_dir_name(split)!r})")
     else:
-        model = ev.load_model(run_dir)  # once: the model rows and the no-words row
-        methods = ev.methods_from_model(model)
-        goal = ev.load_model_methods(goal_run_dir)
-        for m in (ev.VL_TRACER_GOAL, ev.CROSSTRACER_GOAL):
-            methods[m] = goal[m]
-        methods[NO_WORDS] = ev.no_words_method(model)
+        methods = ev.trained_methods(run_dir, goal_run_dir, no_words=True)
         rep = ev.evaluate(test, methods, train_split=ev.open_split(data_dir, "train"), batch_size=batch_size,
                           score_resolution=score_resolution, progress=progress,
                           meta={"seed": seed, "split": split, "run": str(run_dir), "goal_pose_run": str(goal_run_dir)})
-        if rep.cost_differs is not None:
-            rep.table["embodiment_spread"] = {m: ev.embodiment_spread(p, rep.cost_differs)
-                                              for m, p in rep.predictions.items()}
-        tables.write_table(rep.table, out)
+        tables.write_table(ev.add_embodiment_spread(rep).table, out)
         rep.save(rep_path)
-    pairs = list(stats.DEFAULT_COMPARISONS) + [(ev.CROSSTRACER_GOAL, ev.VL_TRACER_GOAL), (ev.VL_TRACER, NO_WORDS)]
-    intervals = stats.compare(rep, pairs, n_boot=bootstrap, seed=seed)
+    intervals = stats.compare(rep, PAIRS, n_boot=bootstrap, seed=seed)
     (out / "intervals.md").write_text(tables.intervals_markdown(intervals), encoding="utf-8")
     cl_path = out / "closed_loop.json"
-    preds = getattr(rep, "predictions", None) or {}
-    chosen = {m: np.asarray(preds[m]) for m in CLOSED_LOOP_ROWS if m in preds}
-    if closed_loop_samples > 0 and not cl_path.is_file() and not chosen:
-        print(f"closed loop of {out}: skipped (the report was read back without predictions; delete "
-              f"{rep_path.name} to re-evaluate)")
-    elif closed_loop_samples > 0 and not cl_path.is_file():
-        n = min(len(test), closed_loop_samples, *(len(p) for p in chosen.values()))
-        cl = closed_loop.evaluate_closed_loop({m: p[:n] for m, p in chosen.items()}, [test[i] for i in range(n)],
-                                              n_trials=trials, progress=progress)
-        cl_path.write_text(json.dumps(tables.json_safe(cl), indent=2) + "\n")
-        (out / "closed_loop.md").write_text(tables.closed_loop_markdown(cl))
+    if closed_loop_samples > 0 and not cl_path.is_file():
+        cl = ev.closed_loop_of(rep, test, CLOSED_LOOP_ROWS, samples=closed_loop_samples, trials=trials,
+                               fallback=False, progress=progress) if getattr(rep, "predictions", None) else None
+        if cl is None:
+            log(f"closed loop of {out}: skipped (the report was read back without predictions; delete "
+                f"{rep_path.name} to re-evaluate)")
+        else:
+            cl_path.write_text(json.dumps(tables.json_safe(cl), indent=2) + "\n")
+            (out / "closed_loop.md").write_text(tables.closed_loop_markdown(cl))
     cl = json.loads(cl_path.read_text()) if cl_path.is_file() else None
     return {"report": rep, "intervals": intervals, "closed_loop": cl}
+
+
+def _benchmark_seed(run_dir, goal_run_dir, data_dir, out, *, split, score_resolution, bootstrap,
+                    closed_loop_samples, trials, rerun, progress) -> dict:
+    """``Layout.benchmark``'s evaluation: ``ctjax eval RUN --goal-pose-run RUN2 --closed-loop`` into ``out``."""
+    res = ev.evaluate_run(data_dir, run=run_dir, goal_pose_run=goal_run_dir, split=split,
+                          score_resolution=score_resolution, bootstrap=bootstrap,
+                          closed_loop_eval=closed_loop_samples > 0, closed_loop_samples=closed_loop_samples,
+                          trials=trials, rerun=rerun, progress=progress)
+    ev.write_outputs(res, out)
+    return {"report": res.report, "intervals": res.intervals, "closed_loop": res.closed_loop, "benchmark": res}
 
 
 def check_shared_stage1(base, goal_base, config="--config", goal_config="--goal-pose-config") -> None:
@@ -118,43 +153,72 @@ def check_shared_stage1(base, goal_base, config="--config", goal_config="--goal-
 
 def run_protocol(config, goal_config, data_dir, out, seeds, *, split: str = "test", score_resolution: int = 1024,
                  bootstrap: int = 10_000, closed_loop_samples: int = 48, trials: int = 2, progress: bool = True,
-                 eval_only: bool = False, stage1_seed: int | None = None) -> dict:
-    """The protocol of the module docstring. ``stage1_seed``: every seed's stage 2 uses that seed's stage 1
-    (one VL-Tracer and fold proposers for all; the seed spread is then CE-Adapter's alone)."""
+                 eval_only: bool = False, stage1_seed: int | None = None, layout: Layout = SEEDS,
+                 on_step=None, log=console.silent) -> dict:
+    """The protocol of the module docstring. ``config`` / ``goal_config``: config files or
+    ``ExperimentConfig``s. ``stage1_seed``: every seed's stage 2 uses that seed's stage 1 (one VL-Tracer and
+    fold proposers for all; the seed spread is then CE-Adapter's alone). ``layout``: where the runs go and
+    which evaluation runs (``SEEDS``, ``DEMO``). ``on_step(name)`` is called before each step ("stage1",
+    "stage2", "stage2_goal_pose", "eval"); ``log(text, err=False)`` gets what the protocol has to say (the
+    per-seed timings and the results table). Returns ``{"aggregate", "intervals", "closed_loop",
+    "validation", "timings", "finals", "evaluations"}`` (the first four None without ``layout.aggregate``)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    base, goal_base = load_config(config), load_config(goal_config)
+    base, goal_base = _as_config(config), _as_config(goal_config)
     if not goal_base.tracer.use_goal_pose:
         raise ValueError(f"--goal-pose-config {goal_config}: tracer.use_goal_pose must be true")
     check_shared_stage1(base, goal_base, config, goal_config)
-    timings, per_seed = {}, {}
+    if "{seed}" not in layout.seed_dir and len(seeds) != 1:
+        raise ValueError(f"seeds {list(seeds)}: the layout puts every seed in one folder; expected one seed")
+    step = on_step or (lambda name: None)
+    timings, per_seed, finals = {}, {}, {}
     for s in seeds:
-        sd = out / f"seed{s}"
-        cfg = replace(base, **{"train.seed": int(s)})
-        gcfg = replace(goal_base, **{"train.seed": int(s)})
-        s1 = sd / "stage1" if stage1_seed is None else out / f"seed{stage1_seed}" / "stage1"
-        s1_cfg = cfg if stage1_seed is None else replace(base, **{"train.seed": int(stage1_seed)})
-        t = {}
+        sd = out / layout.seed_dir.format(seed=s)
+        runs = sd / layout.runs
+        s1 = runs / "stage1" if stage1_seed is None else out / layout.seed_dir.format(seed=stage1_seed) / layout.runs / "stage1"
+        cfgs = {"stage1": base, "stage2": base, "stage2_goal_pose": goal_base}
+        seed_of = {"stage1": s if stage1_seed is None else stage1_seed, "stage2": s, "stage2_goal_pose": s}
+        t, finals[s] = {}, {}
         if not eval_only:
-            t0 = time.perf_counter()
-            stages.run_stage1(s1_cfg, data_dir, s1, progress=progress)
-            t["stage1"] = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            stages.run_stage2(cfg, data_dir, sd / "crosstracer", stage1_dir=s1, progress=progress)
-            t["stage2"] = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            stages.run_stage2(gcfg, data_dir, sd / "crosstracer_goal_pose", stage1_dir=s1, progress=progress)
-            t["stage2_goal_pose"] = time.perf_counter() - t0
+            for key, name in RUNS:
+                step(key)
+                t0 = time.perf_counter()
+                cfg = replace(cfgs[key], **{"train.seed": int(seed_of[key])})
+                run_dir = s1 if key == "stage1" else runs / name
+                finals[s][key] = stages.train_from_config(cfg, data_dir, run_dir, stage=1 if key == "stage1" else 2,
+                                                          stage1_dir=None if key == "stage1" else s1,
+                                                          progress=progress)
+                t[key] = time.perf_counter() - t0
+        step("eval")
         t0 = time.perf_counter()
-        per_seed[s] = evaluate_seed(sd / "crosstracer", sd / "crosstracer_goal_pose", data_dir,
-                                    sd / eval_dir_name(split),
-                                    split=split, score_resolution=score_resolution, bootstrap=bootstrap,
-                                    closed_loop_samples=closed_loop_samples, trials=trials, progress=progress, seed=s)
+        kw = dict(split=split, score_resolution=score_resolution, bootstrap=bootstrap,
+                  closed_loop_samples=closed_loop_samples, trials=trials, progress=progress)
+        if layout.benchmark:
+            per_seed[s] = _benchmark_seed(runs / "crosstracer", runs / "crosstracer_goal_pose", data_dir,
+                                          sd / eval_dir_name(split), rerun=layout.rerun, **kw)
+        else:
+            per_seed[s] = evaluate_seed(runs / "crosstracer", runs / "crosstracer_goal_pose", data_dir,
+                                        sd / eval_dir_name(split), seed=s, log=log, **kw)
         t["eval"] = time.perf_counter() - t0
         timings[s] = t
-        if not eval_only:  # an --eval-only rerun keeps the training run's timings
-            (sd / "timings.json").write_text(json.dumps(t, indent=1))
-        print(f"seed {s}: " + ", ".join(f"{k} {v:.0f} s" for k, v in t.items()), flush=True)
+        if layout.aggregate:
+            if not eval_only:  # an --eval-only rerun keeps the training run's timings
+                (sd / "timings.json").write_text(json.dumps(t, indent=1))
+            log(f"seed {s}: " + ", ".join(f"{k} {v:.0f} s" for k, v in t.items()))
+    result = {"aggregate": None, "intervals": None, "closed_loop": None, "validation": None, "timings": timings,
+              "finals": finals, "evaluations": per_seed}
+    if layout.aggregate:
+        result.update(_aggregate(per_seed, seeds, out, split, layout, stage1_seed, eval_only, timings, log))
+    return result
+
+
+def _as_config(config) -> ExperimentConfig:
+    return config if isinstance(config, ExperimentConfig) else load_config(config)
+
+
+def _aggregate(per_seed, seeds, out: Path, split: str, layout: Layout, stage1_seed, eval_only: bool, timings,
+               log) -> dict:
+    """The seeds' tables and figures, the validation metrics of every run, the timings (module docstring)."""
     agg = stats.aggregate_seeds([per_seed[s]["report"] for s in seeds], labels=list(seeds))
     intervals = {s: per_seed[s]["intervals"] for s in seeds}
     stem = "results" if split == "test" else f"results_{split}"
@@ -169,17 +233,16 @@ def run_protocol(config, goal_config, data_dir, out, seeds, *, split: str = "tes
                 f.write(f"\n### Closed loop, seed {s}\n\n{tables.closed_loop_markdown(cl)}\n")
     val = {}
     for s in seeds:
-        sd = out / f"seed{s}"
-        val[s] = {name: json.loads((sd / name / "final_metrics.json").read_text())
-                  for name in ("stage1", "crosstracer", "crosstracer_goal_pose")
-                  if (sd / name / "final_metrics.json").is_file()}
+        runs = out / layout.seed_dir.format(seed=s) / layout.runs
+        val[s] = {name: final for name in ("stage1", "crosstracer", "crosstracer_goal_pose")
+                  if (final := RunDir.of(runs / name).read_final()) is not None}
         if stage1_seed is not None:
             val[s]["stage1_shared_from_seed"] = int(stage1_seed)
     (out / "validation.json").write_text(json.dumps(val, indent=1))
     if not eval_only:
         (out / "timings.json").write_text(json.dumps(timings, indent=1))
-    print(md.read_text())
-    return {"aggregate": agg, "intervals": intervals, "closed_loop": closed, "validation": val, "timings": timings}
+    log(md.read_text())
+    return {"aggregate": agg, "intervals": intervals, "closed_loop": closed, "validation": val}
 
 
 def learning_curve(config, data_dir, out, fractions=(0.25, 0.5, 1.0), *, seed: int = 0, progress: bool = True,

@@ -392,7 +392,8 @@ def generator_config(num, seed, resolution, shard_size, train_resolution, cfg: S
 
 def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | None = None,
              shard_size: int = 256, train_resolution: int = TRAIN_RESOLUTION, cfg: S.SceneConfig = S.SceneConfig(),
-             progress: bool = True, shards: tuple[int, int] | None = None, workers: int = 0) -> Path:
+             progress: bool = True, shards: tuple[int, int] | None = None, workers: int = 0,
+             log=console.silent) -> Path:
     """Generate (or resume) a dataset at `out`; returns its path. See the module docstring.
 
     `workers > 0` moves the host-side work into that many processes (same dataset, see module doc).
@@ -400,6 +401,9 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
     `shards = (start, stop)` generates only those shard indices, so several processes (or machines
     sharing the directory) can fill disjoint ranges of one dataset; the manifest is updated under a
     file lock and the result is the same as one process making everything.
+
+    `log(text, err=False)` gets what the generator has to say (fewer workers for want of shared memory,
+    the scene count and time, a part's merge); `ctjax generate` passes `console.say`, the default is silent.
     """
     for name, v, lo in (("num", num, 1), ("seed", seed, 0), ("resolution", resolution, 8),
                         ("shard_size", shard_size, 1), ("train_resolution", train_resolution, 4),
@@ -500,9 +504,9 @@ def _generate_locked(root: Path, num, seed, resolution, chunk, shard_size, train
     if workers > 0 and todo:
         fit = workers_that_fit(workers, resolution, shm_free_bytes())
         if fit < workers:
-            print(f"generate: /dev/shm has room for the render buffers of {fit} of {workers} workers "
-                  f"({_render_bytes(PIECE, resolution) / 2**20:.0f} MiB each); using {fit} "
-                  f"(a container can be given more with --shm-size)", flush=True)
+            log(f"generate: /dev/shm has room for the render buffers of {fit} of {workers} workers "
+                f"({_render_bytes(PIECE, resolution) / 2**20:.0f} MiB each); using {fit} "
+                f"(a container can be given more with --shm-size)")
             workers = fit
     try:
         if workers > 0 and todo:
@@ -515,8 +519,8 @@ def _generate_locked(root: Path, num, seed, resolution, chunk, shard_size, train
     finally:
         bar.close()
     if progress and todo:
-        print(f"generate: {span - done_samples} scenes in {time.time() - t0:.1f} s -> {root}")
+        log(f"generate: {span - done_samples} scenes in {time.time() - t0:.1f} s -> {root}")
     if shards is not None:  # the last part to finish checks every part and merges the manifest
         MG.end_part(root, "generate", lo_k, hi_k)
-        MG.after_part(root, "generate", progress)
+        MG.after_part(root, "generate", progress, log=log)
     return root

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
@@ -150,15 +149,16 @@ def _load_base(ds: D.Dataset, k: int) -> dict[str, np.ndarray]:
     return {key: arrays[key] for key in BASE_KEYS}
 
 
-def shard_done(ds: D.Dataset, k: int) -> bool:
-    """True if shard position k has a recorded labels layer that passes its checksum, with every key, n rows."""
+def shard_done(ds: D.Dataset, k: int, log=console.silent) -> bool:
+    """True if shard position k has a recorded labels layer that passes its checksum, with every key, n rows
+    (a damaged one is said through ``log(text, err=True)`` and redone)."""
     rec = ds.manifest["shards"][k]
     if LAYER not in rec["layers"]:
         return False
     try:
         z = ds.shard_file(k, f"{LAYER}.npz")
     except D.DatasetError as e:
-        print(f"ctjax label: relabelling {rec['name']}: {e}", file=sys.stderr)
+        log(f"ctjax label: relabelling {rec['name']}: {e}", err=True)
         return False
     return all(key in z for key in LABEL_KEYS)
 
@@ -186,22 +186,25 @@ def label_dataset(
     force: bool = False,
     progress: bool = True,
     shards: tuple[int, int] | None = None,
+    log=console.silent,
 ) -> dict[str, Any]:
     """Label every shard that lacks a complete labels layer; returns a summary (shards, samples, seconds).
 
     ``shards = (start, stop)``: only those shard indices, one part of several (data_pipeline/merge.py).
     One labeler per dataset (``safeio.writer_lock``; parts on disjoint ``shards`` share it): a second one
-    exits with an error naming the first one's PID."""
+    exits with an error naming the first one's PID. ``log(text, err=False)`` gets what the labeler has to
+    say (a damaged labels layer redone, a part's merge), on stderr in ``ctjax label``."""
     root = Path(root)
     if not root.is_dir():
         D.read_manifest(root)  # the reader's own message for a missing or wrong --data
     part = None if shards is None else f"label-{shards[0]}-{shards[1]}"
     with safeio.writer_lock(root, "this dataset", part=part):
         return _label_locked(root, rrt_config=rrt_config, costs_path=costs_path, workers=workers, batch=batch,
-                             chunk=chunk, seed=seed, force=force, progress=progress, shards=shards)
+                             chunk=chunk, seed=seed, force=force, progress=progress, shards=shards, log=log)
 
 
-def _label_locked(root: Path, *, rrt_config, costs_path, workers, batch, chunk, seed, force, progress, shards):
+def _label_locked(root: Path, *, rrt_config, costs_path, workers, batch, chunk, seed, force, progress, shards,
+                  log):
     cc = cm.load_cost_config(costs_path)
     rrt_config = rs.config_from_costs(cc) if rrt_config is None else rrt_config
     if (rrt_config.c_obs, rrt_config.c_max) != (cc.params.c_obs, cc.params.clip[1]):
@@ -214,7 +217,7 @@ def _label_locked(root: Path, *, rrt_config, costs_path, workers, batch, chunk, 
         safeio.remove_stale_temps(root)
     ds = D.open(root, check_layers=False)  # a damaged labels layer is redone, not a reason to stop
     m = ds.manifest
-    todo_k = [k for k in range(len(m["shards"])) if force or not shard_done(ds, k)]
+    todo_k = [k for k in range(len(m["shards"])) if force or not shard_done(ds, k, log)]
     if shards is not None:  # one of several parts (data_pipeline/merge.py): refused if it overlaps another
         if not (0 <= shards[0] < shards[1] <= len(m["shards"])):
             raise ValueError(f"--shards: expected START:STOP with 0 <= START < STOP <= {len(m['shards'])}, "
@@ -255,7 +258,7 @@ def _label_locked(root: Path, *, rrt_config, costs_path, workers, batch, chunk, 
     bar.close()
     if shards is not None:  # the last part to finish checks every part and merges
         MG.end_part(root, "label", *shards)
-        MG.after_part(root, "label", progress)
+        MG.after_part(root, "label", progress, log=log)
     return {"shards_labeled": len(todo), "shards_skipped": skipped,
             "samples": sum(s["num"] for s in todo), "seconds": time.perf_counter() - t0}
 

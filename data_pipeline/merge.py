@@ -23,11 +23,10 @@ from __future__ import annotations
 import json
 import os
 import socket
-import sys
 import time
 from pathlib import Path
 
-from ctjax import safeio
+from ctjax import console, safeio
 from data_pipeline import dataset as D
 
 PARTS_DIR = "parts"
@@ -200,23 +199,23 @@ def merge(root, step: str, verify: bool = True) -> dict:
     return {"step": step, "shards": len(m["shards"]), "parts": sorted(parts)}
 
 
-def after_part(root, step: str, progress: bool = True) -> bool:
+def after_part(root, step: str, progress: bool = True, log=console.silent) -> bool:
     """Called by a part's run when it ends: merge if every part is done and verified (True), otherwise
     say what is still missing (False; the first 8 problems, 3 without ``progress``): a later part's run,
-    or ``ctjax merge``, merges. Both outcomes are printed to stderr."""
+    or ``ctjax merge``, merges. Both outcomes go to ``log(text, err=True)`` (the command's stderr)."""
     root = Path(root)
     problems = check(root, step, verify=False)
     if problems:
         cap = 8 if progress else 3
         shown = "\n  ".join(problems[:cap]) + ("\n  ..." if len(problems) > cap else "")
-        print(f"{step}: this part is done; the dataset is not complete yet:\n  {shown}", file=sys.stderr)
+        log(f"{step}: this part is done; the dataset is not complete yet:\n  {shown}", err=True)
         return False
     try:
         merge(root, step)
     except MergeError as e:
-        print(str(e), file=sys.stderr)
+        log(str(e), err=True)
         return False
-    print(f"{step}: every part done and verified; manifest merged ({root})", file=sys.stderr)
+    log(f"{step}: every part done and verified; manifest merged ({root})", err=True)
     return True
 
 

@@ -243,7 +243,8 @@ def test_checker_finds_what_it_should(tmp_path):
 
 #: folders already split at their seams (issue 28, ../shared/STYLE.md habit 22); more join as they are split
 #: (path prefixes: "data_pipeline/rrt_" is the CE-RRT* planner, rrt_star / rrt_steps / rrt_edges; "layouts" covers layouts_v1)
-SIZE_CHECKED = ("ctjax/deploy", "data_pipeline/scenes.py", "data_pipeline/layouts", "data_pipeline/rrt_")
+SIZE_CHECKED = ("ctjax/deploy", "data_pipeline/scenes.py", "data_pipeline/layouts", "data_pipeline/rrt_",
+                "ctjax/eval", "ctjax/results.py", "ctjax/demo.py")
 MAX_MODULE_LINES, MAX_FUNCTION_LINES = 700, 120
 
 
@@ -278,3 +279,86 @@ def test_server_http_side_is_standard_library_and_blind_to_the_service():
     assert roots and all(r in stdlib or r == "__future__" for r in roots), roots
     assert "ctjax.deploy.serve" not in SCANS["ctjax.deploy.batcher"][0]
     assert {"ctjax.deploy.httpio", "ctjax.deploy.batcher"} <= set(SCANS["ctjax.deploy.serve"][0])
+
+
+#: modules that may print: the command line (its verbs, the entry point, the console helpers)
+MAY_PRINT = ("ctjax/commands/", "ctjax/cli.py", "ctjax/console.py")
+#: TEMPORARY (issue 28): the other helpers' modules that still print until their branches merge; the lead
+#: removes each entry as it merges (r28models: deploy/serve, deploy/export_onnx; r28loop: training/sweep)
+PRINT_ALLOWANCE_UNTIL_MERGE = ("ctjax/deploy/serve.py", "ctjax/deploy/export_onnx.py", "ctjax/training/sweep.py")
+#: the one scoped environment change: JAX_PLATFORMS=cpu around spawning the generator's workers (they
+#: inherit the environment at spawn), restored in a ``finally`` before the function returns
+ENVIRON_ALLOWANCE = {"data_pipeline/generate.py": "_generate_parallel"}
+
+
+def _main_entry_points(tree: ast.Module) -> set[int]:
+    """Line spans of a module's own ``python -m`` entry point: a top-level ``main`` when the module has an
+    ``if __name__ == "__main__":`` block (a command of its own, e.g. ``python -m ctjax.training.reach``)."""
+    has_main_guard = any(isinstance(n, ast.If) and isinstance(n.test, ast.Compare)
+                         and isinstance(n.test.left, ast.Name) and n.test.left.id == "__name__" for n in tree.body)
+    return {ln for n in tree.body if has_main_guard and isinstance(n, ast.FunctionDef) and n.name == "main"
+            for ln in range(n.lineno, n.end_lineno + 1)}
+
+
+def library_output_violations(tree: ast.Module, rel: str) -> list[str]:
+    """``print(...)`` calls outside a module's own entry point, and assignments to ``os.environ`` (item,
+    ``setdefault``, ``update``, ``pop``, ``clear``, ``putenv``) outside ``ENVIRON_ALLOWANCE``."""
+    entry = _main_entry_points(tree)
+    allowed_env = {ln for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)
+                   and ENVIRON_ALLOWANCE.get(rel) == n.name for ln in range(n.lineno, n.end_lineno + 1)}
+
+    def is_environ(node) -> bool:
+        return (isinstance(node, ast.Attribute) and node.attr == "environ"
+                and isinstance(node.value, ast.Name) and node.value.id == "os")
+
+    bad = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "print" \
+                and node.lineno not in entry:
+            bad.append(f"{rel}:{node.lineno} print()")
+        env = None
+        if isinstance(node, (ast.Assign, ast.AugAssign, ast.Delete)):
+            targets = node.targets if isinstance(node, (ast.Assign, ast.Delete)) else [node.target]
+            if any(isinstance(t, ast.Subscript) and is_environ(t.value) for t in targets) or \
+                    any(is_environ(t) for t in targets):
+                env = "os.environ[...] ="
+        elif isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute):
+            f = node.func
+            if is_environ(f.value) and f.attr in ("setdefault", "update", "pop", "popitem", "clear"):
+                env = f"os.environ.{f.attr}()"
+            elif f.attr in ("putenv", "unsetenv") and isinstance(f.value, ast.Name) and f.value.id == "os":
+                env = f"os.{f.attr}()"
+        if env and node.lineno not in allowed_env:
+            bad.append(f"{rel}:{node.lineno} {env}")
+    return sorted(bad, key=lambda b: int(b.split(":")[1].split(" ")[0]))
+
+
+def test_library_modules_neither_print_nor_set_the_environment():
+    """Below ``ctjax/commands/`` nothing prints (a function returns what it has to say or takes the
+    ``log`` a command passes) and nothing changes ``os.environ`` behind its caller's back (issue 28)."""
+    bad = []
+    for m, path in MODULES.items():
+        rel = path.relative_to(ROOT).as_posix()
+        if rel.startswith(MAY_PRINT):
+            continue
+        found = library_output_violations(ast.parse(path.read_text()), rel)
+        if rel in PRINT_ALLOWANCE_UNTIL_MERGE:
+            found = [f for f in found if not f.endswith(" print()")]
+        bad += found
+    assert not bad, "library output or environment changes:\n" + "\n".join(bad)
+
+
+def test_output_scan_finds_what_it_should():
+    """The scan against hand-written modules: one of each violation, and what it must let pass."""
+    src = ("import os\n"
+           "def f():\n    print('x')\n"                      # 3: print
+           "def g():\n    os.environ['A'] = '1'\n"            # 5: item assignment
+           "def h():\n    os.environ.setdefault('B', '2')\n"  # 7: setdefault
+           "def k():\n    os.putenv('C', '3')\n"              # 9: putenv
+           "def ok():\n    return os.environ.get('D')\n"      # reading is fine
+           "def main():\n    print('entry point')\n"          # a python -m entry point ...
+           "if __name__ == '__main__':\n    main()\n")        # ... with its guard
+    assert library_output_violations(ast.parse(src), "x.py") == [
+        "x.py:3 print()", "x.py:5 os.environ[...] =", "x.py:7 os.environ.setdefault()", "x.py:9 os.putenv()"]
+    no_guard = "def main():\n    print('not an entry point without the guard')\n"
+    assert library_output_violations(ast.parse(no_guard), "y.py") == ["y.py:2 print()"]

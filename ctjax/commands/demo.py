@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import os
+from pathlib import Path
 
 from ctjax import console, demo
 from ctjax.errors import non_negative_int, positive_int
@@ -19,6 +21,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
+    # the workers the demo spawns (generate, label) share a JAX compilation cache in OUT unless one is set
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(args.out) / ".jax_cache"))
     demo.run_demo(args.out, scale=args.scale, num=args.num, seed=args.seed, workers=args.workers,
-                  progress=not args.no_progress)
+                  progress=not args.no_progress, log=console.say)
     return 0

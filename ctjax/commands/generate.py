@@ -62,5 +62,6 @@ def run(args) -> int:
         if workers < 0:
             raise ValueError(f"--workers: expected a non-negative integer or auto, got {args.workers!r}")
     G.generate(args.out, args.num, args.seed, args.resolution, args.chunk, args.shard_size, args.train_resolution,
-               S.SceneConfig(layouts=layouts, generator=getattr(args, "generator", "v2")), progress=not args.no_progress, shards=shards, workers=workers)
+               S.SceneConfig(layouts=layouts, generator=getattr(args, "generator", "v2")), progress=not args.no_progress, shards=shards, workers=workers,
+               log=console.say)
     return 0

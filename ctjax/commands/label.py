@@ -35,7 +35,7 @@ def run(args) -> int:
     cfg = L.planner_config(args.preset, iterations=args.iterations, early_stop=args.early_stop, costs=args.costs)
     s = L.label_dataset(args.data, rrt_config=cfg, costs_path=args.costs, workers=args.workers, batch=args.batch,
                         chunk=args.chunk, seed=args.seed, force=args.force, progress=not args.no_progress,
-                        shards=parse_shards(args.shards))
+                        shards=parse_shards(args.shards), log=console.say)
     print(f"labeled {s['shards_labeled']} shards ({s['samples']} samples) in {s['seconds']:.1f} s; "
           f"{s['shards_skipped']} already complete", file=sys.stderr)
     return 0

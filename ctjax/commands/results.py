@@ -58,5 +58,5 @@ def run(args) -> int:
     results.run_protocol(args.config, args.goal_pose_config, args.data, args.out, seeds, split=args.split,
                  score_resolution=args.score_resolution, bootstrap=args.bootstrap,
                  closed_loop_samples=args.closed_loop_samples, trials=args.trials, progress=not args.no_progress,
-                 eval_only=args.eval_only, stage1_seed=args.stage1_seed)
+                 eval_only=args.eval_only, stage1_seed=args.stage1_seed, log=console.say)
     return 0

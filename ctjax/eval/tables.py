@@ -30,6 +30,8 @@ CROSSTRACER = "CrossTracer"
 VL_TRACER_GOAL = "VL-Tracer w/ goal pose"
 CROSSTRACER_GOAL = "CrossTracer w/ goal pose"
 PLANNER = "planner reference"
+#: VL-Tracer given the image alone (language and pose masked): a row of `ctjax results`
+NO_WORDS = "VL-Tracer w/o words"
 
 #: Methods of the paper's table in its order, with the names `ctjax eval` uses, reference rows included.
 PAPER_METHODS: tuple[str, ...] = (VERTICAL, CONSTANT, STRAIGHT, VL_TRACER, CROSSTRACER, VL_TRACER_GOAL,
