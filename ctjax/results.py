@@ -21,6 +21,10 @@ image alone), VL-Tracer, CrossTracer, both w/ goal pose, the planner reference.
 ``learning_curve``: the language-only VL-Tracer at fractions of the training scenes (``data.train_fraction``,
 nested subsets), one seed: its val error and, through a hook, its object-selection accuracy.
 
+``run_protocol(..., layout=DEMO)`` is ``ctjax demo``'s steps 4-6 (one seed, OUT/runs/, the evaluation of
+``ctjax eval`` in OUT/eval, no seed tables). Nothing here prints: what the protocol has to say (per-seed
+timings, the results table, a skipped closed loop) goes to the ``log`` the command passes.
+
 Every step resumes (stages from their checkpoints, an evaluation whose report exists is read back).
 Choose settings on the validation split (``final_metrics.json`` of each stage); the evaluation split is
 ``--split`` (default ``test``).
@@ -175,7 +179,7 @@ def run_protocol(config, goal_config, data_dir, out, seeds, *, split: str = "tes
     for s in seeds:
         sd = out / layout.seed_dir.format(seed=s)
         runs = sd / layout.runs
-        s1 = runs / "stage1" if stage1_seed is None else out / layout.seed_dir.format(seed=stage1_seed) / layout.runs / "stage1"
+        s1 = (runs if stage1_seed is None else out / layout.seed_dir.format(seed=stage1_seed) / layout.runs) / "stage1"
         cfgs = {"stage1": base, "stage2": base, "stage2_goal_pose": goal_base}
         seed_of = {"stage1": s if stage1_seed is None else stage1_seed, "stage2": s, "stage2_goal_pose": s}
         t, finals[s] = {}, {}

@@ -19,7 +19,8 @@ PACKAGES = ("ctjax", "data_pipeline")
 
 #: layer of each folder (lower imports nothing above it); docs/architecture.md draws the same table
 LAYERS = {
-    "core": 0,  # ctjax/{__init__, config, embodiments, errors, conventions, pytree, checkpoint, safeio, console, rundir}
+    "core": 0,  # ctjax/{__init__, config, embodiments, errors, conventions, pytree, checkpoint, safeio, console,
+    #             rundir}
     "data_pipeline": 1,
     "models": 2,
     "deploy": 3,

@@ -16,10 +16,13 @@
   paired intervals, object selection) and the four-embodiment grid (OpenCV), ``write_rerun``.
 * ``ctjax.eval.baselines``: the reference rows that need no model (vertical centre line, constant trace,
   straight line to the goal, planner reference).
-* ``ctjax.eval.benchmark``: the library entry points: ``run_benchmark(data, run=..., out=...)`` (what
-  ``ctjax eval`` does, returns a ``BenchmarkRun``), ``evaluate(split, methods, train_split=...)`` (one
-  ``BenchmarkReport``) and its runner ``evaluate_methods(split, methods)``, the model rows
-  (``load_model_methods``), ``score_navitrace`` and ``aggregate_reports``.
+* ``ctjax.eval.scoring``: ``evaluate(split, methods, train_split=...)`` (one ``BenchmarkReport``) and its
+  runner ``evaluate_methods(split, methods)``, the ground truths, the embodiment spread.
+* ``ctjax.eval.methods``: the model rows of a trained run (``load_model_methods``, ``trained_methods``).
+* ``ctjax.eval.benchmark``: the library entry points, computing apart from writing: ``evaluate_run(data,
+  run=...)`` (what ``ctjax eval`` computes, a ``BenchmarkRun``, no file written), ``write_outputs(run, out)``,
+  ``run_benchmark(data, run=..., out=...)`` (the two), ``score_navitrace`` and ``aggregate_reports``; it
+  re-exports scoring's and methods' names.
 
 * ``ctjax.eval.selection``: object selection (does a trace end nearest the described object's goal point
   among the candidates'; ``candidate_goals`` or the v1 instance-mask fallback) and description tiers.

@@ -204,7 +204,8 @@ def evaluate_methods(
     sw = sh = None
     bar = console.bar(total=n, desc="benchmark", unit="sample", enabled=progress)
     for lo in range(0, n, batch_size):
-        samples = [prepare_sample(dataset_split[i], emb, grid_gt=grid_gt) for i in range(lo, min(n, lo + batch_size))]
+        samples = [prepare_sample(dataset_split[i], emb, grid_gt=grid_gt)
+                   for i in range(lo, min(n, lo + batch_size))]
         batch = collate(samples)
         h, w = np.asarray(batch["seg"]).shape[1:3]
         out = {}
