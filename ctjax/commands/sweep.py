@@ -40,6 +40,8 @@ def run(args) -> int:
     res = SW.run_sweep(cfg, data, out, val_data=val, metric=args.metric, mesh=mesh, resume=not args.no_resume,
                        progress=not args.no_progress, group=args.group)
     if jax.process_index() == 0:
+        for note in res["notes"]:  # a mesh that does not divide K, the runs that diverged
+            console.write(note)
         print((out / "results.md").read_text())
         print(f"best run {res['best']}: checkpoint in {out / 'best'}")
     return 0

@@ -18,6 +18,13 @@ checkpoint holds) and ``fit_loop`` does the rest, the same way for VL-Tracer (st
   checkpoint; nothing is written after the bad chunk.
 - Under several processes only process 0 writes files; early stopping decisions agree because every
   process replays process 0's history (``broadcast``).
+- A stage of several runs (``Stage.runs`` = K, the vmapped sweep) returns metrics ``[K, n]`` and gets one
+  record per run (``"run": r``); its ``check`` hook masks a run whose loss turns non-finite instead of
+  raising, so one bad config does not stop the others.
+
+Also here, once for every loop: the runner choice (``use_python_loop``, ``make_runner``: one jitted call
+per step on the CPU, one ``lax.scan`` per chunk elsewhere), the state both stages train (``TrainState``,
+``new_state``) and the key rule of their random draws (``draw_key``).
 """
 
 from __future__ import annotations
@@ -29,13 +36,76 @@ import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import rerun as rr
 
 from ctjax import checkpoint, console, safeio
+from ctjax.training import distributed
+
+
+class TrainState(NamedTuple):
+    """What a training run carries from step to step (both stages; the sweep stacks it on a run axis).
+
+    ``params``: the trained parameters (stage 1: VL-Tracer's ``"train"`` tree; its frozen backbone is a
+    constant of the stage, like the data); ``opt_state``: Adam's; ``key``: the run's stream of random draws
+    (``new_state``; the draws of step s come from ``draw_key(key, s)``); ``step``: int32 scalar."""
+
+    params: Any
+    opt_state: Any
+    key: jax.Array
+    step: jax.Array
+
+
+def new_state(params, opt_state, seed_key) -> TrainState:
+    """The step-0 state of a run whose seed gives ``seed_key`` (``jax.random.key(seed)``): its stream key
+    is ``fold_in(seed_key, 1)``, for both stages. (That is bit for bit ``jax.random.split(seed_key)[1]``,
+    stage 2's stream before the two stages shared this rule, under jax's default partitionable threefry;
+    ``tests/test_architecture.py`` checks it.)"""
+    return TrainState(params, opt_state, jax.random.fold_in(seed_key, 1), jnp.zeros((), jnp.int32))
+
+
+def draw_key(key, step):
+    """The key rule of both stages: the random draws that start at ``step`` come from
+    ``fold_in(key, step)``, ``key`` being ``TrainState.key``. Stage 2 draws step s's batch from
+    ``draw_key(key, s)`` (inside the scan); stage 1 gives the chunk that starts at step s the key
+    ``draw_key(key, s)`` and splits it over the chunk's steps. Either way the draws are a pure function of
+    (seed, step), so a resumed run, and a run inside a sweep, draws what the run alone does."""
+    return jax.random.fold_in(key, step)
+
+
+# ------------------------------------------------------------------------------------------ the runner
+def use_python_loop(setting: str) -> bool:
+    """The runner choice of every training loop (``train.loop``): "python" runs each step as its own jitted
+    call, "scan" runs a chunk as one ``lax.scan``, "auto" is "python" on the CPU and "scan" elsewhere.
+
+    XLA:CPU runs the convolutions of these models ~20x slower inside a while loop (``lax.scan``, even with
+    a one-step unrolled body) than in a plain jitted step (measured with jax 0.10.2, docs/benchmarks.md);
+    accelerators scan whole chunks."""
+    if setting not in ("auto", "scan", "python"):
+        raise ValueError(f"train.loop: expected 'auto', 'scan' or 'python', got {setting!r}")
+    return jax.default_backend() == "cpu" if setting == "auto" else setting == "python"
+
+
+def make_runner(setting: str, scan: Callable[[Any, int], tuple[Any, Any]],
+                step: Callable[[Any, int], tuple[Any, Any]]) -> Callable[[Any, int], tuple[Any, Any]]:
+    """``run(carry, n) -> (carry, metrics stacked on a leading [n] axis)`` by the runner of ``setting``
+    (``use_python_loop``): ``scan(carry, n)`` (one scanned chunk), or ``step(carry, i)`` for i < n
+    (separate jitted steps; ``i`` counts from the chunk's first step) with the metrics stacked."""
+    if not use_python_loop(setting):
+        return scan
+
+    def run(carry, n: int):
+        ms = []
+        for i in range(n):
+            carry, m = step(carry, i)
+            ms.append(m)
+        return carry, jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ms)
+
+    return run
 
 
 class NonFiniteLoss(RuntimeError):
@@ -127,12 +197,18 @@ class Stage:
     """What ``fit_loop`` needs to know of a stage.
 
     ``run(state, step, n) -> (state, metrics)``: ``n`` steps from ``step``; ``metrics`` maps names to
-    per-step arrays ``[n]`` (``"loss"`` is shown on the progress bar). ``evaluate(state) -> {name: float}``
-    (None: no validation); the watched metric is ``early_stop_metric`` (without the ``val_`` prefix).
-    ``ckpt_tree(state)``: what a checkpoint holds (restored into the template ``ckpt_tree(initial state)``
-    and turned back into a state by ``from_ckpt``); ``step_of(state)``: the step a state is at (a restored
-    one: the step of the checkpoint that verified, which under CTJAX_CHECKPOINT_FALLBACK may be older than
-    the newest file); ``best_tree(state)``: what ``RUN/best/`` holds.
+    per-step arrays ``[n]`` (``[runs, n]`` for a stage of several runs; ``"loss"`` is shown on the progress
+    bar). ``evaluate(state) -> {name: float}`` (None: no validation); the watched metric is
+    ``early_stop_metric`` (without the ``val_`` prefix). ``ckpt_tree(state)``: what a checkpoint holds
+    (restored into the template ``ckpt_tree(initial state)`` and turned back into a state by
+    ``from_ckpt``; called on every process, so it may be a collective); ``place(state)`` (optional): put
+    the start state, fresh or restored, where it trains (on every process); ``step_of(state)``: the step a
+    state is at (a restored one: the step of the checkpoint that verified, which under
+    CTJAX_CHECKPOINT_FALLBACK may be older than the newest file); ``best_tree(state)``: what ``RUN/best/``
+    holds. ``check(metrics_host, first_step)``: the NaN/Inf hook after every chunk (default
+    ``check_finite``: raise ``NonFiniteLoss``; the sweep's masks the runs that diverged). ``runs`` > 0:
+    metrics carry a leading run axis and ``metrics.jsonl`` one record per run and step (``"run": r``).
+    ``postfix(metrics_host)``: the progress bar's postfix (default: the last loss).
     """
 
     name: str
@@ -154,29 +230,64 @@ class Stage:
     early_stop_min_delta: float = 0.0
     early_stop_metric: str = "loss"
     desc: str = "train"
+    place: Callable[[Any], Any] | None = None
+    check: Callable[[dict, int], None] = check_finite
+    runs: int = 0
+    postfix: Callable[[dict], dict] | None = None
+
+
+def _start(stage: Stage, state, run_dir: Path, resume: bool, main: bool):
+    """The state a run starts from (its latest checkpoint with ``resume``, else ``state``), placed, and its
+    step; on a fresh start a former run's ``best/`` goes; ``metrics.jsonl`` loses the records after the
+    step (they will be redone)."""
+    ckpt_dir = run_dir / "ckpt"
+    if resume and checkpoint.latest_step(ckpt_dir) is not None:
+        tree, _ = checkpoint.restore(ckpt_dir, stage.ckpt_tree(state))
+        state = stage.from_ckpt(tree)
+    elif main and (run_dir / "best").exists():  # a fresh start: a former run's best params are stale
+        shutil.rmtree(run_dir / "best")
+    if stage.place is not None:
+        state = stage.place(state)
+    step = stage.step_of(state)
+    metrics_path = run_dir / "metrics.jsonl"
+    if main and metrics_path.exists():
+        truncate_metrics(metrics_path, step)  # steps logged after the checkpoint will be redone
+    return state, step
+
+
+def _records(stage: Stage, host: dict, step: int, n: int, total: int, elapsed: Callable[[], float]) -> list[dict]:
+    """The ``metrics.jsonl`` records of a chunk of ``n`` steps from ``step``: the logged steps (every
+    ``log_every`` and the last), one per run for a stage of several runs."""
+    recs = []
+    for i in range(n):
+        s = step + i + 1
+        if s % stage.log_every == 0 or s == total:
+            if not stage.runs:
+                recs.append({"step": s, **{k: float(v[i]) for k, v in host.items()}, "time": elapsed()})
+                continue
+            el = elapsed()
+            recs += [{"step": s, "run": r, **{k: float(v[r, i]) for k, v in host.items()}, "time": el}
+                     for r in range(stage.runs)]
+    return recs
+
+
+def _default_postfix(host: dict) -> dict:
+    return {"loss": f"{float(np.asarray(host['loss']).reshape(-1)[-1]):.4f}"}
 
 
 def fit_loop(stage: Stage, state, run_dir: str | Path, *, resume: bool = True, progress: bool = True,
              stop_after: int | None = None, rerun: bool | str | Path = False,
              broadcast: Callable[[list], list] | None = None):
     """Run ``stage`` from ``state`` (its step 0 state) in ``run_dir`` (``metrics.jsonl``, ``ckpt/``,
-    ``best/``); with ``resume`` from the latest checkpoint. Returns the final state."""
+    ``best/``); with ``resume`` from the latest checkpoint. Returns ``(final state, early stopping)``."""
     run_dir = Path(run_dir)
     ckpt_dir = run_dir / "ckpt"
     main = jax.process_index() == 0
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)
-    step = 0
-    if resume and checkpoint.latest_step(ckpt_dir) is not None:
-        tree, _ = checkpoint.restore(ckpt_dir, stage.ckpt_tree(state))
-        state = stage.from_ckpt(tree)
-        step = stage.step_of(state)
-    elif main and (run_dir / "best").exists():  # a fresh start: a former run's best params are stale
-        shutil.rmtree(run_dir / "best")
+    state, step = _start(stage, state, run_dir, resume, main)
     total = stage.total if stop_after is None else min(stage.total, stop_after)
     metrics_path = run_dir / "metrics.jsonl"
-    if main and metrics_path.exists():
-        truncate_metrics(metrics_path, step)  # steps logged after the checkpoint will be redone
     evaluate = stage.evaluate
     rr_path = None if not rerun else (run_dir / "run.rrd" if rerun is True else Path(rerun))
     rlog = RerunLog(rr_path if main else None, stage.name)
@@ -199,18 +310,15 @@ def fit_loop(stage: Stage, state, run_dir: str | Path, *, resume: bool = True, p
         while step < total and not stopper.stopped:
             n = min([total - step] + [(step // e + 1) * e - step for e in every])
             state, metrics = stage.run(state, step, n)
-            host = jax.tree_util.tree_map(np.asarray, metrics)
+            host = distributed.to_host(metrics)
             try:
-                check_finite(host, step)
+                stage.check(host, step)
             except NonFiniteLoss as e:
                 raise NonFiniteLoss(f"{e}; last good checkpoint: step {last_good} in {ckpt_dir}") from None
-            for i in range(n):
-                s = step + i + 1
-                if s % stage.log_every == 0 or s == total:
-                    rec = {"step": s, **{k: float(v[i]) for k, v in host.items()}, "time": time.perf_counter() - t0}
-                    if main:
-                        mf.write(json.dumps(rec) + "\n")
-                    rlog.log(s, rec)
+            for rec in _records(stage, host, step, n, total, lambda: time.perf_counter() - t0):
+                if main:
+                    mf.write(json.dumps(rec) + "\n")
+                rlog.log(rec["step"], rec, "train" if "run" not in rec else f"run{rec['run']:03d}")
             step += n
             if evaluate is not None and ((stage.eval_every and step % stage.eval_every == 0) or step == total):
                 ev = evaluate(state)
@@ -227,12 +335,12 @@ def fit_loop(stage: Stage, state, run_dir: str | Path, *, resume: bool = True, p
             if main:
                 mf.flush()
             if step % stage.ckpt_every == 0 or step == total or stopper.stopped:
+                tree = stage.ckpt_tree(state)  # on every process: it may gather the state (the sweep's)
                 if main:
-                    checkpoint.save(ckpt_dir, step, stage.ckpt_tree(state), metadata=stage.ckpt_metadata,
-                                    keep=stage.keep_checkpoints)
+                    checkpoint.save(ckpt_dir, step, tree, metadata=stage.ckpt_metadata, keep=stage.keep_checkpoints)
                 last_good = step
             bar.update(n)
-            bar.set_postfix(loss=f"{float(host['loss'][-1]):.4f}")
+            bar.set_postfix(**(stage.postfix or _default_postfix)(host))
     finally:
         bar.close()
         rlog.close()

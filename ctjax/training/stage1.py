@@ -32,7 +32,8 @@ import numpy as np
 
 from ctjax.config import ExperimentConfig, replace, to_toml
 from ctjax.models import bert, tracer
-from ctjax.training import distributed, loop
+from ctjax.training import distributed
+from ctjax.training import loop as host_loop
 from ctjax.training.optim import adam, make_schedule
 
 Array = jax.Array
@@ -66,6 +67,23 @@ def make_optimizer(cfg: ExperimentConfig):
 
 def init_opt_state(cfg: ExperimentConfig, train_params: dict):
     return make_optimizer(cfg).init(train_params)
+
+
+def init_state(cfg: ExperimentConfig, key) -> tuple[dict, host_loop.TrainState]:
+    """``(frozen backbone, TrainState)`` of a run from its seed's key: VL-Tracer's init (``tracer.init``),
+    the trainable tree as the state's params, its stream key by ``loop.new_state`` (the rule of stage 2)."""
+    params = tracer.init(key, cfg)
+    return params["frozen"], host_loop.new_state(params["train"], init_opt_state(cfg, params["train"]), key)
+
+
+def ckpt_tree(state: host_loop.TrainState) -> dict:
+    """What a stage-1 checkpoint holds: ``{"train", "opt", "step"}`` (the stream key is the seed's)."""
+    return {"train": state.params, "opt": state.opt_state, "step": state.step}
+
+
+def _pair(out):
+    """``(train_params, opt_state, losses)`` as ``loop.make_runner``'s ``(carry, metrics)``."""
+    return (out[0], out[1]), out[2]
 
 
 # -------------------------------------------------------------------------------------------- data
@@ -217,17 +235,15 @@ def make_train_stage1(cfg: ExperimentConfig, batch_sharding=None):
     one = jax.jit(one_step)  # one step of ``raw``'s scan body with that step's key (``split(key, n)[i]``)
 
     def chunk(train_params, frozen_params, opt_state, key, data, lr, num_steps: int, loop: str = "auto", step0: int = 0):
-        """``raw``, or on the CPU the same steps as separate jitted calls: XLA:CPU runs convolutions ~20x
-        slower inside a while loop (docs/benchmarks.md), and ``tracer.visual = "conv"`` has them."""
-        cpu = jax.default_backend() == "cpu" if loop == "auto" else loop == "python"
-        if not cpu:
-            return raw(train_params, frozen_params, opt_state, key, data, lr, num_steps=num_steps, step0=step0)
-        losses = []
-        for i, k in enumerate(jax.random.split(key, num_steps)):
-            train_params, opt_state, loss = one(train_params, frozen_params, opt_state, k, data, lr,
-                                                jnp.int32(step0 + i))
-            losses.append(loss)
-        return train_params, opt_state, jnp.stack(losses)
+        """``num_steps`` steps by the runner of ``loop`` (``ctjax.training.loop.make_runner``): ``raw``, or
+        on the CPU the same steps (the same per-step keys) as separate jitted calls of ``one``."""
+        keys = jax.random.split(key, num_steps)
+        runner = host_loop.make_runner(
+            loop,
+            lambda c, n: _pair(raw(c[0], frozen_params, c[1], key, data, lr, num_steps=n, step0=step0)),
+            lambda c, i: _pair(one(c[0], frozen_params, c[1], keys[i], data, lr, jnp.int32(step0 + i))))
+        (tp, st), losses = runner((train_params, opt_state), num_steps)
+        return tp, st, losses
 
     def train(train_params, frozen_params, opt_state, key, data, num_steps: int, lr=None):
         if int(num_steps) <= 0:
@@ -269,43 +285,51 @@ def fit(cfg: ExperimentConfig, train_np: dict, run_dir, *, val_np: dict | None =
     after ``tracer.early_stop_patience`` evaluations without improvement with the best params in
     ``RUN1/best/``, checkpoints, resume, NaN/Inf checks, progress, rerun logging; ``mesh``: data parallel).
 
-    Chunk keys come from (seed, first step of the chunk), so a resumed run is the uninterrupted one.
+    The state is a ``loop.TrainState`` (the frozen backbone a constant beside it); a chunk's keys come
+    from ``loop.draw_key(state.key, first step of the chunk)``, so a resumed run is the uninterrupted one.
     Returns ``(params {"frozen", "train"}, early stopping state, steps taken)``: the last step's params."""
     run_dir = Path(run_dir)
     key = jax.random.key(cfg.train.seed)
-    params = tracer.init(key, cfg)
-    frozen = params["frozen"]
-    state = {"train": params["train"], "opt": init_opt_state(cfg, params["train"]), "step": jnp.zeros((), jnp.int32)}
+    frozen, state = init_state(cfg, key)
     data = prepare_data(cfg, train_np, pad_to=pad_to)
     lr = jnp.asarray(cfg.tracer.lr, jnp.float32)
-    from_ckpt = lambda tree: tree  # noqa: E731
+    place = lambda s: s  # noqa: E731
+
     if mesh is not None:
-        state, frozen, data, lr = distributed.put_replicated((state, frozen, data, lr), mesh)
-        from_ckpt = lambda tree: distributed.put_replicated(tree, mesh)  # noqa: E731
+        frozen, data, lr = distributed.put_replicated((frozen, data, lr), mesh)
+
+        def place(s):  # params, Adam state and step replicated; the stream key stays on the host's device
+            tp, opt, step = distributed.put_replicated((s.params, s.opt_state, s.step), mesh)
+            return s._replace(params=tp, opt_state=opt, step=step)
+
+        state = place(state)
     trainer = trainer_for(cfg, mesh)
 
     def run(state, step, n):
-        k = jax.random.fold_in(jax.random.fold_in(key, 1), step)  # chunk key from (seed, step): resumable
-        tp, opt, losses = trainer.chunk(state["train"], frozen, state["opt"], k, data, lr, n, cfg.train.loop,
+        k = host_loop.draw_key(state.key, step)  # chunk key from (seed, step): resumable
+        tp, opt, losses = trainer.chunk(state.params, frozen, state.opt_state, k, data, lr, n, cfg.train.loop,
                                         step0=step)
-        return {"train": tp, "opt": opt, "step": jnp.asarray(step + n, jnp.int32)}, {"loss": losses}
+        return state._replace(params=tp, opt_state=opt, step=jnp.asarray(step + n, jnp.int32)), {"loss": losses}
+
+    def from_ckpt(tree):
+        return place(state._replace(params=tree["train"], opt_state=tree["opt"], step=tree["step"]))
 
     t = cfg.tracer
     evaluate = None
     if val_np is not None and t.eval_every:
-        evaluate = lambda s: {"trace_mse": val_mse({"frozen": frozen, "train": s["train"]}, cfg, val_np, False)}  # noqa: E731
-    stage = loop.Stage(
+        evaluate = lambda s: {"trace_mse": val_mse({"frozen": frozen, "train": s.params}, cfg, val_np, False)}  # noqa: E731
+    stage = host_loop.Stage(
         name=cfg.name, total=t.steps, run=run, ckpt_every=cfg.train.ckpt_every,
         keep_checkpoints=cfg.train.keep_checkpoints, chunk_steps=cfg.train.chunk_steps, log_every=cfg.train.log_every,
-        ckpt_tree=lambda s: s, from_ckpt=from_ckpt, ckpt_metadata={"stage": 1, "config": to_toml(cfg)},
-        best_tree=lambda s: {"train": s["train"]}, best_metadata={"stage": 1}, step_of=lambda s: int(s["step"]),
+        ckpt_tree=ckpt_tree, from_ckpt=from_ckpt, ckpt_metadata={"stage": 1, "config": to_toml(cfg)},
+        best_tree=lambda s: {"train": s.params}, best_metadata={"stage": 1}, step_of=lambda s: int(s.step),
         evaluate=evaluate,
         eval_every=t.eval_every, early_stop_patience=t.early_stop_patience,
         early_stop_min_delta=cfg.train.early_stop_min_delta, early_stop_metric="trace_mse",
         desc=f"stage 1 (VL-Tracer, {label})")
-    state, stopper = loop.fit_loop(stage, state, run_dir, resume=resume, progress=progress, stop_after=stop_after,
-                                   rerun=rerun)
-    return {"frozen": frozen, "train": state["train"]}, stopper, int(state["step"])
+    state, stopper = host_loop.fit_loop(stage, state, run_dir, resume=resume, progress=progress,
+                                        stop_after=stop_after, rerun=rerun)
+    return {"frozen": frozen, "train": state.params}, stopper, int(state.step)
 
 
 # ------------------------------------------------------------------------------------------ inference

@@ -6,8 +6,8 @@ delta_max, seed) is a traced argument (``HParams`` and the key), so a sweep is `
 and sampled by index inside the scan; host work (logging, checkpoints, NaN checks) happens between
 scanned chunks (``fit``).
 
-Batch sampling is a pure function of (base key, step): step s draws ``randint(fold_in(key, s))`` over
-the valid (sample, embodiment) pairs, so an interrupted and resumed run sees exactly the data of an
+Batch sampling is a pure function of (stream key, step): step s draws ``randint(loop.draw_key(key, s))``
+over the valid (sample, embodiment) pairs, so an interrupted and resumed run sees exactly the data of an
 uninterrupted one, and a run inside a sweep sees the same data as the same run alone.
 """
 
@@ -26,7 +26,7 @@ from ctjax.models import adapter, nn, pretrained
 from ctjax.training import distributed, loop
 from ctjax.training import losses as L
 from ctjax.training.losses import LossWeights, ce_adapter_loss
-from ctjax.training.optim import AdamState, adam, make_schedule
+from ctjax.training.optim import adam, make_schedule
 
 
 class HParams(NamedTuple):
@@ -56,11 +56,8 @@ class TrainData(NamedTuple):
     pairs: jax.Array  # int32 [P, 2]
 
 
-class TrainState(NamedTuple):
-    params: dict
-    opt_state: AdamState
-    key: jax.Array  # base key (typed); batches use fold_in(key, step)
-    step: jax.Array  # int32 scalar
+#: the state of a run (params, Adam state, the stream key of ``loop.new_state``, step): ``loop.TrainState``
+TrainState = loop.TrainState
 
 
 def make_train_data(rgb, t_init, ref_traces, cost_maps, valid) -> TrainData:
@@ -90,17 +87,16 @@ _jit_init = jax.jit(adapter.init, static_argnums=1)  # one compiled program inst
 
 def init_state(cfg: ExperimentConfig, key) -> TrainState:
     """Initial state from a typed key (``jax.random.key(seed)``)."""
-    k_init, k_data = jax.random.split(key)
-    params = _jit_init(k_init, cfg)
+    params = _jit_init(jax.random.split(key)[0], cfg)
     if cfg.adapter.pretrained:  # a user's torchvision ResNet for the visual branch (paper: pretrained ResNet)
         params = pretrained.load_into(params, cfg)
-    return TrainState(params, _optimizer(cfg).init(params), k_data, jnp.zeros((), jnp.int32))
+    return loop.new_state(params, _optimizer(cfg).init(params), key)
 
 
 def gather_batch(cfg: ExperimentConfig, data: TrainData, key, step):
     """The batch of step ``step``: (images [B,S,S,3] f32, t_init, embodiment ids, ref traces, cost maps)."""
     b = cfg.train.batch_size
-    idx = jax.random.randint(jax.random.fold_in(key, step), (b,), 0, data.pairs.shape[0])
+    idx = jax.random.randint(loop.draw_key(key, step), (b,), 0, data.pairs.shape[0])
     sample, emb = data.pairs[idx, 0], data.pairs[idx, 1]
     images = data.rgb[sample].astype(jnp.float32) / 255.0
     return images, data.t_init[sample], emb, data.ref_traces[sample, emb], data.cost_maps[sample, emb].astype(jnp.float32)
@@ -245,44 +241,34 @@ def fit(cfg: ExperimentConfig, data: TrainData, run_dir: str | Path, *, val_data
     state = init_state(cfg, jax.random.key(cfg.train.seed))
     from_ckpt = lambda tree: tree  # noqa: E731 - a checkpoint holds the whole TrainState
     broadcast = None
-    if mesh is None:
-        _, train_chunk = make_train(cfg)
-        chunk = jax.jit(train_chunk, static_argnums=(3, 4), donate_argnums=0)
-    else:
+    batch_sharding, out_shardings = None, None
+    if mesh is not None:
         state, state_sh = distributed.put_state(state, mesh)
         hp = distributed.put_replicated(hp, mesh)
         data = distributed.put_data(data, mesh, shard_samples=shard_samples)
         if val_data is not None:
             val_data = distributed.put_data(val_data, mesh)
-        _, train_chunk = make_train(cfg, batch_sharding=distributed.batch_sharding(mesh))
-        chunk = jax.jit(train_chunk, static_argnums=(3, 4), donate_argnums=0,
-                        out_shardings=(state_sh, distributed.replicated(mesh)))
+        batch_sharding = distributed.batch_sharding(mesh)
+        out_shardings = (state_sh, distributed.replicated(mesh))
         from_ckpt = lambda tree: distributed.put_state(tree, mesh)[0]  # noqa: E731
         if jax.process_count() > 1:  # process 0's history everywhere: early stops agree
             broadcast = distributed.broadcast_json
-    # XLA:CPU runs the convolutions of this model ~20x slower inside a while loop (lax.scan, even with a
-    # one-step unrolled body) than in a plain jitted step (measured with jax 0.10.2, see
-    # docs/benchmarks.md), so on the CPU each call is one jitted step; accelerators scan whole chunks.
-    cpu = jax.default_backend() == "cpu" if cfg.train.loop == "auto" else cfg.train.loop == "python"
-    if cpu:
-        train_step, _ = make_train(cfg) if mesh is None else make_train(
-            cfg, batch_sharding=distributed.batch_sharding(mesh))
-        step_jit = jax.jit(train_step, donate_argnums=0)
+    train_step, train_chunk = make_train(cfg, batch_sharding=batch_sharding)
+    chunk = jax.jit(train_chunk, static_argnums=(3, 4), donate_argnums=0,
+                    **({} if out_shardings is None else {"out_shardings": out_shardings}))
+    step_jit = jax.jit(train_step, donate_argnums=0)
+    runner = loop.make_runner(cfg.train.loop, lambda s, n: chunk(s, hp, data, n, 1),
+                              lambda s, _: step_jit(s, hp, data))
+    one_step = loop.use_python_loop(cfg.train.loop)  # the python runner: one step per chunk of the loop
 
     def run(state, step, n):
-        if not cpu:
-            return chunk(state, hp, data, n, 1)
-        ms = []
-        for _ in range(n):
-            state, m = step_jit(state, hp, data)
-            ms.append(m)
-        return state, jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ms)
+        return runner(state, n)
 
     evaluate = make_eval(cfg) if val_data is not None else None
     t = cfg.train
     stage = loop.Stage(
         name=cfg.name, total=t.steps, run=run, ckpt_every=t.ckpt_every, keep_checkpoints=t.keep_checkpoints,
-        chunk_steps=1 if cpu else t.chunk_steps, log_every=t.log_every,
+        chunk_steps=1 if one_step else t.chunk_steps, log_every=t.log_every,
         ckpt_tree=lambda s: s, from_ckpt=from_ckpt, ckpt_metadata=checkpoint_metadata(cfg),
         best_tree=lambda s: s.params, best_metadata=checkpoint_metadata(cfg), step_of=lambda s: int(s.step),
         evaluate=None if evaluate is None else (lambda s: evaluate(s.params, hp, val_data)),

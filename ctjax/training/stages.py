@@ -19,7 +19,6 @@ from pathlib import Path
 
 import cv2
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from ctjax import checkpoint, conventions, safeio
@@ -188,11 +187,9 @@ def load_stage1(cfg: ExperimentConfig, stage1_dir) -> dict:
     ckpt_dir = stage1_dir / "ckpt"
     if checkpoint.latest_step(ckpt_dir) is None:
         raise FileNotFoundError(f"proposer: no stage-1 checkpoint in {ckpt_dir}; run `ctjax train ... --stage 1` first")
-    params = tracer.init(jax.random.key(cfg.train.seed), cfg)
-    template = {"train": params["train"], "opt": stage1.init_opt_state(cfg, params["train"]),
-                "step": jnp.zeros((), jnp.int32)}
-    state, _ = checkpoint.restore(ckpt_dir, template)
-    return _proposer_params(cfg, stage1_dir, params["frozen"], state["train"])
+    frozen, state = stage1.init_state(cfg, jax.random.key(cfg.train.seed))
+    tree, _ = checkpoint.restore(ckpt_dir, stage1.ckpt_tree(state))
+    return _proposer_params(cfg, stage1_dir, frozen, tree["train"])
 
 
 def trained_on(stage1_dir) -> np.ndarray | None:

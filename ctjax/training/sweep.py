@@ -34,8 +34,6 @@ import functools
 import itertools
 import json
 import math
-import os
-import time
 import tomllib
 from pathlib import Path
 
@@ -45,7 +43,7 @@ import numpy as np
 
 from jax.sharding import PartitionSpec as P
 
-from ctjax import checkpoint, console
+from ctjax import checkpoint
 from ctjax.config import ExperimentConfig, from_dict, load_config, replace, to_dict, to_toml
 from ctjax.errors import UserError
 from ctjax.training import distributed, loop, stages
@@ -253,102 +251,87 @@ def write_table(rows: list[dict], columns: list[str], path_md: Path, title: str)
     path_md.write_text("\n".join(lines) + "\n")
 
 
-def run_sweep(cfg: ExperimentConfig, data: train.TrainData, out_dir: str | Path, *,
-              val_data: train.TrainData | None = None, metric: str = "trace", mesh=None, resume: bool = True,
-              progress: bool = True, stop_after: int | None = None, group: int = 0) -> dict:
-    """Train every run of ``cfg.sweep`` in one jitted vmapped program; returns
-    ``{"runs", "results" (sorted), "best", "states"}``. A run whose loss turns NaN/Inf is marked diverged
-    (step and term) and ranked last; the others are unaffected (runs are independent under vmap)."""
+class Divergence:
+    """The sweep's NaN/Inf hook (``loop.Stage.check``): a run whose loss turns non-finite is masked (its
+    step and term recorded in ``diverged``; it ranks last), the other runs go on (they are independent
+    under vmap). Also keeps every run's last loss of the latest chunk (``final_loss``)."""
 
-    out = Path(out_dir)
-    main = jax.process_index() == 0  # under several processes only process 0 writes files
-    out.mkdir(parents=True, exist_ok=True)
-    runs = expand_runs(cfg)
+    def __init__(self, k: int):
+        self.diverged: dict[int, str] = {}
+        self.final_loss = np.full(k, np.nan)
+
+    def __call__(self, host: dict, step: int) -> None:
+        for r in range(len(self.final_loss)):
+            if r in self.diverged:
+                continue
+            try:
+                loop.check_finite({name: v[r] for name, v in host.items()}, step)
+            except loop.NonFiniteLoss as e:
+                self.diverged[r] = str(e)
+        self.final_loss = host["loss"][:, -1]
+
+    def postfix(self, host: dict) -> dict:
+        fl = host["loss"][:, -1]
+        return {"best_loss": f"{np.nanmin(fl) if np.isfinite(fl).any() else float('nan'):.4f}",
+                "diverged": len(self.diverged)}
+
+
+def _run_step(step) -> int:
+    """The step of stacked runs (every run is at the same step), read from this process's own shard."""
+    x = step.addressable_shards[0].data if isinstance(step, jax.Array) else step
+    return int(np.asarray(x).reshape(-1)[0])
+
+
+def _host_states(states: train.TrainState, impl) -> train.TrainState:
+    """Every run of a stacked state on this host (all-gathered: a collective), typed keys kept."""
+    host = distributed.to_host(states)
+    return host._replace(key=jax.random.wrap_key_data(host.key, impl=impl))
+
+
+def sweep_stage(cfg: ExperimentConfig, runs: list[dict], data: train.TrainData, mesh=None, group: int = 0):
+    """The sweep as a ``loop.Stage`` of ``K = len(runs)`` runs: ``(stage, start states, hps, data,
+    divergence hook)``. One chunk is the jitted vmapped ``make_sweep_chunk``; the start state (fresh or
+    its checkpoint) is placed by ``Stage.place``: with ``mesh`` its run axis sharded, under several
+    processes process 0's state broadcast first. A checkpoint holds the stacked ``TrainState`` (gathered to
+    process 0's host under several processes) and, in its JSON, the config and the runs."""
     k = len(runs)
-    if main:
-        (out / "sweep.json").write_text(json.dumps({"name": cfg.name, "runs": runs, "config": to_toml(cfg)}, indent=1))
     hps = stack_hparams(cfg, runs)
     states = init_states(cfg, run_seeds(cfg, runs))
-    ckpt_dir = out / "ckpt"
-    if resume and checkpoint.latest_step(ckpt_dir) is not None:
-        states, _ = checkpoint.restore(ckpt_dir, states)
-    use_mesh = mesh is not None and k % mesh.devices.size == 0
-    if mesh is not None and not use_mesh:
-        print(f"sweep: K={k} is not a multiple of {mesh.devices.size} devices; running on one device")
-    if mesh is not None and jax.process_count() > 1 and not use_mesh:
-        raise ValueError(f"sweep: under {jax.process_count()} processes K={k} runs must be a multiple of the "
-                         f"{mesh.devices.size} devices")
-    step = int(np.asarray(states.step)[0])
-    host_data = data  # for the per-run evaluation after training (on this process's devices)
-    if use_mesh:
-
-        if distributed.multi_process():  # process 0's state everywhere, then each process places its runs
-            states, hps = distributed.broadcast_from_main((states, hps))
-            step = int(np.asarray(states.step)[0])
-            states, hps = (distributed.put_global(t, jax.tree_util.tree_map(
-                lambda x: distributed.leading_sharding(mesh, np.ndim(x), "runs"), t)) for t in (states, hps))
+    impl = jax.random.key_impl(states.key)
+    multi = mesh is not None and distributed.multi_process()
+    place = None
+    if mesh is not None:
+        runs_sharding = lambda t: jax.tree_util.tree_map(  # noqa: E731
+            lambda x: distributed.leading_sharding(mesh, np.ndim(x), "runs"), t)
+        if multi:  # process 0's state everywhere, then each process places its runs
+            place = lambda t: distributed.put_global(distributed.broadcast_from_main(t), runs_sharding(t))  # noqa: E731
         else:
-            states, hps = place_runs(states, mesh), place_runs(hps, mesh)
+            place = lambda t: place_runs(t, mesh)  # noqa: E731
+        hps = place(hps)
         data = distributed.put_data(data, mesh)
-    to_host = (lambda t: jax.tree_util.tree_map(np.asarray, t)) if not use_mesh else distributed.to_host
-    chunk = make_sweep_chunk(cfg, mesh if use_mesh else None, k, group=group)
-    total = cfg.train.steps if stop_after is None else min(cfg.train.steps, stop_after)
-    metrics_path = out / "metrics.jsonl"
-    if main and step == 0 and metrics_path.exists():
-        metrics_path.unlink()
-    diverged: dict[int, str] = {}
-    final_loss = np.full(k, np.nan)
-    bar = console.bar(total=total, initial=step, desc=f"sweep {cfg.name} (K={k})", unit="step", enabled=progress,
-                      dynamic_ncols=True)
-    t0 = time.perf_counter()
-    with (open(metrics_path, "a") if main else open(os.devnull, "w")) as mf:
-        while step < total:
-            n = min(cfg.train.chunk_steps, total - step)
-            n = min(n, (step // cfg.train.ckpt_every + 1) * cfg.train.ckpt_every - step)
-            states, metrics = chunk(states, hps, data, n)
-            host = to_host(metrics)  # each [K, n]
-            for r in range(k):
-                if r in diverged:
-                    continue
-                try:
-                    loop.check_finite({name: v[r] for name, v in host.items()}, step)
-                except loop.NonFiniteLoss as e:
-                    diverged[r] = str(e)
-                    console.write(f"sweep run {r} ({runs[r]}): {e}")
-            for i in range(n):
-                s = step + i + 1
-                if s % cfg.train.log_every == 0 or s == total:
-                    el = time.perf_counter() - t0
-                    for r in range(k):
-                        mf.write(json.dumps({"step": s, "run": r, **{m: float(v[r, i]) for m, v in host.items()},
-                                             "time": el}) + "\n")
-            final_loss = host["loss"][:, -1]
-            step += n
-            mf.flush()
-            if step % cfg.train.ckpt_every == 0 or step == total:
-                saved = to_host(states) if use_mesh and jax.process_count() > 1 else states  # (a collective there)
-                if main:
-                    checkpoint.save(ckpt_dir, step, saved, metadata={"config": to_toml(cfg), "runs": runs},
-                                    keep=cfg.train.keep_checkpoints)
-            bar.update(n)
-            bar.set_postfix(best_loss=f"{np.nanmin(final_loss) if np.isfinite(final_loss).any() else float('nan'):.4f}",
-                            diverged=len(diverged))
-    bar.close()
-    if use_mesh and jax.process_count() > 1:  # the runs back on every process, evaluated locally
-        impl = jax.random.key_impl(init_states(cfg, run_seeds(cfg, runs[:1])).key)
-        host_states = distributed.to_host(states)
-        states = host_states._replace(key=jax.random.wrap_key_data(host_states.key, impl=impl))
-        hps = distributed.to_host(hps)
-        data = host_data
+    chunk = make_sweep_chunk(cfg, mesh, k, group=group)
+    divergence = Divergence(k)
+    t = cfg.train
+    stage = loop.Stage(
+        name=cfg.name, total=t.steps, run=lambda s, step, n: chunk(s, hps, data, n), ckpt_every=t.ckpt_every,
+        keep_checkpoints=t.keep_checkpoints, chunk_steps=t.chunk_steps, log_every=t.log_every,
+        ckpt_tree=(lambda s: _host_states(s, impl)) if multi else (lambda s: s), from_ckpt=lambda tree: tree,
+        ckpt_metadata={"config": to_toml(cfg), "runs": runs}, best_tree=lambda s: s, best_metadata={},
+        step_of=lambda s: _run_step(s.step), desc=f"sweep {cfg.name} (K={k})", place=place, check=divergence,
+        runs=k, postfix=divergence.postfix)
+    return stage, states, hps, data, divergence
 
+
+def evaluate_runs(cfg: ExperimentConfig, runs: list[dict], states, hps, eval_data, prefix: str, metric: str,
+                  divergence: Divergence) -> list[dict]:
+    """One row per run (its swept values, last loss, and ``prefix``-ed mean loss terms on ``eval_data``,
+    or ``diverged`` with the step and term), sorted by ``prefix + metric`` with diverged runs last."""
     evaluate = train.make_eval(cfg)
-    eval_data = val_data if val_data is not None else data
-    prefix = "val_" if val_data is not None else "train_"
     results = []
-    for r in range(k):
-        row = {"run": r, **{kk: runs[r][kk] for kk in runs[r]}, "loss": float(final_loss[r])}
-        if r in diverged:
-            row["diverged"] = diverged[r]
+    for r in range(len(runs)):
+        row = {"run": r, **{kk: runs[r][kk] for kk in runs[r]}, "loss": float(divergence.final_loss[r])}
+        if r in divergence.diverged:
+            row["diverged"] = divergence.diverged[r]
         else:
             ev = evaluate(take_run(states.params, r), take_run(hps, r), eval_data)
             row.update({prefix + kk: float(v) for kk, v in ev.items()})
@@ -359,19 +342,60 @@ def run_sweep(cfg: ExperimentConfig, data: train.TrainData, out_dir: str | Path,
         v = row.get(key, float("nan"))
         return (1, 0.0) if (row.get("diverged") or not math.isfinite(v)) else (0, v)
 
-    results.sort(key=rank)
+    return sorted(results, key=rank)
+
+
+def write_results(cfg: ExperimentConfig, out: Path, runs: list[dict], results: list[dict], best_state, step: int,
+                  prefix: str, metric: str) -> None:
+    """``best/`` (the best run's ``TrainState`` with its resolved config), ``results.json``, ``results.md``."""
     best = results[0]["run"]
     best_cfg = run_config(cfg, runs[best], best)
-    best_state = take_run(states, best)
+    key = prefix + metric
+    checkpoint.save(out / "best", step, best_state,
+                    metadata=train.checkpoint_metadata(best_cfg, sweep_run=best, hparams=runs[best],
+                                                       results=results[0]), keep=1)
+    (out / "best" / "config.toml").write_text(to_toml(best_cfg))
+    (out / "results.json").write_text(json.dumps({"metric": key, "steps": step, "results": results}, indent=1))
+    swept = sorted({kk for r in runs for kk in r})
+    cols = ["run", *swept, "loss"] + [c for c in (prefix + m for m in ("trace", "trav", "cost", "smooth", "init_trace"))
+                                      if any(c in row for row in results)]
+    write_table(results, cols, out / "results.md", f"Sweep {cfg.name}: {len(runs)} runs, {step} steps, sorted by {key}")
+
+
+def run_sweep(cfg: ExperimentConfig, data: train.TrainData, out_dir: str | Path, *,
+              val_data: train.TrainData | None = None, metric: str = "trace", mesh=None, resume: bool = True,
+              progress: bool = True, stop_after: int | None = None, group: int = 0) -> dict:
+    """Train every run of ``cfg.sweep`` in one jitted vmapped program on ``loop.fit_loop`` (its resume,
+    metrics, checkpoints and progress; ``sweep_stage``); returns ``{"runs", "results" (sorted), "best",
+    "states", "notes"}``. A run whose loss turns NaN/Inf is masked: marked diverged (step and term) and
+    ranked last; the others are unaffected. ``notes``: what the caller may tell the user (a mesh that
+    does not divide K, the runs that diverged); nothing is printed here."""
+    out = Path(out_dir)
+    main = jax.process_index() == 0  # under several processes only process 0 writes files
+    out.mkdir(parents=True, exist_ok=True)
+    runs = expand_runs(cfg)
+    k = len(runs)
     if main:
-        checkpoint.save(out / "best", step, best_state,
-                        metadata=train.checkpoint_metadata(best_cfg, sweep_run=best, hparams=runs[best],
-                                                           results=results[0]), keep=1)
-        (out / "best" / "config.toml").write_text(to_toml(best_cfg))
-        (out / "results.json").write_text(json.dumps({"metric": key, "steps": step, "results": results}, indent=1))
-        swept = sorted({kk for r in runs for kk in r})
-        cols = ["run", *swept, "loss"] + [c for c in (prefix + m for m in ("trace", "trav", "cost", "smooth",
-                                                                         "init_trace"))
-                                          if any(c in row for row in results)]
-        write_table(results, cols, out / "results.md", f"Sweep {cfg.name}: {k} runs, {step} steps, sorted by {key}")
-    return {"runs": runs, "results": results, "best": best, "states": states}
+        (out / "sweep.json").write_text(json.dumps({"name": cfg.name, "runs": runs, "config": to_toml(cfg)}, indent=1))
+    notes = []
+    use_mesh = mesh is not None and k % mesh.devices.size == 0
+    if mesh is not None and not use_mesh:
+        if jax.process_count() > 1:
+            raise ValueError(f"sweep: under {jax.process_count()} processes K={k} runs must be a multiple of the "
+                             f"{mesh.devices.size} devices")
+        notes.append(f"sweep: K={k} is not a multiple of {mesh.devices.size} devices; running on one device")
+    stage, states, hps, placed_data, divergence = sweep_stage(cfg, runs, data, mesh if use_mesh else None, group)
+    impl = jax.random.key_impl(states.key)
+    states, _ = loop.fit_loop(stage, states, out, resume=resume, progress=progress, stop_after=stop_after)
+    if use_mesh and jax.process_count() > 1:  # the runs back on every process, evaluated locally
+        states, hps = _host_states(states, impl), distributed.to_host(hps)
+    else:
+        data = placed_data
+    prefix = "val_" if val_data is not None else "train_"
+    results = evaluate_runs(cfg, runs, states, hps, val_data if val_data is not None else data, prefix, metric,
+                            divergence)
+    best, step = results[0]["run"], _run_step(states.step)
+    if main:
+        write_results(cfg, out, runs, results, take_run(states, best), step, prefix, metric)
+    notes += [f"sweep run {r} ({runs[r]}): {e}" for r, e in sorted(divergence.diverged.items())]
+    return {"runs": runs, "results": results, "best": best, "states": states, "notes": notes}
