@@ -278,3 +278,65 @@ def test_server_http_side_is_standard_library_and_blind_to_the_service():
     assert roots and all(r in stdlib or r == "__future__" for r in roots), roots
     assert "ctjax.deploy.serve" not in SCANS["ctjax.deploy.batcher"][0]
     assert {"ctjax.deploy.httpio", "ctjax.deploy.batcher"} <= set(SCANS["ctjax.deploy.serve"][0])
+
+
+def _calls(tree: ast.AST) -> list[str]:
+    """Dotted names of the calls in ``tree`` (``loop.fit_loop(...)`` -> "loop.fit_loop")."""
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call):
+            f, parts = node.func, []
+            while isinstance(f, ast.Attribute):
+                parts.append(f.attr)
+                f = f.value
+            if isinstance(f, ast.Name):
+                out.append(".".join([f.id, *reversed(parts)]))
+    return out
+
+
+def test_one_host_loop_the_sweep_runs_on_fit_loop():
+    """Issue 28 item 1: the sweep is a ``Stage`` on ``loop.fit_loop``, with no chunk loop of its own (no
+    ``while``, no progress bar, no checkpoint of the training state, no ``metrics.jsonl`` writer, no print:
+    only ``best/`` is its own); the training modules stay under the size limits."""
+    tree = ast.parse(MODULES["ctjax.training.sweep"].read_text())
+    calls = _calls(tree)
+    assert "loop.fit_loop" in calls and "loop.Stage" in calls
+    assert not [n for n in ast.walk(tree) if isinstance(n, ast.While)], "sweep.py has a loop of its own"
+    assert not {"print", "console.bar", "console.write", "open"} & set(calls), "sweep.py writes or prints itself"
+    saves = [f.name for f in ast.walk(tree) if isinstance(f, ast.FunctionDef) and "checkpoint.save" in _calls(f)]
+    assert saves == ["write_results"], saves  # the best run's checkpoint; the stacked state is fit_loop's
+    bad = []
+    for m, path in MODULES.items():
+        if m.startswith("ctjax.training.") or m == "ctjax.commands.sweep":
+            text = path.read_text()
+            if len(text.splitlines()) > MAX_MODULE_LINES:
+                bad.append(f"{m}: {len(text.splitlines())} lines")
+            bad += [f"{m}:{n.lineno} {n.name}: {n.end_lineno - n.lineno + 1} lines" for n in ast.walk(ast.parse(text))
+                    if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.end_lineno - n.lineno >= MAX_FUNCTION_LINES]
+    assert not bad, "too large:\n" + "\n".join(bad)
+
+
+def test_only_loop_decides_the_runner():
+    """The CPU-vs-``lax.scan`` runner choice is ``loop.use_python_loop`` (``make_runner``) alone: no other
+    training module asks for the backend or compares a setting with "python" / "scan"; both stages go
+    through ``make_runner`` and draw their keys with ``loop.draw_key``."""
+    found = []
+    for m, path in MODULES.items():
+        if not m.startswith("ctjax.training.") or m == "ctjax.training.loop":
+            continue
+        tree = ast.parse(path.read_text())
+        if any(isinstance(n, ast.Attribute) and n.attr == "default_backend" for n in ast.walk(tree)):
+            found.append(f"{m}: default_backend")
+        for n in ast.walk(tree):
+            if isinstance(n, ast.Compare):
+                consts = {c.value for c in ast.walk(n) if isinstance(c, ast.Constant)}
+                if consts & {"python", "scan"}:
+                    found.append(f"{m}:{n.lineno} compares with {sorted(consts & {'python', 'scan'})}")
+    assert not found, found
+    loop_calls = set(_calls(ast.parse(MODULES["ctjax.training.loop"].read_text())))
+    assert "jax.default_backend" in loop_calls
+    for stage in ("stage1", "stage2"):
+        calls = set(_calls(ast.parse(MODULES[f"ctjax.training.{stage}"].read_text())))
+        assert calls & {"loop.make_runner", "host_loop.make_runner"}, stage
+        assert calls & {"loop.draw_key", "host_loop.draw_key"}, stage
+        assert calls & {"loop.new_state", "host_loop.new_state"}, stage

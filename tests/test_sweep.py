@@ -117,3 +117,39 @@ def test_vmapped_sweep_matches_each_run_alone(tmp_path):
     for a, b in zip(jax.tree_util.tree_leaves(restored.params), jax.tree_util.tree_leaves(sweep.take_run(states.params, best))):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert "| run |" in (tmp_path / "results.md").read_text()
+
+
+def _strip_time(path):
+    return [{k: v for k, v in json.loads(ln).items() if k != "time"} for ln in path.read_text().splitlines()]
+
+
+@pytest.mark.slow  # ~35 s of CPU (three sweeps compiled, resumed and evaluated)
+def test_sweep_on_fit_loop_masks_a_diverged_run_and_resumes_as_the_uninterrupted_one(tmp_path):
+    """The sweep is a stage of ``loop.fit_loop``: a run whose loss is NaN from its first step (w_cost = NaN)
+    is masked (diverged, named at step 0, ranked last) while the other trains on; killed after its
+    checkpoint at step 2 with steps logged beyond it (and half a line), the resumed sweep drops those
+    records and ends as the uninterrupted one, bit for bit (oracle: the uninterrupted sweep)."""
+    cfg = make_tiny_cfg(**{"train.steps": 4, "train.chunk_steps": 2, "train.ckpt_every": 2, "train.log_every": 1})
+    cfg = replace(cfg, name="mask", **{"sweep.params": {"w_cost": [1.0, float("nan")]}})
+    data = sweep.synthetic_data(cfg, 8, 0)
+    full = sweep.run_sweep(cfg, data, tmp_path / "full", progress=False)
+    assert [r["run"] for r in full["results"]] == [0, 1]
+    assert "non-finite loss at step 0" in full["results"][1]["diverged"] and "diverged" not in full["results"][0]
+    assert np.isfinite(full["results"][0]["train_trace"]) and full["notes"] == [
+        f"sweep run 1 ({{'w_cost': nan}}): {full['results'][1]['diverged']}"]
+    recs = _strip_time(tmp_path / "full" / "metrics.jsonl")
+    assert [(r["step"], r["run"]) for r in recs] == [(s, k) for s in (1, 2, 3, 4) for k in (0, 1)]
+    assert all(np.isfinite(r["loss"]) != (r["run"] == 1) for r in recs)
+
+    sweep.run_sweep(cfg, data, tmp_path / "cut", progress=False, stop_after=2)
+    assert checkpoint.latest_step(tmp_path / "cut" / "ckpt") == 2
+    with open(tmp_path / "cut" / "metrics.jsonl", "a") as f:  # what a kill during steps 3-4 leaves behind
+        f.write(json.dumps({"step": 3, "run": 0, "loss": -1.0}) + "\n" + '{"step": 4, "ru')
+    cut = sweep.run_sweep(cfg, data, tmp_path / "cut", progress=False)
+    assert _strip_time(tmp_path / "cut" / "metrics.jsonl") == recs
+    for a, b in zip(jax.tree.leaves(full["states"]), jax.tree.leaves(cut["states"])):
+        if jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key):
+            a, b = jax.random.key_data(a), jax.random.key_data(b)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert (tmp_path / "cut" / "ckpt" / "step_00000004.safetensors").read_bytes() == \
+        (tmp_path / "full" / "ckpt" / "step_00000004.safetensors").read_bytes()
