@@ -16,7 +16,7 @@ from conftest import make_tiny_cfg
 from ctjax import checkpoint
 from ctjax.config import replace
 from ctjax.models import tracer
-from ctjax.training import stage1
+from ctjax.training import loop, stage1, stage2
 from ctjax.training.optim import make_schedule
 
 BACKBONE = "random:hidden=32,layers=1,heads=2,intermediate=64"
@@ -112,3 +112,22 @@ def test_resume_from_an_older_checkpoint_under_fallback(tmp_path, monkeypatch):
     assert steps == 6
     for a, b in zip(jax.tree.leaves(full["train"]), jax.tree.leaves(resumed["train"])):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_both_stages_draw_by_the_one_key_rule():
+    """``loop.new_state`` / ``loop.draw_key`` reproduce the keys each stage drew before they shared them
+    (the oracle: the former derivations, written out): stage 2's stream ``split(key(seed))[1]`` and its
+    batch key ``fold_in(stream, step)``; stage 1's chunk key ``fold_in(fold_in(key(seed), 1), step)``."""
+    data = lambda k: np.asarray(jax.random.key_data(k))  # noqa: E731
+    cfg = _cfg()
+    for seed in (0, 1, 7, 2**31 + 5):
+        key = jax.random.key(seed)
+        s2 = stage2.init_state(make_tiny_cfg(), key)
+        np.testing.assert_array_equal(data(s2.key), data(jax.random.split(key)[1]))
+        _, s1 = stage1.init_state(cfg, key)
+        assert isinstance(s1, loop.TrainState) and int(s1.step) == 0
+        for step in (0, 3, 1000):
+            np.testing.assert_array_equal(data(loop.draw_key(s1.key, step)),
+                                          data(jax.random.fold_in(jax.random.fold_in(key, 1), step)))
+            np.testing.assert_array_equal(data(loop.draw_key(s2.key, step)),
+                                          data(jax.random.fold_in(jax.random.split(key)[1], step)))

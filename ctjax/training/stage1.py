@@ -293,16 +293,14 @@ def fit(cfg: ExperimentConfig, train_np: dict, run_dir, *, val_np: dict | None =
     frozen, state = init_state(cfg, key)
     data = prepare_data(cfg, train_np, pad_to=pad_to)
     lr = jnp.asarray(cfg.tracer.lr, jnp.float32)
-    place = lambda s: s  # noqa: E731
-
+    place = None
     if mesh is not None:
         frozen, data, lr = distributed.put_replicated((frozen, data, lr), mesh)
 
-        def place(s):  # params, Adam state and step replicated; the stream key stays on the host's device
+        def place(s):  # the start state (fresh or restored) replicated; the stream key stays on the host's device
             tp, opt, step = distributed.put_replicated((s.params, s.opt_state, s.step), mesh)
             return s._replace(params=tp, opt_state=opt, step=step)
 
-        state = place(state)
     trainer = trainer_for(cfg, mesh)
 
     def run(state, step, n):
@@ -311,9 +309,6 @@ def fit(cfg: ExperimentConfig, train_np: dict, run_dir, *, val_np: dict | None =
                                         step0=step)
         return state._replace(params=tp, opt_state=opt, step=jnp.asarray(step + n, jnp.int32)), {"loss": losses}
 
-    def from_ckpt(tree):
-        return place(state._replace(params=tree["train"], opt_state=tree["opt"], step=tree["step"]))
-
     t = cfg.tracer
     evaluate = None
     if val_np is not None and t.eval_every:
@@ -321,7 +316,8 @@ def fit(cfg: ExperimentConfig, train_np: dict, run_dir, *, val_np: dict | None =
     stage = host_loop.Stage(
         name=cfg.name, total=t.steps, run=run, ckpt_every=cfg.train.ckpt_every,
         keep_checkpoints=cfg.train.keep_checkpoints, chunk_steps=cfg.train.chunk_steps, log_every=cfg.train.log_every,
-        ckpt_tree=ckpt_tree, from_ckpt=from_ckpt, ckpt_metadata={"stage": 1, "config": to_toml(cfg)},
+        ckpt_tree=ckpt_tree, ckpt_metadata={"stage": 1, "config": to_toml(cfg)}, place=place,
+        from_ckpt=lambda tree: state._replace(params=tree["train"], opt_state=tree["opt"], step=tree["step"]),
         best_tree=lambda s: {"train": s.params}, best_metadata={"stage": 1}, step_of=lambda s: int(s.step),
         evaluate=evaluate,
         eval_every=t.eval_every, early_stop_patience=t.early_stop_patience,

@@ -16,7 +16,11 @@ integers in [lo, hi].
 
 Every varied value is a traced argument (``train.HParams``; the seed gives the per-run key), so the
 sweep is ``jit(vmap(train_chunk))`` over stacked ``HParams`` and stacked ``TrainState`` (init is vmapped
-over the seeds too); the dataset is shared. With a mesh (``--shard``) the K axis is split over the
+over the seeds too); the dataset is shared. It runs on ``loop.fit_loop`` as a ``Stage`` of K runs
+(``sweep_stage``): the chunks, ``metrics.jsonl`` (one record per run and logged step), checkpoints,
+resume (records after the checkpoint dropped) and progress of a training run; its NaN/Inf hook masks a
+run that diverges instead of stopping the others. A chunk is always one scanned program (``train.loop``
+chooses the runner of single runs only). With a mesh (``--shard``) the K axis is split over the
 devices with ``shard_map`` when K is a multiple of the device count; under several processes
 (``JAX_COORDINATOR_ADDRESS`` etc., docs/scaling.md) the mesh spans every process's devices, every process
 holds the whole dataset (runs are split, not samples), the stacked state starts from process 0's
