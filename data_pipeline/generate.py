@@ -431,11 +431,11 @@ def generate(out, num: int, seed: int = 0, resolution: int = 256, chunk: int | N
     part = None if shards is None else f"generate-{shards[0]}-{shards[1]}"
     with safeio.writer_lock(root, "this dataset", part=part):  # one generator per dataset (or per --shards part)
         return _generate_locked(root, num, seed, resolution, chunk, shard_size, train_resolution, cfg, progress,
-                                shards, workers)
+                                shards, workers, log)
 
 
 def _generate_locked(root: Path, num, seed, resolution, chunk, shard_size, train_resolution, cfg, progress, shards,
-                     workers) -> Path:
+                     workers, log) -> Path:
     gen = generator_config(num, seed, resolution, shard_size, train_resolution, cfg)
     mpath = root / D.MANIFEST
     if mpath.exists():
