@@ -4,7 +4,7 @@
     python bench/bench_init.py --src /tmp/wt_old     # an older commit (a `git worktree` of it)
 
 For the tests' tiny config (tests/conftest.py ``make_tiny_cfg``) and the demo config, eagerly
-(``adapter.init(key, cfg)``) and under ``jax.jit`` (as stage 2 calls it), in one fresh process: on CPU the
+(``adapter.init(key, adapter.arch(cfg.adapter, cfg.data))``) and under ``jax.jit`` (as stage 2 calls it), in one fresh process: on CPU the
 time is almost all XLA compilation, which grows with the number of random ops in the program.
 """
 
@@ -37,9 +37,10 @@ def main(argv=None) -> dict:
     out = {}
     for name, cfg in (("tiny", make_tiny_cfg()), ("demo", load_config(src / "ctjax" / "configs" / "demo.toml"))):
         t0 = time.perf_counter()
-        jax.block_until_ready(adapter.init(jax.random.key(0), cfg))
+        m = adapter.arch(cfg.adapter, cfg.data)
+        jax.block_until_ready(adapter.init(jax.random.key(0), m))
         t1 = time.perf_counter()
-        jax.block_until_ready(jax.jit(adapter.init, static_argnums=1)(jax.random.key(0), cfg))
+        jax.block_until_ready(jax.jit(adapter.init, static_argnums=1)(jax.random.key(0), m))
         out[f"{name}_eager_s"], out[f"{name}_jit_s"] = t1 - t0, time.perf_counter() - t1
     for k, v in out.items():
         print(f"{k:14s} {v:.2f}")

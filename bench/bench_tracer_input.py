@@ -68,7 +68,8 @@ def main() -> None:
             "text_mask": np.ones((m, lt), bool),
             "goal_xy": rng.uniform(-0.9, 0.9, (m, 2)).astype(np.float32),
             "target": rng.uniform(-0.9, 0.9, (m, n, 2)).astype(np.float32)})
-        params = tracer.init(jax.random.key(0), cfg)
+        arch = tracer.arch(cfg.tracer, cfg.data)
+        params = tracer.init(jax.random.key(0), arch)
         train = stage1.make_train_stage1(cfg)
         st = {"tp": params["train"], "opt": stage1.init_opt_state(cfg, params["train"])}
         lr = jax.numpy.float32(cfg.tracer.lr)
@@ -81,9 +82,9 @@ def main() -> None:
 
         t0 = time.perf_counter()
         st = chunk(st, 0)  # compile + warm up
-        runs[name] = {"chunk": chunk, "state": st, "times": [], "tokens": tracer.num_visual_tokens(cfg),
+        runs[name] = {"chunk": chunk, "state": st, "times": [], "tokens": tracer.num_visual_tokens(arch),
                       "input_size": s, "conv_channels": list(chans), "warmup_s": time.perf_counter() - t0,
-                      "sequence": tracer.sequence_layout(cfg)["pred"].stop}
+                      "sequence": tracer.sequence_layout(arch)["pred"].stop}
     for r in range(a.reps):
         for name in names:
             run = runs[name]

@@ -357,12 +357,12 @@ def check(size: str = "tiny") -> dict:
 
     jax.config.update("jax_default_matmul_precision", "highest")
     cfg = bench_config(size)
-    params = adapter.init(jax.random.key(0), cfg)
+    params = adapter.init(jax.random.key(0), adapter.arch(cfg.adapter, cfg.data))
     data = synthetic_data(cfg, 8, 0)
     hp = train.hparams_from_config(cfg)
     images, t_init, emb, ref, cost = train.gather_batch(cfg, data, jax.random.key(1), 0)
     loss_j, grads_j = jax.value_and_grad(lambda p: train.loss_fn(cfg, p, hp, images, t_init, emb, ref, cost)[0])(params)
-    out_j = adapter.apply(params, cfg, images, t_init, emb)
+    out_j = adapter.apply(params, adapter.arch(cfg.adapter, cfg.data), images, t_init, emb)
 
     a, d = config_tables(cfg)
     model = CEAdapter(a, d)

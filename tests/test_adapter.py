@@ -14,7 +14,8 @@ from ctjax.models import adapter
 
 @pytest.fixture(scope="module")
 def setup():
-    cfg = make_tiny_cfg()
+    c = make_tiny_cfg()
+    cfg = adapter.arch(c.adapter, c.data)  # the model's own section and what it needs of the data
     params = adapter.init(jax.random.key(0), cfg)
     rng = np.random.default_rng(0)
     images = rng.uniform(0, 1, (3, 32, 32, 3)).astype(np.float32)
@@ -105,7 +106,8 @@ def test_bad_inputs_raise_clear_errors(setup, change, field):
 
 @pytest.mark.slow
 def test_embodiment_agnostic_and_no_robot_token_variants():
-    cfg = make_tiny_cfg(**{"adapter.embodiment_agnostic": True})
+    c = make_tiny_cfg(**{"adapter.embodiment_agnostic": True})
+    cfg = adapter.arch(c.adapter, c.data)
     p = adapter.init(jax.random.key(1), cfg)
     assert p["robot_emb"].shape[0] == 1
     rng = np.random.default_rng(1)

@@ -40,7 +40,7 @@ def test_adapter_traces_differ_across_embodiments_only_where_costs_differ():
     hp = train.hparams_from_config(cfg)
     for _ in range(250):
         state, _ = step(state, hp, data)
-    out = adapter.apply_all_embodiments(state.params, cfg, imgs[:8].astype(np.float32) / 255.0, t_init[:8])
+    out = adapter.apply_all_embodiments(state.params, adapter.arch(cfg.adapter, cfg.data), imgs[:8].astype(np.float32) / 255.0, t_init[:8])
     tr = np.asarray(out["trace"])  # [8, E, N, 2]
     spread = np.abs(tr[:, 1, :, 0] - tr[:, 2, :, 0]).mean(-1)  # legged vs wheeled, mean |dx| per image
     on, off = spread[stairs[:8]].mean(), spread[~stairs[:8]].mean()

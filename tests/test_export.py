@@ -53,7 +53,7 @@ def vl_model(vl_model_dir):
 def _adapter_oracle(model):
     """``adapter.apply`` jitted (the eager vmap would compile op by op); weights as arguments."""
     fn = jax.jit(adapter.apply, static_argnums=1)
-    return lambda im, t, e: fn(model.adapter_params, model.cfg, im, t, e)
+    return lambda im, t, e: fn(model.adapter_params, model.adapter_arch, im, t, e)
 
 
 def _rows(model, b, seed=0):

@@ -22,6 +22,15 @@ TRACER_CFG = replace(ExperimentConfig(), **{
 })
 
 
+def _aarch(cfg):
+    """CE-Adapter's static description of an experiment config (its section and the data's values)."""
+    return adapter.arch(cfg.adapter, cfg.data)
+
+
+def _tarch(cfg):
+    return tracer.arch(cfg.tracer, cfg.data)
+
+
 def documented_normal(key, path: str, shape, std) -> np.ndarray:
     """``nn.draw_params``'s stated rule for a normal leaf: std times the first n values of
     normal(fold_in(key_for(key, path), j), (DRAW_BLOCK,)), j = 0, 1, ..., concatenated (row-major)."""
@@ -53,13 +62,13 @@ def assert_shared_leaves_identical(small: dict, big: dict, added_prefixes: tuple
     ({"adapter.blocks_per_stage": (1, 2)}, ("encoder.stage1.block1.",)),
 ])
 def test_adapter_with_one_more_layer_keeps_every_other_initial_value(change, added):
-    base = flat(adapter.init(KEY, make_tiny_cfg()))
-    more = flat(adapter.init(KEY, make_tiny_cfg(**change)))
+    base = flat(adapter.init(KEY, _aarch(make_tiny_cfg())))
+    more = flat(adapter.init(KEY, _aarch(make_tiny_cfg(**change))))
     assert_shared_leaves_identical(base, more, added)
 
 
 def test_adapter_init_is_deterministic_and_each_leaf_follows_its_path_key():
-    cfg = make_tiny_cfg()
+    cfg = _aarch(make_tiny_cfg())
     spec = adapter.param_spec(cfg)
     a, b = flat(adapter.init(KEY, cfg)), flat(adapter.init(KEY, cfg))
     other = flat(adapter.init(jax.random.key(1), cfg))
@@ -81,8 +90,8 @@ def test_adapter_init_is_deterministic_and_each_leaf_follows_its_path_key():
 def test_adapter_init_keeps_the_fan_in_rules():
     """The stds of the spec are the closed forms of the layers (He for convolutions, Lecun for dense
     layers, 0.02 for embeddings, small FiLM and residual head), and the drawn values follow them."""
-    cfg = make_tiny_cfg()
-    a = cfg.adapter
+    cfg = _aarch(make_tiny_cfg())
+    a = cfg.cfg
     spec = adapter.param_spec(cfg)
     d = a.d_model
     want = {
@@ -114,12 +123,12 @@ def test_adapter_init_keeps_the_fan_in_rules():
 
 
 def test_tracer_trainable_parts_keep_their_values_when_a_lora_target_is_added():
-    base = flat(tracer.init_train(KEY, TRACER_CFG))
-    more = flat(tracer.init_train(KEY, replace(TRACER_CFG, **{"tracer.lora_targets": ("query", "value", "key")})))
+    base = flat(tracer.init_train(KEY, _tarch(TRACER_CFG)))
+    more = flat(tracer.init_train(KEY, _tarch(replace(TRACER_CFG, **{"tracer.lora_targets": ("query", "value", "key")}))))
     assert_shared_leaves_identical(base, more, tuple(f"lora.layer{i}.key." for i in range(2)))
     conv = replace(TRACER_CFG, **{"tracer.visual": "conv", "tracer.conv_channels": (8, 16, 16)})
     conv_more = replace(conv, **{"tracer.conv_channels": (8, 16, 16, 32)})
-    a, b = flat(tracer.init_train(KEY, conv)), flat(tracer.init_train(KEY, conv_more))
+    a, b = flat(tracer.init_train(KEY, _tarch(conv))), flat(tracer.init_train(KEY, _tarch(conv_more)))
     # one more conv: conv3 is new and the projection's input width changes (16 -> 32); the rest stays
     same = [k for k in a if k != "visual.proj.w"]
     assert all(np.array_equal(a[k], b[k]) for k in same), [k for k in same if not np.array_equal(a[k], b[k])]
@@ -137,10 +146,10 @@ def test_random_backbone_with_one_more_layer_keeps_the_others():
 
 
 def test_tracer_init_draws_its_parts_from_named_keys():
-    p = tracer.init(KEY, TRACER_CFG)
+    p = tracer.init(KEY, _tarch(TRACER_CFG))
     np.testing.assert_array_equal(flat(p["train"])["pred_tokens"],
-                                  flat(tracer.init_train(pytree.key_for(KEY, "train"), TRACER_CFG))["pred_tokens"])
-    bcfg = tracer.backbone_config(TRACER_CFG)
+                                  flat(tracer.init_train(pytree.key_for(KEY, "train"), _tarch(TRACER_CFG)))["pred_tokens"])
+    bcfg = _tarch(TRACER_CFG).backbone.config
     np.testing.assert_array_equal(flat(p["frozen"])["embeddings.word.table"],
                                   flat(bert.random_init(pytree.key_for(KEY, "frozen"), bcfg))["embeddings.word.table"])
 

@@ -65,11 +65,11 @@ def test_bf16_training_keeps_float32_masters_and_learns(tiny_cfg):
 
 @pytest.mark.slow
 def test_outputs_stay_float32_under_bf16_params(tiny_cfg):
-    p16 = nn.cast_floating(adapter.init(jax.random.key(1), tiny_cfg), jnp.bfloat16)
+    p16 = nn.cast_floating(adapter.init(jax.random.key(1), adapter.arch(tiny_cfg.adapter, tiny_cfg.data)), jnp.bfloat16)
     r = tiny_cfg.data.image_size
     img = jnp.zeros((r, r, 3), jnp.float32)
     t = jnp.zeros((tiny_cfg.data.num_waypoints, 2), jnp.float32)
-    out = adapter.apply_one(p16, tiny_cfg, img, t, 0)
+    out = adapter.apply_one(p16, adapter.arch(tiny_cfg.adapter, tiny_cfg.data), img, t, 0)
     assert {k: v.dtype for k, v in out.items()} == {k: jnp.float32 for k in out}
 
 

@@ -30,6 +30,15 @@ from ctjax.models import adapter, nn, tracer
 from ctjax.training import reach, stage1, stages
 from data_pipeline import rrt_star
 
+
+def _tarch(cfg):
+    """VL-Tracer's static description of an experiment config (its section, the data's two values)."""
+    return tracer.arch(cfg.tracer, cfg.data)
+
+
+def _aarch(cfg):
+    return adapter.arch(cfg.adapter, cfg.data)
+
 BACKBONE = "random:vocab_size=30522,hidden=32,layers=1,heads=2,intermediate=64,max_position=128"
 
 
@@ -61,13 +70,13 @@ def test_area_downsample_refuses_a_side_that_is_not_a_multiple():
 # --------------------------------------------------------------------------------- tracer.image_size
 def test_tracer_image_size_sets_the_visual_tokens_and_the_input_check():
     small, big = _cfg(), _cfg(**{"tracer.image_size": 64})
-    assert tracer.input_size(small) == 32 and tracer.input_size(big) == 64
-    assert tracer.num_visual_tokens(small) == 4 * 4 and tracer.num_visual_tokens(big) == 8 * 8
-    p = tracer.init(jax.random.key(0), big)
-    out = tracer.apply(p, big, np.zeros((2, 64, 64, 3), np.float32))
+    assert _tarch(small).image_size == 32 and _tarch(big).image_size == 64
+    assert tracer.num_visual_tokens(_tarch(small)) == 4 * 4 and tracer.num_visual_tokens(_tarch(big)) == 8 * 8
+    p = tracer.init(jax.random.key(0), _tarch(big))
+    out = tracer.apply(p, _tarch(big), np.zeros((2, 64, 64, 3), np.float32))
     assert out.shape == (2, 8, 2)
     with pytest.raises(ValueError, match=r"\[B, 64, 64, 3\].*tracer.image_size"):
-        tracer.apply(p, big, np.zeros((2, 32, 32, 3), np.float32))
+        tracer.apply(p, _tarch(big), np.zeros((2, 32, 32, 3), np.float32))
 
 
 @pytest.mark.parametrize("key, value, needle", [
@@ -156,9 +165,9 @@ def _zero_head(params):
 def test_zero_residual_is_exactly_the_straight_line_and_no_pose_is_the_papers_head():
     cfg = _prior_cfg()
     img, goal, has_pose = _inputs()
-    params = tracer.init(jax.random.key(1), cfg)
-    out = np.asarray(tracer.apply(_zero_head(params), cfg, img, goal_xy=goal, has_pose=has_pose))
-    line = np.asarray(conventions.straight_line(goal, cfg.data.num_waypoints, tracer.input_size(cfg)))
+    params = tracer.init(jax.random.key(1), _tarch(cfg))
+    out = np.asarray(tracer.apply(_zero_head(params), _tarch(cfg), img, goal_xy=goal, has_pose=has_pose))
+    line = np.asarray(conventions.straight_line(goal, cfg.data.num_waypoints, _tarch(cfg).image_size))
     # the line itself: to float rounding (inside the jitted forward XLA may fuse start + t * (goal - start)
     # into an FMA, which the eager reference does not); the prior's addition at r = 0: exactly
     np.testing.assert_allclose(out[has_pose], line[has_pose], rtol=0, atol=2 ** -23)
@@ -168,8 +177,8 @@ def test_zero_residual_is_exactly_the_straight_line_and_no_pose_is_the_papers_he
     np.testing.assert_array_equal(np.asarray(jax.jit(tracer.add_to_prior)(jnp.asarray(line), zero)), line)
     # with trained-looking (random) weights the rows without a pose are the paper's head's, exactly
     paper = replace(cfg, **{"tracer.goal_prior": "none"})
-    a = np.asarray(tracer.apply(params, cfg, img, goal_xy=goal, has_pose=has_pose))
-    b = np.asarray(tracer.apply(params, paper, img, goal_xy=goal, has_pose=has_pose))
+    a = np.asarray(tracer.apply(params, _tarch(cfg), img, goal_xy=goal, has_pose=has_pose))
+    b = np.asarray(tracer.apply(params, _tarch(paper), img, goal_xy=goal, has_pose=has_pose))
     np.testing.assert_array_equal(a[~has_pose], b[~has_pose])
     assert not np.allclose(a[has_pose], b[has_pose])
 
@@ -191,32 +200,31 @@ def test_prior_value_is_tanh_space_addition_and_stays_bounded():
     assert np.all(np.abs(got) <= 1.0)
     # a saturated head and goals on the image border: finite and in range, never NaN
     cfg = _prior_cfg()
-    params = tracer.init(jax.random.key(2), cfg)
+    params = tracer.init(jax.random.key(2), _tarch(cfg))
     big = jax.tree_util.tree_map(lambda x: x * 1e4, params["train"]["head"])
     params = {**params, "train": {**params["train"], "head": big}}
     img, _, _ = _inputs(4)
     goal = np.array([[1.0, 1.0], [-1.0, -1.0], [1.0, -1.0], [-1.0, 1.0]], np.float32)
-    out = np.asarray(tracer.apply(params, cfg, img, goal_xy=goal, has_pose=np.ones(4, bool)))
+    out = np.asarray(tracer.apply(params, _tarch(cfg), img, goal_xy=goal, has_pose=np.ones(4, bool)))
     assert np.all(np.isfinite(out)) and np.all(np.abs(out) <= 1.0)
 
 
 def test_gradient_reaches_the_residual_with_its_closed_form_at_zero():
     cfg = _prior_cfg()
     img, goal, has_pose = _inputs()
-    params = _zero_head(tracer.init(jax.random.key(3), cfg))
-    bcfg = tracer.check_config(cfg)
+    params = _zero_head(tracer.init(jax.random.key(3), _tarch(cfg)))
     ids, mask = np.zeros((6, 8), np.int32), np.zeros((6, 8), bool)
 
     def total(head_b):
         p = {**params, "train": {**params["train"], "head": {**params["train"]["head"],
                                                               "l1": {**params["train"]["head"]["l1"], "b": head_b}}}}
-        out = tracer.forward(p, cfg, bcfg, jnp.asarray(img), jnp.asarray(ids), jnp.asarray(mask), jnp.asarray(goal),
+        out = tracer.forward(p, _tarch(cfg), jnp.asarray(img), jnp.asarray(ids), jnp.asarray(mask), jnp.asarray(goal),
                              jnp.zeros(6, bool), jnp.asarray(has_pose))
         return jnp.sum(out)
 
     g = np.asarray(jax.jit(jax.grad(total))(params["train"]["head"]["l1"]["b"]))
     # d out / d b at r = 0: tanh'(0) = 1 times d(S (+) r)/dr = 1 - S^2 (S = 0 without the pose)
-    line = np.asarray(tracer.goal_prior(cfg, jnp.asarray(goal), jnp.asarray(has_pose)), np.float64)
+    line = np.asarray(tracer.goal_prior(_tarch(cfg), jnp.asarray(goal), jnp.asarray(has_pose)), np.float64)
     np.testing.assert_allclose(g, np.sum(1.0 - line ** 2, axis=(0, 1)), rtol=1e-5)
     assert np.all(g > 0)  # every coordinate's residual gets a gradient, the pose rows' too
 
@@ -230,9 +238,9 @@ def test_trace_self_attention_widens_a_waypoints_receptive_field_to_the_whole_tr
     t1[5] += 0.3  # move one waypoint
     for flag in (False, True):
         cfg = make_tiny_cfg(**{"adapter.trace_self_attention": flag})
-        params = adapter.init(jax.random.key(0), cfg)
+        params = adapter.init(jax.random.key(0), _aarch(cfg))
         assert ("self0" in params["trace"]) == flag
-        delta = jax.jit(lambda t, p=params, c=cfg: adapter.apply_one(p, c, img, t, 1)["delta"])
+        delta = jax.jit(lambda t, p=params, c=_aarch(cfg): adapter.apply_one(p, c, img, t, 1)["delta"])
         d0, d1 = np.asarray(delta(jnp.asarray(t0))), np.asarray(delta(jnp.asarray(t1)))
         others = np.arange(8) != 5
         if flag:
@@ -296,9 +304,9 @@ def test_saved_model_with_the_new_options_predicts_what_its_parts_give(tmp_path)
     im32 = cv2.resize(image, (32, 32), interpolation=cv2.INTER_AREA).astype(np.float32)[None] / 255.0
     ids, mask, _ = inference.tokenize(model, ["go to the red car"])
     gxy = conventions.px_to_xy(np.asarray([goal_px]), 64, 64).astype(np.float32)
-    t_init = np.asarray(tracer.apply(model.tracer_params, model.cfg, im64, ids, mask, gxy))
+    t_init = np.asarray(tracer.apply(model.tracer_params, model.tracer_arch, im64, ids, mask, gxy))
     np.testing.assert_allclose(pred["t_init"][0], t_init[0], atol=1e-5)
-    refine = jax.jit(lambda e: adapter.apply(model.adapter_params, model.cfg, im32, t_init, e)["trace"])
+    refine = jax.jit(lambda e: adapter.apply(model.adapter_params, model.adapter_arch, im32, t_init, e)["trace"])
     for k, e in enumerate((0, 3)):
         want = refine(jnp.array([e]))
         np.testing.assert_allclose(pred["trace"][0, k], np.asarray(want)[0], atol=1e-5)
@@ -349,9 +357,9 @@ def test_v2_configs_load_and_each_pair_shares_its_stage1():
     root = Path(__file__).resolve().parents[1] / "experiments" / "results"
     v2 = load_config(root / "crosstracer_cpu_v2.toml")
     assert (v2.tracer.image_size, v2.tracer.goal_prior, v2.adapter.trace_self_attention) == (128, "straight", True)
-    assert tracer.num_visual_tokens(v2) == 16  # 5 convs on 128 px: the sequence of crosstracer_cpu.toml
-    assert tracer.num_visual_tokens(load_config(root / "crosstracer_cpu_v2_8x8.toml")) == 64
-    assert tracer.num_visual_tokens(load_config(root / "crosstracer_cpu_v2_no_128px.toml")) == 16
+    assert tracer.num_visual_tokens(_tarch(v2)) == 16  # 5 convs on 128 px: the sequence of crosstracer_cpu.toml
+    assert tracer.num_visual_tokens(_tarch(load_config(root / "crosstracer_cpu_v2_8x8.toml"))) == 64
+    assert tracer.num_visual_tokens(_tarch(load_config(root / "crosstracer_cpu_v2_no_128px.toml"))) == 16
     off = {"128px": ("tracer", "image_size", 0), "prior": ("tracer", "goal_prior", "none"),
            "reach": ("adapter", "trace_self_attention", False)}
     for name, (table, key, value) in off.items():

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from conftest import make_tiny_cfg
 
-from ctjax.models import adapter, bert, tracer
+from ctjax.models import adapter, backbone, bert, tracer
 from ctjax import cli, conventions
 from ctjax.deploy import export, inference
 from ctjax.config import replace
@@ -65,7 +65,7 @@ def test_predict_equals_model_functions_on_resized_image(straight_model):
     g = np.array([2 * 50.0 / 70 - 1, 2 * 10.0 / 45 - 1], np.float32)
     start = np.array([0.0, 1 - 1 / 32], np.float32)
     t_init = start + np.linspace(0, 1, 8)[:, None] * (g - start)
-    want = APPLY(m.adapter_params, m.cfg, np.stack([small, small]), np.stack([t_init, t_init]).astype(np.float32),
+    want = APPLY(m.adapter_params, m.adapter_arch, np.stack([small, small]), np.stack([t_init, t_init]).astype(np.float32),
                  np.array([1, 3]))
     np.testing.assert_allclose(out["trace"][0], np.asarray(want["trace"]), atol=1e-5)
     u = (np.asarray(want["trace"])[..., 0] + 1) / 2 * 70
@@ -80,15 +80,15 @@ def test_vl_tracer_pipeline_matches_direct_calls(vl_model):
     instr = ["go to the red door", None]
     goals = [None, [10.0, 20.0]]
     out = inference.predict(m, ims, instr, goals, ["wheeled"])
-    ids, mask = bert.tokenize(["go to the red door"], tracer.tokenizer_path(m.cfg), 8)
+    ids, mask = bert.tokenize(["go to the red door"], backbone.tokenizer_dir(m.tracer_arch.backbone), 8)
     ids = np.concatenate([ids, np.zeros_like(ids)])
     mask = np.concatenate([mask, np.zeros_like(mask)])
     small = np.stack([cv2.resize(i, (32, 32), interpolation=cv2.INTER_AREA) for i in ims]).astype(np.float32) / 255
     goal_xy = np.array([[0, 0], [2 * 10 / 48 - 1, 2 * 20 / 64 - 1]], np.float32)
     t_init = jax.jit(tracer.apply, static_argnums=1)(
-        m.tracer_params, m.cfg, small, ids, mask, goal_xy, np.array([True, False]), np.array([False, True]))
+        m.tracer_params, m.tracer_arch, small, ids, mask, goal_xy, np.array([True, False]), np.array([False, True]))
     np.testing.assert_allclose(out["t_init"], np.asarray(t_init), atol=1e-5)
-    want = APPLY(m.adapter_params, m.cfg, small, t_init, np.array([2, 2]))
+    want = APPLY(m.adapter_params, m.adapter_arch, small, t_init, np.array([2, 2]))
     np.testing.assert_allclose(out["trace"][:, 0], np.asarray(want["trace"]), atol=1e-5)
 
 

@@ -72,8 +72,8 @@ def test_loaded_encoder_matches_torch_features(tmp_path):
     cfg = _cfg(str(path))
     params = train.init_state(cfg, jax.random.key(0)).params  # loads adapter.pretrained
     x = np.random.default_rng(0).uniform(0, 1, (32, 32, 3)).astype(np.float32)
-    z = adapter.robot_embedding(params, cfg, 0)
-    feats = adapter.encode(params, cfg, jnp.asarray(x), z, film=False)
+    z = adapter.robot_embedding(params, adapter.arch(cfg.adapter, cfg.data), 0)
+    feats = adapter.encode(params, adapter.arch(cfg.adapter, cfg.data), jnp.asarray(x), z, film=False)
     with torch.no_grad():
         f1, f2 = m(torch.from_numpy(x.transpose(2, 0, 1)[None].copy()))
     np.testing.assert_allclose(feats[0], f1[0].numpy().transpose(1, 2, 0), rtol=1e-4, atol=1e-4)
@@ -90,15 +90,15 @@ def test_pt_file_is_read_with_weights_only(tmp_path):
 
 def test_bad_state_dicts_name_the_key():
     cfg = _cfg()
-    params = adapter.init(jax.random.key(0), cfg)
+    params = adapter.init(jax.random.key(0), adapter.arch(cfg.adapter, cfg.data))
     sd = {k: v.numpy() for k, v in _torch_model().state_dict().items()}
     broken = dict(sd)
     del broken["layer2.0.bn1.running_var"]
     with pytest.raises(ValueError, match="layer2.0.bn1.running_var"):
-        pretrained.load_into(params, cfg, broken)
+        pretrained.load_into(params, cfg.adapter, broken)
     wrong = dict(sd)
     wrong["layer1.0.conv1.weight"] = np.zeros((8, 8, 5, 5), np.float32)
     with pytest.raises(ValueError, match="layer1.0.conv1.weight"):
-        pretrained.load_into(params, cfg, wrong)
+        pretrained.load_into(params, cfg.adapter, wrong)
     with pytest.raises(ValueError, match="frozen_bn"):
-        pretrained.load_into(params, make_tiny_cfg(), sd)
+        pretrained.load_into(params, make_tiny_cfg().adapter, sd)

@@ -79,7 +79,7 @@ def test_schedule_scales_each_steps_lr():
     cfg_c = _cfg(**{"tracer.schedule": "cosine", "tracer.warmup_steps": 2, "tracer.steps": 10})
     cfg_k = replace(cfg_c, **{"tracer.schedule": "constant", "tracer.warmup_steps": 0})
     data = stage1.prepare_data(cfg_c, _data(cfg_c, 8, 3))
-    p = tracer.init(jax.random.key(0), cfg_c)
+    p = tracer.init(jax.random.key(0), tracer.arch(cfg_c.tracer, cfg_c.data))
     opt = stage1.init_opt_state(cfg_c, p["train"])
     key, lr, step = jax.random.key(5), 1e-2, 7
     factor = float(make_schedule("cosine", 1.0, 10, 2)(step))

@@ -88,8 +88,8 @@ def test_vmapped_sweep_matches_each_run_alone(tmp_path):
         got = sweep.take_run(states.params, r)
         assert_params_close(got, st.params)
         images = val.rgb[:4].astype(jnp.float32) / 255.0
-        out_sweep = adapter.apply(got, cfg, images, val.t_init[:4], jnp.arange(4) % 4, hp.delta_max)
-        out_alone = adapter.apply(st.params, cfg, images, val.t_init[:4], jnp.arange(4) % 4, hp.delta_max)
+        out_sweep = adapter.apply(got, adapter.arch(cfg.adapter, cfg.data), images, val.t_init[:4], jnp.arange(4) % 4, hp.delta_max)
+        out_alone = adapter.apply(st.params, adapter.arch(cfg.adapter, cfg.data), images, val.t_init[:4], jnp.arange(4) % 4, hp.delta_max)
         # the outputs of parameters that assert_params_close accepts: as close in relative L2 (2e-4), and
         # elementwise within the 5e-5 an isolated parameter may differ by, times 2 for the layers it feeds
         for name in ("trace", "cost_map", "alpha"):

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ctjax.models import tracer
+from ctjax.models import backbone, tracer
 from ctjax.training import stage1 as tracer_train
 from ctjax.config import ExperimentConfig, replace
 
@@ -14,6 +14,7 @@ CFG = replace(ExperimentConfig(), **{
     "data.image_size": 32, "tracer.backbone": SPEC, "tracer.max_text_len": 8, "tracer.patch_size": 8,
     "tracer.batch_size": 8, "tracer.lr": 3e-3, "tracer.lora_rank": 4,
 })
+ARCH = tracer.arch(CFG.tracer, CFG.data)  # the model's own section and what it needs of the data
 M = 8
 N = CFG.data.num_waypoints
 
@@ -35,7 +36,7 @@ def _data(m=M, seed=0):
 
 @pytest.fixture(scope="module")
 def params():
-    return tracer.init(jax.random.key(0), CFG)
+    return tracer.init(jax.random.key(0), ARCH)
 
 
 @pytest.fixture(scope="module")
@@ -66,12 +67,12 @@ def test_init_tree_and_output_range(params, data):
     assert params["train"]["pred_tokens"].shape == (N, 32)
     img, ids, tm, goal = _inputs(data)
     on = jnp.ones((M,), bool)
-    out = jax.jit(tracer.apply, static_argnums=1)(params, CFG, img, ids, tm, goal, on, on)  # under a caller's jit
+    out = jax.jit(tracer.apply, static_argnums=1)(params, ARCH, img, ids, tm, goal, on, on)  # under a caller's jit
     assert out.shape == (M, N, 2) and out.dtype == jnp.float32
     assert bool(jnp.all(jnp.abs(out) < 1.0))
-    np.testing.assert_allclose(np.asarray(tracer.apply(params, CFG, img, ids, tm, goal, on, on)), np.asarray(out), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(tracer.apply(params, ARCH, img, ids, tm, goal, on, on)), np.asarray(out), atol=1e-5)
     # deterministic in the key, different for another key
-    again = tracer.init(jax.random.key(0), CFG)
+    again = tracer.init(jax.random.key(0), ARCH)
     assert np.array_equal(np.asarray(again["train"]["head"]["l0"]["w"]), np.asarray(params["train"]["head"]["l0"]["w"]))
     assert np.array_equal(np.asarray(again["frozen"]["layers"]["layer0"]["attention"]["query"]["w"]),
                           np.asarray(params["frozen"]["layers"]["layer0"]["attention"]["query"]["w"]))
@@ -85,32 +86,32 @@ def test_modality_mask_removes_absent_inputs(params, data):
     other_tm = jnp.asarray(np.roll(np.asarray(tm), 1, axis=0))
     other_goal = -goal
     # language absent: any instruction gives the same trace
-    a = apply(params, CFG, img, ids, tm, goal, off, on)
-    b = apply(params, CFG, img, other_ids, other_tm, goal, off, on)
+    a = apply(params, ARCH, img, ids, tm, goal, off, on)
+    b = apply(params, ARCH, img, other_ids, other_tm, goal, off, on)
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    c = apply(params, CFG, img, other_ids, other_tm, goal, on, on)
-    d = apply(params, CFG, img, ids, tm, goal, on, on)
+    c = apply(params, ARCH, img, other_ids, other_tm, goal, on, on)
+    d = apply(params, ARCH, img, ids, tm, goal, on, on)
     assert np.abs(np.asarray(c) - np.asarray(d)).max() > 1e-6
     # pose absent: any goal (even NaN) gives the same trace
-    e = apply(params, CFG, img, ids, tm, goal, on, off)
-    f = apply(params, CFG, img, ids, tm, jnp.full_like(goal, jnp.nan), on, off)
+    e = apply(params, ARCH, img, ids, tm, goal, on, off)
+    f = apply(params, ARCH, img, ids, tm, jnp.full_like(goal, jnp.nan), on, off)
     np.testing.assert_array_equal(np.asarray(e), np.asarray(f))
-    g = apply(params, CFG, img, ids, tm, other_goal, on, on)
+    g = apply(params, ARCH, img, ids, tm, other_goal, on, on)
     assert np.abs(np.asarray(g) - np.asarray(d)).max() > 1e-6
     # padding inside a present instruction is masked too
     padded = jnp.where(tm, ids, 999)
-    np.testing.assert_array_equal(np.asarray(apply(params, CFG, img, padded, tm, goal, on, on)), np.asarray(d))
+    np.testing.assert_array_equal(np.asarray(apply(params, ARCH, img, padded, tm, goal, on, on)), np.asarray(d))
 
 
 def test_inference_language_only_pose_only_both(params, data):
     img, ids, tm, goal = _inputs(data, slice(0, 4))
     on, off = jnp.ones((4,), bool), jnp.zeros((4,), bool)
-    lang = tracer.apply(params, CFG, img, ids, tm)  # no goal pixel given
-    pose = tracer.apply(params, CFG, img, goal_xy=goal)  # no instruction given
-    both = tracer.apply(params, CFG, img, ids, tm, goal)
-    np.testing.assert_allclose(np.asarray(lang), np.asarray(apply(params, CFG, img, ids, tm, goal, on, off)), atol=1e-6)
-    np.testing.assert_allclose(np.asarray(pose), np.asarray(apply(params, CFG, img, ids, tm, goal, off, on)), atol=1e-6)
-    np.testing.assert_allclose(np.asarray(both), np.asarray(apply(params, CFG, img, ids, tm, goal, on, on)), atol=1e-6)
+    lang = tracer.apply(params, ARCH, img, ids, tm)  # no goal pixel given
+    pose = tracer.apply(params, ARCH, img, goal_xy=goal)  # no instruction given
+    both = tracer.apply(params, ARCH, img, ids, tm, goal)
+    np.testing.assert_allclose(np.asarray(lang), np.asarray(apply(params, ARCH, img, ids, tm, goal, on, off)), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(pose), np.asarray(apply(params, ARCH, img, ids, tm, goal, off, on)), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(both), np.asarray(apply(params, ARCH, img, ids, tm, goal, on, on)), atol=1e-6)
     for x, y in ((lang, pose), (lang, both), (pose, both)):
         assert np.abs(np.asarray(x) - np.asarray(y)).max() > 1e-6
 
@@ -119,51 +120,52 @@ def test_default_minilm_backbone_paper_sizes():
     """The paper config: MiniLM-L6 (D = 384) from the installed package, 64x64 images, patch 8."""
     cfg = ExperimentConfig()
     assert cfg.tracer.backbone == "minilm" and cfg.data.image_size == 64
-    assert tracer.sequence_layout(cfg)["pred"] == slice(64 + 32 + 1, 64 + 32 + 1 + 8)
-    pos = tracer.position_ids(cfg)  # a permutation of 0..M-1 with the text at 0..31
+    m = tracer.arch(cfg.tracer, cfg.data)
+    assert tracer.sequence_layout(m)["pred"] == slice(64 + 32 + 1, 64 + 32 + 1 + 8)
+    pos = tracer.position_ids(m)  # a permutation of 0..M-1 with the text at 0..31
     assert sorted(pos.tolist()) == list(range(105)) and pos[64:96].tolist() == list(range(32))
-    p = tracer.init(jax.random.key(0), cfg)
+    p = tracer.init(jax.random.key(0), m)
     assert p["frozen"]["embeddings"]["word"]["table"].shape == (30522, 384)
     assert p["train"]["lora"]["layer5"]["value"]["a"].shape == (384, 8)
     ids, mask = tracer_train.tokenize_instructions(cfg, ["walk to the blue car behind the tree"])
     img = jnp.asarray(np.random.default_rng(0).uniform(0, 1, (1, 64, 64, 3)), jnp.float32)
-    out = tracer.apply(p, cfg, img, ids, mask, jnp.array([[0.2, -0.1]]))
+    out = tracer.apply(p, m, img, ids, mask, jnp.array([[0.2, -0.1]]))
     assert out.shape == (1, 8, 2) and bool(jnp.all(jnp.isfinite(out))) and bool(jnp.all(jnp.abs(out) < 1))
 
 
 def test_bad_inputs_raise_clear_errors(params, data):
     img, ids, tm, goal = _inputs(data, slice(0, 4))
     with pytest.raises(ValueError, match=r"image must be \[B, 32, 32, 3\]"):
-        tracer.apply(params, CFG, img[:, :16], ids, tm, goal)
+        tracer.apply(params, ARCH, img[:, :16], ids, tm, goal)
     with pytest.raises(ValueError, match=r"image must be \[B, 32, 32, 3\]"):
-        tracer.apply(params, CFG, img[0], ids, tm, goal)
+        tracer.apply(params, ARCH, img[0], ids, tm, goal)
     with pytest.raises(ValueError, match="float in"):
-        tracer.apply(params, CFG, jnp.asarray(data["rgb64"][:4]), ids, tm, goal)
+        tracer.apply(params, ARCH, jnp.asarray(data["rgb64"][:4]), ids, tm, goal)
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
-        tracer.apply(params, CFG, img * 255.0, ids, tm, goal)
+        tracer.apply(params, ARCH, img * 255.0, ids, tm, goal)
     with pytest.raises(ValueError, match="max_text_len"):
-        tracer.apply(params, CFG, img, ids[:, :5], tm[:, :5], goal)
+        tracer.apply(params, ARCH, img, ids[:, :5], tm[:, :5], goal)
     with pytest.raises(ValueError, match="goal_xy"):
-        tracer.apply(params, CFG, img, ids, tm, goal * 3.0)
+        tracer.apply(params, ARCH, img, ids, tm, goal * 3.0)
     with pytest.raises(ValueError, match="goal_xy"):
-        tracer.apply(params, CFG, img, ids, tm, goal.at[0, 0].set(jnp.nan))
+        tracer.apply(params, ARCH, img, ids, tm, goal.at[0, 0].set(jnp.nan))
     # an out-of-range or NaN goal is fine where the pose is absent
-    tracer.apply(params, CFG, img, ids, tm, goal.at[0, 0].set(jnp.nan), has_pose=jnp.array([False, True, True, True]))
+    tracer.apply(params, ARCH, img, ids, tm, goal.at[0, 0].set(jnp.nan), has_pose=jnp.array([False, True, True, True]))
     with pytest.raises(ValueError, match="has_text"):
-        tracer.apply(params, CFG, img, ids, tm, goal, jnp.ones((3,), bool))
+        tracer.apply(params, ARCH, img, ids, tm, goal, jnp.ones((3,), bool))
     with pytest.raises(ValueError, match="input_ids must be in"):
-        tracer.apply(params, CFG, img, ids + 10**6, tm, goal)
+        tracer.apply(params, ARCH, img, ids + 10**6, tm, goal)
 
 
 def test_config_errors():
     with pytest.raises(ValueError, match="unknown BertConfig field 'width'"):
-        tracer.backbone_config(replace(CFG, **{"tracer.backbone": "random:width=3"}))
+        backbone.resolve(replace(CFG, **{"tracer.backbone": "random:width=3"}).tracer.backbone)
     with pytest.raises(ValueError, match="max_position_embeddings"):
-        tracer.check_config(replace(CFG, **{"tracer.max_text_len": 60}))
+        tracer.arch(replace(CFG, **{"tracer.max_text_len": 60}).tracer, CFG.data)
     with pytest.raises(ValueError, match="tracer.patch_size"):
-        tracer.check_config(replace(CFG, **{"tracer.patch_size": 5}))
+        tracer.arch(replace(CFG, **{"tracer.patch_size": 5}).tracer, CFG.data)
     with pytest.raises(ValueError, match="tracer.lora_targets"):
-        tracer.init(jax.random.key(0), replace(CFG, **{"tracer.lora_targets": ("qkv",)}))
+        tracer.init(jax.random.key(0), tracer.arch(replace(CFG, **{"tracer.lora_targets": ("qkv",)}).tracer, CFG.data))
 
 
 def test_tokenize_instructions_shape_and_truncation():
@@ -265,16 +267,16 @@ def test_stage1_data_validation(data):
 def test_predict_tinit_batches_pad_and_default_modalities(params, data):
     img, ids, tm, goal = _inputs(data)
     on, off = jnp.ones((M,), bool), jnp.zeros((M,), bool)
-    ref_lang = np.asarray(apply(params, CFG, img, ids, tm, goal, on, off))
+    ref_lang = np.asarray(apply(params, ARCH, img, ids, tm, goal, on, off))
     got = tracer_train.predict_tinit(params, CFG, data, batch_size=3)  # 3 + 3 + 2 (padded to 3) rows
     assert got.shape == (M, N, 2) and got.dtype == np.float32
     np.testing.assert_allclose(got, ref_lang, atol=1e-5)  # config default: language only
     cfg_pose = replace(CFG, **{"tracer.use_goal_pose": True})
     got_both = tracer_train.predict_tinit(params, cfg_pose, data, batch_size=4)
-    np.testing.assert_allclose(got_both, np.asarray(apply(params, CFG, img, ids, tm, goal, on, on)), atol=1e-5)
+    np.testing.assert_allclose(got_both, np.asarray(apply(params, ARCH, img, ids, tm, goal, on, on)), atol=1e-5)
     per_sample = np.arange(M) % 2 == 0
     got_mix = tracer_train.predict_tinit(params, CFG, data, batch_size=8, has_pose=per_sample)
-    np.testing.assert_allclose(got_mix, np.asarray(apply(params, CFG, img, ids, tm, goal, on, jnp.asarray(per_sample))), atol=1e-5)
+    np.testing.assert_allclose(got_mix, np.asarray(apply(params, ARCH, img, ids, tm, goal, on, jnp.asarray(per_sample))), atol=1e-5)
     with pytest.raises(ValueError, match="no 'input_ids'"):
         tracer_train.predict_tinit(params, CFG, {"rgb64": data["rgb64"]}, has_text=True)
 
@@ -286,7 +288,7 @@ def test_stage2_gradient_isolation_through_stop_gradient(params, data):
 
     def adapter_like_loss(tracer_params, use_stop):
         t_init = (tracer_train.tinit_stop_gradient(tracer_params, CFG, img, ids, tm, goal) if use_stop
-                  else tracer.apply(tracer_params, CFG, img, ids, tm, goal))
+                  else tracer.apply(tracer_params, ARCH, img, ids, tm, goal))
         t_e = t_init + 0.1 * jnp.sin(3.0 * t_init)  # a refinement that depends on T_init
         return jnp.mean(jnp.square(t_e - ref))
 

@@ -20,7 +20,7 @@ def test_python_loop_takes_the_scanned_steps():
             "input_ids": rng.integers(0, 100, (m, 8)).astype(np.int32), "text_mask": np.ones((m, 8), bool),
             "goal_xy": rng.uniform(-1, 1, (m, 2)).astype(np.float32),
             "target": rng.uniform(-1, 1, (m, 8, 2)).astype(np.float32)}
-    p = tracer.init(jax.random.key(0), cfg)
+    p = tracer.init(jax.random.key(0), tracer.arch(cfg.tracer, cfg.data))
     tr = tracer_train.make_train_stage1(cfg)
     d = tracer_train.prepare_data(cfg, data, pad_to=12)  # padded rows are never drawn (num = 10)
     st = tracer_train.init_opt_state(cfg, p["train"])

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from ctjax.deploy import httpio
 from ctjax.deploy import serve as SV
@@ -43,6 +44,13 @@ def run(args) -> int:
                        max_connections_per_client=args.max_connections_per_client,
                        max_decodes=args.max_decodes, header_timeout_s=args.header_timeout_s,
                        request_timeout_s=args.request_timeout_s, idle_timeout_s=args.idle_timeout_s)
-    return SV.serve(args.run, host=args.host, port=args.port, max_batch=args.max_batch,
-                    max_wait_ms=args.max_wait_ms, max_image_side=args.max_image_side, strict_size=args.strict_size,
-                    warmup=not args.no_warmup, verbose=args.verbose, limits=limits)
+    warning = SV.exposure_warning(args.host)
+    if warning:
+        print(f"ctjax serve: {warning}", file=sys.stderr)
+    srv = SV.make_server(args.run, host=args.host, port=args.port, max_batch=args.max_batch,
+                         max_wait_ms=args.max_wait_ms, max_image_side=args.max_image_side,
+                         strict_size=args.strict_size, warmup=not args.no_warmup, verbose=args.verbose, limits=limits)
+    for line in SV.startup_lines(srv, args.run):
+        print(f"ctjax serve: {line}", flush=True)
+    SV.serve_until_stopped(srv)
+    return 0

@@ -29,7 +29,7 @@ Exports (``ctjax export RUN --format safetensors|stablehlo|onnx --out DIR``, RUN
                StableHLO bytecode for other StableHLO consumers) and ``DIR/crosstracer.json`` (inputs,
                outputs, conventions)
   onnx         ``DIR/ce_adapter.onnx`` (+ ``DIR/crosstracer.onnx`` where jax2onnx converts the full
-               function), converted by ``python -m ctjax.deploy.export_onnx`` in a separate process, because
+               function), converted by ``python -m ctjax.commands.export_onnx`` in a separate process, because
                jax2onnx pulls Flax, which the core package never imports
 """
 
@@ -55,6 +55,7 @@ from ctjax import embodiments as emb_table
 from ctjax.config import ExperimentConfig
 from ctjax.deploy import inference
 from ctjax.models import adapter, bert, nn, tracer
+from ctjax.models import backbone as backbone_mod
 
 FORMAT = "ctjax-model"
 VERSION = 2
@@ -66,7 +67,9 @@ PROPOSERS = ("vl_tracer", "straight")
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Model:
-    """A loaded model: config, weights and what the inference function needs to know."""
+    """A loaded model: config, weights and what the inference function needs to know. ``adapter_arch``
+    and ``tracer_arch`` (None for the straight-line proposer) are the models' static descriptions, made
+    once from ``cfg`` (the tracer's backbone resolved once) unless given."""
 
     cfg: ExperimentConfig
     adapter_params: dict
@@ -75,6 +78,14 @@ class Model:
     embodiments: tuple[str, ...]
     meta: dict = dataclasses.field(default_factory=dict)
     model_dir: Path | None = None
+    adapter_arch: adapter.Arch | None = None
+    tracer_arch: tracer.Arch | None = None
+
+    def __post_init__(self):
+        if self.adapter_arch is None:
+            object.__setattr__(self, "adapter_arch", adapter.arch(self.cfg.adapter, self.cfg.data))
+        if self.tracer_arch is None and self.proposer == "vl_tracer":
+            object.__setattr__(self, "tracer_arch", tracer.arch(self.cfg.tracer, self.cfg.data))
 
 
 # ------------------------------------------------------------------------------------------- helpers
@@ -110,19 +121,24 @@ def check_tree(flat: dict, template, source: str) -> dict:
 
 
 def adapter_template(cfg: ExperimentConfig):
-    return jax.eval_shape(lambda k: adapter.init(k, cfg), jax.random.key(0))
+    m = adapter.arch(cfg.adapter, cfg.data)
+    return jax.eval_shape(lambda k: adapter.init(k, m), jax.random.key(0))
 
 
-def tracer_train_template(cfg: ExperimentConfig):
-    return jax.eval_shape(lambda k: tracer.init_train(k, cfg), jax.random.key(0))
+def tracer_train_template(cfg: ExperimentConfig, m: tracer.Arch | None = None):
+    """The trainable VL-Tracer tree's shapes (``m``: the already resolved ``tracer.arch`` of ``cfg``)."""
+    m = tracer.arch(cfg.tracer, cfg.data) if m is None else m
+    return jax.eval_shape(lambda k: tracer.init_train(k, m), jax.random.key(0))
 
 
-def backbone_template(cfg: ExperimentConfig):
-    return bert.param_shapes(tracer.backbone_config(cfg))
+def backbone_template(cfg: ExperimentConfig, m: tracer.Arch | None = None):
+    bb = backbone_mod.resolve(cfg.tracer.backbone) if m is None else m.backbone
+    return bert.param_shapes(bb.config)
 
 
 def input_conventions(cfg: ExperimentConfig, proposer: str = "vl_tracer") -> dict:
-    s = tracer.input_size(cfg) if proposer == "vl_tracer" else cfg.data.image_size  # inference.image_size
+    s = (tracer.input_size(cfg.tracer, cfg.data.image_size) if proposer == "vl_tracer"
+         else cfg.data.image_size)  # inference.image_size
     n = cfg.data.num_waypoints
     image = {"layout": "HWC", "dtype": "float32", "range": [0.0, 1.0], "channels": "RGB", "size": [s, s],
              "resize": "cv2.INTER_AREA from any size (host side)"}
@@ -177,13 +193,14 @@ def save_model(model_dir, cfg: ExperimentConfig, adapter_params, tracer_train_pa
     files = {"adapter": _write_safetensors(model_dir / "adapter.safetensors", adapter_params)}
     prop = {"kind": proposer}
     if proposer == "vl_tracer":
+        tarch = tracer.arch(cfg.tracer, cfg.data)
         tracer_train_params = host(tracer_train_params)
-        check_tree(pytree.flatten_params(tracer_train_params), tracer_train_template(cfg), "tracer_train_params")
+        check_tree(pytree.flatten_params(tracer_train_params), tracer_train_template(cfg, tarch), "tracer_train_params")
         files["tracer"] = _write_safetensors(model_dir / "tracer.safetensors", tracer_train_params)
         prop.update(backbone=cfg.tracer.backbone, max_text_len=cfg.tracer.max_text_len)
         if cfg.tracer.backbone.startswith("random:"):
             frozen = host(frozen)
-            check_tree(pytree.flatten_params(frozen), backbone_template(cfg), "tracer frozen backbone")
+            check_tree(pytree.flatten_params(frozen), backbone_template(cfg, tarch), "tracer frozen backbone")
             files["backbone"] = _write_safetensors(model_dir / "backbone.safetensors", frozen)
         else:
             (model_dir / "backbone.safetensors").unlink(missing_ok=True)
@@ -291,24 +308,27 @@ def load_model(model_dir, *, verify: bool = True) -> Model:
         raise checkpoint.IntegrityError(mj, f"files: expected entries {['adapter', 'tracer'] if proposer == 'vl_tracer' else ['adapter']}, "
                                         f"got {sorted(files)}", _REDO)
     adapter_params = _load_tree(model_dir, files["adapter"], adapter_template(cfg), "CE-Adapter", verify)
-    tracer_params = None
+    tracer_params = tarch = None
     if proposer == "vl_tracer":
-        train = _load_tree(model_dir, files["tracer"], tracer_train_template(cfg), "VL-Tracer", verify)
+        tarch = tracer.arch(cfg.tracer, cfg.data)  # the backbone resolved here, once
+        train = _load_tree(model_dir, files["tracer"], tracer_train_template(cfg, tarch), "VL-Tracer", verify)
         if "backbone" in files:
-            frozen = _load_tree(model_dir, files["backbone"], backbone_template(cfg), "backbone", verify)
+            frozen = _load_tree(model_dir, files["backbone"], backbone_template(cfg, tarch), "backbone", verify)
         else:
-            frozen = tracer.load_backbone(None, cfg)
+            frozen = backbone_mod.load(tarch.backbone)
         tracer_params = {"frozen": frozen, "train": train}
     return Model(cfg=cfg, adapter_params=adapter_params, tracer_params=tracer_params, proposer=proposer,
-                 embodiments=tuple(meta["embodiments"]), meta=meta, model_dir=model_dir)
+                 embodiments=tuple(meta["embodiments"]), meta=meta, model_dir=model_dir, tracer_arch=tarch)
 
 
-def model_from_params(cfg: ExperimentConfig, adapter_params, tracer_params=None) -> Model:
-    """An in-memory Model (no directory), e.g. right after training."""
+def model_from_params(cfg: ExperimentConfig, adapter_params, tracer_params=None, *,
+                      tracer_arch: tracer.Arch | None = None) -> Model:
+    """An in-memory Model (no directory), e.g. right after training (``tracer_arch``: the resolved
+    ``tracer.arch`` of ``cfg`` where the caller has it)."""
     dev = lambda t: None if t is None else jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
     return Model(cfg=cfg, adapter_params=dev(adapter_params), tracer_params=dev(tracer_params),
                  proposer="straight" if tracer_params is None else "vl_tracer",
-                 embodiments=tuple(cfg.data.embodiments))
+                 embodiments=tuple(cfg.data.embodiments), tracer_arch=tracer_arch)
 
 
 def random_params(template, seed: int = 0, std: float = 0.1):
@@ -331,9 +351,11 @@ def random_model(cfg: ExperimentConfig, seed: int = 0, *, proposer: str = "strai
     ap = random_params(adapter_template(cfg), seed)
     tp = None
     if proposer == "vl_tracer":
-        frozen = (random_params(backbone_template(cfg), seed + 1, std=0.02) if cfg.tracer.backbone.startswith("random:")
-                  else tracer.load_backbone(None, cfg))
-        tp = {"frozen": frozen, "train": random_params(tracer_train_template(cfg), seed + 2)}
+        tarch = tracer.arch(cfg.tracer, cfg.data)
+        frozen = (random_params(backbone_template(cfg, tarch), seed + 1, std=0.02) if tarch.backbone.path is None
+                  else backbone_mod.load(tarch.backbone))
+        tp = {"frozen": frozen, "train": random_params(tracer_train_template(cfg, tarch), seed + 2)}
+        return model_from_params(cfg, ap, tp, tracer_arch=tarch)
     return model_from_params(cfg, ap, tp)
 
 
@@ -430,12 +452,12 @@ def load_stablehlo(path, *, verify: bool = True):
 
 # ---------------------------------------------------------------------------------------------- ONNX
 def export_onnx(model_dir, out_dir, *, full: bool = True, timeout: float | None = 1800) -> dict:
-    """Convert through jax2onnx in a separate process (``python -m ctjax.deploy.export_onnx``); returns its
+    """Convert through jax2onnx in a separate process (``python -m ctjax.commands.export_onnx``); returns its
     JSON report ({"ce_adapter": path, "crosstracer": path or None, "errors": {...}})."""
     model_dir = resolve_model_dir(model_dir)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "ctjax.deploy.export_onnx", str(model_dir), "--out", str(out_dir)]
+    cmd = [sys.executable, "-m", "ctjax.commands.export_onnx", str(model_dir), "--out", str(out_dir)]
     if not full:
         cmd.append("--adapter-only")
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)

@@ -1,6 +1,6 @@
 """ONNX conversion through jax2onnx, run as its own process (jax2onnx imports Flax; ctjax never does):
 
-    python -m ctjax.deploy.export_onnx MODEL_DIR --out DIR [--adapter-only]
+    python -m ctjax.commands.export_onnx MODEL_DIR --out DIR [--adapter-only]
 
 Writes ``DIR/ce_adapter.onnx``: the CE-Adapter inference (inputs ``images`` f32 [B, S, S, 3] in [0, 1],
 ``t_init`` f32 [B, N, 2], ``embodiments`` i32 [B]; outputs ``trace`` [B, N, 2], ``cost_map`` [B, S, S],
@@ -9,14 +9,13 @@ Writes ``DIR/ce_adapter.onnx``: the CE-Adapter inference (inputs ``images`` f32 
 ``DIR/onnx_export.json`` reports the files (with size and sha256 each, checked by ``ctjax.deploy.export.verify_export``)
 and, per model, any conversion error. B is dynamic.
 
-jax2onnx (an optional extra) is imported inside ``main`` only.
+jax2onnx (an optional extra) is imported inside ``convert`` only. The process entry (argument parsing,
+what is printed) is ``ctjax.commands.export_onnx``: ``python -m ctjax.commands.export_onnx MODEL_DIR --out DIR``.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 import traceback
 from pathlib import Path
 
@@ -49,40 +48,44 @@ def full_fn(model):
     return fn
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m ctjax.deploy.export_onnx", description=__doc__.splitlines()[0])
-    ap.add_argument("model_dir", help="a model directory (ctjax.deploy.export.save_model)")
-    ap.add_argument("--out", required=True, help="output directory")
-    ap.add_argument("--adapter-only", action="store_true", help="convert only the CE-Adapter")
-    ap.add_argument("--opset", type=int, default=23, help="ONNX opset (jax2onnx emits opset >= 18 forms)")
-    args = ap.parse_args(argv)
+def missing_extra() -> str | None:
+    """None where jax2onnx (an optional extra) imports, else what to tell the user."""
     try:
-        from jax2onnx import to_onnx
+        import jax2onnx  # noqa: F401
     except ImportError as e:
-        print(f"export_onnx: jax2onnx is not installed ({e}); pip install 'ctjax[onnx]'", file=sys.stderr)
-        return 3
-    model = export.load_model(args.model_dir)
-    out = Path(args.out)
+        return f"jax2onnx is not installed ({e}); pip install 'ctjax[onnx]'"
+    return None
+
+
+def convert(model_dir, out_dir, *, adapter_only: bool = False, opset: int = 23) -> tuple[dict, list[str]]:
+    """Convert the model of ``model_dir`` into ``out_dir`` and write the sealed ``onnx_export.json``;
+    returns (the report, the tracebacks of failed conversions, for the command to show). Needs jax2onnx
+    (``missing_extra``)."""
+    from jax2onnx import to_onnx
+
+    model = export.load_model(model_dir)
+    out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     s, n, lt = model.cfg.data.image_size, model.cfg.data.num_waypoints, inference.text_len(model)
     (b,) = jax.export.symbolic_shape("B")
-    report: dict = {"ce_adapter": None, "crosstracer": None, "errors": {}, "opset": args.opset,
+    report: dict = {"ce_adapter": None, "crosstracer": None, "errors": {}, "opset": opset,
                     "embodiments": list(model.embodiments)}
     specs = [jax.ShapeDtypeStruct((b, s, s, 3), jnp.float32), jax.ShapeDtypeStruct((b, n, 2), jnp.float32),
              jax.ShapeDtypeStruct((b,), jnp.int32)]
     jobs = [("ce_adapter", adapter_fn(model), specs, ADAPTER_INPUTS, ADAPTER_OUTPUTS)]
-    if not args.adapter_only:
+    if not adapter_only:
         jobs.append(("crosstracer", full_fn(model), inference.input_specs(model, b), inference.INPUT_NAMES,
                      ("trace", "t_init")))
+    tracebacks = []
     for name, fn, in_specs, in_names, out_names in jobs:
         path = out / f"{name}.onnx"
         try:
-            to_onnx(fn, in_specs, model_name=name, opset=args.opset, return_mode="file", output_path=str(path),
+            to_onnx(fn, in_specs, model_name=name, opset=opset, return_mode="file", output_path=str(path),
                     input_names=list(in_names), output_names=list(out_names))
             report[name] = str(path)
         except Exception as e:  # noqa: BLE001 - reported, the other conversion still runs
             report["errors"][name] = f"{type(e).__name__}: {e}"
-            traceback.print_exc()
+            tracebacks.append(traceback.format_exc())
             path.unlink(missing_ok=True)
     files = {}
     for name in ("ce_adapter", "crosstracer"):
@@ -93,9 +96,4 @@ def main(argv=None) -> int:
     report["files"] = files
     checkpoint.atomic_write_bytes(out / "onnx_export.json",
                                   (json.dumps(checkpoint.seal(report), indent=1) + "\n").encode())
-    print(json.dumps(report, indent=1))
-    return 0 if report["ce_adapter"] else 1
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    return report, tracebacks

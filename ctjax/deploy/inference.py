@@ -45,7 +45,7 @@ import numpy as np
 
 from ctjax import conventions
 from ctjax import embodiments as emb_table
-from ctjax.models import adapter, bert, nn, tracer
+from ctjax.models import adapter, backbone, bert, nn, tracer
 
 INPUT_NAMES = ("images", "input_ids", "text_mask", "goal_xy", "has_text", "has_pose", "embodiments")
 OUTPUT_NAMES = ("trace", "t_init")
@@ -54,8 +54,10 @@ OUTPUT_NAMES = ("trace", "t_init")
 # ------------------------------------------------------------------------------------------ the function
 def check_inputs(model, images, input_ids, text_mask, goal_xy, has_text, has_pose, embodiments) -> None:
     """Shapes and dtypes (always) and values (where concrete) of the inference inputs; ValueError names
-    the field and the expected form."""
-    cfg = model.cfg
+    the field and the expected form. The function's own part is the joint form (every input's batch from
+    ``images``, the model size); each model's values are checked by the model's own validator:
+    ``tracer.check_inputs`` (token ids in the vocabulary, goals in [-1, 1] where ``has_pose``) and
+    ``adapter.check_inputs`` (images finite, embodiment ids in the table)."""
     s, lt = image_size(model), text_len(model)
     if images.ndim != 4 or tuple(images.shape[1:]) != (s, s, 3):
         raise ValueError(f"images: expected float32 [B, {s}, {s}, 3] (HWC, in [0, 1], the model size), got shape "
@@ -80,12 +82,11 @@ def check_inputs(model, images, input_ids, text_mask, goal_xy, has_text, has_pos
     for name in ("input_ids", "embodiments"):
         if not jnp.issubdtype(got[name].dtype, jnp.integer):
             raise ValueError(f"{name}: expected integer dtype, got {got[name].dtype}")
-    e = _concrete(embodiments)
-    ne = len(cfg.data.embodiments)
-    if e is not None and e.size and (e.min() < 0 or e.max() >= ne):
-        raise ValueError(f"embodiments: ids must be in 0..{ne - 1} ({list(cfg.data.embodiments)}), got {e.tolist()}")
+    adapter.check_inputs(model.adapter_arch, images, None, embodiments, image_size=s)
+    if model.proposer == "vl_tracer":
+        tracer.check_inputs(model.tracer_arch, None, input_ids, text_mask, goal_xy, has_text, has_pose)
     im = _concrete(images)
-    if im is not None and im.size and (not np.all(np.isfinite(im)) or im.min() < 0.0 or im.max() > 1.0):
+    if im is not None and im.size and (im.min() < 0.0 or im.max() > 1.0):
         raise ValueError("images: values must be finite and in [0, 1]")
 
 
@@ -102,7 +103,7 @@ def text_len(model) -> int:
 def image_size(model) -> int:
     """The side of the model's input images: VL-Tracer's input size (``tracer.image_size``, 0 =
     ``data.image_size``), ``data.image_size`` for the straight-line proposer."""
-    return tracer.input_size(model.cfg) if model.proposer == "vl_tracer" else model.cfg.data.image_size
+    return model.tracer_arch.image_size if model.proposer == "vl_tracer" else model.cfg.data.image_size
 
 
 def adapter_images(model, images):
@@ -118,18 +119,18 @@ def adapter_rows(model, images, t_init, embodiments, *, gather_free: bool = Fals
     ``gather_free`` selects the robot embedding by a one-hot product instead of an indexed gather (the
     same numbers: one term is 1 * z_e, the rest exact zeros), for converters whose gather lowering
     mishandles a dynamic batch (jax2onnx)."""
-    params, cfg = model.adapter_params, model.cfg
+    params, m = model.adapter_params, model.adapter_arch
     embodiments = jnp.asarray(embodiments).astype(jnp.int32)
     if not gather_free:
-        fn = lambda im, t, e: adapter.apply_one(params, cfg, im, t, e)  # noqa: E731
+        fn = lambda im, t, e: adapter.apply_one(params, m, im, t, e)  # noqa: E731
         return jax.vmap(fn)(images, t_init, embodiments)
     table = params["robot_emb"]
-    idx = jnp.zeros_like(embodiments) if cfg.adapter.embodiment_agnostic else embodiments
+    idx = jnp.zeros_like(embodiments) if m.cfg.embodiment_agnostic else embodiments
     onehot_BxE = (idx[:, None] == jnp.arange(table.shape[0])[None, :]).astype(table.dtype)
     z_BxD = jnp.einsum("be,ed->bd", onehot_BxE, table)
 
     def fn(im, t, z_D):
-        return adapter.apply_one({**params, "robot_emb": z_D[None]}, cfg, im, t, 0)
+        return adapter.apply_one({**params, "robot_emb": z_D[None]}, m, im, t, 0)
 
     return jax.vmap(fn)(images, t_init, z_BxD)
 
@@ -141,7 +142,7 @@ def propose(model, images, input_ids, text_mask, goal_xy, has_text, has_pose):
     has_text, has_pose = jnp.asarray(has_text, bool), jnp.asarray(has_pose, bool)
     goal_xy = jnp.asarray(goal_xy, jnp.float32)
     if model.proposer == "vl_tracer":
-        t_init = tracer.apply(model.tracer_params, cfg, images, jnp.asarray(input_ids), jnp.asarray(text_mask, bool),
+        t_init = tracer.apply(model.tracer_params, model.tracer_arch, images, jnp.asarray(input_ids), jnp.asarray(text_mask, bool),
                               goal_xy, has_text, has_pose)
     else:
         t_init = conventions.straight_line(goal_xy, cfg.data.num_waypoints, cfg.data.image_size, has_pose)
@@ -178,7 +179,7 @@ def make_infer_fn(model, *, jit: bool = True, gather_free: bool = False) -> Call
         return infer
     # Jitted with the weights as arguments (not constants): one compile per (config, proposer, batch
     # size) shared by every model of that config, and no weight copy inside the executable.
-    static = (model.cfg, model.proposer, bool(gather_free))
+    static = (model.cfg, model.proposer, bool(gather_free), model.adapter_arch, model.tracer_arch)
     weights = (model.adapter_params, model.tracer_params)
 
     def jitted(*args):
@@ -198,7 +199,7 @@ class _Weights:
     """What ``infer_core`` reads from a model, rebuilt inside jit from static parts and traced weights."""
 
     def __init__(self, static, weights):
-        self.cfg, self.proposer, _ = static
+        self.cfg, self.proposer, _, self.adapter_arch, self.tracer_arch = static
         self.adapter_params, self.tracer_params = weights
 
 
@@ -224,7 +225,7 @@ def make_stage_fns(model) -> tuple[Callable, Callable]:
     that run the proposer once per image and the CE-Adapter once per (image, embodiment) row:
     ``propose(images, input_ids, text_mask, goal_xy, has_text, has_pose) -> t_init`` and
     ``refine(images, t_init, embodiments) -> trace``. No input checks (use ``prepare_rows``)."""
-    static = (model.cfg, model.proposer, False)
+    static = (model.cfg, model.proposer, False, model.adapter_arch, model.tracer_arch)
     weights = (model.adapter_params, model.tracer_params)
     return (lambda *a: _propose_jit(static, weights, *a)), (lambda *a: _refine_jit(static, weights, *a))
 
@@ -313,7 +314,7 @@ def tokenize(model, instructions: Sequence[str | None]) -> tuple[np.ndarray, np.
     if model.proposer == "vl_tracer" and has.any():
         texts = [t for t, h in zip(instructions, has) if h]
         with _TOK_LOCK:  # the tokenizers object is configured per call; keep calls apart
-            i, m = bert.tokenize(texts, tracer.tokenizer_path(model.cfg), lt)
+            i, m = bert.tokenize(texts, backbone.tokenizer_dir(model.tracer_arch.backbone), lt)
         ids[has], mask[has] = i, m
     return ids, mask, has
 

@@ -4,7 +4,8 @@ calls, answers) and its start-up. Standard library only, in three modules:
 
   ``ctjax.deploy.httpio``   the strict HTTP/1.1 reader, every HTTP limit (``Limits``), connection accounting
   ``ctjax.deploy.batcher``  the micro-batcher (``MicroBatcher``): one thread, bucketed jitted calls
-  ``ctjax.deploy.serve``    this module: ``TraceService``, ``CrossTracerServer``, ``serve`` (``ctjax serve``)
+  ``ctjax.deploy.serve``    this module: ``TraceService``, ``CrossTracerServer``, ``make_server`` + ``serve_until_stopped``
+                             (``ctjax serve``, which prints ``exposure_warning`` and ``startup_lines``)
 
     ctjax serve RUN --host 127.0.0.1 --port 8000 [--max-batch 16] [--max-wait-ms 2] [--max-body-mb 16]
                     [--max-connections 32] [--max-decodes 4] [--header-timeout-s 10]
@@ -68,7 +69,6 @@ import ipaddress
 import json
 import math
 import signal
-import sys
 import threading
 import time
 import urllib.parse
@@ -442,26 +442,38 @@ class CrossTracerServer:
 
 
 # --------------------------------------------------------------------------------------- entry point
-def serve(run_dir, *, host: str = "127.0.0.1", port: int = 8000, max_batch: int = 16, max_wait_ms: float = 2.0,
-          max_image_side: int = 4096, strict_size: bool = False, warmup: bool = True, verbose: bool = False,
-          limits: Limits | None = None) -> int:
-    """Load the model of ``run_dir`` (a run or model directory) and serve it until SIGTERM or Ctrl-C
-    (``ctjax serve``); prints the compiled buckets and the URL once listening. Returns 0."""
-    limits = Limits() if limits is None else limits
-    model = export.load_model(run_dir)
+def exposure_warning(host: str) -> str | None:
+    """What to warn of before binding ``host``: None for a loopback address, else that the server is
+    reachable from other machines without authentication."""
     try:
         is_loopback = ipaddress.ip_address(host).is_loopback
     except ValueError:
         is_loopback = host == "localhost"
-    if not is_loopback:
-        print(f"ctjax serve: WARNING binding {host}: reachable from other machines, no authentication",
-              file=sys.stderr)
-    srv = CrossTracerServer(model, host, port, max_batch=max_batch, max_wait_ms=max_wait_ms,
-                            max_body_bytes=limits.max_body_bytes, max_image_side=max_image_side,
-                            strict_size=strict_size, warmup=warmup, verbose=verbose, limits=limits)
-    print(f"ctjax serve: {Path(model.model_dir or run_dir)} ({model.proposer} proposer), buckets "
-          f"{list(srv.service.batcher.buckets)} compiled in {srv.warmup_s:.1f} s", flush=True)
-    print(f"ctjax serve: listening on {srv.url}", flush=True)
+    return None if is_loopback else f"WARNING binding {host}: reachable from other machines, no authentication"
+
+
+def make_server(run_dir, *, host: str = "127.0.0.1", port: int = 8000, max_batch: int = 16,
+                max_wait_ms: float = 2.0, max_image_side: int = 4096, strict_size: bool = False,
+                warmup: bool = True, verbose: bool = False, limits: Limits | None = None) -> CrossTracerServer:
+    """The server of the model of ``run_dir`` (a run or model directory), bound and warmed up, not yet
+    serving (``ctjax serve``: then ``serve_until_stopped``)."""
+    limits = Limits() if limits is None else limits
+    model = export.load_model(run_dir)
+    return CrossTracerServer(model, host, port, max_batch=max_batch, max_wait_ms=max_wait_ms,
+                             max_body_bytes=limits.max_body_bytes, max_image_side=max_image_side,
+                             strict_size=strict_size, warmup=warmup, verbose=verbose, limits=limits)
+
+
+def startup_lines(srv: CrossTracerServer, run_dir) -> list[str]:
+    """What ``ctjax serve`` says once listening: the model, its compiled buckets and the URL."""
+    model = srv.service.model
+    return [f"{Path(model.model_dir or run_dir)} ({model.proposer} proposer), buckets "
+            f"{list(srv.service.batcher.buckets)} compiled in {srv.warmup_s:.1f} s",
+            f"listening on {srv.url}"]
+
+
+def serve_until_stopped(srv: CrossTracerServer) -> None:
+    """Serve until SIGTERM or Ctrl-C, then close the socket, the connections and the service."""
 
     def stop(signum, frame):
         raise KeyboardInterrupt
@@ -475,4 +487,3 @@ def serve(run_dir, *, host: str = "127.0.0.1", port: int = 8000, max_batch: int 
         srv.httpd.server_close()
         srv.httpd.close_connections()
         srv.service.close()
-    return 0

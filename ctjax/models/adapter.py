@@ -19,23 +19,46 @@ Given an RGB observation I, an initial trace T_init and an embodiment id e, CE-A
 The core is written for one sample (one image, one embodiment); ``apply`` vmaps it over a batch and
 ``apply_all_embodiments`` over the embodiment axis too, so one call gives all E traces of an image.
 Normalisation is GroupNorm (batch-independent, so vmapping and sharding never change the result).
+
+The model's static description is an ``Arch`` (the ``[adapter]`` section and what CE-Adapter needs of the
+data: image side, N, the embodiment table) made by ``arch(cfg.adapter, cfg.data)``; no function here sees
+the whole experiment config. ``check_inputs`` is its one input validator (``apply`` and
+``ctjax.deploy.inference`` run it).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ctjax.config import AdapterConfig, DataConfig
 from ctjax.models import nn
-from ctjax.config import ExperimentConfig
 
 Params = dict
 
 
+class Arch(NamedTuple):
+    """What CE-Adapter is, static (hashable, a ``jit`` static argument): its own config section and the
+    three values it needs from the data section. Every function of this module takes it."""
+
+    cfg: AdapterConfig
+    image_size: int  # S = data.image_size (the adapter's input side)
+    num_waypoints: int  # N = data.num_waypoints
+    embodiments: tuple[str, ...]  # data.embodiments (the ids 0..E-1 of the robot embedding table)
+
+
+def arch(a: AdapterConfig, data: DataConfig) -> Arch:
+    """CE-Adapter of section ``a`` on ``data.image_size``, ``data.num_waypoints`` and ``data.embodiments``
+    (the only fields of ``data`` it reads)."""
+    return Arch(a, data.image_size, data.num_waypoints, tuple(data.embodiments))
+
+
 # ------------------------------------------------------------------------------------------------ init
-def _num_embodiments(cfg: ExperimentConfig) -> int:
-    return 1 if cfg.adapter.embodiment_agnostic else len(cfg.data.embodiments)
+def _num_embodiments(m: Arch) -> int:
+    return 1 if m.cfg.embodiment_agnostic else len(m.embodiments)
 
 
 def _film_spec(d: int, c: int, scale: float) -> nn.Spec:
@@ -58,13 +81,13 @@ def _block_spec(c_in: int, c_out: int, stride: int) -> nn.Spec:
     return s
 
 
-def param_spec(cfg: ExperimentConfig) -> nn.Spec:
+def param_spec(m: Arch) -> nn.Spec:
     """Every CE-Adapter parameter described, ``{"encoder.stem.w": (shape, std or value, kind)}`` (see
     ``nn.draw_params``): He-normal convolutions, Lecun-normal dense layers, zero biases, unit norm scales,
     normal(0, 0.02) embeddings; FiLM and the residual head's last layer small (near identity at init)."""
-    a = cfg.adapter
+    a = m.cfg
     d = a.d_model
-    n = cfg.data.num_waypoints
+    n = m.num_waypoints
     chans = a.stage_channels
     spec: nn.Spec = {
         **nn.prefixed("encoder.stem", nn.conv2d_spec(3, a.stem_channels, a.stem_kernel, bias=False)),
@@ -76,9 +99,9 @@ def param_spec(cfg: ExperimentConfig) -> nn.Spec:
             spec.update(nn.prefixed(f"encoder.stage{i}.block{j}", _block_spec(c_in, c, 2 if (j == 0 and i > 0) else 1)))
             c_in = c
         spec.update(nn.prefixed(f"encoder.stage{i}.film", _film_spec(d, c, a.film_init_scale)))
-    side = cfg.data.image_size // (a.stem_stride * 2 ** (len(chans) - 1))
+    side = m.image_size // (a.stem_stride * 2 ** (len(chans) - 1))
     num_tokens = side * side
-    spec["robot_emb"] = ((_num_embodiments(cfg), d), 0.02, "normal")
+    spec["robot_emb"] = ((_num_embodiments(m), d), 0.02, "normal")
     spec.update(nn.prefixed("tokens.proj", nn.dense_spec(chans[-1], d)))
     spec["tokens.pos"] = ((1 + num_tokens, d), 0.02, "normal")
     for i in range(a.num_layers):
@@ -105,11 +128,11 @@ def param_spec(cfg: ExperimentConfig) -> nn.Spec:
     return spec
 
 
-def init(key, cfg: ExperimentConfig) -> Params:
+def init(key, m: Arch) -> Params:
     """Initialise CE-Adapter parameters (nested dict; flattened paths are checkpoint keys). Each leaf is
     drawn from a key derived from its path (``nn.draw_params``), so a config with one more layer leaves
     every other parameter's initial value bit-identical."""
-    return nn.draw_params(key, param_spec(cfg))
+    return nn.draw_params(key, param_spec(m))
 
 
 # ----------------------------------------------------------------------------------------------- apply
@@ -143,9 +166,9 @@ def _block(p: Params, x, stride: int, a):
     return jax.nn.relu(x + h)
 
 
-def encode(params: Params, cfg: ExperimentConfig, image_HxWx3: jax.Array, z_D: jax.Array, *, film: bool | None = None):
+def encode(params: Params, m: Arch, image_HxWx3: jax.Array, z_D: jax.Array, *, film: bool | None = None):
     """FiLM-conditioned ResNet encoder for one image; returns the list of modulated stage maps F_i^e."""
-    a = cfg.adapter
+    a = m.cfg
     use_film = a.film if film is None else film
     enc = params["encoder"]
     x = image_HxWx3[None]  # [1, H, W, 3]
@@ -161,8 +184,8 @@ def encode(params: Params, cfg: ExperimentConfig, image_HxWx3: jax.Array, z_D: j
     return feats
 
 
-def _decode(params: Params, cfg: ExperimentConfig, vis_LxD: jax.Array, feats) -> jax.Array:
-    a = cfg.adapter
+def _decode(params: Params, m: Arch, vis_LxD: jax.Array, feats) -> jax.Array:
+    a = m.cfg
     dec = params["feas_decoder"]
     h_last, w_last, _ = feats[-1].shape
     x = vis_LxD.reshape(1, h_last, w_last, -1)
@@ -178,8 +201,8 @@ def _decode(params: Params, cfg: ExperimentConfig, vis_LxD: jax.Array, feats) ->
     return nn.conv2d(dec["out"], x)[0, ..., 0]  # [H, W]
 
 
-def robot_embedding(params: Params, cfg: ExperimentConfig, embodiment) -> jax.Array:
-    idx = 0 if cfg.adapter.embodiment_agnostic else embodiment
+def robot_embedding(params: Params, m: Arch, embodiment) -> jax.Array:
+    idx = 0 if m.cfg.embodiment_agnostic else embodiment
     return params["robot_emb"][idx]
 
 
@@ -188,19 +211,19 @@ def sensitivity(params: Params, z_D: jax.Array) -> jax.Array:
     return jax.nn.softplus(nn.mlp(params["sens_head"], z_D)[0].astype(jnp.float32))
 
 
-def all_sensitivities(params: Params, cfg: ExperimentConfig) -> jax.Array:
+def all_sensitivities(params: Params, m: Arch) -> jax.Array:
     """alpha for every embodiment of the table, [E]."""
-    e = len(cfg.data.embodiments)
-    return jax.vmap(lambda i: sensitivity(params, robot_embedding(params, cfg, i)))(jnp.arange(e))
+    e = len(m.embodiments)
+    return jax.vmap(lambda i: sensitivity(params, robot_embedding(params, m, i)))(jnp.arange(e))
 
 
-def apply_one(params: Params, cfg: ExperimentConfig, image_HxWx3, t_init_Nx2, embodiment, delta_max=None) -> dict:
+def apply_one(params: Params, m: Arch, image_HxWx3, t_init_Nx2, embodiment, delta_max=None) -> dict:
     """CE-Adapter for one (image, T_init, embodiment). No input validation (use ``apply``)."""
-    a = cfg.adapter
+    a = m.cfg
     delta_max = a.delta_max if delta_max is None else delta_max
     cd = params["tokens"]["pos"].dtype  # compute dtype: float32, or bfloat16 under mixed precision
-    z = robot_embedding(params, cfg, embodiment)
-    feats = encode(params, cfg, image_HxWx3.astype(cd), z)
+    z = robot_embedding(params, m, embodiment)
+    feats = encode(params, m, image_HxWx3.astype(cd), z)
     f_last = feats[-1]
     tokens = nn.dense(params["tokens"]["proj"], f_last.reshape(-1, f_last.shape[-1]))  # [L, D]
     robot_tok = z if a.robot_token else jnp.zeros_like(z)
@@ -221,7 +244,7 @@ def apply_one(params: Params, cfg: ExperimentConfig, image_HxWx3, t_init_Nx2, em
     return {
         "trace": t_init_Nx2 + delta,
         "delta": delta,
-        "cost_map": _decode(params, cfg, vis, feats).astype(jnp.float32),
+        "cost_map": _decode(params, m, vis, feats).astype(jnp.float32),
         "alpha": sensitivity(params, z),
     }
 
@@ -231,16 +254,19 @@ def _is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
-def validate_inputs(cfg: ExperimentConfig, images, t_init, embodiments=None) -> None:
-    """Raise ValueError naming the field for inputs of the wrong form (checked before any XLA work)."""
-    s = cfg.data.image_size
-    n = cfg.data.num_waypoints
+def check_inputs(m: Arch, images, t_init, embodiments=None, *, image_size: int | None = None) -> None:
+    """CE-Adapter's input validator: raise ValueError naming the field for inputs of the wrong form
+    (checked before any XLA work; values where concrete). ``t_init`` None skips the trace (a caller that
+    makes it inside, as ``ctjax.deploy.inference``); ``image_size`` is the side the images come at where
+    the caller resamples them to ``m.image_size`` inside (default ``m.image_size``)."""
+    s = m.image_size if image_size is None else image_size
+    n = m.num_waypoints
     if images.ndim != 4 or tuple(images.shape[1:]) != (s, s, 3):
         raise ValueError(f"images: expected float32 [B, {s}, {s}, 3] in [0, 1], got shape {tuple(images.shape)}")
     b = images.shape[0]
-    if t_init.ndim != 3 or tuple(t_init.shape) != (b, n, 2):
+    if t_init is not None and (t_init.ndim != 3 or tuple(t_init.shape) != (b, n, 2)):
         raise ValueError(f"t_init: expected [B={b}, N={n}, 2] normalised to [-1, 1], got {tuple(t_init.shape)}")
-    if _is_concrete(t_init):
+    if t_init is not None and _is_concrete(t_init):
         t = np.asarray(t_init)
         if not np.all(np.isfinite(t)):
             raise ValueError("t_init: contains NaN or Inf; expected finite values in [-1, 1]")
@@ -257,27 +283,27 @@ def validate_inputs(cfg: ExperimentConfig, images, t_init, embodiments=None) -> 
             e = np.asarray(embodiments)
             if not np.issubdtype(e.dtype, np.integer):
                 raise ValueError(f"embodiments: expected integer ids, got dtype {e.dtype}")
-            ne = len(cfg.data.embodiments)
+            ne = len(m.embodiments)
             if np.any((e < 0) | (e >= ne)):
-                raise ValueError(f"embodiments: ids must be in 0..{ne - 1} ({list(cfg.data.embodiments)}), got {e.tolist()}")
+                raise ValueError(f"embodiments: ids must be in 0..{ne - 1} ({list(m.embodiments)}), got {e.tolist()}")
 
 
-def apply(params: Params, cfg: ExperimentConfig, images_BxHxWx3, t_init_BxNx2, embodiments_B, delta_max=None) -> dict:
+def apply(params: Params, m: Arch, images_BxHxWx3, t_init_BxNx2, embodiments_B, delta_max=None) -> dict:
     """Batched CE-Adapter: one embodiment id per sample. Outputs trace/delta [B,N,2], cost_map [B,H,W],
     alpha [B]."""
     images_BxHxWx3 = jnp.asarray(images_BxHxWx3)
     t_init_BxNx2 = jnp.asarray(t_init_BxNx2)
     embodiments_B = jnp.asarray(embodiments_B)
-    validate_inputs(cfg, images_BxHxWx3, t_init_BxNx2, embodiments_B)
-    fn = lambda im, t, e: apply_one(params, cfg, im, t, e, delta_max)  # noqa: E731
+    check_inputs(m, images_BxHxWx3, t_init_BxNx2, embodiments_B)
+    fn = lambda im, t, e: apply_one(params, m, im, t, e, delta_max)  # noqa: E731
     return jax.vmap(fn)(images_BxHxWx3, t_init_BxNx2, embodiments_B)
 
 
-def apply_all_embodiments(params: Params, cfg: ExperimentConfig, images_BxHxWx3, t_init_BxNx2, delta_max=None) -> dict:
+def apply_all_embodiments(params: Params, m: Arch, images_BxHxWx3, t_init_BxNx2, delta_max=None) -> dict:
     """All embodiments for each image by ``jax.vmap`` over the embodiment id: outputs lead [B, E, ...]."""
     images_BxHxWx3 = jnp.asarray(images_BxHxWx3)
     t_init_BxNx2 = jnp.asarray(t_init_BxNx2)
-    validate_inputs(cfg, images_BxHxWx3, t_init_BxNx2)
-    e_ids = jnp.arange(len(cfg.data.embodiments))
-    per_image = lambda im, t: jax.vmap(lambda e: apply_one(params, cfg, im, t, e, delta_max))(e_ids)  # noqa: E731
+    check_inputs(m, images_BxHxWx3, t_init_BxNx2)
+    e_ids = jnp.arange(len(m.embodiments))
+    per_image = lambda im, t: jax.vmap(lambda e: apply_one(params, m, im, t, e, delta_max))(e_ids)  # noqa: E731
     return jax.vmap(per_image)(images_BxHxWx3, t_init_BxNx2)

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from safetensors.numpy import load_file
 
-from ctjax.config import ExperimentConfig
+from ctjax.config import AdapterConfig
 
 
 def load_state_dict(path: str | Path) -> dict[str, np.ndarray]:
@@ -66,9 +66,9 @@ def _conv(sd: dict, key: str, want_shape) -> dict:
     return {"w": jnp.asarray(w)}
 
 
-def load_into(params: dict, cfg: ExperimentConfig, state_dict: dict | None = None) -> dict:
-    """Return ``params`` with the encoder replaced by the pretrained ResNet weights (FiLM untouched)."""
-    a = cfg.adapter
+def load_into(params: dict, a: AdapterConfig, state_dict: dict | None = None) -> dict:
+    """Return ``params`` with the encoder replaced by the pretrained ResNet weights (FiLM untouched);
+    ``a`` is the ``[adapter]`` section (``a.pretrained`` the file, unless ``state_dict`` is given)."""
     if a.norm != "frozen_bn":
         raise ValueError("adapter.pretrained needs adapter.norm = 'frozen_bn' (torchvision ResNets use BatchNorm)")
     sd = load_state_dict(a.pretrained) if state_dict is None else state_dict

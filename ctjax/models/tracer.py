@@ -25,9 +25,13 @@ even NaN, is replaced by 0 before the MLP). The layout is fixed (language always
 different masks, exactly as in training, where ``modality_dropout`` drops language and pose
 independently with probability ``tracer.p_drop`` per sample.
 
-Backbone (``tracer.backbone``): "minilm" (the pretrained MiniLM-L6, D = 384, fetched once into ~/.cache/ctjax: ctjax.models.bert), a path to any BERT-family
-checkpoint directory, or ``"random:hidden=32,layers=2,heads=2,..."`` (fields of ``bert.BertConfig``;
-weights from the init key) for tests and smoke runs; random backbones use the MiniLM tokenizer.
+Backbone (``tracer.backbone``): "minilm" (the pretrained MiniLM-L6, D = 384), a path to any BERT-family
+checkpoint directory, or ``"random:hidden=32,layers=2,heads=2,..."`` for tests and smoke runs, resolved
+once by ``ctjax.models.backbone.resolve`` (config.json read, the tokenizer's directory found).
+
+The model's static description is an ``Arch`` (the ``[tracer]`` section, the input side, N and the
+resolved backbone) made once by ``arch(cfg.tracer, cfg.data)``, which checks it; no function here sees
+the whole experiment config.
 
 Params: ``{"frozen": BERT tree, "train": {"lora", "visual", "pose", "pred_tokens", "head"}}``; only
 ``train`` is optimised (``ctjax.training.stage1``).
@@ -35,17 +39,17 @@ Params: ``{"frozen": BERT tree, "train": {"lora", "visual", "pose", "pred_tokens
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ctjax import conventions, pytree
+from ctjax.config import DataConfig, TracerConfig
+from ctjax.models import backbone as backbone_mod
 from ctjax.models import bert, lora, nn
-from ctjax.config import ExperimentConfig
 
 Array = jax.Array
 
@@ -53,61 +57,43 @@ VISUAL_WIDTH = 256  # ours: channels of the patch conv before the projection to 
 HEAD_FINAL_SCALE = 0.1  # ours: small last layer so the initial trace is near the image centre
 
 
-# ------------------------------------------------------------------------------------------- backbone
-@functools.lru_cache(maxsize=32)
-def _parse_random_spec(spec: str) -> bert.BertConfig:
-    body = spec[len("random:") :].strip()
-    fields = {f.name: f.type for f in dataclasses.fields(bert.BertConfig)}
-    kwargs = {}
-    for item in filter(None, (s.strip() for s in body.split(","))):
-        if "=" not in item:
-            raise ValueError(f"tracer.backbone: {spec!r}: expected 'name=value' items, got {item!r}")
-        k, v = (s.strip() for s in item.split("=", 1))
-        if k not in fields:
-            raise ValueError(f"tracer.backbone: {spec!r}: unknown BertConfig field {k!r} (known: {sorted(fields)})")
-        try:
-            kwargs[k] = v if k == "hidden_act" else (float(v) if k in ("layer_norm_eps", "initializer_range") else int(v))
-        except ValueError:
-            raise ValueError(f"tracer.backbone: {spec!r}: bad value for {k}: {v!r}") from None
-    return bert.BertConfig(**kwargs)
+# ----------------------------------------------------------------------------------------- the model
+class Arch(NamedTuple):
+    """What VL-Tracer is, static (hashable, a ``jit`` static argument): its own config section, the two
+    values it needs from the data section, and its backbone resolved once. Made by ``arch``, which
+    checks it; every function of this module takes it."""
+
+    cfg: TracerConfig
+    image_size: int  # the side of the tracer's input image (``input_size``)
+    num_waypoints: int  # N = data.num_waypoints
+    backbone: backbone_mod.Backbone
 
 
-def backbone_config(cfg: ExperimentConfig) -> bert.BertConfig:
-    """The static BertConfig of ``cfg.tracer.backbone`` (reads config.json for checkpoint paths)."""
-    spec = cfg.tracer.backbone
-    if spec.startswith("random:"):
-        return _parse_random_spec(spec)
-    return bert.load_config(spec)
-
-
-def tokenizer_path(cfg: ExperimentConfig):
-    spec = cfg.tracer.backbone
-    return bert.default_backbone_path() if spec.startswith("random:") else bert.resolve_path(spec)
-
-
-def load_backbone(key, cfg: ExperimentConfig) -> dict:
-    """The frozen backbone tree: loaded from disk, or random from ``key`` for a "random:" spec."""
-    spec = cfg.tracer.backbone
-    if spec.startswith("random:"):
-        return bert.random_init(key, _parse_random_spec(spec))
-    params, _ = bert.load_bert(spec)
-    return params
-
-
-def input_size(cfg: ExperimentConfig) -> int:
+def input_size(t: TracerConfig, data_image_size: int) -> int:
     """The side of VL-Tracer's input image: ``tracer.image_size``, or ``data.image_size`` where it is 0."""
-    return cfg.tracer.image_size or cfg.data.image_size
+    return t.image_size or data_image_size
 
 
-def num_visual_tokens(cfg: ExperimentConfig) -> int:
-    if cfg.tracer.visual == "conv":
-        return (input_size(cfg) // 2 ** len(cfg.tracer.conv_channels)) ** 2
-    return (input_size(cfg) // cfg.tracer.patch_size) ** 2
+def arch(t: TracerConfig, data: DataConfig, backbone: backbone_mod.Backbone | None = None) -> Arch:
+    """VL-Tracer of section ``t`` on ``data.image_size`` / ``data.num_waypoints`` (the only fields of
+    ``data`` it reads), its backbone resolved (``backbone.resolve(t.backbone)``, or the one given) and the
+    whole checked (``check_config``). Call it once where the config enters and pass the result on."""
+    bb = backbone_mod.resolve(t.backbone) if backbone is None else backbone
+    m = Arch(t, input_size(t, data.image_size), data.num_waypoints, bb)
+    check_config(m)
+    return m
 
 
-def sequence_layout(cfg: ExperimentConfig) -> dict[str, slice]:
+def num_visual_tokens(m: Arch) -> int:
+    t = m.cfg
+    if t.visual == "conv":
+        return (m.image_size // 2 ** len(t.conv_channels)) ** 2
+    return (m.image_size // t.patch_size) ** 2
+
+
+def sequence_layout(m: Arch) -> dict[str, slice]:
     """Where each modality sits in the backbone sequence [X_V || X_L || X_P || Q]."""
-    mv, ml, n = num_visual_tokens(cfg), cfg.tracer.max_text_len, cfg.data.num_waypoints
+    mv, ml, n = num_visual_tokens(m), m.cfg.max_text_len, m.num_waypoints
     return {
         "visual": slice(0, mv),
         "language": slice(mv, mv + ml),
@@ -116,28 +102,29 @@ def sequence_layout(cfg: ExperimentConfig) -> dict[str, slice]:
     }
 
 
-def position_ids(cfg: ExperimentConfig) -> np.ndarray:
+def position_ids(m: Arch) -> np.ndarray:
     """Backbone position ids of the sequence [X_V || X_L || X_P || Q] (int32 [M]).
 
     The instruction keeps the positions 0..L-1 it had in the backbone's pretraining ([CLS] at 0), so the
     pretrained text prior is not shifted by the visual tokens in front of it; the visual, pose and
     prediction tokens take the positions after it (ours; the order of the sequence is the paper's, and
     for a bidirectional encoder only the position ids, not the order, carry meaning)."""
-    lay = sequence_layout(cfg)
-    mv, ml = num_visual_tokens(cfg), cfg.tracer.max_text_len
+    lay = sequence_layout(m)
+    mv, ml = num_visual_tokens(m), m.cfg.max_text_len
     pos = np.zeros((lay["pred"].stop,), np.int32)
     pos[lay["language"]] = np.arange(ml)
     pos[lay["visual"]] = ml + np.arange(mv)
     pos[lay["pose"]] = ml + mv
-    pos[lay["pred"]] = ml + mv + 1 + np.arange(cfg.data.num_waypoints)
+    pos[lay["pred"]] = ml + mv + 1 + np.arange(m.num_waypoints)
     return pos
 
 
-def check_config(cfg: ExperimentConfig, bcfg: bert.BertConfig | None = None) -> bert.BertConfig:
-    t = cfg.tracer
-    bcfg = backbone_config(cfg) if bcfg is None else bcfg
-    if t.visual == "patch" and (t.patch_size <= 0 or input_size(cfg) % t.patch_size):
-        raise ValueError(f"tracer.patch_size: {t.patch_size} must divide the tracer's input size {input_size(cfg)} "
+def check_config(m: Arch) -> None:
+    """Raise ValueError naming the field where the section does not fit its input size or backbone
+    (called by ``arch``, the one place the config enters the model)."""
+    t, bcfg = m.cfg, m.backbone.config
+    if t.visual == "patch" and (t.patch_size <= 0 or m.image_size % t.patch_size):
+        raise ValueError(f"tracer.patch_size: {t.patch_size} must divide the tracer's input size {m.image_size} "
                          "(tracer.image_size, 0 = data.image_size)")
     if t.max_text_len < 2:
         raise ValueError(f"tracer.max_text_len: must be >= 2 ([CLS] and [SEP]), got {t.max_text_len}")
@@ -145,37 +132,37 @@ def check_config(cfg: ExperimentConfig, bcfg: bert.BertConfig | None = None) -> 
         raise ValueError(f"tracer.p_drop: must be in [0, 1], got {t.p_drop}")
     lora.check_targets(t.lora_targets)
     lora.scale(t.lora_rank, t.lora_alpha)
-    total = sequence_layout(cfg)["pred"].stop
+    total = sequence_layout(m)["pred"].stop
     if total > bcfg.max_position:
         raise ValueError(
-            f"tracer: sequence of {total} tokens (visual {num_visual_tokens(cfg)} + text {t.max_text_len} + pose 1 + "
-            f"prediction {cfg.data.num_waypoints}) exceeds the backbone's max_position_embeddings {bcfg.max_position}; "
+            f"tracer: sequence of {total} tokens (visual {num_visual_tokens(m)} + text {t.max_text_len} + pose 1 + "
+            f"prediction {m.num_waypoints}) exceeds the backbone's max_position_embeddings {bcfg.max_position}; "
             "raise tracer.patch_size or lower tracer.max_text_len"
         )
-    return bcfg
 
 
 # ----------------------------------------------------------------------------------------------- init
-def init_train(key, cfg: ExperimentConfig) -> dict:
+def init_train(key, m: Arch) -> dict:
     """The trainable tree: LoRA, visual tokenizer, pose MLP, prediction tokens, trace head."""
-    return _init_train_jit(key, cfg, check_config(cfg))
+    return _init_train_jit(key, m)
 
 
-def train_param_spec(cfg: ExperimentConfig, bcfg: bert.BertConfig) -> dict:
+def train_param_spec(m: Arch) -> dict:
     """Every trainable leaf described (shape, std or value, kind) for ``nn.draw_params``.
 
     Dense layers are Lecun-normal (std = scale / sqrt(d_in)) with zero bias, as ``nn.dense_init``.
     """
-    d, p, n = bcfg.hidden, cfg.tracer.patch_size, cfg.data.num_waypoints
-    spec = {f"lora.{k}": v for k, v in lora.param_spec(bcfg, cfg.tracer.lora_rank, cfg.tracer.lora_targets).items()}
+    t, bcfg = m.cfg, m.backbone.config
+    d, p, n = bcfg.hidden, t.patch_size, m.num_waypoints
+    spec = {f"lora.{k}": v for k, v in lora.param_spec(bcfg, t.lora_rank, t.lora_targets).items()}
 
     def dense(name, d_in, d_out, scale=1.0):
         spec[f"{name}.w"] = ((d_in, d_out), scale / math.sqrt(d_in), "normal")
         spec[f"{name}.b"] = ((d_out,), 0.0, "const")
 
-    if cfg.tracer.visual == "conv":
+    if t.visual == "conv":
         c_in = 3
-        for i, c in enumerate(cfg.tracer.conv_channels):  # He-normal 3x3 convs (GELU); pixels centred (std ~0.29)
+        for i, c in enumerate(t.conv_channels):  # He-normal 3x3 convs (GELU); pixels centred (std ~0.29)
             spec[f"visual.conv{i}.w"] = ((3, 3, c_in, c), (4.0 if i == 0 else 1.4) / math.sqrt(9 * c_in), "normal")
             spec[f"visual.conv{i}.b"] = ((c,), 0.0, "const")
             c_in = c
@@ -191,22 +178,23 @@ def train_param_spec(cfg: ExperimentConfig, bcfg: bert.BertConfig) -> dict:
     return spec
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2))
-def _init_train_jit(key, cfg: ExperimentConfig, bcfg: bert.BertConfig) -> dict:
-    return nn.draw_params(key, train_param_spec(cfg, bcfg))
+def _init_train(key, m: Arch) -> dict:
+    return nn.draw_params(key, train_param_spec(m))
 
 
-def init(key, cfg: ExperimentConfig, *, frozen: dict | None = None) -> dict:
+_init_train_jit = jax.jit(_init_train, static_argnums=1)
+
+
+def init(key, m: Arch, *, frozen: dict | None = None) -> dict:
     """``{"frozen": backbone, "train": trainable}``. ``frozen`` reuses an already loaded backbone. The two
     parts are drawn from ``key_for(key, "frozen")`` and ``key_for(key, "train")`` (``ctjax.pytree``), each
     leaf of a part from its path in it (``nn.draw_params``)."""
-    bcfg = check_config(cfg)
     k_backbone, k_train = pytree.key_for(key, "frozen"), pytree.key_for(key, "train")
     if frozen is None:
-        frozen = load_backbone(k_backbone, cfg)
+        frozen = backbone_mod.load(m.backbone, k_backbone)
     else:
-        pytree.unflatten_params(pytree.flatten_params(frozen), bert.param_shapes(bcfg))  # shape check, names keys
-    return {"frozen": frozen, "train": init_train(k_train, cfg)}
+        pytree.unflatten_params(pytree.flatten_params(frozen), bert.param_shapes(m.backbone.config))  # shape check, names keys
+    return {"frozen": frozen, "train": init_train(k_train, m)}
 
 
 # ------------------------------------------------------------------------------------------ validation
@@ -220,11 +208,12 @@ def _concrete(x):
         return None
 
 
-def check_inputs(cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, has_pose):
-    """The checks of ``apply`` on its already filled-in arguments (the form ``forward`` takes): shapes
-    and dtypes always, values where the arrays are concrete; ``image`` None skips the image. Raises
-    ValueError naming the field."""
-    s, lt = input_size(cfg), cfg.tracer.max_text_len
+def check_inputs(m: Arch, image, input_ids, text_mask, goal_xy, has_text, has_pose):
+    """VL-Tracer's input validator: the checks of ``apply`` on its already filled-in arguments (the form
+    ``forward`` takes), also run by ``ctjax.deploy.inference.check_inputs``: shapes and dtypes always,
+    values where the arrays are concrete; ``image`` None skips the image. Raises ValueError naming the
+    field."""
+    s, lt = m.image_size, m.cfg.max_text_len
     if image is not None:
         if image.ndim != 4 or tuple(image.shape[1:]) != (s, s, 3):
             raise ValueError(f"tracer.apply: image must be [B, {s}, {s}, 3] (HWC, the tracer's input size: "
@@ -250,8 +239,8 @@ def check_inputs(cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, has_
             f"tracer.apply: image values must be finite and in [0, 1], got range [{np.nanmin(img)}, {np.nanmax(img)}]"
         )
     ids = _concrete(input_ids)
-    if ids is not None and ids.size and (ids.min() < 0 or ids.max() >= bcfg.vocab_size):
-        raise ValueError(f"tracer.apply: input_ids must be in [0, {bcfg.vocab_size}) (backbone vocab), got [{ids.min()}, {ids.max()}]")
+    if ids is not None and ids.size and (ids.min() < 0 or ids.max() >= m.backbone.config.vocab_size):
+        raise ValueError(f"tracer.apply: input_ids must be in [0, {m.backbone.config.vocab_size}) (backbone vocab), got [{ids.min()}, {ids.max()}]")
     g, hp = _concrete(goal_xy), _concrete(has_pose)
     if g is not None and hp is not None:
         gp = g[hp.astype(bool)]
@@ -270,24 +259,24 @@ def patchify(image_BxHxWx3: Array, p: int) -> Array:
     return x.reshape(b, (h // p) * (w // p), p * p * c)
 
 
-def visual_tokens(p: dict, cfg: ExperimentConfig, image_BxHxWx3: Array) -> Array:
+def visual_tokens(p: dict, t: TracerConfig, image_BxHxWx3: Array) -> Array:
     """[B, S, S, 3] in [0,1] -> X_V [B, T, D]. ``tracer.visual = "patch"``: a p x p stride-p patch conv (as
     patchify + dense, the same linear map and much faster on CPU) to VISUAL_WIDTH channels, GELU, and a 1x1
     conv to D, T = (S/p)^2. ``"conv"``: 3x3 stride-2 convolutions (``tracer.conv_channels``, GELU) and a 1x1
     conv to D, T = (S / 2**len)^2."""
-    if cfg.tracer.visual == "conv":  # row-major tokens of the stem's last feature map
+    if t.visual == "conv":  # row-major tokens of the stem's last feature map
         x = image_BxHxWx3 - 0.5
-        for i in range(len(cfg.tracer.conv_channels)):
+        for i in range(len(t.conv_channels)):
             x = jax.nn.gelu(nn.conv2d(p[f"conv{i}"], x, stride=2))
         b, h, w, c = x.shape
         return nn.dense(p["proj"], x.reshape(b, h * w, c))
-    x = patchify(image_BxHxWx3 - 0.5, cfg.tracer.patch_size)
+    x = patchify(image_BxHxWx3 - 0.5, t.patch_size)
     return nn.dense(p["proj"], jax.nn.gelu(nn.dense(p["patch"], x)))
 
 
 def apply(
     params: dict,
-    cfg: ExperimentConfig,
+    m: Arch,
     image: Array,
     input_ids: Array | None = None,
     text_mask: Array | None = None,
@@ -301,12 +290,11 @@ def apply(
     language). goal_xy: [B, 2] goal pixel normalised to [-1, 1], x = column, y = row (None = no pose).
     has_text/has_pose: bool [B] per-sample availability (default: True where the input was given).
     """
-    bcfg = check_config(cfg)
     image = jnp.asarray(image)
     if image.ndim != 4:
-        s = input_size(cfg)
+        s = m.image_size
         raise ValueError(f"tracer.apply: image must be [B, {s}, {s}, 3] (HWC, float in [0, 1]), got shape {tuple(image.shape)}")
-    b, lt = image.shape[0], cfg.tracer.max_text_len
+    b, lt = image.shape[0], m.cfg.max_text_len
     if input_ids is None:
         input_ids = jnp.zeros((b, lt), jnp.int32)
         text_mask = jnp.zeros((b, lt), bool)
@@ -320,18 +308,18 @@ def apply(
     has_pose = jnp.ones((b,), bool) if has_pose is None else has_pose
     input_ids, text_mask, goal_xy = jnp.asarray(input_ids), jnp.asarray(text_mask), jnp.asarray(goal_xy)
     has_text, has_pose = jnp.asarray(has_text).astype(bool), jnp.asarray(has_pose).astype(bool)
-    check_inputs(cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, has_pose)
-    return forward_jit(params, cfg, bcfg, image.astype(jnp.float32), input_ids.astype(jnp.int32),
+    check_inputs(m, image, input_ids, text_mask, goal_xy, has_text, has_pose)
+    return forward_jit(params, m, image.astype(jnp.float32), input_ids.astype(jnp.int32),
                        text_mask.astype(bool), goal_xy.astype(jnp.float32), has_text, has_pose)
 
 
-def forward(params, cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, has_pose):
+def forward(params, m: Arch, image, input_ids, text_mask, goal_xy, has_text, has_pose):
     """T_init [B, N, 2] from every input given explicitly (no defaults, no checks: see ``apply``, which
     fills the absent ones in, and ``check_inputs``); traceable, for callers that jit or grad through it.
-    ``bcfg`` is ``check_config(cfg)``; image float32, input_ids int32, masks bool."""
-    frozen, tp = params["frozen"], params["train"]
-    b, n = image.shape[0], cfg.data.num_waypoints
-    x_v = visual_tokens(tp["visual"], cfg, image)
+    Image float32, input_ids int32, masks bool."""
+    frozen, tp, t, bcfg = params["frozen"], params["train"], m.cfg, m.backbone.config
+    b, n = image.shape[0], m.num_waypoints
+    x_v = visual_tokens(tp["visual"], t, image)
     x_l = bert.word_embeddings(frozen, input_ids)
     safe_goal = jnp.where(has_pose[:, None], goal_xy, 0.0)  # an absent pose (even NaN) contributes nothing
     x_p = nn.mlp(tp["pose"], safe_goal)[:, None, :]
@@ -347,24 +335,24 @@ def forward(params, cfg, bcfg, image, input_ids, text_mask, goal_xy, has_text, h
         axis=1,
     )
     h = bert.bert_apply(
-        frozen, bcfg, None, mask, inputs_embeds=x, position_ids=jnp.asarray(position_ids(cfg)), lora=tp["lora"],
-        lora_scale=lora.scale(cfg.tracer.lora_rank, cfg.tracer.lora_alpha),
+        frozen, bcfg, None, mask, inputs_embeds=x, position_ids=jnp.asarray(position_ids(m)), lora=tp["lora"],
+        lora_scale=lora.scale(t.lora_rank, t.lora_alpha),
     )
-    h_pred = h[:, sequence_layout(cfg)["pred"]]
+    h_pred = h[:, sequence_layout(m)["pred"]]
     r = jnp.tanh(nn.mlp(tp["head"], h_pred))
-    if cfg.tracer.goal_prior == "straight":
-        return add_to_prior(goal_prior(cfg, goal_xy, has_pose), r)
+    if t.goal_prior == "straight":
+        return add_to_prior(goal_prior(m, goal_xy, has_pose), r)
     return r
 
 
-def goal_prior(cfg: ExperimentConfig, goal_xy: Array, has_pose: Array) -> Array:
+def goal_prior(m: Arch, goal_xy: Array, has_pose: Array) -> Array:
     """S [B, N, 2] of ``tracer.goal_prior = "straight"``: the straight line (``conventions.straight_line``)
     from the start (bottom centre pixel of the tracer's input image) to the goal where ``has_pose``, 0
     elsewhere. A goal on the image border (|x| = 1, which the API admits) aims at the outermost pixel
     centre (|x| = 1 - 1/S) instead, so |S| < 1 and the residual can move every waypoint."""
-    edge = 1.0 - 1.0 / input_size(cfg)
+    edge = 1.0 - 1.0 / m.image_size
     safe_goal = jnp.clip(jnp.where(has_pose[:, None], goal_xy, 0.0), -edge, edge)
-    line = conventions.straight_line(safe_goal, cfg.data.num_waypoints, input_size(cfg))
+    line = conventions.straight_line(safe_goal, m.num_waypoints, m.image_size)
     return jnp.where(has_pose[:, None, None], line, 0.0)
 
 
@@ -376,9 +364,9 @@ def add_to_prior(prior: Array, r: Array) -> Array:
     return jnp.clip(prior + r * (1.0 - prior * prior) / (1.0 + prior * r), -1.0, 1.0)
 
 
-# ``forward`` jitted (cfg and bcfg static): eager calls of ``apply`` run one compiled program per input
+# ``forward`` jitted (the Arch static): eager calls of ``apply`` run one compiled program per input
 # shape; inside a caller's jit it inlines.
-forward_jit = jax.jit(forward, static_argnums=(1, 2))
+forward_jit = jax.jit(forward, static_argnums=1)
 
 
 def modality_dropout(key, has_text: Array, has_pose: Array, p_drop: float) -> tuple[Array, Array]:

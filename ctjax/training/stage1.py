@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ctjax.config import ExperimentConfig, replace, to_toml
-from ctjax.models import bert, tracer
+from ctjax.models import backbone, bert, tracer
 from ctjax.training import distributed, loop
 from ctjax.training.optim import adam, make_schedule
 
@@ -47,8 +47,9 @@ def tokenize_instructions(cfg: ExperimentConfig, texts) -> tuple[np.ndarray, np.
     The backbone's ``tokenizer.json`` (MiniLM's for "random:" backbones); longer texts are truncated by
     the tokenizer (special tokens kept).
     """
-    ids, mask = bert.tokenize(texts, tracer.tokenizer_path(cfg), cfg.tracer.max_text_len)
-    vocab = tracer.backbone_config(cfg).vocab_size
+    bb = backbone.resolve(cfg.tracer.backbone)
+    ids, mask = bert.tokenize(texts, backbone.tokenizer_dir(bb), cfg.tracer.max_text_len)
+    vocab = bb.config.vocab_size
     if ids.size and ids.max() >= vocab:
         raise ValueError(
             f"tokenize_instructions: token id {int(ids.max())} >= backbone vocab_size {vocab} "
@@ -102,7 +103,7 @@ def prepare_data(cfg: ExperimentConfig, data: dict, *, check_values: bool = True
     unknown = sorted(set(data) - set(REQUIRED_KEYS) - {"has_text", "has_pose"})
     if unknown:
         raise ValueError(f"stage-1 data: unexpected keys {unknown}")
-    s, lt, n = tracer.input_size(cfg), cfg.tracer.max_text_len, cfg.data.num_waypoints
+    s, lt, n = tracer.input_size(cfg.tracer, cfg.data.image_size), cfg.tracer.max_text_len, cfg.data.num_waypoints
     m = _n(data)
     if m == 0:
         raise ValueError("stage-1 data: no samples (rgb64 has M = 0)")
@@ -146,7 +147,7 @@ def prepare_data(cfg: ExperimentConfig, data: dict, *, check_values: bool = True
         if not st["goal_finite"] or st["goal_absmax"] > 1.0:
             raise ValueError(f"stage-1 data: goal_xy must be finite and in [-1, 1] where has_pose; "
                              f"finite={bool(st['goal_finite'])}, max |value| = {float(st['goal_absmax'])}")
-        vocab = tracer.backbone_config(cfg).vocab_size
+        vocab = backbone.resolve(cfg.tracer.backbone).config.vocab_size
         if st["ids_min"] < 0 or st["ids_max"] >= vocab:
             raise ValueError(f"stage-1 data: input_ids must be in [0, {vocab}), got [{st['ids_min']}, {st['ids_max']}]")
     return out
@@ -162,14 +163,13 @@ def gather_batch(data: dict, idx: Array) -> dict:
 # ------------------------------------------------------------------------------------------- training
 def stage1_loss(train_params: dict, frozen_params: dict, cfg: ExperimentConfig, batch: dict, key) -> Array:
     """L_VL on one batch with modality dropout from ``key``; gradients stop at the frozen tree."""
-    bcfg = tracer.backbone_config(cfg)
     frozen = jax.lax.stop_gradient(frozen_params)
     has_pose = batch["has_pose"]
     if cfg.tracer.pose_rate < 1.0:  # the goal pose is present on a pose_rate fraction of draws, p_drop on top
         has_pose = has_pose & (jax.random.uniform(jax.random.fold_in(key, 7), has_pose.shape) < cfg.tracer.pose_rate)
     has_text, has_pose = tracer.modality_dropout(key, batch["has_text"], has_pose, cfg.tracer.p_drop)
     pred = tracer.forward(
-        {"frozen": frozen, "train": train_params}, cfg, bcfg, batch["rgb64"], batch["input_ids"],
+        {"frozen": frozen, "train": train_params}, tracer.arch(cfg.tracer, cfg.data), batch["rgb64"], batch["input_ids"],
         batch["text_mask"], batch["goal_xy"], has_text, has_pose,
     )
     return tracer.loss_vl(pred, batch["target"], cfg.tracer.lambda_smooth)
@@ -186,7 +186,7 @@ def make_train_stage1(cfg: ExperimentConfig, batch_sharding=None):
     (``fit``). ``batch_sharding`` (``ndim -> Sharding``, ``distributed.batch_sharding(mesh)``) constrains
     every batch array to be sharded along its batch axis: data parallelism with the same math.
     """
-    tracer.check_config(cfg)
+    tracer.arch(cfg.tracer, cfg.data)  # checks the [tracer] section against its backbone
     opt = make_optimizer(cfg)
     bsz = cfg.tracer.batch_size
     if bsz <= 0:
@@ -273,7 +273,7 @@ def fit(cfg: ExperimentConfig, train_np: dict, run_dir, *, val_np: dict | None =
     Returns ``(params {"frozen", "train"}, early stopping state, steps taken)``: the last step's params."""
     run_dir = Path(run_dir)
     key = jax.random.key(cfg.train.seed)
-    params = tracer.init(key, cfg)
+    params = tracer.init(key, tracer.arch(cfg.tracer, cfg.data))
     frozen = params["frozen"]
     state = {"train": params["train"], "opt": init_opt_state(cfg, params["train"]), "step": jnp.zeros((), jnp.int32)}
     data = prepare_data(cfg, train_np, pad_to=pad_to)
@@ -333,9 +333,9 @@ def predict_tinit(params: dict, cfg: ExperimentConfig, data: dict, batch_size: i
         raise ValueError("predict_tinit: data needs 'rgb64' u8 [M, S, S, 3]")
     if batch_size <= 0:
         raise ValueError(f"predict_tinit: batch_size must be > 0, got {batch_size}")
-    bcfg = tracer.check_config(cfg)
+    arch = tracer.arch(cfg.tracer, cfg.data)
     m, lt = _n(data), cfg.tracer.max_text_len
-    s = tracer.input_size(cfg)
+    s = arch.image_size
     rgb = np.asarray(data["rgb64"])
     if rgb.dtype != np.uint8 or rgb.shape[1:] != (s, s, 3):
         raise ValueError(f"predict_tinit: rgb64 must be uint8 [M, {s}, {s}, 3], got {rgb.dtype} {rgb.shape}")
@@ -352,7 +352,7 @@ def predict_tinit(params: dict, cfg: ExperimentConfig, data: dict, batch_size: i
     tmask = np.asarray(data["text_mask"]).astype(bool) if text_given else np.zeros((m, lt), bool)
     goal = np.asarray(data["goal_xy"], np.float32) if pose_given else np.zeros((m, 2), np.float32)
     # The public boundary: shapes and values of the goal inputs, once, on the host arrays.
-    tracer.check_inputs(cfg, bcfg, None, ids, tmask, goal, ht, hp)
+    tracer.check_inputs(arch, None, ids, tmask, goal, ht, hp)
 
     out = np.zeros((m, cfg.data.num_waypoints, 2), np.float32)
     bs = min(batch_size, m)
@@ -361,7 +361,7 @@ def predict_tinit(params: dict, cfg: ExperimentConfig, data: dict, batch_size: i
         valid = sl < m
         sl = np.minimum(sl, m - 1)  # pad the last batch by repeating the final row (one compiled shape)
         img = jnp.asarray(rgb[sl]).astype(jnp.float32) / 255.0
-        res = tracer.forward_jit(params, cfg, bcfg, img, jnp.asarray(ids[sl]), jnp.asarray(tmask[sl]),
+        res = tracer.forward_jit(params, arch, img, jnp.asarray(ids[sl]), jnp.asarray(tmask[sl]),
                                   jnp.asarray(goal[sl]), jnp.asarray(ht[sl]), jnp.asarray(hp[sl]))
         out[sl[valid]] = np.asarray(res)[valid]
     return out
@@ -370,4 +370,4 @@ def predict_tinit(params: dict, cfg: ExperimentConfig, data: dict, batch_size: i
 def tinit_stop_gradient(params: dict, cfg: ExperimentConfig, *args, **kwargs) -> Array:
     """``tracer.apply`` behind ``lax.stop_gradient``: T_init for a stage-2 step, with no gradient path
     back into VL-Tracer (neither LoRA nor the trainable tokenizers/head nor the backbone)."""
-    return jax.lax.stop_gradient(tracer.apply(params, cfg, *args, **kwargs))
+    return jax.lax.stop_gradient(tracer.apply(params, tracer.arch(cfg.tracer, cfg.data), *args, **kwargs))

@@ -91,9 +91,9 @@ _jit_init = jax.jit(adapter.init, static_argnums=1)  # one compiled program inst
 def init_state(cfg: ExperimentConfig, key) -> TrainState:
     """Initial state from a typed key (``jax.random.key(seed)``)."""
     k_init, k_data = jax.random.split(key)
-    params = _jit_init(k_init, cfg)
+    params = _jit_init(k_init, adapter.arch(cfg.adapter, cfg.data))
     if cfg.adapter.pretrained:  # a user's torchvision ResNet for the visual branch (paper: pretrained ResNet)
-        params = pretrained.load_into(params, cfg)
+        params = pretrained.load_into(params, cfg.adapter)
     return TrainState(params, _optimizer(cfg).init(params), k_data, jnp.zeros((), jnp.int32))
 
 
@@ -111,9 +111,10 @@ def loss_fn(cfg: ExperimentConfig, params, hp: HParams, images, t_init, emb, ref
     float32 parameters (gradients flow back to the float32 masters through the cast)."""
     if cfg.train.compute_dtype == "bfloat16":
         params = nn.cast_floating(params, jnp.bfloat16)
-    fn = lambda im, t, e: adapter.apply_one(params, cfg, im, t, e, hp.delta_max)  # noqa: E731
+    arch = adapter.arch(cfg.adapter, cfg.data)
+    fn = lambda im, t, e: adapter.apply_one(params, arch, im, t, e, hp.delta_max)  # noqa: E731
     out = jax.vmap(fn)(images, t_init, emb)
-    alpha_mean = jnp.mean(adapter.all_sensitivities(params, cfg)) if cfg.loss.sensitivity == "normalized" else None
+    alpha_mean = jnp.mean(adapter.all_sensitivities(params, arch)) if cfg.loss.sensitivity == "normalized" else None
     weights = LossWeights(hp.w_trace, hp.w_trav, hp.w_cost, hp.w_smooth)
     return ce_adapter_loss(out, ref, cost, weights, form=cfg.loss.sensitivity, alpha_mean=alpha_mean)
 
@@ -158,7 +159,8 @@ def make_eval(cfg: ExperimentConfig, batch_size: int = 256):
     def _eval_batch(params, hp, data, pair_idx, weight):
         sample, emb = data.pairs[pair_idx, 0], data.pairs[pair_idx, 1]
         images = data.rgb[sample].astype(jnp.float32) / 255.0
-        fn = lambda im, t, e: adapter.apply_one(params, cfg, im, t, e, hp.delta_max)  # noqa: E731
+        arch = adapter.arch(cfg.adapter, cfg.data)
+        fn = lambda im, t, e: adapter.apply_one(params, arch, im, t, e, hp.delta_max)  # noqa: E731
         out = jax.vmap(fn)(images, data.t_init[sample], emb)
         ref = data.ref_traces[sample, emb]
         cost = data.cost_maps[sample, emb].astype(jnp.float32)

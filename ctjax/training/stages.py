@@ -66,7 +66,7 @@ def tracer_images(cfg: ExperimentConfig, ds, split: str | None = None) -> np.nda
     images (``rgb``) at the render resolution, else their ``cv2.INTER_AREA`` copies (the resampling of the
     training copies and of ``ctjax.deploy.inference.preprocess_image``). Raises ValueError for a size above
     the render resolution."""
-    s = tracer.input_size(cfg)
+    s = tracer.input_size(cfg.tracer, cfg.data.image_size)
     if s == cfg.data.image_size:
         return ds.arrays(["rgb64"], split)["rgb64"]
     r = int(ds.resolution)
@@ -188,7 +188,7 @@ def load_stage1(cfg: ExperimentConfig, stage1_dir) -> dict:
     ckpt_dir = stage1_dir / "ckpt"
     if checkpoint.latest_step(ckpt_dir) is None:
         raise FileNotFoundError(f"proposer: no stage-1 checkpoint in {ckpt_dir}; run `ctjax train ... --stage 1` first")
-    params = tracer.init(jax.random.key(cfg.train.seed), cfg)
+    params = tracer.init(jax.random.key(cfg.train.seed), tracer.arch(cfg.tracer, cfg.data))
     template = {"train": params["train"], "opt": stage1.init_opt_state(cfg, params["train"]),
                 "step": jnp.zeros((), jnp.int32)}
     state, _ = checkpoint.restore(ckpt_dir, template)
