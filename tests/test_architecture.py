@@ -278,3 +278,67 @@ def test_server_http_side_is_standard_library_and_blind_to_the_service():
     assert roots and all(r in stdlib or r == "__future__" for r in roots), roots
     assert "ctjax.deploy.serve" not in SCANS["ctjax.deploy.batcher"][0]
     assert {"ctjax.deploy.httpio", "ctjax.deploy.batcher"} <= set(SCANS["ctjax.deploy.serve"][0])
+
+
+def _calls(tree, name: str) -> list[ast.Call]:
+    """Every call in ``tree`` of a function spelled ``name`` or ``X.name``."""
+    return [n for n in ast.walk(tree) if isinstance(n, ast.Call)
+            and ((isinstance(n.func, ast.Name) and n.func.id == name)
+                 or (isinstance(n.func, ast.Attribute) and n.func.attr == name))]
+
+
+def _enclosing_functions(tree) -> dict[int, str]:
+    """id(node) -> the name of the innermost function around it."""
+    out = {}
+
+    def visit(node, fn):
+        for child in ast.iter_child_nodes(node):
+            inner = child.name if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)) else fn
+            out[id(child)] = inner
+            visit(child, inner)
+
+    visit(tree, None)
+    return out
+
+
+def test_models_see_only_their_own_config_and_resolve_the_backbone_once():
+    """Issue 28 item 4: no function of ``ctjax.models`` takes (or imports) the whole ``ExperimentConfig``;
+    ``tracer.check_config`` is defined once and called only by ``tracer.arch``, where the config enters the
+    model; the backbone's checkpoint directory and config.json are resolved only by ``models.backbone``
+    (``bert`` reads them for itself); one input validator per model (``check_inputs``), which
+    ``deploy.inference.check_inputs`` calls; nothing in ``ctjax.models`` or ``ctjax.deploy`` prints."""
+    bad = []
+    check_defs, check_calls, bb_calls, validators = [], [], [], {}
+    for m, path in MODULES.items():
+        if not m.startswith("ctjax."):
+            continue
+        tree = ast.parse(path.read_text())
+        rel = path.relative_to(ROOT).as_posix()
+        where = _enclosing_functions(tree)
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                if node.name == "check_config":
+                    check_defs.append(m)
+                if m.startswith("ctjax.models.") and node.name in ("check_inputs", "validate_inputs"):
+                    validators.setdefault(m, []).append(node.name)
+                if m.startswith("ctjax.models."):
+                    for a in [*node.args.posonlyargs, *node.args.args, *node.args.kwonlyargs]:
+                        if a.annotation is not None and "ExperimentConfig" in ast.unparse(a.annotation):
+                            bad.append(f"{rel}:{node.lineno} {node.name}({a.arg}: ExperimentConfig)")
+            if m.startswith("ctjax.models.") and isinstance(node, ast.ImportFrom) and \
+                    any(a.name == "ExperimentConfig" for a in node.names):
+                bad.append(f"{rel}:{node.lineno} imports ExperimentConfig")
+        check_calls += [(m, where.get(id(c))) for c in _calls(tree, "check_config")]
+        bb_calls += [(m, c.lineno) for name in ("resolve_path", "load_config") for c in _calls(tree, name)
+                     if isinstance(c.func, ast.Attribute) and ast.unparse(c.func.value) == "bert"]
+        if m.startswith(("ctjax.models.", "ctjax.deploy.")):
+            bad += [f"{rel}:{c.lineno} prints" for c in _calls(tree, "print") + _calls(tree, "print_exc")]
+    assert not bad, "\n".join(bad)
+    assert check_defs == ["ctjax.models.tracer"], check_defs
+    assert check_calls == [("ctjax.models.tracer", "arch")], check_calls
+    assert bb_calls and {m for m, _ in bb_calls} == {"ctjax.models.backbone"}, bb_calls
+    assert validators == {"ctjax.models.adapter": ["check_inputs"], "ctjax.models.tracer": ["check_inputs"]}, validators
+    inf = ast.parse(MODULES["ctjax.deploy.inference"].read_text())
+    fn = next(n for n in inf.body if isinstance(n, ast.FunctionDef) and n.name == "check_inputs")
+    called = {ast.unparse(c.func) for c in _calls(fn, "check_inputs")}
+    assert called == {"adapter.check_inputs", "tracer.check_inputs"}, called

@@ -230,9 +230,9 @@ def check_inputs(m: Arch, image, input_ids, text_mask, goal_xy, has_text, has_po
         raise ValueError(f"tracer.apply: input_ids must be integer token ids, got dtype {input_ids.dtype}")
     if tuple(goal_xy.shape) != (b, 2):
         raise ValueError(f"tracer.apply: goal_xy must be [B, 2] (x=col, y=row in [-1, 1]), got {tuple(goal_xy.shape)}")
-    for name, m in (("has_text", has_text), ("has_pose", has_pose)):
-        if tuple(m.shape) != (b,):
-            raise ValueError(f"tracer.apply: {name} must be a bool vector [B] = [{b}], got shape {tuple(m.shape)}")
+    for name, flag in (("has_text", has_text), ("has_pose", has_pose)):
+        if tuple(flag.shape) != (b,):
+            raise ValueError(f"tracer.apply: {name} must be a bool vector [B] = [{b}], got shape {tuple(flag.shape)}")
     img = _concrete(image)
     if image is not None and img is not None and img.size and (not np.all(np.isfinite(img)) or img.min() < 0.0 or img.max() > 1.0):
         raise ValueError(
