@@ -61,7 +61,7 @@ def main() -> None:
         size, chans = VARIANTS[name]
         cfg = validate(replace(base, **{"tracer.image_size": size, "tracer.conv_channels": chans,
                                         "tracer.visual": "conv"}))
-        s, m, lt, n = tracer.input_size(cfg), a.samples, cfg.tracer.max_text_len, cfg.data.num_waypoints
+        s, m, lt, n = tracer.input_size(cfg.tracer, cfg.data.image_size), a.samples, cfg.tracer.max_text_len, cfg.data.num_waypoints
         data = stage1.prepare_data(cfg, {
             "rgb64": rng.integers(0, 256, (m, s, s, 3), dtype=np.uint8),
             "input_ids": rng.integers(1000, 2000, (m, lt)).astype(np.int32),

@@ -1,4 +1,4 @@
-"""`ctjax serve`: the HTTP inference server (``ctjax.deploy.serve.serve``: endpoints there; HTTP limits in
+"""`ctjax serve`: the HTTP inference server (``ctjax.deploy.serve``: endpoints there; HTTP limits in
 ``ctjax.deploy.httpio.Limits``)."""
 
 from __future__ import annotations

@@ -62,7 +62,7 @@ def train_indices(cfg: ExperimentConfig, ds) -> np.ndarray:
 
 def tracer_images(cfg: ExperimentConfig, ds, split: str | None = None) -> np.ndarray:
     """VL-Tracer's input images of a split (all samples for None), uint8 [M, S, S, 3] at
-    ``tracer.input_size(cfg)``: the dataset's training copies (``rgb64``) at data.image_size, the rendered
+    ``tracer.input_size(cfg.tracer, cfg.data.image_size)``: the dataset's training copies (``rgb64``) at data.image_size, the rendered
     images (``rgb``) at the render resolution, else their ``cv2.INTER_AREA`` copies (the resampling of the
     training copies and of ``ctjax.deploy.inference.preprocess_image``). Raises ValueError for a size above
     the render resolution."""
