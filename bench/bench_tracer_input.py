@@ -61,14 +61,15 @@ def main() -> None:
         size, chans = VARIANTS[name]
         cfg = validate(replace(base, **{"tracer.image_size": size, "tracer.conv_channels": chans,
                                         "tracer.visual": "conv"}))
-        s, m, lt, n = tracer.input_size(cfg), a.samples, cfg.tracer.max_text_len, cfg.data.num_waypoints
+        s, m, lt, n = tracer.input_size(cfg.tracer, cfg.data.image_size), a.samples, cfg.tracer.max_text_len, cfg.data.num_waypoints
         data = stage1.prepare_data(cfg, {
             "rgb64": rng.integers(0, 256, (m, s, s, 3), dtype=np.uint8),
             "input_ids": rng.integers(1000, 2000, (m, lt)).astype(np.int32),
             "text_mask": np.ones((m, lt), bool),
             "goal_xy": rng.uniform(-0.9, 0.9, (m, 2)).astype(np.float32),
             "target": rng.uniform(-0.9, 0.9, (m, n, 2)).astype(np.float32)})
-        params = tracer.init(jax.random.key(0), cfg)
+        arch = tracer.arch(cfg.tracer, cfg.data)
+        params = tracer.init(jax.random.key(0), arch)
         train = stage1.make_train_stage1(cfg)
         st = {"tp": params["train"], "opt": stage1.init_opt_state(cfg, params["train"])}
         lr = jax.numpy.float32(cfg.tracer.lr)
@@ -81,9 +82,9 @@ def main() -> None:
 
         t0 = time.perf_counter()
         st = chunk(st, 0)  # compile + warm up
-        runs[name] = {"chunk": chunk, "state": st, "times": [], "tokens": tracer.num_visual_tokens(cfg),
+        runs[name] = {"chunk": chunk, "state": st, "times": [], "tokens": tracer.num_visual_tokens(arch),
                       "input_size": s, "conv_channels": list(chans), "warmup_s": time.perf_counter() - t0,
-                      "sequence": tracer.sequence_layout(cfg)["pred"].stop}
+                      "sequence": tracer.sequence_layout(arch)["pred"].stop}
     for r in range(a.reps):
         for name in names:
             run = runs[name]

@@ -284,9 +284,6 @@ def test_server_http_side_is_standard_library_and_blind_to_the_service():
 
 #: modules that may print: the command line (its verbs, the entry point, the console helpers)
 MAY_PRINT = ("ctjax/commands/", "ctjax/cli.py", "ctjax/console.py")
-#: TEMPORARY (issue 28): the other helpers' modules that still print until their branches merge; the lead
-#: removes each entry as it merges (r28models: deploy/serve, deploy/export_onnx; r28loop: training/sweep)
-PRINT_ALLOWANCE_UNTIL_MERGE = ("ctjax/deploy/serve.py", "ctjax/deploy/export_onnx.py")
 #: the one scoped environment change: JAX_PLATFORMS=cpu around spawning the generator's workers (they
 #: inherit the environment at spawn), restored in a ``finally`` before the function returns
 ENVIRON_ALLOWANCE = {"data_pipeline/generate.py": "_generate_parallel"}
@@ -343,8 +340,6 @@ def test_library_modules_neither_print_nor_set_the_environment():
         if rel.startswith(MAY_PRINT):
             continue
         found = library_output_violations(ast.parse(path.read_text()), rel)
-        if rel in PRINT_ALLOWANCE_UNTIL_MERGE:
-            found = [f for f in found if not f.endswith(" print()")]
         bad += found
     assert not bad, "library output or environment changes:\n" + "\n".join(bad)
 
@@ -425,3 +420,67 @@ def test_only_loop_decides_the_runner():
         assert calls & {"loop.make_runner", "host_loop.make_runner"}, stage
         assert calls & {"loop.draw_key", "host_loop.draw_key"}, stage
         assert calls & {"loop.new_state", "host_loop.new_state"}, stage
+
+
+def _calls_named(tree, name: str) -> list[ast.Call]:
+    """Every call in ``tree`` of a function spelled ``name`` or ``X.name``."""
+    return [n for n in ast.walk(tree) if isinstance(n, ast.Call)
+            and ((isinstance(n.func, ast.Name) and n.func.id == name)
+                 or (isinstance(n.func, ast.Attribute) and n.func.attr == name))]
+
+
+def _enclosing_functions(tree) -> dict[int, str]:
+    """id(node) -> the name of the innermost function around it."""
+    out = {}
+
+    def visit(node, fn):
+        for child in ast.iter_child_nodes(node):
+            inner = child.name if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)) else fn
+            out[id(child)] = inner
+            visit(child, inner)
+
+    visit(tree, None)
+    return out
+
+
+def test_models_see_only_their_own_config_and_resolve_the_backbone_once():
+    """Issue 28 item 4: no function of ``ctjax.models`` takes (or imports) the whole ``ExperimentConfig``;
+    ``tracer.check_config`` is defined once and called only by ``tracer.arch``, where the config enters the
+    model; the backbone's checkpoint directory and config.json are resolved only by ``models.backbone``
+    (``bert`` reads them for itself); one input validator per model (``check_inputs``), which
+    ``deploy.inference.check_inputs`` calls; nothing in ``ctjax.models`` or ``ctjax.deploy`` prints."""
+    bad = []
+    check_defs, check_calls, bb_calls, validators = [], [], [], {}
+    for m, path in MODULES.items():
+        if not m.startswith("ctjax."):
+            continue
+        tree = ast.parse(path.read_text())
+        rel = path.relative_to(ROOT).as_posix()
+        where = _enclosing_functions(tree)
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                if node.name == "check_config":
+                    check_defs.append(m)
+                if m.startswith("ctjax.models.") and node.name in ("check_inputs", "validate_inputs"):
+                    validators.setdefault(m, []).append(node.name)
+                if m.startswith("ctjax.models."):
+                    for a in [*node.args.posonlyargs, *node.args.args, *node.args.kwonlyargs]:
+                        if a.annotation is not None and "ExperimentConfig" in ast.unparse(a.annotation):
+                            bad.append(f"{rel}:{node.lineno} {node.name}({a.arg}: ExperimentConfig)")
+            if m.startswith("ctjax.models.") and isinstance(node, ast.ImportFrom) and \
+                    any(a.name == "ExperimentConfig" for a in node.names):
+                bad.append(f"{rel}:{node.lineno} imports ExperimentConfig")
+        check_calls += [(m, where.get(id(c))) for c in _calls_named(tree, "check_config")]
+        bb_calls += [(m, c.lineno) for name in ("resolve_path", "load_config") for c in _calls_named(tree, name)
+                     if isinstance(c.func, ast.Attribute) and ast.unparse(c.func.value) == "bert"]
+        if m.startswith(("ctjax.models.", "ctjax.deploy.")):
+            bad += [f"{rel}:{c.lineno} prints" for c in _calls_named(tree, "print") + _calls_named(tree, "print_exc")]
+    assert not bad, "\n".join(bad)
+    assert check_defs == ["ctjax.models.tracer"], check_defs
+    assert check_calls == [("ctjax.models.tracer", "arch")], check_calls
+    assert bb_calls and {m for m, _ in bb_calls} == {"ctjax.models.backbone"}, bb_calls
+    assert validators == {"ctjax.models.adapter": ["check_inputs"], "ctjax.models.tracer": ["check_inputs"]}, validators
+    inf = ast.parse(MODULES["ctjax.deploy.inference"].read_text())
+    fn = next(n for n in inf.body if isinstance(n, ast.FunctionDef) and n.name == "check_inputs")
+    called = {ast.unparse(c.func) for c in _calls_named(fn, "check_inputs")}
+    assert called == {"adapter.check_inputs", "tracer.check_inputs"}, called
