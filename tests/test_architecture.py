@@ -242,10 +242,9 @@ def test_checker_finds_what_it_should(tmp_path):
     assert layer_of("ctjax.config") == "core" and layer_of(c[0][0]) == "models"
 
 
-#: folders already split at their seams (issue 28, ../shared/STYLE.md habit 22); more join as they are split
-#: (path prefixes: "data_pipeline/rrt_" is the CE-RRT* planner, rrt_star / rrt_steps / rrt_edges; "layouts" covers layouts_v1)
-SIZE_CHECKED = ("ctjax/deploy", "data_pipeline/scenes.py", "data_pipeline/layouts", "data_pipeline/rrt_",
-                "ctjax/eval", "ctjax/results.py", "ctjax/demo.py")
+#: every module of both packages (issue 28 "done when": the giants split at their seams, ../shared/STYLE.md
+#: habit 22): no module over 700 lines, no function over 120
+SIZE_CHECKED = ("ctjax/", "data_pipeline/")
 MAX_MODULE_LINES, MAX_FUNCTION_LINES = 700, 120
 
 
