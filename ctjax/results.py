@@ -63,10 +63,10 @@ class Layout(NamedTuple):
 
     seed_dir   the seed's folder under OUT (``str.format`` with ``seed``; "" is OUT itself, one seed only)
     runs       the folder of its three run directories within the seed's folder
-    benchmark  evaluate as ``ctjax eval`` does (``benchmark.evaluate_run`` + ``write_outputs``: its rows,
-               closed-loop rows, bootstrap seed 0, figures, ``rerun`` samples in eval.rrd, recomputed on every
-               run) instead of the protocol's evaluation (``evaluate_seed``: the no-words row, CLOSED_LOOP_ROWS,
-               the training seed's bootstrap, a report read back when it exists)
+    benchmark  evaluate as ``ctjax eval`` does (``benchmark.evaluate_run`` + ``write_outputs``: its files and
+               figures, ``rerun`` samples in eval.rrd, bootstrap seed 0, recomputed on every run) with the
+               protocol's rows and comparisons (the no-words row, ``PAIRS``), instead of ``evaluate_seed``
+               (CLOSED_LOOP_ROWS, the training seed's bootstrap, a report read back when it exists)
     aggregate  the seeds' tables and figures (results.md / .json, ...), validation.json, timings.json
     """
 
@@ -131,9 +131,11 @@ def evaluate_seed(run_dir, goal_run_dir, data_dir, out, *, split: str = "test", 
 
 def _benchmark_seed(run_dir, goal_run_dir, data_dir, out, *, split, score_resolution, bootstrap,
                     closed_loop_samples, trials, rerun, progress) -> dict:
-    """``Layout.benchmark``'s evaluation: ``ctjax eval RUN --goal-pose-run RUN2 --closed-loop`` into ``out``."""
-    res = ev.evaluate_run(data_dir, run=run_dir, goal_pose_run=goal_run_dir, split=split,
-                          score_resolution=score_resolution, bootstrap=bootstrap,
+    """``Layout.benchmark``'s evaluation: ``ctjax eval RUN --goal-pose-run RUN2 --closed-loop`` into ``out``, with
+    the protocol's rows and comparisons (the no-words row, ``PAIRS``), so the demo's table is a seed table of
+    ``ctjax results``."""
+    res = ev.evaluate_run(data_dir, run=run_dir, goal_pose_run=goal_run_dir, split=split, no_words=True,
+                          comparisons=PAIRS, score_resolution=score_resolution, bootstrap=bootstrap,
                           closed_loop_eval=closed_loop_samples > 0, closed_loop_samples=closed_loop_samples,
                           trials=trials, rerun=rerun, progress=progress)
     ev.write_outputs(res, out)

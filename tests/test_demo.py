@@ -44,6 +44,8 @@ def test_demo_table_has_the_papers_rows_and_columns(demo_out):
     methods = [row["method"] for row in table["rows"]] if "rows" in table else list(table["methods"])
     for m in tables.PAPER_METHODS[:4]:
         assert m in methods, (m, methods)
+    assert tables.NO_WORDS in methods  # the rows of a `ctjax results` seed table (issue 27)
+    assert "VL-Tracer w/o words" in (out / "eval" / "intervals.md").read_text()
     md = (out / "eval" / "table.md").read_text()
     for col in ("Total Score", "Bicycle", "Human", "Legged Robot", "Wheeled Robot", "Accessibility", "Visibility"):
         assert col in md
