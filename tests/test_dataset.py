@@ -116,6 +116,7 @@ def _shm_entries():
     return set(d.glob("psm_*")) if d.is_dir() else set()
 
 
+@pytest.mark.slow  # >= 10 s of the default tier on 2 cores (the tier's 5-minute budget)
 def test_parallel_workers_make_the_same_dataset(made, tmp_path):
     """Host workers render through the parent; the shards (checksums) equal the one-process dataset."""
     shm_before = _shm_entries()

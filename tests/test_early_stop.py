@@ -43,6 +43,7 @@ def test_min_delta_is_relative():
     assert not es.update(1, 0.85) and es.best_step == 1
 
 
+@pytest.mark.slow  # >= 10 s of the default tier on 2 cores (the tier's 5-minute budget)
 def test_fit_stops_checkpoints_and_stays_stopped(tmp_path):
     # min_delta 10 (1000 %): no evaluation can improve on the first, so the run stops at the third.
     cfg = make_tiny_cfg(**{"train.steps": 40, "train.chunk_steps": 2, "train.eval_every": 2,

@@ -166,6 +166,7 @@ def test_cli_safetensors_export_copies_verified_model(vl_model_dir, vl_model, tm
 
 
 # ------------------------------------------------------------------------------------------- StableHLO
+@pytest.mark.slow  # >= 10 s of the default tier on 2 cores (the tier's 5-minute budget)
 def test_stablehlo_symbolic_batch_matches_live_function(vl_model_dir, vl_model, tmp_path):
     assert cli.main(["export", str(vl_model_dir), "--format", "stablehlo", "--out", str(tmp_path)]) == 0
     desc = json.loads((tmp_path / "crosstracer.json").read_text())

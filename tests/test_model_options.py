@@ -268,6 +268,7 @@ def test_train_fraction_subsets_are_nested_deterministic_and_used_by_both_stages
     np.testing.assert_array_equal(stages.stage2_train_rows(half, ds), subsets[0.5])
 
 
+@pytest.mark.slow  # >= 10 s of the default tier on 2 cores (the tier's 5-minute budget)
 def test_train_fraction_is_recorded_in_the_stage1_run(tmp_path):
     cfg = _cfg(**{"data.train_fraction": 0.5, "proposer.oof": "none", "tracer.image_size": 64})
     ds = _Dataset(cfg)
@@ -280,6 +281,7 @@ def test_train_fraction_is_recorded_in_the_stage1_run(tmp_path):
 
 
 # ------------------------------------------------------------------------------ save / load / predict
+@pytest.mark.slow  # >= 10 s of the default tier on 2 cores (the tier's 5-minute budget)
 def test_saved_model_with_the_new_options_predicts_what_its_parts_give(tmp_path):
     cfg = _cfg(**{"tracer.image_size": 64, "tracer.goal_prior": "straight", "adapter.trace_self_attention": True,
                   "adapter.delta_max": 1.0})
@@ -375,6 +377,7 @@ def test_v2_configs_load_and_each_pair_shares_its_stage1():
         results.check_shared_stage1(v2, replace(v2, **{"tracer.goal_prior": "none", "tracer.use_goal_pose": True}))
 
 
+@pytest.mark.slow  # >= 10 s of the default tier on 2 cores (the tier's 5-minute budget)
 def test_learning_curve_trains_each_fraction_and_hands_the_val_traces_to_the_selection_hook(tmp_path):
     cfg = _cfg(**{"tracer.eval_every": 1})
     ds = _Dataset(cfg)

@@ -1,6 +1,7 @@
 """Stage 1's CPU path (one jitted call per step, because XLA:CPU runs convolutions ~20x slower inside a
 while loop) takes the same steps as the scanned chunk: same per-step keys, same batches, same losses."""
 
+import pytest
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,6 +11,7 @@ from ctjax.models import tracer
 from ctjax.training import stage1 as tracer_train
 
 
+@pytest.mark.slow  # >= 10 s of the default tier on 2 cores (the tier's 5-minute budget)
 def test_python_loop_takes_the_scanned_steps():
     cfg = make_tiny_cfg(**{"tracer.backbone": "random:hidden=32,layers=1,heads=2,intermediate=64",
                            "tracer.visual": "conv", "tracer.batch_size": 4, "tracer.max_text_len": 8,

@@ -205,8 +205,9 @@ class Stage:
     the start state, fresh or restored, where it trains (on every process); ``step_of(state)``: the step a
     state is at (a restored one: the step of the checkpoint that verified, which under
     CTJAX_CHECKPOINT_FALLBACK may be older than the newest file); ``best_tree(state)``: what ``RUN/best/``
-    holds. ``check(metrics_host, first_step)``: the NaN/Inf hook after every chunk (default
-    ``check_finite``: raise ``NonFiniteLoss``; the sweep's masks the runs that diverged). ``runs`` > 0:
+    holds. ``check(metrics_host, first_step)``: the NaN/Inf hook after every chunk (default None:
+    ``loop.check_finite`` as the module holds it when the chunk ends, so a wrapper put there is called;
+    it raises ``NonFiniteLoss``; the sweep's masks the runs that diverged). ``runs`` > 0:
     metrics carry a leading run axis and ``metrics.jsonl`` one record per run and step (``"run": r``).
     ``postfix(metrics_host)``: the progress bar's postfix (default: the last loss).
     """
@@ -231,7 +232,7 @@ class Stage:
     early_stop_metric: str = "loss"
     desc: str = "train"
     place: Callable[[Any], Any] | None = None
-    check: Callable[[dict, int], None] = check_finite
+    check: Callable[[dict, int], None] | None = None  # None: the module's check_finite, looked up per chunk
     runs: int = 0
     postfix: Callable[[dict], dict] | None = None
 
@@ -312,7 +313,7 @@ def fit_loop(stage: Stage, state, run_dir: str | Path, *, resume: bool = True, p
             state, metrics = stage.run(state, step, n)
             host = distributed.to_host(metrics)
             try:
-                stage.check(host, step)
+                (stage.check or check_finite)(host, step)
             except NonFiniteLoss as e:
                 raise NonFiniteLoss(f"{e}; last good checkpoint: step {last_good} in {ckpt_dir}") from None
             for rec in _records(stage, host, step, n, total, lambda: time.perf_counter() - t0):
